@@ -1,0 +1,74 @@
+"""Benchmark: canonical-log extraction on the synthetic town at nuScenes density.
+
+Prints JSON lines: synthetic dataroot generation, the nuscenes-devkit table load alone, and the
+whole ``riskprep extract`` (devkit load + conversion + parquet), each timed in its own fresh
+process with its peak RSS, so that the ratio extract / devkit-load is measured in one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DEVKIT_LOAD = """
+import json, resource, sys, time
+t0 = time.perf_counter()
+from nuscenes.nuscenes import NuScenes
+t1 = time.perf_counter()
+nusc = NuScenes(version=sys.argv[2], dataroot=sys.argv[1], verbose=False)
+t2 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "samples": len(nusc.sample),
+                  "annotations": len(nusc.sample_annotation),
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+EXTRACT = """
+import json, sys, time
+from riskprep.sources.nuscenes import NuScenesSource
+t0 = time.perf_counter()
+s = NuScenesSource(sys.argv[1], sys.argv[2]).extract(__import__("pathlib").Path(sys.argv[3]), progress=False)
+print(json.dumps({"wall_s": time.perf_counter() - t0, "counts": s.counts, "peak_rss_mb": s.peak_rss_mb}))
+"""
+
+
+def _child(code: str, *args: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--scenes", type=int, default=40)
+    p.add_argument("--density", type=float, default=1.0)
+    p.add_argument("--blocks", default="6x4")
+    p.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
+    args = p.parse_args()
+    from riskprep.synthetic import SynthConfig, write_dataroot
+
+    blocks = tuple(int(v) for v in args.blocks.split("x"))
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.workdir or Path(tmp)
+        root, version = work / "synth", "v1.0-trainval"
+        t0 = time.perf_counter()
+        summary = write_dataroot(root, SynthConfig(scenes=args.scenes, density=args.density, blocks=blocks))
+        synth_s = time.perf_counter() - t0
+        print(json.dumps({"bench": "synth", "scenes": args.scenes, "density": args.density, "blocks": args.blocks,
+                          "seconds": round(synth_s, 3), "summary": summary}))
+        load = _child(DEVKIT_LOAD, str(root), version)
+        print(json.dumps({"bench": "devkit_table_load", **{k: round(v, 3) if isinstance(v, float) else v
+                                                             for k, v in load.items()}}))
+        ext = _child(EXTRACT, str(root), version, str(work / "logs"))
+        samples = ext["counts"]["samples"]
+        print(json.dumps({"bench": "extract", "seconds": round(ext["wall_s"], 3), "samples": samples,
+                          "boxes": ext["counts"]["boxes"], "samples_per_s": round(samples / ext["wall_s"], 1),
+                          "peak_rss_mb": round(ext["peak_rss_mb"], 1),
+                          "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2)}))
+
+
+if __name__ == "__main__":
+    main()

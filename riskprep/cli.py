@@ -1,0 +1,108 @@
+"""The ``riskprep`` console script: one subcommand per pipeline stage, each a thin wrapper."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+
+def _blocks(text: str) -> tuple[int, int]:
+    try:
+        cols, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected COLSxROWS such as 2x2, got {text!r}") from exc
+    return cols, rows
+
+
+def _add_synth(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="dataroot folder to write")
+    p.add_argument("--scenes", type=int, default=8, help="number of 20 s scenes (default 8)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--density", type=float, default=0.5,
+                   help="actor density; 1.0 is nuScenes-like, ~40 actors within 50 m (default 0.5)")
+    p.add_argument("--version", default="v1.0-trainval",
+                   help="version folder name; v1.0-trainval or v1.0-mini (default v1.0-trainval)")
+    p.add_argument("--blocks", type=_blocks, default=(2, 2),
+                   help="intersection grid COLSxROWS (default 2x2; 6x4 is the large benchmark map)")
+
+
+def _run_synth(args: argparse.Namespace) -> int:
+    from riskprep.synthetic import SynthConfig, write_dataroot
+
+    config = SynthConfig(scenes=args.scenes, seed=args.seed, density=args.density,
+                         version=args.version, blocks=args.blocks)
+    summary = write_dataroot(args.out, config, progress=True)
+    print(json.dumps(summary, indent=2))
+    print(f"dataroot: {args.out}  version: {args.version}")
+    return 0
+
+
+def _add_extract(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataroot", required=True, type=Path, help="nuScenes dataroot")
+    p.add_argument("--version", required=True, help="e.g. v1.0-mini, v1.0-trainval")
+    p.add_argument("--out", required=True, type=Path, help="canonical logs folder to write")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def _run_extract(args: argparse.Namespace) -> int:
+    from riskprep.sources.nuscenes import NuScenesSource
+
+    summary = NuScenesSource(args.dataroot, args.version).extract(args.out, progress=not args.no_progress)
+    print(summary.format())
+    print(f"logs: {args.out}")
+    return 0
+
+
+def _add_render(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--logs", required=True, type=Path, help="canonical logs folder")
+    p.add_argument("--sample", required=True, help="sample token (or a row number of samples.parquet)")
+    p.add_argument("--spec", type=Path, default=Path("cache_specs/nuscenes_drf.toml"), help="cache spec")
+    p.add_argument("--out", required=True, type=Path, help="PNG file to write")
+
+
+def _run_render(args: argparse.Namespace) -> int:
+    from riskprep.fields import rasterize_sample
+    from riskprep.render import render_channels
+    from riskprep.sources import open_logs
+    from riskprep.spec import load_spec
+
+    logs, spec = open_logs(args.logs), load_spec(args.spec)
+    token = logs.sample_tokens[int(args.sample)] if args.sample.isdigit() else args.sample
+    arrays = rasterize_sample(logs, token, spec)
+    row = logs.sample_row[token]
+    title = f"{token}  {logs.samples.column('scene_name')[row]} #{logs.sample_index[row]}  (current frame)"
+    print(render_channels(arrays["risk_hist"][-1], arrays["map_layers"], spec, args.out, title))
+    return 0
+
+
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
+    "synth": ("write the synthetic nuScenes-format town (the embedded default dataset)", _add_synth, _run_synth),
+    "extract": ("nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)", _add_extract, _run_extract),
+    "render": ("PNG of a sample's DRF channels and map layers", _add_render, _run_render),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="riskprep", description="RiskWorld preprocessing: nuScenes -> risk caches.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_text, add, run) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add(p)
+        p.set_defaults(run=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (FileNotFoundError, KeyError, ValueError, RuntimeError) as exc:
+        print(f"riskprep {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""DRF channel composition and normalization N (paper sec. III-B, DESIGN section 5).
+
+Per history frame tau, in the *current* sample's planning frame:
+
+- ``static_map``: ``nondrivable * (1 - drivable) + static_object * [static boxes]`` plus truncated
+  Gaussian proximity potentials of road edges, road dividers, lane dividers and pedestrian
+  crossings (the crossing potential is its amplitude inside the crossing, decaying from its
+  outline outside).
+- ``occupancy``: oriented footprints, union within the vehicle, pedestrian and cyclist groups, the
+  three group masks summed (0..3).
+- ``motion_vehicle`` / ``motion_vru``: the kernel ``eq:drf_motion_kernel`` per actor (see
+  `riskprep.spec.MotionSpec`), drivable-area weighted, summed per group (VRU = pedestrians and
+  cyclists).
+- ``interaction`` (actor-actor) / ``ttc`` (ego-actor): constant-velocity closest approach; a
+  Gaussian tube between the extrapolated positions at t*, weighted by clearance, time, relative
+  speed and class (`riskprep.spec.PairSpec`).
+- ``aggregate``: the weighted sum of the raw static, occupancy, motion, interaction and ttc
+  potentials, before normalization.
+
+Composite channels are normalized by N (`riskprep.raster.normalize.normalize_field`); occupancy is
+divided by ``normalize.occupancy_max``. Unknown (NaN) velocities are treated as zero: the actor is
+standing for the motion kernel and the pair fields (never a NaN in any channel). Missing history
+frames at the start of a scene repeat the earliest available keyframe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from riskprep.geometry import Frame
+from riskprep.maps import MapIndex, MapRaster, rasterize_map
+from riskprep.raster.boxes import fill_boxes
+from riskprep.raster.grid import RasterGrid
+from riskprep.raster.lines import accumulate_tubes
+from riskprep.raster.motion import accumulate_motion
+from riskprep.raster.normalize import normalize_field
+from riskprep.raster.pairs import closest_approach
+from riskprep.sources.base import GROUPS, CanonicalLogs
+from riskprep.spec import MAP_LAYERS, CacheSpec, PairSpec
+from riskprep.states import ActorStates, EgoStates, actor_states, ego_states, planning_frame
+
+VEHICLE, PEDESTRIAN, CYCLIST, STATIC = (GROUPS.index(g) for g in ("vehicle", "pedestrian", "cyclist", "static"))
+DYNAMIC = (VEHICLE, PEDESTRIAN, CYCLIST)
+
+
+@dataclass(frozen=True)
+class EgoPose:
+    """The ego at one keyframe for the TTC field: lidar-origin position, heading, velocity (m, rad, m/s)."""
+
+    xy: np.ndarray
+    yaw: float
+    velocity: np.ndarray
+
+
+def _class_values(spec_by_group: dict[int, float], groups: np.ndarray) -> np.ndarray:
+    return np.array([spec_by_group[int(g)] for g in groups], dtype=np.float64)
+
+
+def _clean_velocity(v: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(v), v, 0.0)
+
+
+def static_raw(maps: MapRaster, actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
+    """Raw static-map risk (H, W) float64."""
+    st = spec.static
+    out = st.nondrivable * (1.0 - maps.layer("drivable_area").astype(np.float64))
+    for layer in ("road_edge", "road_divider", "lane_divider", "ped_crossing"):
+        prox = getattr(st, layer)
+        d = maps.distance[layer]
+        if layer == "ped_crossing":
+            d = np.where(maps.layer("ped_crossing") > 0, 0.0, d)  # full amplitude inside a crossing
+        out += np.where(d < prox.truncation, prox.amplitude * np.exp(-(d * d) / (2 * prox.sigma**2)), 0.0)
+    static = actors.select(actors.group == STATIC)
+    if len(static.rows) and st.static_object > 0:
+        mask = np.zeros((grid.height, grid.width))
+        fill_boxes(mask, static.xy[:, 0], static.xy[:, 1], static.length, static.width, static.yaw,
+                   np.ones(len(static.rows)), grid.x_min, grid.y_max, grid.res)
+        out += st.static_object * mask
+    return out
+
+
+def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
+    """Group-mask sum (H, W) float64 in 0..3: union of footprints within each dynamic group."""
+    out = np.zeros((grid.height, grid.width))
+    for g in DYNAMIC:
+        a = actors.select(actors.group == g)
+        if len(a.rows):
+            mask = np.zeros_like(out)
+            fill_boxes(mask, a.xy[:, 0], a.xy[:, 1], a.length, a.width, a.yaw, np.ones(len(a.rows)),
+                       grid.x_min, grid.y_max, grid.res)
+            out += mask
+    return out
+
+
+def motion_raw(actors: ActorStates, groups: tuple[int, ...], drivable: np.ndarray, grid: RasterGrid,
+               spec: CacheSpec) -> np.ndarray:
+    """Sum of motion kernels ``eq:drf_motion_kernel`` over actors of ``groups`` (H, W) float64."""
+    out = np.zeros((grid.height, grid.width))
+    a = actors.select(np.isin(actors.group, groups))
+    if not len(a.rows):
+        return out
+    ms = spec.motion
+    cls = {VEHICLE: ms.vehicle, PEDESTRIAN: ms.pedestrian, CYCLIST: ms.cyclist}
+    params = [cls[int(g)] for g in a.group]
+
+    def col(name: str) -> np.ndarray:
+        return np.array([getattr(p, name) for p in params], dtype=np.float64)
+
+    heading = np.stack([np.cos(a.yaw), np.sin(a.yaw)], 1)
+    v_long = np.sum(_clean_velocity(a.velocity) * heading, axis=1)
+    speed = np.abs(v_long)
+    sx = col("length_factor") * a.length + col("speed_gain") * speed
+    sy = col("width_factor") * a.width + col("lateral_margin")
+    direction = ms.directional_gain * (1.0 - np.exp(-speed / ms.directional_speed)) * np.sign(v_long)
+    accumulate_motion(out, a.xy[:, 0].copy(), a.xy[:, 1].copy(), a.yaw, sx, sy, col("amplitude"), direction,
+                      col("offroad_weight"), drivable, ms.truncation, ms.eps, grid.x_min, grid.y_max, grid.res)
+    return out
+
+
+def _pair_field(seg_peak: tuple[np.ndarray, np.ndarray], ps: PairSpec, grid: RasterGrid) -> np.ndarray:
+    out = np.zeros((grid.height, grid.width))
+    seg, peak = seg_peak
+    if len(peak):
+        accumulate_tubes(out, seg, peak, ps.sigma, ps.truncation, grid.x_min, grid.y_max, grid.res)
+    return out
+
+
+def _pair_weights(ps: PairSpec) -> dict[int, float]:
+    return {VEHICLE: ps.vehicle, PEDESTRIAN: ps.pedestrian, CYCLIST: ps.cyclist}
+
+
+def interaction_raw(actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
+    """Actor-actor closest-approach potential (H, W) float64."""
+    ps = spec.interaction
+    a = actors.select(np.isin(actors.group, DYNAMIC))
+    p, v = a.xy, _clean_velocity(a.velocity)
+    r, w = 0.5 * a.width, _class_values(_pair_weights(ps), a.group)
+    pairs = closest_approach(p, v, r, w, p, v, r, w, True, ps.horizon, ps.max_distance, ps.max_clearance,
+                             ps.clearance_scale, ps.time_scale, ps.speed_scale)
+    return _pair_field(pairs, ps, grid)
+
+
+def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
+    """Ego-actor closest-approach potential (H, W) float64; the ego is its footprint centre."""
+    ps = spec.ttc
+    a = actors.select(np.isin(actors.group, DYNAMIC))
+    centre = ego.xy + spec.ego.lidar_offset * np.array([np.cos(ego.yaw), np.sin(ego.yaw)])
+    pe, ve = centre[None, :], _clean_velocity(ego.velocity)[None, :]
+    re, we = np.array([0.5 * spec.ego.width]), np.ones(1)
+    r, w = 0.5 * a.width, _class_values(_pair_weights(ps), a.group)
+    pairs = closest_approach(pe, ve, re, we, a.xy, _clean_velocity(a.velocity), r, w, False, ps.horizon,
+                             ps.max_distance, ps.max_clearance, ps.clearance_scale, ps.time_scale, ps.speed_scale)
+    return _pair_field(pairs, ps, grid)
+
+
+def frame_channels(maps: MapRaster, actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec,
+                   channels: tuple[str, ...]) -> np.ndarray:
+    """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32."""
+    drivable = maps.layer("drivable_area")
+    raw: dict[str, np.ndarray] = {}
+    needed = set(channels) | ({"static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc"}
+                              if "aggregate" in channels else set())
+    if "static_map" in needed:
+        raw["static_map"] = static_raw(maps, actors, grid, spec)
+    if "occupancy" in needed:
+        raw["occupancy"] = occupancy_raw(actors, grid)
+    if "motion_vehicle" in needed:
+        raw["motion_vehicle"] = motion_raw(actors, (VEHICLE,), drivable, grid, spec)
+    if "motion_vru" in needed:
+        raw["motion_vru"] = motion_raw(actors, (PEDESTRIAN, CYCLIST), drivable, grid, spec)
+    if "interaction" in needed:
+        raw["interaction"] = interaction_raw(actors, grid, spec)
+    if "ttc" in needed:
+        raw["ttc"] = ttc_raw(actors, ego, grid, spec)
+    if "aggregate" in needed:
+        ag = spec.aggregate
+        raw["aggregate"] = (ag.static_map * raw["static_map"] + ag.occupancy * raw["occupancy"]
+                            + ag.motion * (raw["motion_vehicle"] + raw["motion_vru"])
+                            + ag.interaction * raw["interaction"] + ag.ttc * raw["ttc"])
+    nm = spec.normalize
+    out = np.empty((len(channels), grid.height, grid.width), dtype=np.float32)
+    for k, name in enumerate(channels):
+        if name == "occupancy":
+            out[k] = raw[name] / nm.occupancy_max
+        else:
+            out[k] = normalize_field(raw[name], nm.percentile_low, nm.percentile_high, nm.log_scale, nm.degenerate,
+                                      nm.support_only)
+    return out
+
+
+def history_rows(logs: CanonicalLogs, row: int, length: int) -> np.ndarray:
+    """Rows of the ``length`` keyframes ending at ``row``, oldest first; missing ones repeat the earliest."""
+    rows = [row]
+    for _ in range(length - 1):
+        prev = logs.prev_row[rows[0]]
+        rows.insert(0, prev if prev >= 0 else rows[0])
+    return np.array(rows, dtype=np.int64)
+
+
+class FieldRasterizer:
+    """Rasterizes DRF tensors and map layers of samples of one canonical-logs folder.
+
+    Map indices are built once per location and reused.
+    """
+
+    def __init__(self, logs: CanonicalLogs, spec: CacheSpec) -> None:
+        self.logs = logs
+        self.spec = spec
+        self.grid = RasterGrid.from_spec(spec.grid)
+        self._maps: dict[str, MapIndex] = {}
+
+    def map_index(self, location: str) -> MapIndex:
+        if location not in self._maps:
+            self._maps[location] = MapIndex(self.logs.map_table(location))
+        return self._maps[location]
+
+    def map_raster(self, row: int, frame: Frame) -> MapRaster:
+        return rasterize_map(self.map_index(self.logs.sample_location(row)), frame, self.grid, self.spec)
+
+    def frames(self, row: int, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...],
+               maps: MapRaster, frame: Frame) -> np.ndarray:
+        """Channels for keyframes ``rows`` in the planning frame of ``row``: (len(rows), C, H, W)."""
+        out = np.empty((len(rows), len(channels), self.grid.height, self.grid.width), dtype=np.float32)
+        for k, r in enumerate(rows):
+            actors = actor_states(self.logs, int(r), frame)
+            pose = EgoPose(ego.xy[k], float(ego.yaw[k]), ego.velocity[k])
+            out[k] = frame_channels(maps, actors, pose, self.grid, self.spec, channels)
+        return out
+
+    def sample(self, row: int) -> dict[str, np.ndarray]:
+        """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of one sample."""
+        frame = planning_frame(self.logs, row)
+        maps = self.map_raster(row, frame)
+        rows = history_rows(self.logs, row, self.spec.time.history)
+        ego = ego_states(self.logs, rows, frame)
+        risk = self.frames(row, rows, ego, self.spec.channels.risk, maps, frame)
+        keep = [MAP_LAYERS.index(m) for m in self.spec.channels.map]
+        return {"risk_hist": risk, "map_layers": maps.layers[keep]}
+
+
+def rasterize_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec) -> dict[str, np.ndarray]:
+    """``risk_hist`` (T_h, C, H, W) float32 in [0, 1] (oldest frame first) and ``map_layers``
+    (M, H, W) uint8 of one sample, channel orders ``spec.channels.risk`` / ``spec.channels.map``.
+
+    Raises:
+        KeyError: naming the token if the sample is not in the logs.
+    """
+    if sample_token not in logs.sample_row:
+        raise KeyError(f"sample {sample_token} not in canonical logs {logs.root}")
+    return _rasterizer(logs, spec).sample(logs.sample_row[sample_token])
+
+
+@lru_cache(maxsize=4)
+def _rasterizer(logs: CanonicalLogs, spec: CacheSpec) -> FieldRasterizer:
+    return FieldRasterizer(logs, spec)

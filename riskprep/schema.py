@@ -1,0 +1,75 @@
+"""The per-sample array contract of a risk cache (DESIGN sections 6 and 7).
+
+`sample_arrays(spec)` lists every array a cache stores for one sample: its shape (without the
+sample axis), its stored dtype and how to dequantize it. The rasterizer and the labeller produce
+exactly these names; the store writes them; the torch dataset reads them. Frames: the planning
+frame (current LIDAR_TOP: x right, y forward, metres); rasters ``[..., H, W]`` with row 0 at the
+far-forward edge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from riskprep.spec import CacheSpec
+
+ACTOR_FEATURES = ("x", "y", "cos", "sin", "vx", "vy", "length", "width", "is_vehicle", "is_pedestrian", "is_cyclist")
+"""Feature order of ``actors`` (planning frame; velocities in m/s, 0 where unknown)."""
+
+EGO_FEATURES = ("x", "y", "cos", "sin", "vx", "vy")
+"""Feature order of ``ego_hist``: lidar-origin position, heading and velocity from pose differences."""
+
+BOX_FEATURES = ("x", "y", "yaw", "length", "width", "num_lidar_pts")
+"""Feature order of ``fut_boxes`` (planning frame; yaw CCW from +x)."""
+
+COMMANDS = ("right", "left", "straight")
+"""Command indices (VAD): x of the last valid GT waypoint >= +2 m right, <= -2 m left, else straight."""
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One stored per-sample array.
+
+    Attributes:
+        shape: shape without the sample axis.
+        dtype: stored numpy dtype name.
+        scale: dequantization factor (stored value * scale = float value), or None if stored as is.
+        doc: content, units and frame.
+    """
+
+    shape: tuple[int, ...]
+    dtype: str
+    scale: float | None
+    doc: str
+
+
+def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
+    """The arrays of one sample, in storage order, for a resolved spec."""
+    h, w = spec.grid.height, spec.grid.width
+    th, t = spec.time.history, spec.time.future
+    c, m, cf = len(spec.channels.risk), len(spec.channels.map), len(spec.channels.risk_future)
+    k, a = spec.candidates.count, spec.actors.max_actors
+    q = 1.0 / 255.0
+    return {
+        "risk_hist": ArraySpec((th, c, h, w), "uint8", q, "DRF channels per history frame, oldest first, N-normalized to [0, 1]"),
+        "map_layers": ArraySpec((m, h, w), "uint8", None, "binary map layers, current frame"),
+        "ego_hist": ArraySpec((th, 6), "float32", None, "ego lidar-origin history: x, y, cos, sin, vx, vy (m, m/s)"),
+        "ego_fut": ArraySpec((t, 3), "float64", None, "GT lidar-origin future x, y (m), yaw (rad); repeats the last valid step past the scene end"),
+        "ego_fut_mask": ArraySpec((t,), "uint8", None, "1 where the future keyframe exists"),
+        "command": ArraySpec((), "uint8", None, "0 right, 1 left, 2 straight (VAD rule on the GT future)"),
+        "candidates": ArraySpec((k, t, 3), "float32", None, "candidate x, y (m), heading (rad); candidate order in riskprep.labels"),
+        "cand_coll": ArraySpec((k, t), "uint8", None, "1 if the candidate ego footprint overlaps a GT actor box at step t"),
+        "cand_coll_mask": ArraySpec((k, t), "uint8", None, "1 where the collision label is defined (future keyframe exists)"),
+        "cand_err": ArraySpec((k, 3), "float32", None, "mean L2 to the GT future over steps up to 1/2/3 s (m)"),
+        "actors": ArraySpec((a, th, len(ACTOR_FEATURES)), "float32", None, "nearest actors' histories, features ACTOR_FEATURES"),
+        "actors_mask": ArraySpec((a, th), "uint8", None, "1 where the actor is annotated at that history frame"),
+        "fut_boxes": ArraySpec((a, t + 1, len(BOX_FEATURES)), "float32", None, "boxes of every annotated object at t = 0..T, features BOX_FEATURES"),
+        "fut_boxes_mask": ArraySpec((a, t + 1), "uint8", None, "1 where the object is annotated at that keyframe"),
+        "fut_boxes_class": ArraySpec((a,), "int16", None, "category code (riskprep.labels.CATEGORIES), -1 for empty slots"),
+        "occ": ArraySpec((t + 1, h, w), "uint8", None, "any-actor occupancy at t = 0..T"),
+        "flow": ArraySpec((t, 2, h, w), "float16", None, "backward displacement (dx, dy) in metres of cells occupied at t by an instance present at t-1"),
+        "flow_mask": ArraySpec((t, h, w), "uint8", None, "1 where flow is defined"),
+        "source": ArraySpec((t, h, w), "uint8", None, "cells occupied at t not explained by transport from t-1"),
+        "sink": ArraySpec((t, h, w), "uint8", None, "cells occupied at t-1 whose occupant disappears or leaves"),
+        "risk_fut": ArraySpec((t, cf, h, w), "uint8", q, "future DRF channels (channels.risk_future) at t = 1..T"),
+    }

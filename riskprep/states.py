@@ -1,0 +1,126 @@
+"""Actor and ego states at a keyframe, expressed in a sample's planning frame.
+
+Velocities used as *inputs* (risk fields, actor and ego histories) come from backward differences
+of past keyframes only: the devkit's centred ``box_velocity`` looks one keyframe into the future,
+which would leak the answer into the current risk field. An actor without an annotation at the
+previous keyframe, or with a gap longer than `MAX_TIME_DIFF`, has velocity NaN ("unknown").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from riskprep.geometry import Frame, lidar_origin_global, quat_to_matrix, sensor_frame, yaw_of
+from riskprep.sources.base import CanonicalLogs
+
+MAX_TIME_DIFF = 1.5
+"""Seconds; the devkit's one-sided limit for a velocity estimate."""
+
+
+@dataclass(frozen=True)
+class ActorStates:
+    """Boxes of one keyframe in a planning frame. All arrays (N,) unless noted.
+
+    Attributes:
+        rows: box rows in the canonical boxes table.
+        instance: integer instance ids.
+        group: group codes (index into riskprep.sources.base.GROUPS).
+        xy: (N, 2) box centres, metres.
+        yaw: headings, radians CCW from +x.
+        length, width: metres (length along the heading).
+        velocity: (N, 2) m/s from past keyframes, NaN where unknown.
+        lidar_pts: lidar point counts.
+    """
+
+    rows: np.ndarray
+    instance: np.ndarray
+    group: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    velocity: np.ndarray
+    lidar_pts: np.ndarray
+
+    def select(self, mask: np.ndarray) -> "ActorStates":
+        return ActorStates(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+
+
+def planning_frame(logs: CanonicalLogs, row: int) -> Frame:
+    """Global -> LIDAR_TOP frame of the keyframe at table row ``row``."""
+    return sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
+
+
+@lru_cache(maxsize=4)
+def past_box_velocity(logs: CanonicalLogs) -> np.ndarray:
+    """(M, 3) global velocity of every box from its annotation at the previous keyframe, NaN if none."""
+    n_inst = int(logs.box_instance.max()) + 1 if len(logs.box_instance) else 1
+    box_row = np.repeat(np.arange(len(logs.sample_tokens)), logs.box_end - logs.box_start)
+    keys = box_row * n_inst + logs.box_instance
+    order = np.argsort(keys, kind="stable")
+    prev = logs.prev_row[box_row]
+    want = np.where(prev >= 0, prev * n_inst + logs.box_instance, -1)
+    pos = np.clip(np.searchsorted(keys[order], want), 0, len(keys) - 1)
+    match = order[pos]
+    found = (prev >= 0) & (keys[match] == want)
+    dt = (logs.timestamps[box_row] - logs.timestamps[np.maximum(prev, 0)]) * 1e-6
+    ok = found & (dt > 0) & (dt <= MAX_TIME_DIFF)
+    vel = np.full((len(keys), 3), np.nan)
+    vel[ok] = (logs.box_xyz[ok] - logs.box_xyz[match[ok]]) / dt[ok, None]
+    return vel
+
+
+def actor_states(logs: CanonicalLogs, row: int, frame: Frame) -> ActorStates:
+    """Every box of keyframe ``row`` in ``frame`` (centre, yaw, size, past velocity)."""
+    sl = slice(logs.box_start[row], logs.box_end[row])
+    rows = np.arange(sl.start, sl.stop)
+    vel = frame.vectors(past_box_velocity(logs)[sl])[:, :2]
+    return ActorStates(
+        rows=rows,
+        instance=logs.box_instance[sl],
+        group=logs.box_group[sl],
+        xy=frame.points(logs.box_xyz[sl])[:, :2],
+        yaw=frame.yaws(logs.box_q[sl]),
+        length=logs.box_wlh[sl, 1],
+        width=logs.box_wlh[sl, 0],
+        velocity=vel,
+        lidar_pts=logs.box_lidar_pts[sl],
+    )
+
+
+@dataclass(frozen=True)
+class EgoStates:
+    """The ego (lidar origin) at several keyframes in one planning frame. Arrays (T,) unless noted.
+
+    Attributes:
+        xy: (T, 2) lidar-origin positions, metres.
+        yaw: heading of the vehicle's forward axis (ego +x), radians CCW from +x of the frame
+            (about pi/2 at the current keyframe, since lidar +y is the ego's forward).
+        velocity: (T, 2) m/s from the previous keyframe's pose, NaN where there is none.
+    """
+
+    xy: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+
+
+def ego_states(logs: CanonicalLogs, rows: np.ndarray, frame: Frame) -> EgoStates:
+    """Ego lidar-origin states at keyframes ``rows`` (any scene rows) in ``frame``."""
+    rows = np.asarray(rows, dtype=np.int64)
+
+    def origin(r: np.ndarray) -> np.ndarray:
+        g = np.stack([lidar_origin_global(logs.ego_t[i], logs.ego_q[i], logs.lidar_t[i]) for i in r])
+        return frame.points(g)[:, :2]
+
+    xy = origin(rows)
+    yaw = yaw_of(frame.rotation @ quat_to_matrix(logs.ego_q[rows]))  # the vehicle's forward (+x) axis
+    prev = logs.prev_row[rows]
+    velocity = np.full((len(rows), 2), np.nan)
+    has = prev >= 0
+    if has.any():
+        dt = (logs.timestamps[rows[has]] - logs.timestamps[prev[has]]) * 1e-6
+        velocity[has] = (xy[has] - origin(prev[has])) / dt[:, None]
+    return EgoStates(xy=xy, yaw=yaw, velocity=velocity)

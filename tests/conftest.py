@@ -1,0 +1,42 @@
+"""Shared fixtures: the real nuScenes mini dataroot and its canonical logs, the synthetic town."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL_MINI = Path(os.environ.get("RISKWORLD_REAL_MINI", ROOT.parent / "shared" / "data" / "nuscenes_mini_real"))
+SPECS = ROOT / "cache_specs"
+
+
+@pytest.fixture(scope="session")
+def real_mini() -> Path:
+    """The real v1.0-mini dataroot (mini_train scenes); present here and in CI."""
+    assert (REAL_MINI / "v1.0-mini" / "scene.json").exists(), f"real mini dataroot missing at {REAL_MINI}"
+    return REAL_MINI
+
+
+@pytest.fixture(scope="session")
+def real_nusc(real_mini):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes(version="v1.0-mini", dataroot=str(real_mini), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def real_logs_dir(real_mini, tmp_path_factory) -> Path:
+    from riskprep.sources.nuscenes import NuScenesSource
+
+    out = tmp_path_factory.mktemp("real_logs")
+    NuScenesSource(real_mini, "v1.0-mini").extract(out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def real_logs(real_logs_dir):
+    from riskprep.sources import open_logs
+
+    return open_logs(real_logs_dir)

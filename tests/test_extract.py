@@ -1,0 +1,260 @@
+"""Canonical logs from the real nuScenes mini scenes, checked against nuscenes-devkit itself."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from riskprep.geometry import lidar_origin_global, sensor_frame
+from riskprep.sources import open_logs
+from riskprep.sources.base import CATEGORY_GROUPS, GROUPS
+from riskprep.sources.nuscenes import DatarootError, NuScenesSource
+
+
+def test_counts_equal_devkit(real_logs, real_nusc):
+    meta = real_logs.meta
+    assert meta["counts"]["scenes"] == len(real_nusc.scene) == 8
+    assert meta["counts"]["samples"] == len(real_nusc.sample) == 323
+    assert meta["counts"]["boxes"] == len(real_nusc.sample_annotation) == 13948
+    assert meta["counts"]["instances"] == len(real_nusc.instance) == 690
+    assert meta["skip_counts"] == {}
+    assert real_logs.boxes.num_rows == 13948 and real_logs.samples.num_rows == 323
+    assert meta["version"] == "v1.0-mini" and meta["devkit_version"] == "1.2.0"
+
+
+def test_splits_and_scene_order(real_logs, real_nusc):
+    from nuscenes.utils.splits import create_splits_scenes
+
+    mini_train = set(create_splits_scenes(verbose=False)["mini_train"])
+    names = real_logs.scenes.column("name").to_pylist()
+    assert names == sorted(names) and set(names) == mini_train
+    assert set(real_logs.scenes.column("split").to_pylist()) == {"train"}
+    # Samples run scene by scene in time order, with their index in the scene.
+    for row in range(len(real_logs.sample_tokens)):
+        sample = real_nusc.get("sample", real_logs.sample_tokens[row])
+        assert real_logs.timestamps[row] == sample["timestamp"]
+        nxt = real_logs.next_row[row]
+        assert (nxt == -1) == (sample["next"] == "")
+        if nxt >= 0:
+            assert real_logs.sample_tokens[nxt] == sample["next"]
+            assert real_logs.sample_index[nxt] == real_logs.sample_index[row] + 1
+
+
+def test_boxes_in_lidar_frame_equal_get_sample_data(real_logs, real_nusc):
+    from pyquaternion import Quaternion
+
+    worst = 0.0
+    for row, token in enumerate(real_logs.sample_tokens):
+        sample = real_nusc.get("sample", token)
+        _, boxes, _ = real_nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
+        frame = sensor_frame(real_logs.ego_t[row], real_logs.ego_q[row], real_logs.lidar_t[row], real_logs.lidar_q[row])
+        sl = slice(real_logs.box_start[row], real_logs.box_end[row])
+        ours = dict(zip(real_logs.boxes.column("token").to_pylist()[sl], range(sl.start, sl.stop)))
+        assert set(ours) == {b.token for b in boxes}
+        for box in boxes:
+            i = ours[box.token]
+            center = frame.points(real_logs.box_xyz[i])
+            rot = frame.rotation @ Quaternion(real_logs.box_q[i]).rotation_matrix
+            worst = max(worst, np.abs(center - box.center).max(), np.abs(rot - box.rotation_matrix).max())
+            np.testing.assert_array_equal(real_logs.box_wlh[i], box.wlh)
+    assert worst < 1e-6
+
+
+def test_velocity_rotates_like_devkit_box_and_nan_stays_nan(real_logs, real_nusc):
+    from pyquaternion import Quaternion
+
+    tokens = real_logs.boxes.column("token").to_pylist()
+    n_nan = 0
+    for row in range(0, len(real_logs.sample_tokens), 7):
+        sample = real_nusc.get("sample", real_logs.sample_tokens[row])
+        sd = real_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
+        cal = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        frame = sensor_frame(real_logs.ego_t[row], real_logs.ego_q[row], real_logs.lidar_t[row], real_logs.lidar_q[row])
+        for i in range(real_logs.box_start[row], real_logs.box_end[row]):
+            expected = real_nusc.box_velocity(tokens[i])
+            np.testing.assert_array_equal(np.isnan(real_logs.box_vel[i]), np.isnan(expected))
+            n_nan += int(np.isnan(expected[0]))
+            box = real_nusc.get_box(tokens[i])
+            box.velocity = expected
+            box.translate(-np.array(pose["translation"]))
+            box.rotate(Quaternion(pose["rotation"]).inverse)
+            box.translate(-np.array(cal["translation"]))
+            box.rotate(Quaternion(cal["rotation"]).inverse)
+            np.testing.assert_allclose(frame.vectors(real_logs.box_vel[i]), box.velocity, atol=1e-9, equal_nan=True)
+    assert n_nan > 0  # the real data has single-annotation instances
+
+
+def test_future_lidar_origins_match_devkit_transforms(real_logs, real_nusc):
+    from nuscenes.utils.geometry_utils import transform_matrix
+    from pyquaternion import Quaternion
+
+    def lidar_to_global(sample_token):
+        sd = real_nusc.get("sample_data", real_nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
+        pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
+        cal = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        return transform_matrix(pose["translation"], Quaternion(pose["rotation"])) @ transform_matrix(
+            cal["translation"], Quaternion(cal["rotation"]))
+
+    for row in range(0, len(real_logs.sample_tokens) - 6, 11):
+        frame = sensor_frame(real_logs.ego_t[row], real_logs.ego_q[row], real_logs.lidar_t[row], real_logs.lidar_q[row])
+        current = np.linalg.inv(lidar_to_global(real_logs.sample_tokens[row]))
+        nxt = row
+        for _ in range(6):
+            nxt = real_logs.next_row[nxt]
+            if nxt < 0:
+                break
+            expected = (current @ lidar_to_global(real_logs.sample_tokens[nxt]))[:3, 3]
+            ours = frame.points(lidar_origin_global(real_logs.ego_t[nxt], real_logs.ego_q[nxt], real_logs.lidar_t[nxt]))
+            np.testing.assert_allclose(ours, expected, atol=1e-6)
+
+
+def test_groups_follow_documented_mapping(real_logs):
+    categories = real_logs.boxes.column("category").to_pylist()
+    groups = [GROUPS[g] for g in real_logs.box_group]
+    assert all(CATEGORY_GROUPS[c] == g for c, g in zip(categories, groups))
+    assert set(groups) == {"vehicle", "pedestrian", "cyclist", "static"}
+
+
+def test_map_geometry_matches_devkit_records(real_logs, real_mini):
+    import shapely
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    for location in ["boston-seaport", "singapore-onenorth"]:
+        nmap = NuScenesMap(dataroot=str(real_mini), map_name=location)
+        table = real_logs.map_table(location)
+        layers = table.column("layer").to_pylist()
+        tokens = table.column("token").to_pylist()
+        rings = table.column("rings").to_pylist()
+        assert layers.count("lane") == len(nmap.lane)
+        assert layers.count("lane_divider") == len(nmap.lane_divider)
+        assert layers.count("drivable_area") == sum(len(r["polygon_tokens"]) for r in nmap.drivable_area)
+        for layer, token, rr in zip(layers, tokens, rings):
+            if layer == "drivable_area":
+                poly = shapely.Polygon(np.reshape(rr[0], (-1, 2)), [np.reshape(h, (-1, 2)) for h in rr[1:]])
+                assert math.isclose(poly.area, nmap.extract_polygon(token).area, rel_tol=1e-9)
+        edges = [shapely.LineString(np.reshape(r[0], (-1, 2))) for r, l in zip(rings, layers) if l == "road_edge"]
+        union = shapely.unary_union([shapely.make_valid(nmap.extract_polygon(t)) for r in nmap.drivable_area
+                                     for t in r["polygon_tokens"]])
+        assert math.isclose(sum(e.length for e in edges), union.boundary.length, rel_tol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture()
+def broken_root(real_mini, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(real_mini, root)
+    for path in root.rglob("*"):
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    return root
+
+
+def _edit(root, table, fn):
+    path = root / "v1.0-mini" / f"{table}.json"
+    records = json.loads(path.read_text())
+    fn(records)
+    path.write_text(json.dumps(records))
+
+
+def test_missing_table_names_the_file(broken_root, tmp_path):
+    (broken_root / "v1.0-mini" / "ego_pose.json").unlink()
+    with pytest.raises(DatarootError, match=r"ego_pose\.json: required nuScenes table missing"):
+        NuScenesSource(broken_root, "v1.0-mini").extract(tmp_path / "logs", progress=False)
+
+
+def test_missing_version_folder(real_mini, tmp_path):
+    with pytest.raises(DatarootError, match="v1.0-trainval: version folder not found"):
+        NuScenesSource(real_mini, "v1.0-trainval").extract(tmp_path / "logs", progress=False)
+
+
+def test_missing_map_file_names_file_and_scenes(broken_root, tmp_path):
+    (broken_root / "maps" / "expansion" / "singapore-queenstown.json").unlink()
+    with pytest.raises(DatarootError, match=r"singapore-queenstown\.json: map expansion file missing .*scene-0796"):
+        NuScenesSource(broken_root, "v1.0-mini").extract(tmp_path / "logs", progress=False)
+    assert not (tmp_path / "logs" / "logs.json").exists()
+
+
+def test_bad_records_are_counted_skips(broken_root, tmp_path):
+    scenes = {s["name"]: s for s in json.loads((broken_root / "v1.0-mini" / "scene.json").read_text())}
+    samples = json.loads((broken_root / "v1.0-mini" / "sample.json").read_text())
+    by_scene = {}
+    for s in samples:
+        by_scene.setdefault(s["scene_token"], []).append(s)
+    # scene-0553: a next pointer that does not resolve -> the scene is skipped.
+    broken_chain = next(s for s in by_scene[scenes["scene-0553"]["token"]] if s["next"])
+    # scene-0757: one sample's LIDAR_TOP ego pose has a NaN translation -> the scene is skipped.
+    bad_pose_sample = by_scene[scenes["scene-0757"]["token"]][5]["token"]
+    sds = json.loads((broken_root / "v1.0-mini" / "sample_data.json").read_text())
+    bad_pose_token = next(sd["ego_pose_token"] for sd in sds if sd["sample_token"] == bad_pose_sample)
+
+    def break_next(records):
+        for r in records:
+            if r["token"] == broken_chain["token"]:
+                r["next"] = "0" * 32
+
+    def nan_pose(records):
+        for r in records:
+            if r["token"] == bad_pose_token:
+                r["translation"][0] = float("nan")
+
+    anns = json.loads((broken_root / "v1.0-mini" / "sample_annotation.json").read_text())
+    keep = {s["token"] for s in samples if s["scene_token"] == scenes["scene-0061"]["token"]}
+    victims = [a for a in anns if a["sample_token"] in keep and a["prev"] and a["next"]][:3]
+    zero_size, nan_trans, bad_link = (v["token"] for v in victims)
+
+    def break_annotations(records):
+        for r in records:
+            if r["token"] == zero_size:
+                r["size"][1] = 0.0
+            elif r["token"] == nan_trans:
+                r["translation"][2] = float("nan")
+            elif r["token"] == bad_link:
+                r["next"] = "f" * 32
+
+    _edit(broken_root, "sample", break_next)
+    _edit(broken_root, "ego_pose", nan_pose)
+    _edit(broken_root, "sample_annotation", break_annotations)
+
+    summary = NuScenesSource(broken_root, "v1.0-mini").extract(tmp_path / "logs", progress=False)
+    counts = summary.skip_counts()
+    assert counts == {
+        "annotation:bad_pose": 1,
+        "annotation:bad_size": 1,
+        "scene:broken_sample_chain": 1,
+        "scene:no_lidar_pose": 1,
+        "velocity:broken_annotation_chain": 1,
+    }
+    by_record = {(s.kind, s.record): s for s in summary.skips}
+    assert ("scene", "scene-0553") in by_record and ("scene", "scene-0757") in by_record
+    assert bad_pose_sample in by_record[("scene", "scene-0757")].detail
+    assert {("annotation", zero_size), ("annotation", nan_trans), ("velocity", bad_link)} <= set(by_record)
+    logs = open_logs(tmp_path / "logs")
+    assert logs.meta["skip_counts"] == counts and len(logs.meta["skips"]) == 5
+    assert set(logs.scenes.column("name").to_pylist()) == {
+        "scene-0061", "scene-0655", "scene-0796", "scene-1077", "scene-1094", "scene-1100"}
+    tokens = logs.boxes.column("token").to_pylist()
+    assert zero_size not in tokens and nan_trans not in tokens
+    assert np.isnan(logs.box_vel[tokens.index(bad_link)]).all()
+    # Nothing else lost: every annotation of kept samples is there but the two bad ones.
+    kept_samples = set(logs.sample_tokens)
+    expected = sum(1 for a in anns if a["sample_token"] in kept_samples) - 2
+    assert len(tokens) == expected
+    assert "skips:" in summary.format() and "scene-0553" in summary.format()
+
+
+def test_cli_extract_prints_summary(real_mini, tmp_path, capsys):
+    from riskprep.cli import main
+
+    assert main(["extract", "--dataroot", str(real_mini), "--version", "v1.0-mini",
+                 "--out", str(tmp_path / "logs"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "scenes=8, samples=323, boxes=13948, instances=690" in out and "peak RSS" in out
+    assert main(["extract", "--dataroot", str(tmp_path / "nowhere"), "--version", "v1.0-mini",
+                 "--out", str(tmp_path / "x")]) == 1
+    assert "version folder not found" in capsys.readouterr().err

@@ -1,0 +1,263 @@
+"""Map layers and DRF channels against independent oracles: shapely at the cell centres and
+nuscenes-devkit's own ``NuScenesMap.get_map_mask`` for the same patch, resolution and orientation.
+
+Why the devkit oracle needs tolerances (and the shapely one does not):
+- the devkit rounds polygon vertices to whole pixels and ``cv2.fillPoly`` fills every pixel the
+  outline touches, so its polygons grow by up to a pixel all round (IoU ~0.9-0.95 against the exact
+  cell-centre rule for thin shapes such as lanes);
+- it draws lines 2 px thick at any resolution (1 m at 0.5 m/px) from int-truncated vertices, so
+  line layers are compared by agreement within one cell rather than IoU;
+- it paints drivable-area polygons in order and clears their holes, so where one polygon's hole is
+  another polygon's road (real mini data) the devkit says "not drivable" and our union says
+  drivable;
+- it has no road_edge layer: ours is compared with the boundary of its drivable-area mask;
+- under Shapely 2 its ``mask_for_lines`` raises for a divider clipped into a MultiLineString; the
+  test patches that static method to iterate the parts (drawn exactly as the devkit draws them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+
+from riskprep.fields import FieldRasterizer, frame_channels, motion_raw, occupancy_raw, EgoPose, VEHICLE
+from riskprep.geometry import box_corners_xy
+from riskprep.maps import MapIndex, rasterize_map
+from riskprep.raster.grid import RasterGrid
+from riskprep.sources import open_logs
+from riskprep.spec import LINE_LAYERS, MAP_LAYERS, POLYGON_LAYERS, load_spec
+from riskprep.states import actor_states, planning_frame
+
+from conftest import SPECS
+
+SPEC = load_spec(SPECS / "nuscenes_drf.toml")
+GRID = RasterGrid.from_spec(SPEC.grid)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else np.logical_and(a, b).sum() / union
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    out = mask.copy()
+    out[1:] |= mask[:-1]
+    out[:-1] |= mask[1:]
+    out[:, 1:] |= mask[:, :-1]
+    out[:, :-1] |= mask[:, 1:]
+    return out
+
+
+def _sample_rows(logs, n):
+    return np.linspace(0, len(logs.sample_tokens) - 1, n).astype(int)
+
+
+class _Oracle:
+    """Exact layer membership of metric points: shapely on the global map geometry."""
+
+    def __init__(self, logs):
+        self.logs, self.cache = logs, {}
+
+    def geometries(self, location, layer):
+        if (location, layer) not in self.cache:
+            table = self.logs.map_table(location)
+            geoms = []
+            for lay, rings in zip(table.column("layer").to_pylist(), table.column("rings").to_pylist()):
+                if lay == layer:
+                    pts = [np.reshape(r, (-1, 2)) for r in rings]
+                    geoms.append(shapely.Polygon(pts[0], pts[1:]) if layer in POLYGON_LAYERS else shapely.LineString(pts[0]))
+            self.cache[(location, layer)] = (geoms, shapely.STRtree(geoms))
+        return self.cache[(location, layer)]
+
+    def layer(self, row, frame, layer):
+        """(H, W) bool of the cell centres of our grid in ``layer`` (lines: within the half width)."""
+        x, y = GRID.centers()
+        a, b = frame.rotation[:2, :2], frame.translation[:2]  # local = a @ g + b on the ground
+        g = (np.stack([x.ravel(), y.ravel()], 1) - b) @ np.linalg.inv(a).T
+        gx, gy = g[:, 0].reshape(x.shape), g[:, 1].reshape(x.shape)
+        geoms, tree = self.geometries(self.logs.sample_location(row), layer)
+        out = np.zeros(x.shape, bool)
+        view = shapely.box(gx.min() - 5, gy.min() - 5, gx.max() + 5, gy.max() + 5)
+        for k in tree.query(view):
+            part = shapely.intersection(geoms[k], view)  # exact inside the view; fewer vertices
+            if layer in POLYGON_LAYERS:
+                out |= shapely.contains_xy(part, gx, gy)
+            else:
+                out |= shapely.distance(part, shapely.points(gx, gy)) < SPEC.map.line_half_width
+        return out
+
+
+def _datasets(request):
+    return request.getfixturevalue(request.param)
+
+
+@pytest.fixture(params=["real_logs"])
+def logs(request):
+    return _datasets(request)
+
+
+def test_map_layers_match_cell_centre_oracle(logs):
+    oracle = _Oracle(logs)
+    index = {loc: MapIndex(logs.map_table(loc)) for loc in logs.locations}
+    checked = 0
+    for row in _sample_rows(logs, 8):
+        frame = planning_frame(logs, row)
+        raster = rasterize_map(index[logs.sample_location(row)], frame, GRID, SPEC)
+        for layer in MAP_LAYERS:
+            exact = oracle.layer(row, frame, layer)
+            ours = raster.layer(layer) > 0
+            assert _iou(ours, exact) >= 0.99, (layer, row)
+            assert np.sum(ours != exact) <= 3, (layer, row)
+            checked += int(exact.any())
+    assert checked >= 16
+
+
+@pytest.fixture()
+def devkit_line_patch(monkeypatch):
+    """Work around the devkit's Shapely-2 crash on MultiLineString dividers (draw each part as it does)."""
+    import cv2
+    from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+
+    def mask_for_lines(lines, mask):
+        parts = getattr(lines, "geoms", [lines])
+        for line in parts:
+            if line.is_empty or line.geom_type != "LineString":
+                continue
+            coords = np.asarray(list(line.coords), np.int32).reshape((-1, 2))
+            cv2.polylines(mask, [coords], False, 1, 2)
+        return mask
+
+    monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(mask_for_lines))
+
+
+def _devkit_patch(frame):
+    """patch_box, patch_angle (deg) of our grid for NuScenesMap.get_map_mask.
+
+    cv2 puts pixel k's centre at the integer coordinate k, i.e. the devkit's pixel k stands for the
+    patch coordinate k * res, whereas our cell k stands for (k + 0.5) * res. Shifting the patch
+    centre by half a cell along both patch axes makes both pixel grids sample the same points.
+    """
+    a = frame.rotation[:2, :2]
+    inv = np.linalg.inv(a)
+    half = 0.5 * GRID.res
+    local = np.array([(GRID.x_min + GRID.x_max) / 2 + half, (GRID.y_min + GRID.y_max) / 2 + half])
+    centre = inv @ (local - frame.translation[:2])
+    ex = inv @ np.array([1.0, 0.0])
+    angle = math.degrees(math.atan2(ex[1], ex[0]))
+    return (centre[0], centre[1], GRID.y_max - GRID.y_min, GRID.x_max - GRID.x_min), angle
+
+
+def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    dataroot = logs.meta["dataroot"]
+    maps, index = {}, {}
+    devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
+    stats = {m: [] for m in MAP_LAYERS}
+    for row in _sample_rows(logs, 8):
+        loc = logs.sample_location(row)
+        if loc not in maps:
+            maps[loc] = NuScenesMap(dataroot=dataroot, map_name=loc)
+            index[loc] = MapIndex(logs.map_table(loc))
+        frame = planning_frame(logs, row)
+        ours = rasterize_map(index[loc], frame, GRID, SPEC)
+        patch, angle = _devkit_patch(frame)
+        masks = maps[loc].get_map_mask(patch, angle, devkit_layers, canvas_size=(GRID.height, GRID.width))
+        devkit = {m: masks[k][::-1] > 0 for k, m in enumerate(devkit_layers)}  # devkit row 0 = rear edge
+        drv = devkit["drivable_area"]
+        edge = drv ^ np.roll(drv, 1, 0) | drv ^ np.roll(drv, 1, 1)
+        edge[0, :] = edge[:, 0] = False
+        devkit["road_edge"] = edge
+        for layer in MAP_LAYERS:
+            a, b = ours.layer(layer) > 0, devkit[layer]
+            if layer in POLYGON_LAYERS:
+                stats[layer].append(_iou(a, b))
+            else:  # agreement within one cell, both ways
+                recall = 1.0 if not b.any() else (b & _dilate(_dilate(a))).sum() / b.sum()
+                precision = 1.0 if not a.any() else (a & _dilate(_dilate(b))).sum() / a.sum()
+                stats[layer].append(min(recall, precision))
+            assert a.any() == b.any(), (layer, row)
+    for layer, values in stats.items():
+        threshold = 0.90
+        assert min(values) >= threshold, (layer, values)
+
+
+def test_occupancy_matches_shapely_rasterization(logs):
+    x, y = GRID.centers()
+    for row in _sample_rows(logs, 6):
+        frame = planning_frame(logs, row)
+        actors = actor_states(logs, row, frame)
+        ours = occupancy_raw(actors, GRID)
+        oracle = np.zeros(x.shape)
+        for g in (0, 1, 2):
+            sel = actors.group == g
+            polys = [shapely.Polygon(c) for c in box_corners_xy(actors.xy[sel], actors.length[sel],
+                                                                   actors.width[sel], actors.yaw[sel])]
+            if polys:
+                oracle += shapely.intersects_xy(shapely.unary_union(polys), x, y)
+        np.testing.assert_array_equal(ours, oracle)
+        assert ours.max() >= 1
+
+
+def test_frame_offsets_of_placed_actors(real_logs_dir):
+    logs = open_logs(real_logs_dir)  # a private copy: the test moves two boxes
+    row = 100
+    frame = planning_frame(logs, row)
+    inv = frame.inverse()
+    i, j = logs.box_start[row], logs.box_start[row] + 1
+    for k, local in ((i, (0.0, 10.0)), (j, (4.0, 0.0))):
+        logs.box_xyz[k] = inv.points(np.array([local[0], local[1], 0.0]))
+        logs.box_wlh[k] = (1.0, 1.0, 1.5)  # 1 m boxes on a cell corner cover the 2 x 2 cells around it
+        logs.box_group[k] = VEHICLE
+    actors = actor_states(logs, row, frame)
+    np.testing.assert_allclose(actors.xy[:2], [[0.0, 10.0], [4.0, 0.0]], atol=1e-9)
+    occ = occupancy_raw(actors.select(np.isin(actors.rows, [i, j])), GRID)
+    ego_r, ego_c = GRID.cell_of(0.0, 0.0)  # the cell holding the lidar origin
+    assert GRID.cell_of(0.0, 10.0) == (ego_r - 20, ego_c) and GRID.cell_of(4.0, 0.0) == (ego_r, ego_c + 8)
+    expected = {(ego_r - 20 + di, ego_c + dj) for di in (0, -1) for dj in (0, -1)}
+    expected |= {(ego_r + di, ego_c + 8 + dj) for di in (0, -1) for dj in (0, -1)}
+    assert set(zip(*np.nonzero(occ))) == expected
+
+
+def test_nan_velocity_is_a_standing_actor_and_never_nan(logs):
+    fr = FieldRasterizer(logs, SPEC)
+    for row in _sample_rows(logs, 4):
+        out = fr.sample(int(row))
+        assert np.isfinite(out["risk_hist"]).all()
+        assert out["risk_hist"].min() >= 0 and out["risk_hist"].max() <= 1
+    row = int(_sample_rows(logs, 4)[1])
+    frame = planning_frame(logs, row)
+    actors = actor_states(logs, row, frame)
+    assert np.isnan(actors.velocity).any()
+    drivable = rasterize_map(fr.map_index(logs.sample_location(row)), frame, GRID, SPEC).layer("drivable_area")
+    zeroed = actors.__class__(**{**actors.__dict__, "velocity": np.nan_to_num(actors.velocity, nan=0.0)})
+    np.testing.assert_array_equal(motion_raw(actors, (0,), drivable, GRID, SPEC),
+                                  motion_raw(zeroed, (0,), drivable, GRID, SPEC))
+
+
+def test_channel_order_and_shapes_follow_the_spec(logs):
+    from riskprep.fields import rasterize_sample
+
+    token = logs.sample_tokens[len(logs.sample_tokens) // 2]
+    out = rasterize_sample(logs, token, SPEC)
+    assert out["risk_hist"].shape == (4, 7, 128, 128) and out["risk_hist"].dtype == np.float32
+    assert out["map_layers"].shape == (9, 128, 128) and out["map_layers"].dtype == np.uint8
+    row = logs.sample_row[token]
+    frame = planning_frame(logs, row)
+    fr = FieldRasterizer(logs, SPEC)
+    maps = fr.map_raster(row, frame)
+    actors = actor_states(logs, row, frame)
+    from riskprep.states import ego_states
+
+    ego = ego_states(logs, np.array([row]), frame)
+    pose = EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])
+    sub = frame_channels(maps, actors, pose, GRID, SPEC, ("occupancy", "aggregate"))
+    np.testing.assert_array_equal(sub[0], out["risk_hist"][-1, 1])  # current frame is last
+    np.testing.assert_array_equal(sub[1], out["risk_hist"][-1, 6])
+    np.testing.assert_array_equal(out["map_layers"][0], maps.layer("drivable_area"))
+    with pytest.raises(KeyError, match="not in canonical logs"):
+        rasterize_sample(logs, "nope", SPEC)
+    assert LINE_LAYERS == MAP_LAYERS[6:]
