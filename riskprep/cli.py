@@ -78,10 +78,31 @@ def _run_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_codebook(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--logs", required=True, type=Path, help="canonical logs folder (its train split is used)")
+    p.add_argument("--spec", required=True, type=Path, help="cache spec")
+    p.add_argument("--out", required=True, type=Path, help="codebook JSON to write (a PNG is written beside it)")
+
+
+def _run_codebook(args: argparse.Namespace) -> int:
+    from riskprep.codebook import fit_codebook, render_codebook, save_codebook
+    from riskprep.sources import open_logs
+    from riskprep.spec import load_spec
+
+    spec = load_spec(args.spec)
+    codebook = fit_codebook(open_logs(args.logs), spec)
+    print(f"codebook {codebook.hash[:12]}: {codebook.n_train} train futures, "
+          f"{codebook.prototypes.shape[0]} speed bins x 3 commands x {codebook.prototypes.shape[2]} prototypes")
+    print(save_codebook(codebook, args.out))
+    print(render_codebook(codebook, spec, args.out.with_suffix(".png")))
+    return 0
+
+
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "synth": ("write the synthetic nuScenes-format town (the embedded default dataset)", _add_synth, _run_synth),
     "extract": ("nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)", _add_extract, _run_extract),
     "render": ("PNG of a sample's DRF channels and map layers", _add_render, _run_render),
+    "codebook": ("fit the trajectory codebook on the train split of canonical logs", _add_codebook, _run_codebook),
 }
 
 

@@ -63,8 +63,8 @@ def _clean_velocity(v: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(v), v, 0.0)
 
 
-def static_raw(maps: MapRaster, actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
-    """Raw static-map risk (H, W) float64."""
+def static_map_raw(maps: MapRaster, spec: CacheSpec) -> np.ndarray:
+    """Raw static-map risk of the map alone (H, W) float64: non-drivable penalty + proximity potentials."""
     st = spec.static
     out = st.nondrivable * (1.0 - maps.layer("drivable_area").astype(np.float64))
     for layer in ("road_edge", "road_divider", "lane_divider", "ped_crossing"):
@@ -72,14 +72,20 @@ def static_raw(maps: MapRaster, actors: ActorStates, grid: RasterGrid, spec: Cac
         d = maps.distance[layer]
         if layer == "ped_crossing":
             d = np.where(maps.layer("ped_crossing") > 0, 0.0, d)  # full amplitude inside a crossing
-        out += np.where(d < prox.truncation, prox.amplitude * np.exp(-(d * d) / (2 * prox.sigma**2)), 0.0)
-    static = actors.select(actors.group == STATIC)
-    if len(static.rows) and st.static_object > 0:
-        mask = np.zeros((grid.height, grid.width))
-        fill_boxes(mask, static.xy[:, 0], static.xy[:, 1], static.length, static.width, static.yaw,
-                   np.ones(len(static.rows)), grid.x_min, grid.y_max, grid.res)
-        out += st.static_object * mask
+        near = d < prox.truncation
+        out[near] += prox.amplitude * np.exp(-(d[near] ** 2) / (2 * prox.sigma**2))
     return out
+
+
+def static_raw(static_map: np.ndarray, actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
+    """Raw static-map risk of one frame (H, W): the map part plus static-object footprints."""
+    static = actors.select(actors.group == STATIC)
+    if not len(static.rows) or spec.static.static_object <= 0:
+        return static_map
+    mask = np.zeros((grid.height, grid.width))
+    fill_boxes(mask, static.xy[:, 0], static.xy[:, 1], static.length, static.width, static.yaw,
+               np.ones(len(static.rows)), grid.x_min, grid.y_max, grid.res)
+    return static_map + spec.static.static_object * mask
 
 
 def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
@@ -156,15 +162,27 @@ def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec
     return _pair_field(pairs, ps, grid)
 
 
-def frame_channels(maps: MapRaster, actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec,
+@dataclass(frozen=True)
+class MapContext:
+    """What every frame of one sample shares: the map raster and its raw static-map risk."""
+
+    maps: MapRaster
+    static_map: np.ndarray
+
+    @classmethod
+    def build(cls, maps: MapRaster, spec: CacheSpec) -> "MapContext":
+        return cls(maps, static_map_raw(maps, spec))
+
+
+def frame_channels(ctx: MapContext, actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec,
                    channels: tuple[str, ...]) -> np.ndarray:
     """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32."""
-    drivable = maps.layer("drivable_area")
+    drivable = ctx.maps.layer("drivable_area")
     raw: dict[str, np.ndarray] = {}
     needed = set(channels) | ({"static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc"}
                               if "aggregate" in channels else set())
     if "static_map" in needed:
-        raw["static_map"] = static_raw(maps, actors, grid, spec)
+        raw["static_map"] = static_raw(ctx.static_map, actors, grid, spec)
     if "occupancy" in needed:
         raw["occupancy"] = occupancy_raw(actors, grid)
     if "motion_vehicle" in needed:
@@ -220,25 +238,25 @@ class FieldRasterizer:
     def map_raster(self, row: int, frame: Frame) -> MapRaster:
         return rasterize_map(self.map_index(self.logs.sample_location(row)), frame, self.grid, self.spec)
 
-    def frames(self, row: int, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...],
-               maps: MapRaster, frame: Frame) -> np.ndarray:
-        """Channels for keyframes ``rows`` in the planning frame of ``row``: (len(rows), C, H, W)."""
+    def frames(self, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...], ctx: MapContext,
+               frame: Frame) -> np.ndarray:
+        """Channels for keyframes ``rows`` in ``frame``: (len(rows), C, H, W) float32."""
         out = np.empty((len(rows), len(channels), self.grid.height, self.grid.width), dtype=np.float32)
         for k, r in enumerate(rows):
             actors = actor_states(self.logs, int(r), frame)
             pose = EgoPose(ego.xy[k], float(ego.yaw[k]), ego.velocity[k])
-            out[k] = frame_channels(maps, actors, pose, self.grid, self.spec, channels)
+            out[k] = frame_channels(ctx, actors, pose, self.grid, self.spec, channels)
         return out
 
     def sample(self, row: int) -> dict[str, np.ndarray]:
         """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of one sample."""
         frame = planning_frame(self.logs, row)
-        maps = self.map_raster(row, frame)
+        ctx = MapContext.build(self.map_raster(row, frame), self.spec)
         rows = history_rows(self.logs, row, self.spec.time.history)
         ego = ego_states(self.logs, rows, frame)
-        risk = self.frames(row, rows, ego, self.spec.channels.risk, maps, frame)
+        risk = self.frames(rows, ego, self.spec.channels.risk, ctx, frame)
         keep = [MAP_LAYERS.index(m) for m in self.spec.channels.map]
-        return {"risk_hist": risk, "map_layers": maps.layers[keep]}
+        return {"risk_hist": risk, "map_layers": ctx.maps.layers[keep]}
 
 
 def rasterize_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec) -> dict[str, np.ndarray]:

@@ -40,10 +40,6 @@ class PackedGeometry:
     ring_start: np.ndarray
     poly_start: np.ndarray
 
-    @property
-    def count(self) -> int:
-        return len(self.poly_start) - 1
-
     def take(self, ids: np.ndarray) -> "PackedGeometry":
         """The geometries ``ids`` (int array), repacked."""
         ids = np.sort(np.asarray(ids, dtype=np.int64))
@@ -84,8 +80,49 @@ def _pack(rings_per_geometry: list[list[list[float]]]) -> PackedGeometry:
     return PackedGeometry(np.ascontiguousarray(xy), ring_start, poly_start)
 
 
+TILE = 32.0
+"""Metres; polygons larger than this are cut into tiles of this size at indexing time."""
+
+LINE_CHUNK = 16
+"""Polylines are split into pieces of at most this many segments at indexing time."""
+
+
+def _tiles(rings: list[list[float]]) -> list[list[np.ndarray]]:
+    """A polygon (exterior + holes) as pieces no larger than `TILE`: their union is the polygon.
+
+    Invalid polygons are kept whole (clipping needs valid input; the even-odd fill does not).
+    """
+    pts = [np.asarray(r, dtype=np.float64).reshape(-1, 2) for r in rings]
+    lo, hi = pts[0].min(0), pts[0].max(0)
+    polygon = shapely.Polygon(pts[0], pts[1:])
+    if np.all(hi - lo <= TILE) or not polygon.is_valid:
+        return [pts]
+    pieces = []
+    for x0 in np.arange(np.floor(lo[0] / TILE) * TILE, hi[0], TILE):
+        for y0 in np.arange(np.floor(lo[1] / TILE) * TILE, hi[1], TILE):
+            part = shapely.intersection(polygon, shapely.box(x0, y0, x0 + TILE, y0 + TILE))
+            for poly in getattr(part, "geoms", [part]):
+                if poly.geom_type == "Polygon" and not poly.is_empty:
+                    pieces.append([np.asarray(r.coords) for r in (poly.exterior, *poly.interiors)])
+    return pieces
+
+
+def _chunks(ring: list[float]) -> list[list[np.ndarray]]:
+    """A polyline as consecutive pieces of at most `LINE_CHUNK` segments (shared end vertices)."""
+    pts = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
+    starts = range(0, max(len(pts) - 1, 1), LINE_CHUNK)
+    return [[pts[a:a + LINE_CHUNK + 1]] for a in starts]
+
+
 class MapIndex:
-    """All layers of one location's map, packed and spatially indexed (global frame).
+    """All layers of one location's map, packed in one store and spatially indexed (global frame).
+
+    Geometries are stored layer by layer in `MAP_LAYERS` order, so any sorted subset stays grouped
+    by layer; one STRtree over their bounding boxes answers a query for all layers at once. Large
+    polygons are tiled and long lines chunked first (`TILE`, `LINE_CHUNK`), so that a query
+    returns only the vertices near the grid. The pieces rasterize to exactly the same layers:
+    polygon layers are unions and line fields minima over segments. ped_crossing polygons are
+    kept whole because their outline feeds a distance field.
 
     Args:
         table: the location's canonical map table (riskprep.sources.base.MAP_SCHEMA).
@@ -94,22 +131,33 @@ class MapIndex:
     def __init__(self, table: pa.Table) -> None:
         layers = table.column("layer").to_pylist()
         rings = table.column("rings").to_pylist()
-        self.layers: dict[str, PackedGeometry] = {}
-        self._trees: dict[str, shapely.STRtree] = {}
-        for layer in MAP_LAYERS:
-            geoms = [r for l, r in zip(layers, rings) if l == layer]
-            packed = _pack(geoms)
-            self.layers[layer] = packed
-            boxes = []
-            for g in range(packed.count):
-                pts = packed.xy[packed.ring_start[packed.poly_start[g]]:packed.ring_start[packed.poly_start[g + 1]]]
-                boxes.append(shapely.box(*pts.min(0), *pts.max(0)))
-            self._trees[layer] = shapely.STRtree(boxes)
+        geoms, codes = [], []
+        for code, layer in enumerate(MAP_LAYERS):
+            for lay, r in zip(layers, rings):
+                if lay != layer:
+                    continue
+                if layer in LINE_LAYERS:
+                    pieces = _chunks(r[0])
+                elif layer == "ped_crossing":
+                    pieces = [r]
+                else:
+                    pieces = _tiles(r)
+                geoms += pieces
+                codes += [code] * len(pieces)
+        self.packed = _pack(geoms)
+        self.layer_code = np.asarray(codes, dtype=np.int64)
+        p = self.packed
+        v0, v1 = p.ring_start[p.poly_start[:-1]], p.ring_start[p.poly_start[1:]]
+        lo = np.array([p.xy[a:b].min(0) for a, b in zip(v0, v1)]).reshape(-1, 2)
+        hi = np.array([p.xy[a:b].max(0) for a, b in zip(v0, v1)]).reshape(-1, 2)
+        self._tree = shapely.STRtree(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]))
 
-    def query(self, layer: str, bounds: tuple[float, float, float, float]) -> PackedGeometry:
-        """Geometries of ``layer`` whose bounding box meets ``bounds`` = (xmin, ymin, xmax, ymax)."""
-        ids = self._trees[layer].query(shapely.box(*bounds))
-        return self.layers[layer].take(ids)
+    def query(self, bounds: tuple[float, float, float, float]) -> tuple[PackedGeometry, np.ndarray]:
+        """Geometries whose bounding box meets ``bounds`` = (xmin, ymin, xmax, ymax), and the
+        (len(MAP_LAYERS) + 1,) offsets of each layer's geometries in the result."""
+        ids = np.sort(self._tree.query(shapely.box(*bounds)))
+        offsets = np.searchsorted(self.layer_code[ids], np.arange(len(MAP_LAYERS) + 1))
+        return self.packed.take(ids), offsets
 
 
 @dataclass(frozen=True)
@@ -149,18 +197,20 @@ def grid_bounds(grid: RasterGrid, frame: Frame, margin: float) -> tuple[float, f
 
 def rasterize_map(index: MapIndex, frame: Frame, grid: RasterGrid, spec: CacheSpec) -> MapRaster:
     """The nine layers and the static-map distance fields around ``frame``'s origin."""
-    bounds = grid_bounds(grid, frame, spec.map.query_margin)
+    geom, offsets = index.query(grid_bounds(grid, frame, spec.map.query_margin))
+    geom = geom.transformed(frame)
     x_min, y_max, res, h, w = grid.params
     layers = np.zeros((len(MAP_LAYERS), h, w), dtype=np.uint8)
     distance: dict[str, np.ndarray] = {}
     for k, layer in enumerate(MAP_LAYERS):
-        geom = index.query(layer, bounds).transformed(frame)
+        polys = geom.poly_start[offsets[k]:offsets[k + 1] + 1]  # absolute ring offsets of this layer
         if layer in POLYGON_LAYERS:
-            fill_polygons(layers[k], geom.xy, geom.ring_start, geom.poly_start, 1, x_min, y_max, res)
+            fill_polygons(layers[k], geom.xy, geom.ring_start, polys, 1, x_min, y_max, res)
         if layer in LINE_LAYERS or layer in DISTANCE_LAYERS:
             dist = np.full((h, w), np.inf)
-            polyline_distance(dist, geom.xy, geom.ring_start, layer == "ped_crossing",
-                              distance_radius(spec, layer), x_min, y_max, res)
+            rings = geom.ring_start[polys[0]:polys[-1] + 1]
+            polyline_distance(dist, geom.xy, rings, layer == "ped_crossing", distance_radius(spec, layer),
+                              x_min, y_max, res)
             if layer in LINE_LAYERS:
                 layers[k] = dist < spec.map.line_half_width
             if layer in DISTANCE_LAYERS:

@@ -48,7 +48,7 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
     h, w = spec.grid.height, spec.grid.width
     th, t = spec.time.history, spec.time.future
     c, m, cf = len(spec.channels.risk), len(spec.channels.map), len(spec.channels.risk_future)
-    k, a = spec.candidates.count, spec.actors.max_actors
+    k, a, nb = spec.candidates.count, spec.actors.max_actors, spec.actors.max_boxes
     q = 1.0 / 255.0
     return {
         "risk_hist": ArraySpec((th, c, h, w), "uint8", q, "DRF channels per history frame, oldest first, N-normalized to [0, 1]"),
@@ -63,9 +63,9 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
         "cand_err": ArraySpec((k, 3), "float32", None, "mean L2 to the GT future over steps up to 1/2/3 s (m)"),
         "actors": ArraySpec((a, th, len(ACTOR_FEATURES)), "float32", None, "nearest actors' histories, features ACTOR_FEATURES"),
         "actors_mask": ArraySpec((a, th), "uint8", None, "1 where the actor is annotated at that history frame"),
-        "fut_boxes": ArraySpec((a, t + 1, len(BOX_FEATURES)), "float32", None, "boxes of every annotated object at t = 0..T, features BOX_FEATURES"),
-        "fut_boxes_mask": ArraySpec((a, t + 1), "uint8", None, "1 where the object is annotated at that keyframe"),
-        "fut_boxes_class": ArraySpec((a,), "int16", None, "category code (riskprep.labels.CATEGORIES), -1 for empty slots"),
+        "fut_boxes": ArraySpec((nb, t + 1, len(BOX_FEATURES)), "float32", None, "boxes of every annotated object at t = 0..T, features BOX_FEATURES"),
+        "fut_boxes_mask": ArraySpec((nb, t + 1), "uint8", None, "1 where the object is annotated at that keyframe"),
+        "fut_boxes_class": ArraySpec((nb,), "int16", None, "category code (riskprep.sources.base.CATEGORIES), -1 for empty slots"),
         "occ": ArraySpec((t + 1, h, w), "uint8", None, "any-actor occupancy at t = 0..T"),
         "flow": ArraySpec((t, 2, h, w), "float16", None, "backward displacement (dx, dy) in metres of cells occupied at t by an instance present at t-1"),
         "flow_mask": ArraySpec((t, h, w), "uint8", None, "1 where flow is defined"),

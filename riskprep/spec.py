@@ -134,13 +134,14 @@ class ChannelSpec:
             Default all seven.
         map: map layers of ``map_layers``, a subsequence of `MAP_LAYERS`. Default all nine.
         risk_future: channels of the future risk targets ``risk_fut`` used for RiskExpert
-            pretraining, a subsequence of ``risk``. Default occupancy, both motion channels and
-            the aggregate (the static map does not change and the pair fields need no target).
+            pretraining, a subsequence of ``risk``. Default occupancy and both motion channels:
+            the static map does not change, and the pair and aggregate fields would need every
+            raw potential at every future step (about 3x the rasterization time of a sample).
     """
 
     risk: tuple[str, ...] = RISK_CHANNELS
     map: tuple[str, ...] = MAP_LAYERS
-    risk_future: tuple[str, ...] = ("occupancy", "motion_vehicle", "motion_vru", "aggregate")
+    risk_future: tuple[str, ...] = ("occupancy", "motion_vehicle", "motion_vru")
 
     def validate(self, where: str) -> None:
         _check_subsequence(self.risk, RISK_CHANNELS, f"{where}: channels.risk")
@@ -418,15 +419,23 @@ class CandidateSpec:
 
 @dataclass(frozen=True)
 class ActorSpec:
-    """Actor tokens and future boxes.
+    """Actor tokens (network input) and object boxes (evaluation and collision labels).
 
     Attributes:
-        max_actors: A_max, the nearest actors kept per sample. Default 48.
+        max_actors: A_max, the nearest dynamic actors (vehicles, pedestrians, cyclists) annotated
+            now whose histories enter the network. Default 48.
         radius: only actors within this distance (metres) of the lidar origin now. Default 60.
+        max_boxes: object slots of ``fut_boxes``: every annotated object (static ones included)
+            within ``box_radius`` at any keyframe t..t+T, nearest first; more are dropped and
+            counted in the index. Default 160.
+        box_radius: metres from the current lidar origin. Default 60 (a 3 s plan reaches ~40 m;
+            the VAD raster spans +-50 m).
     """
 
     max_actors: int = 48
     radius: float = 60.0
+    max_boxes: int = 160
+    box_radius: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -485,8 +494,8 @@ class CacheSpec:
             )
         if self.store.shard_size < 1:
             raise SpecError(f"{where}: store.shard_size must be >= 1")
-        if self.actors.max_actors < 1:
-            raise SpecError(f"{where}: actors.max_actors must be >= 1")
+        if self.actors.max_actors < 1 or self.actors.max_boxes < 1:
+            raise SpecError(f"{where}: actors.max_actors and actors.max_boxes must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved spec as plain JSON-compatible data (tuples become lists)."""

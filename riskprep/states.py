@@ -124,3 +124,55 @@ def ego_states(logs: CanonicalLogs, rows: np.ndarray, frame: Frame) -> EgoStates
         dt = (logs.timestamps[rows[has]] - logs.timestamps[prev[has]]) * 1e-6
         velocity[has] = (xy[has] - origin(prev[has])) / dt[:, None]
     return EgoStates(xy=xy, yaw=yaw, velocity=velocity)
+
+
+@dataclass(frozen=True)
+class EgoFuture:
+    """The GT ego future of one sample in its planning frame (VAD convention).
+
+    Attributes:
+        xy: (T, 2) float64 lidar-origin positions of the next T keyframes; past the end of the
+            scene the last valid position is repeated.
+        yaw: (T,) float64 vehicle heading at those keyframes (repeated likewise).
+        mask: (T,) uint8, 1 where the keyframe exists.
+    """
+
+    xy: np.ndarray
+    yaw: np.ndarray
+    mask: np.ndarray
+
+
+def future_rows(logs: CanonicalLogs, row: int, length: int) -> np.ndarray:
+    """Rows of the next ``length`` keyframes after ``row`` in its scene, -1 past the scene end."""
+    out = np.full(length, -1, dtype=np.int64)
+    r = row
+    for k in range(length):
+        r = logs.next_row[r] if r >= 0 else -1
+        out[k] = r
+    return out
+
+
+def ego_future(logs: CanonicalLogs, row: int, frame: Frame, length: int) -> EgoFuture:
+    """GT lidar-origin path of the next ``length`` keyframes of sample ``row`` in ``frame``."""
+    rows = future_rows(logs, row, length)
+    mask = (rows >= 0).astype(np.uint8)
+    xy = np.zeros((length, 2))
+    yaw = np.zeros(length)
+    valid = rows[rows >= 0]
+    if len(valid):
+        states = ego_states(logs, valid, frame)
+        n = len(valid)
+        xy[:n], yaw[:n] = states.xy, states.yaw
+        xy[n:], yaw[n:] = states.xy[-1], states.yaw[-1]
+    else:  # the last keyframe of a scene: hold the current pose
+        now = ego_states(logs, np.array([row]), frame)
+        xy[:], yaw[:] = now.xy[0], now.yaw[0]
+    return EgoFuture(xy, yaw, mask)
+
+
+def ego_speed_heading(logs: CanonicalLogs, row: int, frame: Frame) -> tuple[float, float]:
+    """Current ego speed (m/s, from the previous keyframe's pose; 0 at a scene's first keyframe)
+    and heading (rad) in ``frame``: past poses only, no CAN bus, no future."""
+    now = ego_states(logs, np.array([row]), frame)
+    v = now.velocity[0]
+    return (float(np.hypot(*v)) if np.all(np.isfinite(v)) else 0.0), float(now.yaw[0])

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import shapely
 
-from riskprep.fields import FieldRasterizer, frame_channels, motion_raw, occupancy_raw, EgoPose, VEHICLE
+from riskprep.fields import VEHICLE, EgoPose, FieldRasterizer, MapContext, frame_channels, motion_raw, occupancy_raw
 from riskprep.geometry import box_corners_xy
 from riskprep.maps import MapIndex, rasterize_map
 from riskprep.raster.grid import RasterGrid
@@ -254,7 +254,7 @@ def test_channel_order_and_shapes_follow_the_spec(logs):
 
     ego = ego_states(logs, np.array([row]), frame)
     pose = EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])
-    sub = frame_channels(maps, actors, pose, GRID, SPEC, ("occupancy", "aggregate"))
+    sub = frame_channels(MapContext.build(maps, SPEC), actors, pose, GRID, SPEC, ("occupancy", "aggregate"))
     np.testing.assert_array_equal(sub[0], out["risk_hist"][-1, 1])  # current frame is last
     np.testing.assert_array_equal(sub[1], out["risk_hist"][-1, 6])
     np.testing.assert_array_equal(out["map_layers"][0], maps.layer("drivable_area"))

@@ -35,31 +35,45 @@ def fill_polygons(
     satisfies ``x_a <= x < x_b`` between crossing pairs. Polygons are combined by union.
     """
     h, w = out.shape
+    band_hi = y_max - 0.5 * res  # centre of row 0
+    band_lo = y_max - (h - 0.5) * res  # centre of the last row
     n_poly = poly_start.shape[0] - 1
     for g in range(n_poly):
         r_first, r_last = poly_start[g], poly_start[g + 1]
         v0, v1 = ring_start[r_first], ring_start[r_last]
         if v1 - v0 < 3:
             continue
-        ylo, yhi = xy[v0, 1], xy[v0, 1]
-        for p in range(v0, v1):
-            ylo = min(ylo, xy[p, 1])
-            yhi = max(yhi, xy[p, 1])
+        # Edges that cross some row centre of the grid: only they can change the parity there.
+        edges = np.empty((v1 - v0, 4), dtype=np.float64)
+        n_edges = 0
+        for r in range(r_first, r_last):
+            a, b = ring_start[r], ring_start[r + 1]
+            for p in range(a, b):
+                q = p + 1 if p + 1 < b else a
+                ya, yb = xy[p, 1], xy[q, 1]
+                if ya != yb and max(ya, yb) >= band_lo and min(ya, yb) <= band_hi:
+                    edges[n_edges, 0] = xy[p, 0]
+                    edges[n_edges, 1] = ya
+                    edges[n_edges, 2] = xy[q, 0]
+                    edges[n_edges, 3] = yb
+                    n_edges += 1
+        if n_edges < 2:
+            continue
+        ylo, yhi = edges[0, 1], edges[0, 1]
+        for e in range(n_edges):
+            ylo = min(ylo, edges[e, 1], edges[e, 3])
+            yhi = max(yhi, edges[e, 1], edges[e, 3])
         i0 = max(int(math.floor((y_max - yhi) / res - 0.5)), 0)
         i1 = min(int(math.ceil((y_max - ylo) / res - 0.5)) + 1, h)
-        xs = np.empty(v1 - v0, dtype=np.float64)
+        xs = np.empty(n_edges, dtype=np.float64)
         for i in range(i0, i1):
             yc = cell_y(i, y_max, res)
             n = 0
-            for r in range(r_first, r_last):
-                a, b = ring_start[r], ring_start[r + 1]
-                for p in range(a, b):
-                    q = p + 1 if p + 1 < b else a
-                    ya, yb = xy[p, 1], xy[q, 1]
-                    if (ya <= yc < yb) or (yb <= yc < ya):
-                        t = (yc - ya) / (yb - ya)
-                        xs[n] = xy[p, 0] + t * (xy[q, 0] - xy[p, 0])
-                        n += 1
+            for e in range(n_edges):
+                ya, yb = edges[e, 1], edges[e, 3]
+                if (ya <= yc < yb) or (yb <= yc < ya):
+                    xs[n] = edges[e, 0] + (yc - ya) / (yb - ya) * (edges[e, 2] - edges[e, 0])
+                    n += 1
             if n < 2:
                 continue
             cross = np.sort(xs[:n])

@@ -66,6 +66,9 @@ objects (barriers, cones, debris, pushables, bicycle racks) form the ``static`` 
 obstacles in the static-map channel, not actors. A category not listed here is skipped and counted.
 """
 
+CATEGORIES = tuple(sorted(CATEGORY_GROUPS))
+"""Category names in code order (sorted by name; never the position in a category table)."""
+
 _f64_3 = pa.list_(pa.float64(), 3)
 _f64_4 = pa.list_(pa.float64(), 4)
 
@@ -244,6 +247,7 @@ class CanonicalLogs:
         box_start, box_end: (N,) int64, boxes of sample i are rows box_start[i]:box_end[i].
         box_instance: (M,) int64 integer instance id (codes of instance_token).
         box_group: (M,) int8 group code, index into `GROUPS`.
+        box_category: (M,) int16 category code, index into `CATEGORIES`.
         box_xyz, box_wlh, box_q, box_vel: (M, 3/3/4/3) float64 global-frame box columns.
         box_lidar_pts: (M,) int32.
     """
@@ -303,6 +307,8 @@ class CanonicalLogs:
         self.box_instance = codes.indices.to_numpy(zero_copy_only=False).astype(np.int64)
         group_code = {g: i for i, g in enumerate(GROUPS)}
         self.box_group = np.array([group_code[g] for g in _str(b, "group")], dtype=np.int8)
+        category_code = {c: i for i, c in enumerate(CATEGORIES)}
+        self.box_category = np.array([category_code[c] for c in _str(b, "category")], dtype=np.int16)
         self.box_xyz = _vec(b, "translation", 3)
         self.box_wlh = _vec(b, "size", 3)
         self.box_q = _vec(b, "rotation", 4)

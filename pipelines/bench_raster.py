@@ -1,0 +1,148 @@
+"""Benchmark: DRF tensor + map layers per frame vs nuscenes-devkit get_map_mask + cv2 boxes.
+
+One core (the process is pinned), default spec (128 x 128 at 0.5 m), the synthetic town at
+nuScenes density on the large map. Prints JSON lines:
+
+- ``raster_sample``: risk_hist (T_h frames, all channels) + map layers per sample, and per frame
+  amortized over the T_h history frames of a sample;
+- ``raster_frame``: one frame alone (map layers + every channel of the current frame);
+- ``devkit_frame``: the devkit path for the same frames: ``NuScenesMap.get_map_mask`` of the eight
+  devkit layers (it has no road_edge) at the same patch and resolution, plus ``cv2.fillPoly`` of the
+  same actors' boxes into the three occupancy group masks; ``speedup`` = devkit / ours;
+- ``jit``: first-call time in a fresh process with a cold numba cache (compile) and with the warm
+  cache (load), each in its own subprocess.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+FIRST_CALL = """
+import sys, time
+t0 = time.perf_counter()
+from riskprep.fields import FieldRasterizer
+from riskprep.sources import open_logs
+from riskprep.spec import load_spec
+t1 = time.perf_counter()
+fr = FieldRasterizer(open_logs(sys.argv[1]), load_spec(sys.argv[2]))
+fr.map_index(fr.logs.sample_location(0))
+t2 = time.perf_counter()
+fr.sample(0)
+t3 = time.perf_counter()
+print(t1 - t0, t2 - t1, t3 - t2)
+"""
+
+
+def _first_call(logs: Path, spec: Path, cache: str) -> dict:
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+    out = subprocess.run([sys.executable, "-c", FIRST_CALL, str(logs), str(spec)], env=env, check=True,
+                         capture_output=True, text=True, cwd=ROOT)
+    imp, index, first = (float(v) for v in out.stdout.split())
+    return {"import_s": round(imp, 3), "map_index_s": round(index, 3), "first_sample_s": round(first, 3)}
+
+
+def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
+    import cv2
+
+    a = frame.rotation[:2, :2]
+    inv = np.linalg.inv(a)
+    centre = inv @ (np.array([(grid.x_min + grid.x_max) / 2, (grid.y_min + grid.y_max) / 2]) - frame.translation[:2])
+    ex = inv @ np.array([1.0, 0.0])
+    patch = (centre[0], centre[1], grid.y_max - grid.y_min, grid.x_max - grid.x_min)
+    nmap.get_map_mask(patch, math.degrees(math.atan2(ex[1], ex[0])), layers, canvas_size=(grid.height, grid.width))
+    from riskprep.geometry import box_corners_xy
+
+    corners = box_corners_xy(actors.xy, actors.length, actors.width, actors.yaw)
+    px = np.stack([(corners[..., 0] - grid.x_min) / grid.res, (grid.y_max - corners[..., 1]) / grid.res], -1)
+    for g in (0, 1, 2):
+        mask = np.zeros((grid.height, grid.width), np.uint8)
+        polys = [np.round(p).astype(np.int32) for p, k in zip(px, actors.group) if k == g]
+        if polys:
+            cv2.fillPoly(mask, polys, 1)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", type=int, default=6)
+    p.add_argument("--density", type=float, default=1.0)
+    p.add_argument("--blocks", default="6x4")
+    p.add_argument("--spec", type=Path, default=ROOT / "cache_specs" / "nuscenes_drf.toml")
+    p.add_argument("--samples", type=int, default=60, help="samples timed")
+    args = p.parse_args()
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    from riskprep.fields import FieldRasterizer, MapContext, EgoPose, frame_channels
+    from riskprep.sources import open_logs
+    from riskprep.sources.nuscenes import NuScenesSource
+    from riskprep.spec import MAP_LAYERS, load_spec
+    from riskprep.states import actor_states, ego_states, planning_frame
+    from riskprep.synthetic import SynthConfig, write_dataroot
+
+    spec = load_spec(args.spec)
+    with tempfile.TemporaryDirectory() as tmp:
+        root, logs_dir = Path(tmp) / "synth", Path(tmp) / "logs"
+        blocks = tuple(int(v) for v in args.blocks.split("x"))
+        write_dataroot(root, SynthConfig(scenes=args.scenes, density=args.density, blocks=blocks))
+        NuScenesSource(root, "v1.0-trainval").extract(logs_dir, progress=False)
+        logs = open_logs(logs_dir)
+        fr = FieldRasterizer(logs, spec)
+        rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int)
+        fr.sample(int(rows[0]))  # JIT warm-up and map index
+        n_actors = np.mean([len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows])
+        map_vertices = len(fr.map_index(logs.sample_location(0)).packed.xy)
+
+        t0 = time.perf_counter()
+        for r in rows:
+            fr.sample(int(r))
+        per_sample = (time.perf_counter() - t0) / len(rows)
+        print(json.dumps({"bench": "raster_sample", "ms_per_sample": round(per_sample * 1e3, 3),
+                          "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
+                          "history": spec.time.history, "channels": len(spec.channels.risk),
+                          "grid": [spec.grid.height, spec.grid.width], "actors_per_frame": round(float(n_actors), 1),
+                          "map_vertices": map_vertices, "target_ms_per_frame": 2.0}))
+
+        contexts = []
+        for r in rows:
+            frame = planning_frame(logs, int(r))
+            ego = ego_states(logs, np.array([r]), frame)
+            contexts.append((int(r), frame, actor_states(logs, int(r), frame),
+                             EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])))
+        t0 = time.perf_counter()
+        for r, frame, actors, pose in contexts:
+            ctx = MapContext.build(fr.map_raster(r, frame), spec)
+            frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
+        ours = (time.perf_counter() - t0) / len(contexts)
+        print(json.dumps({"bench": "raster_frame", "ms_per_frame": round(ours * 1e3, 3), "target_ms": 2.0}))
+
+        nmap = NuScenesMap(dataroot=str(root), map_name=logs.sample_location(0))
+        devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
+        _devkit_frame(nmap, contexts[0][1], fr.grid, contexts[0][2], devkit_layers)
+        t0 = time.perf_counter()
+        for r, frame, actors, _ in contexts:
+            _devkit_frame(nmap, frame, fr.grid, actors, devkit_layers)
+        devkit = (time.perf_counter() - t0) / len(contexts)
+        print(json.dumps({"bench": "devkit_frame", "ms_per_frame": round(devkit * 1e3, 3),
+                          "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
+                          "speedup": round(devkit / ours, 1), "target_speedup": 20}))
+
+        with tempfile.TemporaryDirectory() as cache:
+            cold = _first_call(logs_dir, args.spec, cache)
+            warm = _first_call(logs_dir, args.spec, cache)
+        print(json.dumps({"bench": "jit", "cold_cache": cold, "warm_cache": warm}))
+
+
+if __name__ == "__main__":
+    main()

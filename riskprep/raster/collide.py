@@ -1,0 +1,62 @@
+"""Exact oriented-rectangle intersection (separating axis theorem) for collision labels."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _separated(nx: float, ny: float, dx: float, dy: float, ca: float, sa: float, hla: float, hwa: float,
+               cb: float, sb: float, hlb: float, hwb: float) -> bool:
+    """True if the axis n separates rectangles a and b (centre offset d = b - a)."""
+    ra = hla * abs(ca * nx + sa * ny) + hwa * abs(-sa * nx + ca * ny)
+    rb = hlb * abs(cb * nx + sb * ny) + hwb * abs(-sb * nx + cb * ny)
+    return abs(dx * nx + dy * ny) > ra + rb
+
+
+@njit(cache=True)
+def rectangles_intersect(ax: float, ay: float, ayaw: float, al: float, aw: float,
+                         bx: float, by: float, byaw: float, bl: float, bw: float) -> bool:
+    """Whether two closed oriented rectangles (centre, yaw, length along yaw, width) intersect.
+
+    Touching counts as intersecting. Metres and radians.
+    """
+    ca, sa, cb, sb = math.cos(ayaw), math.sin(ayaw), math.cos(byaw), math.sin(byaw)
+    dx, dy = bx - ax, by - ay
+    hla, hwa, hlb, hwb = 0.5 * al, 0.5 * aw, 0.5 * bl, 0.5 * bw
+    for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        if _separated(nx, ny, dx, dy, ca, sa, hla, hwa, cb, sb, hlb, hwb):
+            return False
+    return True
+
+
+@njit(cache=True)
+def footprint_collisions(xy: np.ndarray, yaw: np.ndarray, length: float, width: float, offset: float,
+                         boxes: np.ndarray, box_mask: np.ndarray) -> np.ndarray:
+    """Collision of ego footprints along trajectories with object boxes at the same step.
+
+    Args:
+        xy: (K, T, 2) waypoints (lidar origin), metres; yaw: (K, T) headings, radians.
+        length, width: ego footprint in metres; offset: footprint centre ahead of the waypoint
+            along the heading, metres.
+        boxes: (N, T, 5) object boxes ``(x, y, yaw, length, width)`` at each step.
+        box_mask: (N, T) nonzero where the object exists at that step.
+    Returns:
+        (K, T) uint8, 1 where the footprint at step t intersects some box at step t.
+    """
+    k_n, t_n = yaw.shape
+    out = np.zeros((k_n, t_n), dtype=np.uint8)
+    for k in range(k_n):
+        for t in range(t_n):
+            cx = xy[k, t, 0] + offset * math.cos(yaw[k, t])
+            cy = xy[k, t, 1] + offset * math.sin(yaw[k, t])
+            for n in range(boxes.shape[0]):
+                if box_mask[n, t] and rectangles_intersect(cx, cy, yaw[k, t], length, width, boxes[n, t, 0],
+                                                           boxes[n, t, 1], boxes[n, t, 2], boxes[n, t, 3],
+                                                           boxes[n, t, 4]):
+                    out[k, t] = 1
+                    break
+    return out

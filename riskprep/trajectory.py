@@ -1,0 +1,63 @@
+"""Trajectory geometry shared by the codebook, the labels and the evaluator (planning frame, metres)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+RIGHT, LEFT, STRAIGHT = 0, 1, 2
+COMMAND_THRESHOLD = 2.0
+"""Metres: lateral x of the last valid GT waypoint >= +2 is right, <= -2 left, else straight (VAD)."""
+
+
+def command_of(future_xy: np.ndarray, mask: np.ndarray) -> int:
+    """VAD navigation command of a GT future (T, 2) with validity mask (T,); straight if no valid step."""
+    valid = np.flatnonzero(mask)
+    if len(valid) == 0:
+        return STRAIGHT
+    x = future_xy[valid[-1], 0]
+    if x >= COMMAND_THRESHOLD:
+        return RIGHT
+    if x <= -COMMAND_THRESHOLD:
+        return LEFT
+    return STRAIGHT
+
+
+def reference_path(speed: float, heading: float, steps: int, dt: float) -> np.ndarray:
+    """(steps, 2): straight line from the origin at constant ``speed`` (m/s) along ``heading`` (rad)."""
+    t = dt * np.arange(1, steps + 1)
+    return np.stack([speed * t * np.cos(heading), speed * t * np.sin(heading)], axis=-1)
+
+
+def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.ndarray:
+    """Headings (..., T) of paths (..., T, 2) starting at the origin with heading ``initial``.
+
+    The heading at step t is the direction from waypoint t-1 to waypoint t+1 (central difference,
+    the origin being waypoint 0), backward at the last step; where that displacement is shorter
+    than ``min_step`` metres (standing still) the previous heading is kept.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)  # (..., T+1, 2)
+    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)  # waypoint t+1 (last repeats)
+    d = nxt - pts[..., :-1, :]  # from waypoint t-1 to t+1, for t = 1..T
+    heading = np.arctan2(d[..., 1], d[..., 0])
+    moving = np.hypot(d[..., 0], d[..., 1]) >= min_step
+    out = np.empty(xy.shape[:-1])
+    prev = np.full(xy.shape[:-2], float(initial))
+    for t in range(xy.shape[-2]):
+        prev = np.where(moving[..., t], heading[..., t], prev)
+        out[..., t] = prev
+    return out
+
+
+def prefix_errors(pred_xy: np.ndarray, gt_xy: np.ndarray, mask: np.ndarray, horizons: tuple[int, ...]) -> np.ndarray:
+    """Mean L2 (m) over the valid steps up to each horizon (in steps): (..., T, 2) -> (..., len(horizons)).
+
+    A horizon without a valid step gives 0 (the mask of the GT future tells such samples apart).
+    """
+    err = np.linalg.norm(np.asarray(pred_xy) - np.asarray(gt_xy), axis=-1)  # (..., T)
+    m = np.asarray(mask, dtype=np.float64)
+    out = []
+    for h in horizons:
+        n = m[:h].sum()
+        out.append((err[..., :h] * m[:h]).sum(-1) / n if n > 0 else np.zeros(err.shape[:-1]))
+    return np.stack(out, axis=-1)

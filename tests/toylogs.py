@@ -1,0 +1,98 @@
+"""Hand-built canonical logs for tests whose expected values are computed by hand.
+
+Written through `riskprep.sources.base.write_logs`, so they are real canonical logs, without the
+devkit. The LIDAR_TOP calibration is the nominal one (0.94 m ahead, 1.84 m up, -90 deg yaw), so
+the planning frame of a keyframe is the ego pose rotated by -90 deg and shifted 0.94 m forward.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from riskprep.sources.base import CATEGORY_GROUPS, write_logs
+
+LIDAR_T = [0.94, 0.0, 1.84]
+LIDAR_Q = [math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4)]
+DT_US = 500_000
+
+
+def yaw_quat(yaw: float) -> list[float]:
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+@dataclass
+class ToyActor:
+    """An object: category, size (w, l, h) and its global pose (x, y, yaw) per keyframe index."""
+
+    name: str
+    category: str
+    size: tuple[float, float, float]
+    track: dict[int, tuple[float, float, float]]
+
+
+@dataclass
+class ToyScene:
+    """A scene: ego poses (x, y, yaw of the rear axle, global) per keyframe and its objects."""
+
+    name: str
+    split: str
+    ego: list[tuple[float, float, float]]
+    actors: list[ToyActor] = field(default_factory=list)
+
+
+def lidar_of(ego: tuple[float, float, float]) -> np.ndarray:
+    """Global (x, y) of the lidar origin of an ego pose."""
+    x, y, yaw = ego
+    return np.array([x + LIDAR_T[0] * math.cos(yaw), y + LIDAR_T[0] * math.sin(yaw)])
+
+
+def write_toy_logs(out: Path, scenes: list[ToyScene], location: str = "boston-seaport",
+                   half_extent: float = 500.0) -> Path:
+    """Write the scenes as canonical logs; the map is one square drivable area with its edge."""
+    cols = {
+        "scenes": {k: [] for k in ("token", "name", "description", "log_token", "location", "split", "nbr_samples",
+                                   "first_sample_token", "last_sample_token")},
+        "samples": {k: [] for k in ("token", "scene_token", "scene_name", "index", "timestamp", "prev", "next",
+                                    "location", "split", "lidar_token", "ego_translation", "ego_rotation",
+                                    "lidar_translation", "lidar_rotation")},
+        "boxes": {k: [] for k in ("token", "sample_token", "instance_token", "category", "group", "translation",
+                                  "size", "rotation", "velocity", "num_lidar_pts", "num_radar_pts", "visibility",
+                                  "prev", "next")},
+    }
+    for s_idx, scene in enumerate(scenes):
+        tokens = [f"{scene.name}-s{k:03d}" for k in range(len(scene.ego))]
+        for k, v in (("token", scene.name), ("name", scene.name), ("description", "toy"), ("log_token", "log"),
+                     ("location", location), ("split", scene.split), ("nbr_samples", len(tokens)),
+                     ("first_sample_token", tokens[0]), ("last_sample_token", tokens[-1])):
+            cols["scenes"][k].append(v)
+        for k, (x, y, yaw) in enumerate(scene.ego):
+            row = {"token": tokens[k], "scene_token": scene.name, "scene_name": scene.name, "index": k,
+                   "timestamp": 10**12 * (s_idx + 1) + k * DT_US, "prev": tokens[k - 1] if k else "",
+                   "next": tokens[k + 1] if k + 1 < len(tokens) else "", "location": location,
+                   "split": scene.split, "lidar_token": tokens[k] + "-lidar", "ego_translation": [x, y, 0.0],
+                   "ego_rotation": yaw_quat(yaw), "lidar_translation": LIDAR_T, "lidar_rotation": LIDAR_Q}
+            for c in cols["samples"]:
+                cols["samples"][c].append(row[c])
+            for actor in scene.actors:
+                if k not in actor.track:
+                    continue
+                ax, ay, ayaw = actor.track[k]
+                w, l, h = actor.size
+                inst = f"{scene.name}-{actor.name}"
+                box = {"token": f"{inst}-{k}", "sample_token": tokens[k], "instance_token": inst,
+                       "category": actor.category, "group": CATEGORY_GROUPS[actor.category],
+                       "translation": [ax, ay, h / 2], "size": [w, l, h], "rotation": yaw_quat(ayaw),
+                       "velocity": [math.nan] * 3, "num_lidar_pts": 10, "num_radar_pts": 0, "visibility": 4,
+                       "prev": f"{inst}-{k - 1}" if k - 1 in actor.track else "",
+                       "next": f"{inst}-{k + 1}" if k + 1 in actor.track else ""}
+                for c in cols["boxes"]:
+                    cols["boxes"][c].append(box[c])
+    e = half_extent
+    square = [-e, -e, e, -e, e, e, -e, e, -e, -e]
+    maps = {location: {"layer": ["drivable_area", "road_edge"], "token": ["da", "edge"], "rings": [[square], [square]]}}
+    write_logs(out, cols, maps, {"source": "toy", "version": "toy", "counts": {}, "skips": []})
+    return out
