@@ -57,24 +57,83 @@ def _run_extract(args: argparse.Namespace) -> int:
 
 
 def _add_render(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--logs", required=True, type=Path, help="canonical logs folder")
-    p.add_argument("--sample", required=True, help="sample token (or a row number of samples.parquet)")
-    p.add_argument("--spec", type=Path, default=Path("cache_specs/nuscenes_drf.toml"), help="cache spec")
+    p.add_argument("cache", nargs="?", help="a risk cache folder (or use --logs and --sample)")
+    p.add_argument("--index", type=int, default=0, help="cache row to draw (with CACHE)")
+    p.add_argument("--logs", type=Path, help="canonical logs folder (rasterize a sample directly)")
+    p.add_argument("--sample", help="sample token or row of samples.parquet (with --logs)")
+    p.add_argument("--spec", type=Path, default=Path("cache_specs/nuscenes_drf.toml"), help="cache spec (with --logs)")
     p.add_argument("--out", required=True, type=Path, help="PNG file to write")
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from riskprep.fields import rasterize_sample
     from riskprep.render import render_channels
-    from riskprep.sources import open_logs
-    from riskprep.spec import load_spec
 
-    logs, spec = open_logs(args.logs), load_spec(args.spec)
-    token = logs.sample_tokens[int(args.sample)] if args.sample.isdigit() else args.sample
-    arrays = rasterize_sample(logs, token, spec)
-    row = logs.sample_row[token]
-    title = f"{token}  {logs.samples.column('scene_name')[row]} #{logs.sample_index[row]}  (current frame)"
-    print(render_channels(arrays["risk_hist"][-1], arrays["map_layers"], spec, args.out, title))
+    if args.cache:
+        from riskprep.store import RiskCache
+
+        cache = RiskCache(args.cache, fields=("risk_hist", "map_layers"))
+        sample = cache[args.index]
+        risk, layers, spec = sample["risk_hist"][-1] / 255.0, sample["map_layers"], cache.spec
+        c = cache.columns
+        title = f"{c['token'][args.index]}  {c['scene'][args.index]} #{c['index_in_scene'][args.index]}  (row {args.index})"
+    elif args.logs and args.sample:
+        from riskprep.fields import rasterize_sample
+        from riskprep.sources import open_logs
+        from riskprep.spec import load_spec
+
+        logs, spec = open_logs(args.logs), load_spec(args.spec)
+        token = logs.sample_tokens[int(args.sample)] if args.sample.isdigit() else args.sample
+        arrays = rasterize_sample(logs, token, spec)
+        risk, layers = arrays["risk_hist"][-1], arrays["map_layers"]
+        row = logs.sample_row[token]
+        title = f"{token}  {logs.samples.column('scene_name')[row]} #{logs.sample_index[row]}"
+    else:
+        raise ValueError("give a CACHE, or --logs and --sample")
+    print(render_channels(risk, layers, spec, args.out, title + "  (current frame)"))
+    return 0
+
+
+def _add_build(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--spec", required=True, type=Path, help="cache spec TOML")
+    p.add_argument("--dataroot", type=Path, help="nuScenes dataroot (optional when --logs holds finished logs)")
+    p.add_argument("--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
+    p.add_argument("--out", required=True, help="output root: local path or fsspec URL")
+    p.add_argument("--logs", type=Path, help="canonical logs folder (default OUT/logs/<dataroot>-<version>; "
+                                               "extracted there first if missing)")
+    p.add_argument("--workers", type=int, default=2, help="parallel work units (default 2)")
+    p.add_argument("--backend", choices=("loky", "dask"), default="loky", help="joblib backend (default loky)")
+    p.add_argument("--scheduler", help="Dask scheduler address (default: a LocalCluster of --workers)")
+    p.add_argument("--splits", default="train,val", help="comma-separated splits, in row order (default train,val)")
+    p.add_argument("--codebook", type=Path, help="use this codebook JSON instead of fitting one on train")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def _run_build(args: argparse.Namespace) -> int:
+    from riskprep.build import BuildRequest, build_cache
+
+    summary = build_cache(BuildRequest(
+        spec_path=args.spec, dataroot=args.dataroot, version=args.version, out=args.out, logs=args.logs,
+        workers=args.workers, backend=args.backend, scheduler=args.scheduler,
+        splits=tuple(s for s in args.splits.split(",") if s), codebook=args.codebook, progress=not args.no_progress))
+    print(summary.format())
+    return 0
+
+
+def _add_inspect(p: argparse.ArgumentParser) -> None:
+    p.add_argument("cache", help="risk cache folder")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _run_inspect(args: argparse.Namespace) -> int:
+    from riskprep.inspection import inspect_cache
+
+    report = inspect_cache(args.cache)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        from riskprep.inspection import format_report
+
+        print(format_report(report))
     return 0
 
 
@@ -101,7 +160,9 @@ def _run_codebook(args: argparse.Namespace) -> int:
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "synth": ("write the synthetic nuScenes-format town (the embedded default dataset)", _add_synth, _run_synth),
     "extract": ("nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)", _add_extract, _run_extract),
-    "render": ("PNG of a sample's DRF channels and map layers", _add_render, _run_render),
+    "build": ("build (or resume) a risk cache: extract, codebook, shards, index, manifest", _add_build, _run_build),
+    "inspect": ("counts, channels, dtypes, sizes and statistics of a risk cache", _add_inspect, _run_inspect),
+    "render": ("PNG of a sample's DRF channels and map layers (from a cache or from logs)", _add_render, _run_render),
     "codebook": ("fit the trajectory codebook on the train split of canonical logs", _add_codebook, _run_codebook),
 }
 

@@ -120,9 +120,14 @@ def _merge_bins(counts: list[int], min_group: int) -> list[list[int]]:
 
 def _kmeans(x: np.ndarray, k: int, seed: int) -> np.ndarray:
     """k prototypes of rows of x, ordered by cluster size (largest first)."""
-    from sklearn.cluster import KMeans
+    import warnings
 
-    km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(x)
+    from sklearn.cluster import KMeans
+    from sklearn.exceptions import ConvergenceWarning
+
+    with warnings.catch_warnings():  # fewer distinct futures than k: some prototypes repeat, as they should
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(x)
     sizes = np.bincount(km.labels_, minlength=k)
     order = np.lexsort((np.arange(k), -sizes))
     return km.cluster_centers_[order]
@@ -184,30 +189,39 @@ def _finish(speed_bins, prototypes, counts, pooled, keyframe_interval, n_train) 
                     tuple(tuple(r) for r in pooled), float(keyframe_interval), int(n_train), digest)
 
 
+def dumps_codebook(codebook: Codebook) -> str:
+    """The codebook as JSON text (its content plus its hash)."""
+    content = _content(codebook.speed_bins, codebook.prototypes, codebook.counts, codebook.pooled,
+                       codebook.keyframe_interval, codebook.n_train)
+    return json.dumps({**content, "hash": codebook.hash}) + "\n"
+
+
+def loads_codebook(text: str, where: str = "<codebook>") -> Codebook:
+    """Parse codebook JSON text, checking its schema and hash."""
+    data = json.loads(text)
+    if data.get("schema") != CODEBOOK_SCHEMA:
+        raise CodebookError(f"{where}: codebook schema {data.get('schema')} != {CODEBOOK_SCHEMA}")
+    stored = data.pop("hash", None)
+    cb = _finish(data["speed_bins"], data["prototypes"], data["counts"], data["pooled"],
+                 data["keyframe_interval"], data["n_train"])
+    if cb.hash != stored:
+        raise CodebookError(f"{where}: content does not match its hash (corrupted or edited)")
+    return cb
+
+
 def save_codebook(codebook: Codebook, path: str | Path) -> Path:
     """Write the codebook as JSON (atomically); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    content = _content(codebook.speed_bins, codebook.prototypes, codebook.counts, codebook.pooled,
-                       codebook.keyframe_interval, codebook.n_train)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps({**content, "hash": codebook.hash}) + "\n")
+    tmp.write_text(dumps_codebook(codebook))
     tmp.replace(path)
     return path
 
 
 def load_codebook(path: str | Path) -> Codebook:
     """Read a codebook JSON written by `save_codebook`, checking its schema and hash."""
-    path = Path(path)
-    data = json.loads(path.read_text())
-    if data.get("schema") != CODEBOOK_SCHEMA:
-        raise CodebookError(f"{path}: codebook schema {data.get('schema')} != {CODEBOOK_SCHEMA}")
-    stored = data.pop("hash", None)
-    cb = _finish(data["speed_bins"], data["prototypes"], data["counts"], data["pooled"],
-                 data["keyframe_interval"], data["n_train"])
-    if cb.hash != stored:
-        raise CodebookError(f"{path}: content does not match its hash (corrupted or edited)")
-    return cb
+    return loads_codebook(Path(path).read_text(), str(path))
 
 
 def render_codebook(codebook: Codebook, spec: CacheSpec, path: str | Path) -> Path:

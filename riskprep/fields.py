@@ -166,18 +166,18 @@ def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec
 class MapContext:
     """What every frame of one sample shares: the map raster and its raw static-map risk."""
 
-    maps: MapRaster
+    raster: MapRaster
     static_map: np.ndarray
 
     @classmethod
-    def build(cls, maps: MapRaster, spec: CacheSpec) -> "MapContext":
-        return cls(maps, static_map_raw(maps, spec))
+    def build(cls, raster: MapRaster, spec: CacheSpec) -> "MapContext":
+        return cls(raster, static_map_raw(raster, spec))
 
 
 def frame_channels(ctx: MapContext, actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec,
                    channels: tuple[str, ...]) -> np.ndarray:
     """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32."""
-    drivable = ctx.maps.layer("drivable_area")
+    drivable = ctx.raster.layer("drivable_area")
     raw: dict[str, np.ndarray] = {}
     needed = set(channels) | ({"static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc"}
                               if "aggregate" in channels else set())
@@ -248,15 +248,34 @@ class FieldRasterizer:
             out[k] = frame_channels(ctx, actors, pose, self.grid, self.spec, channels)
         return out
 
-    def sample(self, row: int) -> dict[str, np.ndarray]:
-        """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of one sample."""
+    def context(self, row: int) -> "SampleContext":
+        """The planning frame and map context of the sample at ``row``."""
         frame = planning_frame(self.logs, row)
-        ctx = MapContext.build(self.map_raster(row, frame), self.spec)
+        return SampleContext(row, frame, MapContext.build(self.map_raster(row, frame), self.spec))
+
+    def sample(self, row: int, ctx: "SampleContext | None" = None) -> dict[str, np.ndarray]:
+        """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of one sample."""
+        ctx = ctx or self.context(row)
         rows = history_rows(self.logs, row, self.spec.time.history)
-        ego = ego_states(self.logs, rows, frame)
-        risk = self.frames(rows, ego, self.spec.channels.risk, ctx, frame)
+        ego = ego_states(self.logs, rows, ctx.frame)
+        risk = self.frames(rows, ego, self.spec.channels.risk, ctx.maps, ctx.frame)
         keep = [MAP_LAYERS.index(m) for m in self.spec.channels.map]
-        return {"risk_hist": risk, "map_layers": ctx.maps.layers[keep]}
+        return {"risk_hist": risk, "map_layers": ctx.maps.raster.layers[keep]}
+
+
+@dataclass(frozen=True)
+class SampleContext:
+    """Per-sample state shared by the rasterizer and the labeller.
+
+    Attributes:
+        row: the sample's row in the canonical samples table.
+        frame: its planning frame.
+        maps: its map raster and raw static-map risk.
+    """
+
+    row: int
+    frame: Frame
+    maps: MapContext
 
 
 def rasterize_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec) -> dict[str, np.ndarray]:

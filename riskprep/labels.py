@@ -33,12 +33,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from riskprep.codebook import Codebook
-from riskprep.fields import CYCLIST, DYNAMIC, PEDESTRIAN, VEHICLE, FieldRasterizer, MapContext, history_rows
+from riskprep.fields import CYCLIST, DYNAMIC, PEDESTRIAN, VEHICLE, FieldRasterizer, SampleContext, history_rows
 from riskprep.geometry import Frame
 from riskprep.raster.collide import footprint_collisions
 from riskprep.schema import ACTOR_FEATURES, BOX_FEATURES
@@ -50,19 +48,9 @@ from riskprep.states import (
     ego_speed_heading,
     ego_states,
     future_rows,
-    planning_frame,
 )
 from riskprep.targets import world_targets
 from riskprep.trajectory import command_of, path_headings, prefix_errors, reference_path
-
-
-@dataclass(frozen=True)
-class SampleContext:
-    """Per-sample state shared by the rasterizer and the labeller."""
-
-    row: int
-    frame: Frame
-    maps: MapContext
 
 
 def ego_history(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) -> np.ndarray:
@@ -148,10 +136,6 @@ class Labeller:
         self.logs, self.spec, self.codebook = logs, spec, codebook
         self.rasterizer = rasterizer or FieldRasterizer(logs, spec)
 
-    def context(self, row: int) -> SampleContext:
-        frame = planning_frame(self.logs, row)
-        return SampleContext(row, frame, MapContext.build(self.rasterizer.map_raster(row, frame), self.spec))
-
     def label(self, ctx: SampleContext) -> dict[str, np.ndarray]:
         """Every label and target of DESIGN section 6 for the sample of ``ctx``."""
         logs, spec, row, frame = self.logs, self.spec, ctx.row, ctx.frame
@@ -211,4 +195,4 @@ def label_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec, codebo
     if sample_token not in logs.sample_row:
         raise KeyError(f"sample {sample_token} not in canonical logs {logs.root}")
     labeller = Labeller(logs, spec, codebook)
-    return labeller.label(labeller.context(logs.sample_row[sample_token]))
+    return labeller.label(labeller.rasterizer.context(logs.sample_row[sample_token]))

@@ -26,6 +26,10 @@ COMMANDS = ("right", "left", "straight")
 """Command indices (VAD): x of the last valid GT waypoint >= +2 m right, <= -2 m left, else straight."""
 
 
+QUANTIZED = {"risk_hist": 1.0 / 255.0, "risk_fut": 1.0 / 255.0}
+"""Arrays stored as uint8 and their dequantization factor (float value = stored value * factor)."""
+
+
 @dataclass(frozen=True)
 class ArraySpec:
     """One stored per-sample array.
@@ -49,7 +53,7 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
     th, t = spec.time.history, spec.time.future
     c, m, cf = len(spec.channels.risk), len(spec.channels.map), len(spec.channels.risk_future)
     k, a, nb = spec.candidates.count, spec.actors.max_actors, spec.actors.max_boxes
-    q = 1.0 / 255.0
+    q = QUANTIZED["risk_hist"]
     return {
         "risk_hist": ArraySpec((th, c, h, w), "uint8", q, "DRF channels per history frame, oldest first, N-normalized to [0, 1]"),
         "map_layers": ArraySpec((m, h, w), "uint8", None, "binary map layers, current frame"),
@@ -71,5 +75,5 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
         "flow_mask": ArraySpec((t, h, w), "uint8", None, "1 where flow is defined"),
         "source": ArraySpec((t, h, w), "uint8", None, "cells occupied at t not explained by transport from t-1"),
         "sink": ArraySpec((t, h, w), "uint8", None, "cells occupied at t-1 whose occupant disappears or leaves"),
-        "risk_fut": ArraySpec((t, cf, h, w), "uint8", q, "future DRF channels (channels.risk_future) at t = 1..T"),
+        "risk_fut": ArraySpec((t, cf, h, w), "uint8", QUANTIZED["risk_fut"], "future DRF channels (channels.risk_future) at t = 1..T"),
     }

@@ -40,3 +40,18 @@ def real_logs(real_logs_dir):
     from riskprep.sources import open_logs
 
     return open_logs(real_logs_dir)
+
+
+@pytest.fixture(scope="session")
+def toy_logs_dir(tmp_path_factory) -> Path:
+    """Hand-built canonical logs (tests/toylogs.py): 5 scenes, 84 samples, no devkit."""
+    from toylogs import default_scenes, write_toy_logs
+
+    return write_toy_logs(tmp_path_factory.mktemp("toy_logs"), default_scenes())
+
+
+@pytest.fixture(scope="session")
+def toy(toy_logs_dir):
+    from riskprep.sources import open_logs
+
+    return open_logs(toy_logs_dir)

@@ -18,7 +18,6 @@ from riskprep.spec import load_spec
 from riskprep.trajectory import LEFT, RIGHT, STRAIGHT, command_of, path_headings, prefix_errors, reference_path
 
 from conftest import SPECS
-from toylogs import ToyActor, ToyScene, write_toy_logs
 
 SPEC = load_spec(SPECS / "nuscenes_drf.toml")
 MINI = load_spec(SPECS / "mini.toml")
@@ -112,44 +111,11 @@ def test_footprint_is_offset_and_rotated_with_the_heading():
 
 # ------------------------------------------------------------------------------ toy-scene labels
 
-LOCAL = -0.94  # ego at the global origin heading north: the planning frame is global shifted 0.94 m south
-
-
-def _moving_scene(name, split, speed, turn=0.0, n=20):
-    """An ego driving at ``speed`` m/s with yaw rate ``turn`` rad per keyframe."""
-    ego, x, y, yaw = [], 0.0, 0.0, math.pi / 2
-    for _ in range(n):
-        ego.append((x, y, yaw))
-        x, y, yaw = x + 0.5 * speed * math.cos(yaw), y + 0.5 * speed * math.sin(yaw), yaw - turn
-    return ToyScene(name, split, ego)
-
-
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory):
-    still = [(0.0, 0.0, math.pi / 2)] * 4
-    car = ("vehicle.car", (2.0, 4.0, 1.5))
-    g = lambda x, y, yaw=math.pi / 2: (x, y - LOCAL, yaw)  # planning-frame pose -> global pose
-    actors = [
-        ToyActor("appears", *car, {1: g(10, 10)}),
-        ToyActor("vanishes", *car, {0: g(-10, 5)}),
-        ToyActor("leaves", *car, {0: g(0, 37), 1: g(0, 44)}),
-        ToyActor("enters", *car, {0: g(20, -30), 1: g(20, -20)}),
-        ToyActor("moves", *car, {0: g(-20, 20), 1: g(-20, 23), 2: g(-20, 26), 3: g(-20, 29)}),
-        ToyActor("turns", *car, {0: g(12, -5, 0.0), 1: g(14, -5, 0.2), 2: g(16, -4.5, 0.4), 3: g(18, -3.5, 0.6)}),
-    ]
-    scenes = [ToyScene("scene-still", "val", still, actors)]
-    for i in range(3):
-        scenes.append(_moving_scene(f"scene-train-{i}", "train", speed=3.0 + 3 * i, turn=0.04 * (i - 1)))
-    scenes.append(_moving_scene("scene-straight", "val", 10.0))
-    scenes[-1].actors.append(ToyActor("parked", *car, {k: (0.0, 20.0 + 0.94, math.pi / 2) for k in range(20)}))
-    return open_logs(write_toy_logs(tmp_path_factory.mktemp("toy"), scenes))
-
-
 def _label(logs, scene, index, spec=MINI, codebook=None):
     row = int(np.flatnonzero((logs.samples.column("scene_name").to_numpy(zero_copy_only=False) == scene)
                              & (logs.sample_index == index))[0])
     labeller = Labeller(logs, spec, codebook or zero_codebook(spec))
-    return labeller.label(labeller.context(row))
+    return labeller.label(labeller.rasterizer.context(row))
 
 
 def test_ego_future_command_and_scene_end(toy):
@@ -248,7 +214,7 @@ def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
     grid = RasterGrid.from_spec(spec.grid)
     labeller = Labeller(logs, spec, zero_codebook(spec))
     for row in rows:
-        out = labeller.label(labeller.context(row))
+        out = labeller.label(labeller.rasterizer.context(row))
         for t in range(1, 4):
             mask = out["flow_mask"][t - 1] > 0
             if mask.sum() < min_cells:

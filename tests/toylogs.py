@@ -96,3 +96,41 @@ def write_toy_logs(out: Path, scenes: list[ToyScene], location: str = "boston-se
     maps = {location: {"layer": ["drivable_area", "road_edge"], "token": ["da", "edge"], "rings": [[square], [square]]}}
     write_logs(out, cols, maps, {"source": "toy", "version": "toy", "counts": {}, "skips": []})
     return out
+
+
+LOCAL = -0.94
+"""An ego at the global origin heading north has its planning frame = global shifted 0.94 m south."""
+
+
+def moving_scene(name: str, split: str, speed: float, turn: float = 0.0, n: int = 20) -> ToyScene:
+    """An ego driving at ``speed`` m/s, turning by ``turn`` rad (clockwise) per keyframe."""
+    ego, x, y, yaw = [], 0.0, 0.0, math.pi / 2
+    for _ in range(n):
+        ego.append((x, y, yaw))
+        x, y, yaw = x + 0.5 * speed * math.cos(yaw), y + 0.5 * speed * math.sin(yaw), yaw - turn
+    return ToyScene(name, split, ego)
+
+
+def default_scenes() -> list[ToyScene]:
+    """A still val scene with actors that appear, vanish, leave, enter, move and turn; three train
+    scenes at 3, 6, 9 m/s turning right, straight and left; a straight val scene with a parked car."""
+    still = [(0.0, 0.0, math.pi / 2)] * 4
+    car = ("vehicle.car", (2.0, 4.0, 1.5))
+
+    def g(x, y, yaw=math.pi / 2):  # planning-frame pose of the still scene -> global pose
+        return (x, y - LOCAL, yaw)
+
+    actors = [
+        ToyActor("appears", *car, {1: g(10, 10)}),
+        ToyActor("vanishes", *car, {0: g(-10, 5)}),
+        ToyActor("leaves", *car, {0: g(0, 37), 1: g(0, 44)}),
+        ToyActor("enters", *car, {0: g(20, -30), 1: g(20, -20)}),
+        ToyActor("moves", *car, {0: g(-20, 20), 1: g(-20, 23), 2: g(-20, 26), 3: g(-20, 29)}),
+        ToyActor("turns", *car, {0: g(12, -5, 0.0), 1: g(14, -5, 0.2), 2: g(16, -4.5, 0.4), 3: g(18, -3.5, 0.6)}),
+    ]
+    scenes = [ToyScene("scene-still", "val", still, actors)]
+    for i in range(3):
+        scenes.append(moving_scene(f"scene-train-{i}", "train", speed=3.0 + 3 * i, turn=0.04 * (i - 1)))
+    scenes.append(moving_scene("scene-straight", "val", 10.0))
+    scenes[-1].actors.append(ToyActor("parked", *car, {k: (0.0, 20.0 - LOCAL, math.pi / 2) for k in range(20)}))
+    return scenes

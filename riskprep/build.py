@@ -1,0 +1,402 @@
+"""Cache build: canonical logs -> risk cache, in work units of whole shards.
+
+A work unit is one shard: the contiguous cache rows ``k*S .. k*S + S - 1``. It computes every
+sample in memory, writes each array's shard in one call, reads the shard back and compares it
+with what it computed, and only then records completion in ``units/<k>.json`` (with the sha256
+of every file it wrote and the index rows of its samples). A rerun skips units whose record and
+files agree and redoes the others, so a killed build resumes where it stopped. A lock refuses a
+second concurrent builder. The manifest is written last.
+
+Units run through joblib: locally on loky processes, or on a Dask distributed cluster through
+joblib's dask backend (``backend="dask"``; a ``LocalCluster`` of ``workers`` processes when no
+scheduler address is given). Both compute the same bytes.
+
+Cache rows are the samples of the requested splits, split by split in the order given, each in
+canonical-log order (scene by scene, in time order), so that shards rarely mix splits.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+import riskprep
+from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
+from riskprep.fields import FieldRasterizer
+from riskprep.labels import Labeller
+from riskprep.sources import open_logs
+from riskprep.spec import SCHEMA_VERSION, CacheSpec, load_spec, spec_from_dict, spec_hash
+from riskprep.store import (
+    CODEBOOK,
+    INDEX,
+    INDEX_SCHEMA,
+    LOCK,
+    MANIFEST,
+    UNITS,
+    BuildLock,
+    CacheError,
+    ShardReader,
+    cache_arrays,
+    create_arrays,
+    filesystem,
+    join,
+    sha256_of,
+    shard_file,
+    write_json_atomic,
+    write_shard,
+)
+
+
+@dataclass(frozen=True)
+class BuildRequest:
+    """What to build.
+
+    Attributes:
+        spec_path: cache spec TOML.
+        dataroot, version: the nuScenes dataroot and version (extracted if ``logs`` is missing;
+            ``dataroot`` may be None when ``logs`` holds finished canonical logs).
+        out: output root (local path or fsspec URL); the cache goes to ``out/<name>-<hash12>``.
+        logs: canonical logs folder (local); default ``out/logs/<dataroot name>-<version>``.
+        workers: parallel work units.
+        backend: ``loky`` or ``dask``.
+        scheduler: Dask scheduler address (``backend="dask"``); default a LocalCluster.
+        splits: splits to include, in row order.
+        codebook: an existing codebook JSON to use instead of fitting one on the logs' train split.
+        progress: show progress bars.
+    """
+
+    spec_path: Path
+    dataroot: Path | None
+    version: str
+    out: str
+    logs: Path | None = None
+    workers: int = 2
+    backend: str = "loky"
+    scheduler: str | None = None
+    splits: tuple[str, ...] = ("train", "val")
+    codebook: Path | None = None
+    progress: bool = True
+
+
+@dataclass
+class BuildSummary:
+    """What a build did."""
+
+    cache: str
+    samples: int
+    shards: int
+    built: int
+    skipped: int
+    seconds: float
+    bytes: int
+    per_split: dict[str, int] = field(default_factory=dict)
+
+    def format(self) -> str:
+        rate = self.built and (self.samples * self.built / max(self.shards, 1)) / max(self.seconds, 1e-9)
+        return (f"cache: {self.cache}\n"
+                f"samples: {self.samples} ({', '.join(f'{k}={v}' for k, v in self.per_split.items())}), "
+                f"shards: {self.shards} (built {self.built}, already done {self.skipped})\n"
+                f"time: {self.seconds:.1f} s ({rate:.1f} samples/s), size: {self.bytes / 2**20:.1f} MiB "
+                f"({self.bytes / max(self.samples, 1) / 1024:.1f} KiB per sample)")
+
+
+# ------------------------------------------------------------------------------------- one sample
+
+
+def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
+    """Storage form of an array: ``round(clip(x / scale))`` for quantized fields, a cast otherwise."""
+    value = np.asarray(value)
+    if scale is not None:
+        hi = np.iinfo(dtype).max
+        return np.round(np.clip(value / scale, 0, hi)).astype(dtype)
+    return value.astype(dtype)
+
+
+def compute_sample(labeller: Labeller, row: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Every stored array of the sample at logs row ``row`` (storage dtypes) and its index fields."""
+    ctx = labeller.rasterizer.context(row)
+    values = {**labeller.rasterizer.sample(row, ctx), **labeller.label(ctx)}
+    arrays = {name: quantize(values[name], a.dtype, a.scale) for name, a in cache_arrays(labeller.spec).items()}
+    logs = labeller.logs
+    speed = float(np.hypot(*values["ego_hist"][-1, 4:6]))
+    meta = {
+        "token": str(logs.sample_tokens[row]),
+        "scene": logs.samples.column("scene_name")[row].as_py(),
+        "split": logs.samples.column("split")[row].as_py(),
+        "location": logs.sample_location(row),
+        "timestamp": int(logs.timestamps[row]),
+        "index_in_scene": int(logs.sample_index[row]),
+        "command": int(values["command"]),
+        "ego_speed": speed,
+        "has_full_future": bool(values["ego_fut_mask"].all()),
+        "n_actors": int(values["actors_mask"][:, -1].sum()),
+        "n_boxes_dropped": int(values["n_boxes_dropped"]),
+    }
+    return arrays, meta
+
+
+# -------------------------------------------------------------------------------------- one unit
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One work unit: a shard and the logs rows of its samples."""
+
+    shard: int
+    start: int
+    rows: tuple[int, ...]
+    cache_url: str
+    logs_dir: str
+    spec: dict[str, Any]
+    codebook: str  # the codebook JSON text: workers need no shared file
+
+
+_LABELLERS: dict[tuple[str, str, str], Labeller] = {}
+
+
+def _labeller(unit: Unit) -> Labeller:
+    """A per-process Labeller (map indices and JIT code are reused across units)."""
+    spec = spec_from_dict(unit.spec)
+    codebook = loads_codebook(unit.codebook)
+    key = (unit.logs_dir, spec.hash12, codebook.hash)
+    if key not in _LABELLERS:
+        logs = open_logs(unit.logs_dir)
+        _LABELLERS[key] = Labeller(logs, spec, codebook, FieldRasterizer(logs, spec))
+    return _LABELLERS[key]
+
+
+def _unit_files(spec: CacheSpec, shard: int) -> list[str]:
+    return [shard_file(name, len(a.shape) + 1, shard) for name, a in cache_arrays(spec).items()]
+
+
+def run_unit(unit: Unit) -> dict[str, Any]:
+    """Compute, write, verify and record one shard; returns its unit record."""
+    labeller = _labeller(unit)
+    spec = labeller.spec
+    arrays = cache_arrays(spec)
+    buffers = {name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()}
+    meta: dict[str, list[Any]] = {}
+    for i, row in enumerate(unit.rows):
+        values, info = compute_sample(labeller, row)
+        for name, value in values.items():
+            buffers[name][i] = value
+        for k, v in info.items():
+            meta.setdefault(k, []).append(v)
+    fs, root = filesystem(unit.cache_url)
+    for rel in _unit_files(spec, unit.shard):  # never merge into a half-written shard of a killed build
+        if fs.exists(join(root, rel)):
+            fs.rm(join(root, rel))
+    write_shard(unit.cache_url, spec, unit.shard, buffers)
+    reader = ShardReader(unit.cache_url, arrays, spec.store.shard_size)
+    for name, buf in buffers.items():
+        if not np.array_equal(reader.read_shard(name, unit.shard, len(buf)), buf):
+            raise CacheError(f"{unit.cache_url}: shard {unit.shard} of '{name}' does not read back as written")
+    record = {
+        "shard": unit.shard,
+        "rows": [unit.start, unit.start + len(unit.rows)],
+        "files": {rel: sha256_of(fs, join(root, rel)) for rel in _unit_files(spec, unit.shard)},
+        "meta": meta,
+    }
+    write_json_atomic(fs, join(root, UNITS, f"{unit.shard}.json"), record)
+    return record
+
+
+def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
+    """The unit's record if it exists, covers the same rows and every file still matches."""
+    path = join(root, UNITS, f"{unit.shard}.json")
+    if not fs.exists(path):
+        return None
+    record = json.loads(fs.cat_file(path))
+    if record.get("rows") != [unit.start, unit.start + len(unit.rows)]:
+        return None
+    for rel, digest in record["files"].items():
+        full = join(root, rel)
+        if not fs.exists(full) or sha256_of(fs, full) != digest:
+            return None
+    return record
+
+
+# ------------------------------------------------------------------------------------ the build
+
+
+def _logs_dir(req: BuildRequest) -> Path:
+    if req.logs is not None:
+        return Path(req.logs)
+    if "://" in req.out and not req.out.startswith("file://"):
+        raise CacheError(f"output root {req.out} is remote: give a local --logs folder for the canonical logs")
+    if req.dataroot is None:
+        raise CacheError("give a dataroot or an existing canonical logs folder")
+    return Path(req.out.removeprefix("file://")) / "logs" / f"{Path(req.dataroot).name}-{req.version}"
+
+
+def _ensure_logs(req: BuildRequest) -> Path:
+    """The canonical logs folder, extracted first if it holds no finished logs."""
+    logs_dir = _logs_dir(req)
+    if not (logs_dir / "logs.json").exists():
+        if req.dataroot is None:
+            raise CacheError(f"{logs_dir}: no canonical logs, and no dataroot to extract them from")
+        from riskprep.sources.nuscenes import NuScenesSource
+
+        summary = NuScenesSource(req.dataroot, req.version).extract(logs_dir, progress=req.progress)
+        print(f"extracted canonical logs into {logs_dir}\n{summary.format()}")
+    elif req.dataroot is not None:
+        meta = json.loads((logs_dir / "logs.json").read_text())
+        want = str(Path(req.dataroot).resolve())
+        if meta.get("dataroot") != want or meta.get("version") != req.version:
+            raise CacheError(f"{logs_dir}: logs come from {meta.get('dataroot')} {meta.get('version')}, "
+                             f"not {want} {req.version}; pass another --logs folder")
+    return logs_dir
+
+
+def _codebook(req: BuildRequest, fs, root: str, logs, spec: CacheSpec) -> Codebook:
+    """The cache's codebook: the one it was started with, else ``req.codebook``, else fitted on train."""
+    path = join(root, CODEBOOK)
+    given = load_codebook(req.codebook) if req.codebook else None
+    if fs.exists(path):
+        existing = loads_codebook(fs.cat_file(path).decode(), path)
+        if given is not None and existing.hash != given.hash:
+            raise CacheError(f"{path}: the cache was started with codebook {existing.hash[:12]}, not {given.hash[:12]}")
+        return existing
+    codebook = given or fit_codebook(logs, spec)
+    with fs.open(path, "w") as f:
+        f.write(dumps_codebook(codebook))
+    return codebook
+
+
+def _selected_rows(logs, splits: tuple[str, ...]) -> dict[str, np.ndarray]:
+    split = np.asarray(logs.samples.column("split").to_pylist())
+    return {s: np.flatnonzero(split == s) for s in splits}
+
+
+def _git_rev() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                             cwd=Path(riskprep.__file__).resolve().parent)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _run(units: list[Unit], req: BuildRequest, progress: tqdm) -> list[dict[str, Any]]:
+    from joblib import Parallel, delayed, parallel_config
+
+    if not units:
+        return []
+    if req.backend == "dask":
+        from dask.distributed import Client, LocalCluster
+
+        cluster = None if req.scheduler else LocalCluster(n_workers=req.workers, threads_per_worker=1,
+                                                         processes=True, dashboard_address=None)
+        client = Client(req.scheduler or cluster)
+        try:
+            with parallel_config(backend="dask"):
+                records = Parallel(n_jobs=req.workers)(delayed(run_unit)(u) for u in units)
+            progress.update(sum(len(u.rows) for u in units))
+            return records
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    if req.backend != "loky":
+        raise ValueError(f"backend must be loky or dask, got {req.backend!r}")
+    records = []
+    parallel = Parallel(n_jobs=req.workers, backend="loky", return_as="generator_unordered")
+    for record in parallel(delayed(run_unit)(u) for u in units):
+        records.append(record)
+        progress.update(record["rows"][1] - record["rows"][0])
+    return records
+
+
+def build_cache(req: BuildRequest) -> BuildSummary:
+    """Build (or resume) the cache of ``req``; returns the summary. See the module docstring."""
+    t0 = time.perf_counter()
+    spec = load_spec(req.spec_path)
+    logs_dir = _ensure_logs(req)
+    logs = open_logs(logs_dir)
+    fs, out_root = filesystem(req.out)
+    root = join(out_root, spec.cache_dirname)
+    cache_url = join(req.out.rstrip("/"), spec.cache_dirname)
+    fs.makedirs(join(root, UNITS), exist_ok=True)
+    lock = BuildLock(fs, join(root, LOCK))
+    lock.acquire()
+    try:
+        by_split = _selected_rows(logs, req.splits)
+        rows = np.concatenate([by_split[s] for s in req.splits]).astype(np.int64)
+        if len(rows) == 0:
+            raise CacheError(f"{logs_dir}: no samples in splits {', '.join(req.splits)}")
+        if fs.exists(join(root, MANIFEST)):
+            fs.rm(join(root, MANIFEST))  # the cache is being (re)built: not readable until the end
+        codebook = _codebook(req, fs, root, logs, spec)
+        create_arrays(cache_url, spec, len(rows))
+        s = spec.store.shard_size
+        units = [Unit(k, k * s, tuple(int(r) for r in rows[k * s:(k + 1) * s]), cache_url, str(logs_dir),
+                      spec.to_dict(), dumps_codebook(codebook)) for k in range((len(rows) + s - 1) // s)]
+        done = {u.shard: rec for u in units if (rec := _finished(fs, root, u)) is not None}
+        todo = [u for u in units if u.shard not in done]
+        with tqdm(total=len(rows), initial=sum(len(u.rows) for u in units if u.shard in done), unit="sample",
+                  desc=f"build {spec.cache_dirname}", disable=not req.progress) as bar:
+            for record in _run(todo, req, bar):
+                done[record["shard"]] = record
+        records = [done[k] for k in sorted(done)]
+        _write_index(fs, root, records)
+        total_bytes = sum(fs.size(join(root, rel)) for r in records for rel in r["files"])
+        _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes)
+    finally:
+        lock.release()
+    return BuildSummary(cache=cache_url, samples=len(rows), shards=len(units), built=len(todo),
+                        skipped=len(units) - len(todo), seconds=time.perf_counter() - t0, bytes=total_bytes,
+                        per_split={k: int(len(v)) for k, v in by_split.items()})
+
+
+def _write_index(fs, root: str, records: list[dict[str, Any]]) -> None:
+    cols: dict[str, list[Any]] = {name: [] for name in INDEX_SCHEMA.names}
+    for r in records:
+        n = r["rows"][1] - r["rows"][0]
+        cols["row"] += list(range(*r["rows"]))
+        cols["shard"] += [r["shard"]] * n
+        for k, v in r["meta"].items():
+            cols[k] += v
+    table = pa.Table.from_pydict(cols, schema=INDEX_SCHEMA)
+    with fs.open(join(root, INDEX), "wb") as f:
+        pq.write_table(table, f)
+
+
+def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes) -> None:
+    import zarr
+
+    arrays = cache_arrays(spec)
+    full = sum(sum(r["meta"]["has_full_future"]) for r in records)
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "riskprep_version": riskprep.__version__,
+        "zarr_version": zarr.__version__,
+        "numpy_version": np.__version__,
+        "git_rev": _git_rev(),
+        "name": spec.name,
+        "hash12": spec.hash12,
+        "spec_hash": spec_hash(spec),
+        "spec": spec.to_dict(),
+        "source": {"dataroot": logs.meta.get("dataroot"), "version": logs.meta.get("version"),
+                   "devkit_version": logs.meta.get("devkit_version"), "logs_counts": logs.meta.get("counts")},
+        "codebook": {"hash": codebook.hash, "file": CODEBOOK, "n_train": codebook.n_train},
+        "channels": {"risk": list(spec.channels.risk), "map": list(spec.channels.map),
+                     "risk_future": list(spec.channels.risk_future)},
+        "arrays": {k: {"shape": list(a.shape), "dtype": a.dtype, "scale": a.scale, "doc": a.doc} for k, a in arrays.items()},
+        "splits": list(req.splits),
+        "counts": {"samples": int(len(rows)), "shards": len(records), "full_future": int(full),
+                   "per_split": {k: int(len(v)) for k, v in by_split.items()}, "bytes": int(total_bytes),
+                   "boxes_dropped": int(sum(sum(r["meta"]["n_boxes_dropped"]) for r in records))},
+        "skip_counts": logs.meta.get("skip_counts", {}),
+        "skips": logs.meta.get("skips", []),
+        "shards": {str(r["shard"]): {"rows": r["rows"], "files": r["files"]} for r in records},
+    }
+    write_json_atomic(fs, join(root, MANIFEST), manifest)

@@ -1,0 +1,389 @@
+"""The risk cache on disk (DESIGN section 7): zarr v3 shards, parquet index, manifest.
+
+::
+
+    <root>/<spec.name>-<hash12>/
+      manifest.json      written last, atomically; see `write_manifest`
+      index.parquet      one row per sample (INDEX_SCHEMA)
+      arrays.zarr/       zarr v3 group: one array per name of riskprep.schema.sample_arrays, sample
+                         axis first, one chunk = one sample, one shard = store.shard_size samples, zstd
+      codebook.json      the codebook the candidates came from
+      units/<k>.json     build records of finished shards (resume); kept for inspection
+
+The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...). Reading a cache needs
+only numpy, pyarrow, zarr (for its store metadata) and numcodecs; no devkit, numba or torch.
+
+Reads do not go through zarr's array API: a shard file is the concatenation of its chunks (bytes
+codec + zstd) followed by the shard index (offset, nbytes as little-endian uint64 per chunk, then a
+crc32c). `ShardReader` reads and caches that index once per shard and then fetches and decodes
+single chunks, which is several times faster than ``zarr.Array.__getitem__`` per sample.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import posixpath
+import socket
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import fsspec
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from numcodecs import Zstd
+
+from riskprep.schema import ArraySpec, sample_arrays
+from riskprep.spec import SCHEMA_VERSION, CacheSpec, spec_from_dict, spec_hash
+
+ARRAYS = "arrays.zarr"
+MANIFEST = "manifest.json"
+INDEX = "index.parquet"
+CODEBOOK = "codebook.json"
+UNITS = "units"
+LOCK = "build.lock"
+EMPTY = np.uint64(2**64 - 1)
+
+INDEX_SCHEMA = pa.schema(
+    [
+        ("row", pa.int64()),
+        ("token", pa.string()),
+        ("scene", pa.string()),
+        ("split", pa.string()),
+        ("location", pa.string()),
+        ("timestamp", pa.int64()),
+        ("index_in_scene", pa.int32()),
+        ("shard", pa.int32()),
+        ("command", pa.int8()),
+        ("ego_speed", pa.float32()),
+        ("has_full_future", pa.bool_()),
+        ("n_actors", pa.int32()),
+        ("n_boxes_dropped", pa.int32()),
+    ]
+)
+
+
+class CacheError(RuntimeError):
+    """A cache is missing, unfinished, from another schema or spec, locked, or corrupted."""
+
+
+def cache_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
+    """Every stored per-sample array of a spec, in storage order."""
+    return sample_arrays(spec)
+
+
+def filesystem(url: str) -> tuple[fsspec.AbstractFileSystem, str]:
+    """fsspec filesystem and path of a local path or URL."""
+    fs, path = fsspec.core.url_to_fs(url)
+    return fs, path.rstrip("/")
+
+
+def join(*parts: str) -> str:
+    return posixpath.join(*parts)
+
+
+def zarr_store(url: str):
+    """A zarr store for a cache's ``arrays.zarr`` (local path or fsspec URL)."""
+    import zarr
+
+    if "://" in url and not url.startswith("file://"):
+        return zarr.storage.FsspecStore.from_url(url)
+    return zarr.storage.LocalStore(url.removeprefix("file://"))
+
+
+def shard_file(name: str, ndim: int, shard: int) -> str:
+    """Path of a shard file relative to the cache folder (zarr v3 default chunk key encoding)."""
+    return join(ARRAYS, name, "c", str(shard), *(["0"] * (ndim - 1)))
+
+
+def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
+    """Create (or re-open and check) the zarr group with one empty sharded array per name."""
+    import zarr
+    from zarr.codecs import ZstdCodec
+
+    group = zarr.open_group(store=zarr_store(join(cache_url, ARRAYS)), mode="a", zarr_format=3)
+    s = spec.store.shard_size
+    for name, a in cache_arrays(spec).items():
+        shape = (n_samples, *a.shape)
+        if name in group:
+            existing = group[name]
+            if existing.shape != shape or str(existing.dtype) != a.dtype:
+                raise CacheError(f"{cache_url}: array '{name}' exists with shape {existing.shape} "
+                                 f"{existing.dtype}, expected {shape} {a.dtype}; remove the cache folder")
+            continue
+        group.create_array(name, shape=shape, chunks=(1, *a.shape), shards=(s, *a.shape), dtype=a.dtype,
+                           compressors=ZstdCodec(level=spec.store.zstd_level), fill_value=0)
+
+
+def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> None:
+    """Write one whole shard (rows shard*S .. shard*S + n) of every array in one call each."""
+    import zarr
+
+    group = zarr.open_group(store=zarr_store(join(cache_url, ARRAYS)), mode="r+", zarr_format=3)
+    start = shard * spec.store.shard_size
+    with zarr.config.set({"array.write_empty_chunks": True}):  # every shard file exists, all-zero ones too
+        for name, buf in buffers.items():
+            group[name][start:start + len(buf)] = buf
+
+
+def sha256_of(fs: fsspec.AbstractFileSystem, path: str) -> str:
+    return hashlib.sha256(fs.cat_file(path)).hexdigest()
+
+
+class ShardReader:
+    """Direct chunk reads from zarr v3 shard files, with each shard's index read once.
+
+    Args:
+        cache_url: the cache folder.
+        arrays: name -> ArraySpec of the arrays to read.
+        shard_size: samples per shard.
+    """
+
+    def __init__(self, cache_url: str, arrays: dict[str, ArraySpec], shard_size: int) -> None:
+        self.cache_url = cache_url
+        self.arrays = arrays
+        self.shard_size = shard_size
+        self._fs_path: tuple[fsspec.AbstractFileSystem, str] | None = None
+        self._index: dict[tuple[str, int], np.ndarray] = {}
+        self._codec = Zstd()
+
+    def __getstate__(self) -> dict[str, Any]:  # DataLoader workers open their own files
+        return {"cache_url": self.cache_url, "arrays": self.arrays, "shard_size": self.shard_size}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["cache_url"], state["arrays"], state["shard_size"])
+
+    @property
+    def fs(self) -> tuple[fsspec.AbstractFileSystem, str]:
+        if self._fs_path is None:
+            self._fs_path = filesystem(self.cache_url)
+        return self._fs_path
+
+    def path(self, name: str, shard: int) -> str:
+        fs, root = self.fs
+        return join(root, shard_file(name, len(self.arrays[name].shape) + 1, shard))
+
+    def shard_index(self, name: str, shard: int) -> np.ndarray:
+        """(S, 2) uint64 (offset, nbytes) of the shard's chunks; EMPTY marks unwritten chunks.
+
+        Raises:
+            CacheError: naming the shard file if it is missing, too short or its index checksum fails.
+        """
+        import google_crc32c
+
+        key = (name, shard)
+        if key not in self._index:
+            fs, _ = self.fs
+            path = self.path(name, shard)
+            n = self.shard_size
+            try:
+                size = fs.size(path)
+                raw = fs.cat_file(path, start=max(size - (16 * n + 4), 0), end=size)
+            except FileNotFoundError:
+                raise CacheError(f"{path}: shard {shard} of '{name}' is missing") from None
+            if len(raw) != 16 * n + 4 or np.uint32(google_crc32c.value(raw[:-4])).tobytes() != raw[-4:]:
+                raise CacheError(f"{path}: shard {shard} of '{name}' is truncated or corrupted (index checksum)")
+            index = np.frombuffer(raw[:-4], dtype="<u8").reshape(n, 2)
+            used = index[:, 0] != EMPTY
+            if np.any(index[used, 0] + index[used, 1] > size - (16 * n + 4)):
+                raise CacheError(f"{path}: shard {shard} of '{name}' is truncated (chunks beyond the data)")
+            self._index[key] = index
+        return self._index[key]
+
+    def _decode(self, name: str, shard: int, raw: bytes) -> np.ndarray:
+        a = self.arrays[name]
+        try:
+            data = self._codec.decode(raw)
+            return np.frombuffer(data, dtype=np.dtype(a.dtype).newbyteorder("<")).reshape(a.shape)
+        except (RuntimeError, ValueError) as exc:
+            raise CacheError(f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted ({exc})") from None
+
+    def read(self, name: str, row: int) -> np.ndarray:
+        """One sample of one array (a read-only view of freshly decoded bytes)."""
+        shard, k = divmod(row, self.shard_size)
+        offset, nbytes = self.shard_index(name, shard)[k]
+        a = self.arrays[name]
+        if offset == EMPTY:
+            return np.zeros(a.shape, dtype=a.dtype)
+        fs, _ = self.fs
+        return self._decode(name, shard, fs.cat_file(self.path(name, shard), start=int(offset), end=int(offset + nbytes)))
+
+    def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
+        """The first ``count`` samples of a shard, from one read of the whole file: (count, *shape)."""
+        fs, _ = self.fs
+        data = fs.cat_file(self.path(name, shard))
+        index = self.shard_index(name, shard)
+        a = self.arrays[name]
+        out = np.zeros((count, *a.shape), dtype=a.dtype)
+        for k in range(count):
+            offset, nbytes = index[k]
+            if offset != EMPTY:
+                out[k] = self._decode(name, shard, data[int(offset):int(offset + nbytes)])
+        return out
+
+
+def write_json_atomic(fs: fsspec.AbstractFileSystem, path: str, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename."""
+    tmp = path + ".tmp"
+    with fs.open(tmp, "w") as f:
+        f.write(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    fs.mv(tmp, path)
+
+
+@dataclass(frozen=True)
+class BuildLock:
+    """An exclusive build lock: a file holding host and pid, created with O_EXCL on local disks.
+
+    A lock left by a process that no longer runs on this host (killed builder) is taken over; a
+    live one makes the second builder refuse.
+    """
+
+    fs: fsspec.AbstractFileSystem
+    path: str
+
+    def acquire(self) -> None:
+        me = {"host": socket.gethostname(), "pid": os.getpid()}
+        for _ in range(2):
+            try:
+                self._create(json.dumps(me))
+                return
+            except FileExistsError:
+                holder = self._holder()
+                if holder and holder.get("host") == me["host"] and not _alive(int(holder.get("pid", -1))):
+                    self.fs.rm(self.path)  # stale: its builder died
+                    continue
+                raise CacheError(f"{self.path}: another build of this cache is running "
+                                 f"(host {holder.get('host') if holder else '?'}, pid {holder.get('pid') if holder else '?'}); "
+                                 f"wait for it or remove the lock file if it is stale") from None
+        raise CacheError(f"{self.path}: could not take the build lock")
+
+    def _create(self, text: str) -> None:
+        from fsspec.implementations.local import LocalFileSystem
+
+        if isinstance(self.fs, LocalFileSystem):
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            return
+        if self.fs.exists(self.path):  # object stores have no O_EXCL: best effort
+            raise FileExistsError(self.path)
+        with self.fs.open(self.path, "w") as f:
+            f.write(text)
+
+    def _holder(self) -> dict[str, Any] | None:
+        try:
+            return json.loads(self.fs.cat_file(self.path))
+        except (FileNotFoundError, json.JSONDecodeError):
+            return None
+
+    def release(self) -> None:
+        if self.fs.exists(self.path):
+            self.fs.rm(self.path)
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class RiskCache:
+    """A finished risk cache opened for reading (no torch).
+
+    Opening validates the manifest: schema version, the spec hash recomputed from the stored spec,
+    and the presence of the index and arrays. ``cache[i]`` returns a dict of numpy arrays of sample
+    i in storage dtypes (quantized fields stay uint8; `riskprep.schema.ArraySpec.scale` says how to
+    dequantize).
+
+    Args:
+        path: the cache folder (local path or fsspec URL).
+        fields: names to read (default: all stored arrays).
+    """
+
+    def __init__(self, path: str | os.PathLike, fields: tuple[str, ...] | None = None) -> None:
+        self.url = str(path).rstrip("/")
+        self.fs, self.root = filesystem(self.url)
+        manifest_path = join(self.root, MANIFEST)
+        if not self.fs.exists(manifest_path):
+            hint = " (a build is unfinished or running)" if self.fs.exists(join(self.root, ARRAYS)) else ""
+            raise CacheError(f"{self.url}: no {MANIFEST}{hint}")
+        self.manifest = json.loads(self.fs.cat_file(manifest_path))
+        if self.manifest.get("schema_version") != SCHEMA_VERSION:
+            raise CacheError(f"{manifest_path}: schema version {self.manifest.get('schema_version')} != "
+                             f"{SCHEMA_VERSION} of this riskprep; rebuild the cache")
+        self.spec = spec_from_dict(self.manifest["spec"], where=manifest_path)
+        if spec_hash(self.spec) != self.manifest.get("spec_hash"):
+            raise CacheError(f"{manifest_path}: stored spec does not match its hash (edited or corrupted)")
+        arrays = cache_arrays(self.spec)
+        unknown = [f for f in (fields or ()) if f not in arrays]
+        if unknown:
+            raise CacheError(f"{self.url}: no array '{unknown[0]}' (arrays: {', '.join(arrays)})")
+        self.arrays = {k: arrays[k] for k in (fields or arrays)}
+        index_path = join(self.root, INDEX)
+        if not self.fs.exists(index_path):
+            raise CacheError(f"{index_path}: missing")
+        with self.fs.open(index_path, "rb") as f:
+            self.index = pq.read_table(f)
+        self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
+
+    def __len__(self) -> int:
+        return self.index.num_rows
+
+    def __getitem__(self, row: int) -> dict[str, np.ndarray]:
+        if not 0 <= row < len(self):
+            raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
+        return {name: self.reader.read(name, row) for name in self.arrays}
+
+    @cached_property
+    def columns(self) -> dict[str, np.ndarray]:
+        """The index as numpy columns."""
+        return {name: self.index.column(name).to_numpy(zero_copy_only=False) for name in self.index.column_names}
+
+    @property
+    def n_shards(self) -> int:
+        return int(self.manifest["counts"]["shards"])
+
+    def shard_rows(self, shard: int) -> range:
+        s = self.spec.store.shard_size
+        return range(shard * s, min((shard + 1) * s, len(self)))
+
+    def read_shard(self, shard: int) -> dict[str, np.ndarray]:
+        """Every selected array of a whole shard, one file read each: name -> (n, *shape)."""
+        n = len(self.shard_rows(shard))
+        return {name: self.reader.read_shard(name, shard, n) for name in self.arrays}
+
+    def select(self, split: str | None = None, scenes: list[str] | None = None,
+               full_future: bool | None = None) -> np.ndarray:
+        """Rows (int64, ascending) matching every given filter."""
+        c = self.columns
+        keep = np.ones(len(self), dtype=bool)
+        if split is not None:
+            keep &= c["split"] == split
+        if scenes is not None:
+            keep &= np.isin(c["scene"], list(scenes))
+        if full_future is not None:
+            keep &= c["has_full_future"] == full_future
+        return np.flatnonzero(keep).astype(np.int64)
+
+    def verify(self) -> None:
+        """Recheck the sha256 of every shard file against the manifest.
+
+        Raises:
+            CacheError: naming the first shard file that is missing or differs.
+        """
+        for shard in sorted(self.manifest["shards"], key=int):
+            for rel, digest in sorted(self.manifest["shards"][shard]["files"].items()):
+                path = join(self.root, rel)
+                if not self.fs.exists(path):
+                    raise CacheError(f"{self.url}: shard {shard} file {rel} is missing")
+                if sha256_of(self.fs, path) != digest:
+                    raise CacheError(f"{self.url}: shard {shard} file {rel} is corrupted (sha256 differs)")

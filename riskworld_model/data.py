@@ -1,0 +1,175 @@
+"""Torch datasets over risk caches (any project can import these).
+
+::
+
+    from riskworld_model.data import RiskCacheDataset, collate
+    loader = torch.utils.data.DataLoader(RiskCacheDataset("out/mini-<hash>", split="train"),
+                                         batch_size=16, num_workers=2, collate_fn=collate)
+    for batch in loader:
+        batch = batch.to("cuda")          # uint8 fields are dequantized on the device
+        risk = batch["risk_hist"]          # (B, T_h, C, H, W) float32 in [0, 1]
+
+Samples stay in their storage dtypes (uint8 fields, float16 flow) until `Batch.to`, so that the
+bytes that cross process and device boundaries are the small ones.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
+
+from riskprep.store import RiskCache
+
+
+def _rows(cache: RiskCache, split: str | None, scenes: list[str] | None, full_future: bool | None) -> np.ndarray:
+    rows = cache.select(split=split, scenes=scenes, full_future=full_future)
+    if len(rows) == 0:
+        raise ValueError(f"{cache.url}: no samples with split={split} scenes={scenes} full_future={full_future}")
+    return rows
+
+
+class RiskCacheDataset(Dataset):
+    """Map-style dataset of one cache: item i is a dict of numpy arrays (storage dtypes) plus ``row``.
+
+    Args:
+        path: cache folder (local path or fsspec URL).
+        fields: arrays to read (default all); fewer fields read faster.
+        split, scenes, full_future: filters on the cache index (`RiskCache.select`).
+    """
+
+    def __init__(self, path: str | os.PathLike, fields: tuple[str, ...] | None = None, split: str | None = None,
+                 scenes: list[str] | None = None, full_future: bool | None = None) -> None:
+        self.cache = RiskCache(path, fields)
+        self.rows = _rows(self.cache, split, scenes, full_future)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        row = int(self.rows[i])
+        return {**self.cache[row], "row": np.int64(row)}
+
+
+def _rank_world() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class StreamingRiskDataset(IterableDataset):
+    """Iterable dataset reading whole shards, for sequential throughput and large caches.
+
+    Per epoch the shards holding selected rows are put in an order shuffled by (seed, epoch) and
+    dealt round-robin to the consumers (DDP rank x DataLoader worker), so that every selected
+    sample is read exactly once per epoch across all of them. Each consumer streams its shards
+    through an in-memory buffer of ``buffer_size`` samples from which it draws at random
+    (seeded by seed, epoch and consumer), so the order is deterministic for a given seed, epoch,
+    world size and worker count. Call `set_epoch` before each epoch.
+
+    Args:
+        path, fields, split, scenes, full_future: as `RiskCacheDataset`.
+        shuffle: shuffle shards and samples; False streams rows in ascending order per consumer.
+        buffer_size: samples held for the shuffle.
+        seed: base seed.
+    """
+
+    def __init__(self, path: str | os.PathLike, fields: tuple[str, ...] | None = None, split: str | None = None,
+                 scenes: list[str] | None = None, full_future: bool | None = None, shuffle: bool = True,
+                 buffer_size: int = 256, seed: int = 0) -> None:
+        self.cache = RiskCache(path, fields)
+        self.rows = _rows(self.cache, split, scenes, full_future)
+        self.shuffle, self.buffer_size, self.seed, self.epoch = shuffle, buffer_size, seed, 0
+        s = self.cache.spec.store.shard_size
+        self.shards = np.unique(self.rows // s)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def consumer(self) -> tuple[int, int]:
+        """(this consumer's index, number of consumers) over DDP ranks and DataLoader workers."""
+        rank, world = _rank_world()
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        return rank * nw + wid, world * nw
+
+    def __iter__(self):
+        me, total = self.consumer()
+        order = self.shards.copy()
+        if self.shuffle:
+            np.random.default_rng([self.seed, self.epoch]).shuffle(order)
+        rng = np.random.default_rng([self.seed, self.epoch, me])
+        selected = set(self.rows.tolist())
+        buffer: list[dict[str, np.ndarray]] = []
+        for shard in order[me::total]:
+            data = self.cache.read_shard(int(shard))
+            for k, row in enumerate(self.cache.shard_rows(int(shard))):
+                if row not in selected:
+                    continue
+                buffer.append({**{n: v[k] for n, v in data.items()}, "row": np.int64(row)})
+                if self.shuffle and len(buffer) >= self.buffer_size:
+                    yield buffer.pop(int(rng.integers(len(buffer))))
+                elif not self.shuffle:
+                    yield buffer.pop()
+        while buffer:
+            yield buffer.pop(int(rng.integers(len(buffer))) if self.shuffle else 0)
+
+
+@dataclass
+class Batch:
+    """A collated batch: name -> tensor with a leading batch axis, in storage dtypes until `to`.
+
+    Attributes:
+        data: the tensors; ``row`` holds the cache rows.
+        scales: name -> dequantization factor of quantized fields (None for others).
+    """
+
+    data: dict[str, torch.Tensor]
+    scales: dict[str, float | None]
+
+    def __getitem__(self, name: str) -> torch.Tensor:
+        return self.data[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.data
+
+    def __len__(self) -> int:
+        return int(self.data["row"].shape[0])
+
+    def pin_memory(self) -> "Batch":
+        return Batch({k: v.pin_memory() for k, v in self.data.items()}, self.scales)
+
+    def to(self, device: torch.device | str, non_blocking: bool = True) -> "Batch":
+        """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale, float16 -> float32,
+        ``command`` -> int64; everything else keeps its dtype (masks uint8, the GT path float64)."""
+        out = {}
+        for name, t in self.data.items():
+            t = t.to(device, non_blocking=non_blocking)
+            scale = self.scales.get(name)
+            if scale is not None:
+                t = t.float().mul_(scale)
+            elif t.dtype == torch.float16:
+                t = t.float()
+            elif name == "command":
+                t = t.long()
+            out[name] = t
+        return Batch(out, {k: None for k in self.scales})
+
+
+def collate(samples: list[dict[str, np.ndarray]], scales: dict[str, float | None] | None = None) -> Batch:
+    """Stack samples of `RiskCacheDataset` / `StreamingRiskDataset` into a `Batch`.
+
+    The dequantization factors come from the cache schema: risk_hist and risk_fut are uint8 with
+    scale 1/255 in every cache of this schema version.
+    """
+    from riskprep.schema import QUANTIZED
+
+    names = samples[0].keys()
+    data = {n: torch.from_numpy(np.stack([np.asarray(s[n]) for s in samples])) for n in names}
+    return Batch(data, {n: (scales or QUANTIZED).get(n) for n in names})

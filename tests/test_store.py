@@ -1,0 +1,239 @@
+"""The risk cache: round trip, determinism, resume after SIGKILL, corruption, locking, streaming."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from riskprep import RiskCache
+from riskprep.build import BuildRequest, build_cache, compute_sample
+from riskprep.codebook import load_codebook
+from riskprep.labels import Labeller
+from riskprep.spec import load_spec
+from riskprep.store import LOCK, CacheError
+
+from conftest import ROOT, SPECS
+
+SHARD4 = "inherit = \"{base}\"\nname = \"tiny4\"\n[store]\nshard_size = 4\n"
+
+
+@pytest.fixture(scope="module")
+def spec4(tmp_path_factory) -> Path:
+    """The mini spec with 4-sample shards: the 84 toy samples make 21 units."""
+    path = tmp_path_factory.mktemp("spec") / "tiny4.toml"
+    path.write_text(SHARD4.format(base=SPECS / "mini.toml"))
+    return path
+
+
+def _request(spec, logs, out, **kw) -> BuildRequest:
+    return BuildRequest(spec_path=spec, dataroot=None, version="toy", out=str(out), logs=logs, progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def built(spec4, toy_logs_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cache_a")
+    summary = build_cache(_request(spec4, toy_logs_dir, out, workers=2))
+    return summary
+
+
+def _digests(cache_dir: str) -> dict[str, str]:
+    m = json.loads((Path(cache_dir) / "manifest.json").read_text())
+    return {rel: d for s in m["shards"].values() for rel, d in s["files"].items()}
+
+
+def test_round_trip_equals_direct_computation(built, toy, spec4):
+    cache = RiskCache(built.cache)
+    assert len(cache) == 84 and built.shards == 21 and built.built == 21
+    assert cache.manifest["counts"]["per_split"] == {"train": 60, "val": 24}
+    # rows run split by split: the 60 train samples first
+    assert list(cache.columns["split"][:60]) == ["train"] * 60 and cache.columns["split"][60] == "val"
+    spec = load_spec(spec4)
+    codebook = load_codebook(Path(built.cache) / "codebook.json")
+    assert codebook.hash == cache.manifest["codebook"]["hash"]
+    labeller = Labeller(toy, spec, codebook)
+    for row in (0, 37, 61, 83):
+        expected, meta = compute_sample(labeller, toy.sample_row[cache.columns["token"][row]])
+        got = cache[row]
+        assert set(got) == set(expected)
+        for name in expected:
+            np.testing.assert_array_equal(got[name], expected[name], err_msg=name)
+        assert meta["command"] == cache.columns["command"][row]
+    assert cache[0]["risk_hist"].dtype == np.uint8
+    np.testing.assert_array_equal(cache.read_shard(15)["ego_fut"], np.stack([cache[r]["ego_fut"] for r in range(60, 64)]))
+    assert set(cache.select(split="val")) == set(range(60, 84))
+    assert len(cache.select(full_future=True)) == 3 * 14 + 14  # scene-straight has 14, scene-still none
+    cache.verify()
+
+
+def test_rebuild_is_byte_identical_and_resume_skips_everything(built, spec4, toy_logs_dir, tmp_path):
+    again = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
+    assert _digests(again.cache) == _digests(built.cache)
+    for name in ("index.parquet", "codebook.json"):
+        assert (Path(again.cache) / name).read_bytes() == (Path(built.cache) / name).read_bytes()
+    a, b = (json.loads((Path(c) / "manifest.json").read_text()) for c in (again.cache, built.cache))
+    assert a == b
+    resumed = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
+    assert resumed.built == 0 and resumed.skipped == 21 and _digests(resumed.cache) == _digests(built.cache)
+
+
+def test_dask_backend_writes_the_same_bytes(built, spec4, toy_logs_dir, tmp_path):
+    summary = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=2, backend="dask"))
+    assert summary.built == 21 and _digests(summary.cache) == _digests(built.cache)
+
+
+def test_fsspec_url_root(built, spec4, toy_logs_dir, tmp_path):
+    summary = build_cache(_request(spec4, toy_logs_dir, f"file://{tmp_path}", workers=1))
+    assert summary.cache.startswith("file://")
+    cache = RiskCache(summary.cache)
+    np.testing.assert_array_equal(cache[10]["risk_hist"], RiskCache(built.cache)[10]["risk_hist"])
+    assert _digests(str(tmp_path / Path(built.cache).name)) == _digests(built.cache)
+
+
+BUILD_SCRIPT = """
+import sys
+from pathlib import Path
+from riskprep.build import BuildRequest, build_cache
+build_cache(BuildRequest(spec_path=Path(sys.argv[1]), dataroot=None, version="toy", out=sys.argv[2],
+                         logs=Path(sys.argv[3]), workers=1, progress=False))
+"""
+
+
+def test_sigkill_mid_build_then_resume_matches_a_clean_build(built, spec4, toy_logs_dir, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", BUILD_SCRIPT, str(spec4), str(tmp_path), str(toy_logs_dir)],
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    units = tmp_path / Path(built.cache).name / "units"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not units.exists() or len(list(units.glob("*.json"))) < 4):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(units.glob("*.json")))
+    assert 4 <= done < 21, f"killed after {done} units"
+    assert (units.parent / LOCK).exists()  # the killed builder left its lock behind
+    with pytest.raises(CacheError, match="no manifest.json"):
+        RiskCache(units.parent)
+    resumed = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=2))
+    assert resumed.skipped >= done - 1 and resumed.built == 21 - resumed.skipped  # a unit may die while recording
+    assert _digests(resumed.cache) == _digests(built.cache)
+    RiskCache(resumed.cache).verify()
+
+
+def test_truncated_or_altered_shard_is_named(built, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(built.cache, copy)
+    victim = copy / "arrays.zarr" / "risk_hist" / "c" / "3" / "0" / "0" / "0" / "0"
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    cache = RiskCache(copy)
+    with pytest.raises(CacheError, match=r"shard 3 file arrays.zarr/risk_hist/c/3/0/0/0/0 is corrupted"):
+        cache.verify()
+    with pytest.raises(CacheError, match=r"risk_hist/c/3/0/0/0/0: shard 3 of 'risk_hist' is truncated"):
+        cache[13]
+    from riskworld_model.data import RiskCacheDataset
+
+    with pytest.raises(CacheError, match="shard 3"):
+        RiskCacheDataset(copy)[13]
+    # flip bytes inside a chunk of another shard: verify names it even if the bytes still decode
+    other = copy / "arrays.zarr" / "occ" / "c" / "5" / "0" / "0" / "0"
+    raw = bytearray(other.read_bytes())
+    raw[20] ^= 0xFF
+    other.write_bytes(bytes(raw))
+    victim.write_bytes(data)  # repair the first one
+    with pytest.raises(CacheError, match=r"shard 5 file arrays.zarr/occ/c/5/0/0/0 is corrupted"):
+        RiskCache(copy).verify()
+
+
+def test_manifest_from_another_schema_or_spec_is_refused(built, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(built.cache, copy)
+    path = copy / "manifest.json"
+    m = json.loads(path.read_text())
+    path.write_text(json.dumps({**m, "schema_version": m["schema_version"] + 1}))
+    with pytest.raises(CacheError, match="schema version 2 != 1"):
+        RiskCache(copy)
+    m["spec"]["motion"]["eps"] = 0.5
+    path.write_text(json.dumps(m))
+    with pytest.raises(CacheError, match="stored spec does not match its hash"):
+        RiskCache(copy)
+
+
+def test_a_second_builder_refuses_and_a_dead_ones_lock_is_taken_over(built, spec4, toy_logs_dir, tmp_path):
+    import shutil
+
+    shutil.copytree(built.cache, tmp_path / Path(built.cache).name)
+    lock = tmp_path / Path(built.cache).name / LOCK
+    holder = subprocess.Popen(["sleep", "60"])
+    try:
+        lock.write_text(json.dumps({"host": socket.gethostname(), "pid": holder.pid}))
+        with pytest.raises(CacheError, match=f"another build of this cache is running .*pid {holder.pid}"):
+            build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
+    finally:
+        holder.kill()
+        holder.wait()
+    summary = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))  # stale now: taken over
+    assert summary.skipped == 21 and not lock.exists()
+
+
+def _stream_rows(cache, ranks, workers, epoch, seed=0):
+    import torch
+
+    from riskworld_model.data import StreamingRiskDataset, collate
+
+    seen = []
+    for rank in range(ranks):
+        os.environ["RANK"], os.environ["WORLD_SIZE"] = str(rank), str(ranks)
+        try:
+            ds = StreamingRiskDataset(cache, fields=("command",), buffer_size=8, seed=seed)
+            ds.set_epoch(epoch)
+            loader = torch.utils.data.DataLoader(ds, batch_size=5, num_workers=workers, collate_fn=collate)
+            seen.append([int(r) for b in loader for r in b["row"]])
+        finally:
+            del os.environ["RANK"], os.environ["WORLD_SIZE"]
+    return seen
+
+
+def test_streaming_sees_every_sample_exactly_once_over_workers_and_ranks(built):
+    per_rank = _stream_rows(built.cache, ranks=2, workers=2, epoch=0)
+    rows = [r for rank in per_rank for r in rank]
+    assert sorted(rows) == list(range(84))
+    assert all(len(r) > 0 for r in per_rank)
+    again = _stream_rows(built.cache, ranks=2, workers=2, epoch=0)
+    assert again == per_rank  # deterministic per seed and epoch
+    other = _stream_rows(built.cache, ranks=2, workers=2, epoch=1)
+    assert other != per_rank and sorted(r for rank in other for r in rank) == list(range(84))
+
+
+def test_split_filter_and_batch_dequantization(built):
+    import torch
+
+    from riskworld_model.data import RiskCacheDataset, StreamingRiskDataset, collate
+
+    ds = RiskCacheDataset(built.cache, fields=("risk_hist", "flow", "command", "ego_fut"), split="val")
+    assert len(ds) == 24
+    batch = collate([ds[i] for i in range(4)])
+    assert batch["risk_hist"].dtype == torch.uint8 and batch["flow"].dtype == torch.float16
+    moved = batch.to("cpu")
+    np.testing.assert_allclose(moved["risk_hist"].numpy(), batch["risk_hist"].numpy() / 255.0, rtol=1e-6)
+    assert moved["flow"].dtype == torch.float32 and moved["command"].dtype == torch.int64
+    assert moved["ego_fut"].dtype == torch.float64
+    stream = StreamingRiskDataset(built.cache, fields=("command",), split="val", shuffle=False)
+    assert [int(s["row"]) for s in stream] == list(range(60, 84))
+    with pytest.raises(ValueError, match="no samples"):
+        RiskCacheDataset(built.cache, split="test")
+    with pytest.raises(CacheError, match="no array 'nope'"):
+        RiskCacheDataset(built.cache, fields=("nope",))
