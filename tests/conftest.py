@@ -55,3 +55,35 @@ def toy(toy_logs_dir):
     from riskprep.sources import open_logs
 
     return open_logs(toy_logs_dir)
+
+
+@pytest.fixture(scope="session")
+def synth_dataroot(tmp_path_factory) -> tuple[Path, dict]:
+    """The default synthetic town (8 scenes, density 0.5, v1.0-trainval) and its summary."""
+    from riskprep.synthetic import SynthConfig, write_dataroot
+
+    root = tmp_path_factory.mktemp("synth")
+    return root, write_dataroot(root, SynthConfig())
+
+
+@pytest.fixture(scope="session")
+def synth_nusc(synth_dataroot):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes(version="v1.0-trainval", dataroot=str(synth_dataroot[0]), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def synth_logs_dir(synth_dataroot, tmp_path_factory) -> Path:
+    from riskprep.sources.nuscenes import NuScenesSource
+
+    out = tmp_path_factory.mktemp("synth_logs")
+    NuScenesSource(synth_dataroot[0], "v1.0-trainval").extract(out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_logs(synth_logs_dir):
+    from riskprep.sources import open_logs
+
+    return open_logs(synth_logs_dir)

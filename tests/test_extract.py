@@ -15,6 +15,15 @@ from riskprep.sources.base import CATEGORY_GROUPS, GROUPS
 from riskprep.sources.nuscenes import DatarootError, NuScenesSource
 
 
+DATASETS = pytest.mark.parametrize("data", [("real_logs", "real_nusc"), ("synth_logs", "synth_nusc")],
+                                   ids=["real_mini", "synthetic"])
+
+
+@pytest.fixture()
+def pair(request, data):
+    return request.getfixturevalue(data[0]), request.getfixturevalue(data[1])
+
+
 def test_counts_equal_devkit(real_logs, real_nusc):
     meta = real_logs.meta
     assert meta["counts"]["scenes"] == len(real_nusc.scene) == 8
@@ -26,90 +35,115 @@ def test_counts_equal_devkit(real_logs, real_nusc):
     assert meta["version"] == "v1.0-mini" and meta["devkit_version"] == "1.2.0"
 
 
-def test_splits_and_scene_order(real_logs, real_nusc):
+def test_synthetic_counts_equal_devkit(synth_logs, synth_nusc):
+    counts = synth_logs.meta["counts"]
+    assert counts["scenes"] == len(synth_nusc.scene) == 8
+    assert counts["samples"] == len(synth_nusc.sample) == 8 * 40
+    assert counts["boxes"] == len(synth_nusc.sample_annotation)
+    assert counts["instances"] == len(synth_nusc.instance)
+    assert synth_logs.meta["skip_counts"] == {}
+
+
+@DATASETS
+def test_splits_and_scene_order(pair):
     from nuscenes.utils.splits import create_splits_scenes
 
-    mini_train = set(create_splits_scenes(verbose=False)["mini_train"])
-    names = real_logs.scenes.column("name").to_pylist()
-    assert names == sorted(names) and set(names) == mini_train
-    assert set(real_logs.scenes.column("split").to_pylist()) == {"train"}
+    logs, nusc = pair
+    splits = create_splits_scenes(verbose=False)
+    version = logs.meta["version"]
+    names = logs.scenes.column("name").to_pylist()
+    assert names == sorted(names)
+    for name, split in zip(names, logs.scenes.column("split").to_pylist()):
+        expected = {"v1.0-mini": {"train": "mini_train", "val": "mini_val"},
+                    "v1.0-trainval": {"train": "train", "val": "val"}}[version][split]
+        assert name in splits[expected]
+    if version == "v1.0-mini":
+        assert set(names) == set(splits["mini_train"])
+    else:
+        assert set(logs.scenes.column("split").to_pylist()) == {"train", "val"}
     # Samples run scene by scene in time order, with their index in the scene.
-    for row in range(len(real_logs.sample_tokens)):
-        sample = real_nusc.get("sample", real_logs.sample_tokens[row])
-        assert real_logs.timestamps[row] == sample["timestamp"]
-        nxt = real_logs.next_row[row]
+    for row in range(len(logs.sample_tokens)):
+        sample = nusc.get("sample", logs.sample_tokens[row])
+        assert logs.timestamps[row] == sample["timestamp"]
+        nxt = logs.next_row[row]
         assert (nxt == -1) == (sample["next"] == "")
         if nxt >= 0:
-            assert real_logs.sample_tokens[nxt] == sample["next"]
-            assert real_logs.sample_index[nxt] == real_logs.sample_index[row] + 1
+            assert logs.sample_tokens[nxt] == sample["next"]
+            assert logs.sample_index[nxt] == logs.sample_index[row] + 1
 
 
-def test_boxes_in_lidar_frame_equal_get_sample_data(real_logs, real_nusc):
+@DATASETS
+def test_boxes_in_lidar_frame_equal_get_sample_data(pair):
     from pyquaternion import Quaternion
 
+    logs, nusc = pair
     worst = 0.0
-    for row, token in enumerate(real_logs.sample_tokens):
-        sample = real_nusc.get("sample", token)
-        _, boxes, _ = real_nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
-        frame = sensor_frame(real_logs.ego_t[row], real_logs.ego_q[row], real_logs.lidar_t[row], real_logs.lidar_q[row])
-        sl = slice(real_logs.box_start[row], real_logs.box_end[row])
-        ours = dict(zip(real_logs.boxes.column("token").to_pylist()[sl], range(sl.start, sl.stop)))
+    for row, token in enumerate(logs.sample_tokens):
+        sample = nusc.get("sample", token)
+        _, boxes, _ = nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
+        frame = sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
+        sl = slice(logs.box_start[row], logs.box_end[row])
+        ours = dict(zip(logs.boxes.column("token").to_pylist()[sl], range(sl.start, sl.stop)))
         assert set(ours) == {b.token for b in boxes}
         for box in boxes:
             i = ours[box.token]
-            center = frame.points(real_logs.box_xyz[i])
-            rot = frame.rotation @ Quaternion(real_logs.box_q[i]).rotation_matrix
+            center = frame.points(logs.box_xyz[i])
+            rot = frame.rotation @ Quaternion(logs.box_q[i]).rotation_matrix
             worst = max(worst, np.abs(center - box.center).max(), np.abs(rot - box.rotation_matrix).max())
-            np.testing.assert_array_equal(real_logs.box_wlh[i], box.wlh)
+            np.testing.assert_array_equal(logs.box_wlh[i], box.wlh)
     assert worst < 1e-6
 
 
-def test_velocity_rotates_like_devkit_box_and_nan_stays_nan(real_logs, real_nusc):
+@DATASETS
+def test_velocity_rotates_like_devkit_box_and_nan_stays_nan(pair):
     from pyquaternion import Quaternion
 
-    tokens = real_logs.boxes.column("token").to_pylist()
+    logs, nusc = pair
+    tokens = logs.boxes.column("token").to_pylist()
     n_nan = 0
-    for row in range(0, len(real_logs.sample_tokens), 7):
-        sample = real_nusc.get("sample", real_logs.sample_tokens[row])
-        sd = real_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-        pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
-        cal = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        frame = sensor_frame(real_logs.ego_t[row], real_logs.ego_q[row], real_logs.lidar_t[row], real_logs.lidar_q[row])
-        for i in range(real_logs.box_start[row], real_logs.box_end[row]):
-            expected = real_nusc.box_velocity(tokens[i])
-            np.testing.assert_array_equal(np.isnan(real_logs.box_vel[i]), np.isnan(expected))
+    for row in range(0, len(logs.sample_tokens), 7):
+        sample = nusc.get("sample", logs.sample_tokens[row])
+        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        cal = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        frame = sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
+        for i in range(logs.box_start[row], logs.box_end[row]):
+            expected = nusc.box_velocity(tokens[i])
+            np.testing.assert_array_equal(np.isnan(logs.box_vel[i]), np.isnan(expected))
             n_nan += int(np.isnan(expected[0]))
-            box = real_nusc.get_box(tokens[i])
+            box = nusc.get_box(tokens[i])
             box.velocity = expected
             box.translate(-np.array(pose["translation"]))
             box.rotate(Quaternion(pose["rotation"]).inverse)
             box.translate(-np.array(cal["translation"]))
             box.rotate(Quaternion(cal["rotation"]).inverse)
-            np.testing.assert_allclose(frame.vectors(real_logs.box_vel[i]), box.velocity, atol=1e-9, equal_nan=True)
+            np.testing.assert_allclose(frame.vectors(logs.box_vel[i]), box.velocity, atol=1e-9, equal_nan=True)
     assert n_nan > 0  # the real data has single-annotation instances
 
 
-def test_future_lidar_origins_match_devkit_transforms(real_logs, real_nusc):
+@DATASETS
+def test_future_lidar_origins_match_devkit_transforms(pair):
     from nuscenes.utils.geometry_utils import transform_matrix
     from pyquaternion import Quaternion
 
+    logs, nusc = pair
     def lidar_to_global(sample_token):
-        sd = real_nusc.get("sample_data", real_nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
-        pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
-        cal = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        cal = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         return transform_matrix(pose["translation"], Quaternion(pose["rotation"])) @ transform_matrix(
             cal["translation"], Quaternion(cal["rotation"]))
 
-    for row in range(0, len(real_logs.sample_tokens) - 6, 11):
-        frame = sensor_frame(real_logs.ego_t[row], real_logs.ego_q[row], real_logs.lidar_t[row], real_logs.lidar_q[row])
-        current = np.linalg.inv(lidar_to_global(real_logs.sample_tokens[row]))
+    for row in range(0, len(logs.sample_tokens) - 6, 11):
+        frame = sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
+        current = np.linalg.inv(lidar_to_global(logs.sample_tokens[row]))
         nxt = row
         for _ in range(6):
-            nxt = real_logs.next_row[nxt]
+            nxt = logs.next_row[nxt]
             if nxt < 0:
                 break
-            expected = (current @ lidar_to_global(real_logs.sample_tokens[nxt]))[:3, 3]
-            ours = frame.points(lidar_origin_global(real_logs.ego_t[nxt], real_logs.ego_q[nxt], real_logs.lidar_t[nxt]))
+            expected = (current @ lidar_to_global(logs.sample_tokens[nxt]))[:3, 3]
+            ours = frame.points(lidar_origin_global(logs.ego_t[nxt], logs.ego_q[nxt], logs.lidar_t[nxt]))
             np.testing.assert_allclose(ours, expected, atol=1e-6)
 
 

@@ -3,8 +3,12 @@ nuscenes-devkit's own ``NuScenesMap.get_map_mask`` for the same patch, resolutio
 
 Why the devkit oracle needs tolerances (and the shapely one does not):
 - the devkit rounds polygon vertices to whole pixels and ``cv2.fillPoly`` fills every pixel the
-  outline touches, so its polygons grow by up to a pixel all round (IoU ~0.9-0.95 against the exact
-  cell-centre rule for thin shapes such as lanes);
+  outline touches, so its polygons grow by about half a pixel per edge: its mask contains ours, and
+  every pixel it adds touches ours. For a shape d cells deep that caps the IoU near d / (d + 1):
+  ~0.97 for drivable areas, ~0.95 for lanes, ~0.87 for 4 m crosswalks, ~0.67 for 1 m stop lines at
+  0.5 m (~0.86 for 3 m walkways). Every polygon layer is therefore checked by containment both
+  ways (ours within the devkit's, the devkit's within one cell of ours), and the wide layers
+  (drivable area, lanes, carparks) also by IoU >= 0.90;
 - it draws lines 2 px thick at any resolution (1 m at 0.5 m/px) from int-truncated vertices, so
   line layers are compared by agreement within one cell rather than IoU;
 - it paints drivable-area polygons in order and clears their holes, so where one polygon's hole is
@@ -35,6 +39,7 @@ from conftest import SPECS
 
 SPEC = load_spec(SPECS / "nuscenes_drf.toml")
 GRID = RasterGrid.from_spec(SPEC.grid)
+WIDE_LAYERS = ("drivable_area", "lane", "carpark_area")  # shapes >= ~7 cells deep: IoU >= 0.90 reachable
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -94,7 +99,7 @@ def _datasets(request):
     return request.getfixturevalue(request.param)
 
 
-@pytest.fixture(params=["real_logs"])
+@pytest.fixture(params=["real_logs", "synth_logs"])
 def logs(request):
     return _datasets(request)
 
@@ -173,16 +178,25 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
         devkit["road_edge"] = edge
         for layer in MAP_LAYERS:
             a, b = ours.layer(layer) > 0, devkit[layer]
-            if layer in POLYGON_LAYERS:
-                stats[layer].append(_iou(a, b))
-            else:  # agreement within one cell, both ways
-                recall = 1.0 if not b.any() else (b & _dilate(_dilate(a))).sum() / b.sum()
-                precision = 1.0 if not a.any() else (a & _dilate(_dilate(b))).sum() / a.sum()
-                stats[layer].append(min(recall, precision))
             assert a.any() == b.any(), (layer, row)
+            if not a.any():
+                continue
+            if layer in POLYGON_LAYERS:
+                inside = (a & b).sum() / a.sum()  # ours within the devkit's
+                grown = (b & _dilate(a)).sum() / b.sum()  # the devkit's within one cell of ours
+                stats[layer].append((min(inside, grown), _iou(a, b)))
+            else:  # 2 px lines from truncated vertices vs our 1 m band: agreement within two cells
+                recall = (b & _dilate(_dilate(a))).sum() / b.sum()
+                precision = (a & _dilate(_dilate(b))).sum() / a.sum()
+                stats[layer].append((min(recall, precision), None))
+    assert sum(len(v) for v in stats.values()) >= 20
     for layer, values in stats.items():
-        threshold = 0.90
-        assert min(values) >= threshold, (layer, values)
+        if not values:
+            continue
+        bound = 0.95 if layer in POLYGON_LAYERS else 0.90
+        assert min(v[0] for v in values) >= bound, (layer, values)
+        if layer in WIDE_LAYERS:
+            assert min(v[1] for v in values) >= 0.90, (layer, values)
 
 
 def test_occupancy_matches_shapely_rasterization(logs):

@@ -33,31 +33,69 @@ def _kth(a: np.ndarray, k: int) -> float:
     return a[k]
 
 
+BUCKETS = 1024
+"""Buckets of the order-statistic search (a tuning constant of the algorithm, not of the field)."""
+
+
 @njit(cache=True)
-def _order_stat_pair(a: np.ndarray, k: int) -> tuple[float, float]:
-    """Order statistics k and k + 1 of ``a`` (reordered in place); the second is a[k] at the end."""
-    lo = _kth(a, k)
-    if k + 1 >= a.shape[0]:
-        return lo, lo
-    hi = a[k + 1]
-    for i in range(k + 2, a.shape[0]):  # after selecting k, a[k+1:] >= a[k]; its minimum is order stat k+1
-        if a[i] < hi:
-            hi = a[i]
-    return lo, hi
+def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
+    """Exact order statistics ``a[ks]`` of the sorted values of 1-D ``a`` (ks ascending, 0-based).
+
+    One pass buckets the values by ``floor((v - min) * scale)``, a non-decreasing function of v, so
+    the k-th smallest value lies in the bucket where the cumulative count passes k; a quickselect
+    among that bucket's few values finishes the job.
+    """
+    n = a.shape[0]
+    lo, hi = a[0], a[0]
+    for i in range(n):
+        lo = min(lo, a[i])
+        hi = max(hi, a[i])
+    out = np.empty(ks.shape[0], dtype=np.float64)
+    if hi == lo:
+        out[:] = lo
+        return out
+    scale = (BUCKETS - 1) / (hi - lo)
+    bucket = np.empty(n, dtype=np.int32)
+    count = np.zeros(BUCKETS + 1, dtype=np.int64)
+    for i in range(n):
+        b = int((a[i] - lo) * scale)
+        bucket[i] = b
+        count[b + 1] += 1
+    for b in range(BUCKETS):
+        count[b + 1] += count[b]  # count[b] = number of values in buckets < b
+    target = np.searchsorted(count, ks, side="right") - 1  # bucket of each k: count[b] <= k < count[b + 1]
+    wanted = np.full(BUCKETS, -1, dtype=np.int64)
+    start = np.zeros(ks.shape[0] + 1, dtype=np.int64)
+    slots = 0
+    for j in range(ks.shape[0]):  # one slot per distinct bucket, in ascending bucket order
+        b = target[j]
+        if wanted[b] < 0:
+            wanted[b] = slots
+            start[slots + 1] = start[slots] + count[b + 1] - count[b]
+            slots += 1
+    members = np.empty(start[slots], dtype=np.float64)
+    fill = start[:slots].copy()
+    for i in range(n):  # one pass gathers the members of every wanted bucket
+        w = wanted[bucket[i]]
+        if w >= 0:
+            members[fill[w]] = a[i]
+            fill[w] += 1
+    for j in range(ks.shape[0]):
+        b = target[j]
+        w = wanted[b]
+        out[j] = _kth(members[start[w]:start[w + 1]].copy(), ks[j] - count[b])
+    return out
 
 
 @njit(cache=True)
 def _percentiles_inplace(a: np.ndarray, q_low: float, q_high: float) -> tuple[float, float]:
-    """numpy's linear percentiles q_low <= q_high of ``a`` (reordered in place) in ~1.5 selections."""
+    """numpy's linear percentiles q_low <= q_high of 1-D ``a``."""
     n = a.shape[0]
-    pos_hi, pos_lo = q_high / 100.0 * (n - 1), q_low / 100.0 * (n - 1)
-    k_hi, k_lo = int(math.floor(pos_hi)), int(math.floor(pos_lo))
-    h0, h1 = _order_stat_pair(a, k_hi)
-    if k_lo + 1 <= k_hi:
-        l0, l1 = _order_stat_pair(a[: k_hi + 1], k_lo)  # a[:k_hi+1] holds the k_hi + 1 smallest
-    else:
-        l0, l1 = h0, h1
-    return l0 + (pos_lo - k_lo) * (l1 - l0), h0 + (pos_hi - k_hi) * (h1 - h0)
+    pos_lo, pos_hi = q_low / 100.0 * (n - 1), q_high / 100.0 * (n - 1)
+    k_lo, k_hi = int(math.floor(pos_lo)), int(math.floor(pos_hi))
+    ks = np.array([k_lo, min(k_lo + 1, n - 1), k_hi, min(k_hi + 1, n - 1)], dtype=np.int64)
+    v = _order_stats(a, ks)
+    return v[0] + (pos_lo - k_lo) * (v[1] - v[0]), v[2] + (pos_hi - k_hi) * (v[3] - v[2])
 
 
 @njit(cache=True)
