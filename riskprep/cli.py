@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable
 from pathlib import Path
+
+from riskprep.commands import Command, run
 
 
 def _blocks(text: str) -> tuple[int, int]:
@@ -157,33 +158,39 @@ def _run_codebook(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
+def _add_eval_plan(p: argparse.ArgumentParser) -> None:
+    from riskprep.evaluate import PROTOCOLS
+
+    p.add_argument("--cache", required=True, help="risk cache folder holding the GT")
+    p.add_argument("--pred", required=True, type=Path,
+                   help="predictions parquet: sample_token (string), traj (12 float64: x1, y1, ..., x6, y6)")
+    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="vad", help="metric protocol (default vad)")
+    p.add_argument("--split", default="val", help="split to score (default val; 'all' for every sample)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _run_eval_plan(args: argparse.Namespace) -> int:
+    from riskprep.evaluate import evaluate_predictions, format_result
+
+    result = evaluate_predictions(args.cache, args.pred, args.protocol, None if args.split == "all" else args.split)
+    print(json.dumps({k: result[k] for k in ("protocol", "n_samples", "L2", "CR")}) if args.json else format_result(result))
+    return 0
+
+
+COMMANDS: dict[str, Command] = {
     "synth": ("write the synthetic nuScenes-format town (the embedded default dataset)", _add_synth, _run_synth),
     "extract": ("nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)", _add_extract, _run_extract),
     "build": ("build (or resume) a risk cache: extract, codebook, shards, index, manifest", _add_build, _run_build),
     "inspect": ("counts, channels, dtypes, sizes and statistics of a risk cache", _add_inspect, _run_inspect),
     "render": ("PNG of a sample's DRF channels and map layers (from a cache or from logs)", _add_render, _run_render),
     "codebook": ("fit the trajectory codebook on the train split of canonical logs", _add_codebook, _run_codebook),
+    "eval-plan": ("score any planner's trajectories against a cache (VAD, SparseDrive, UniAD protocols)",
+                  _add_eval_plan, _run_eval_plan),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="riskprep", description="RiskWorld preprocessing: nuScenes -> risk caches.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (help_text, add, run) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        add(p)
-        p.set_defaults(run=run)
-    return parser
-
-
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.run(args)
-    except (FileNotFoundError, KeyError, ValueError, RuntimeError) as exc:
-        print(f"riskprep {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+    return run("riskprep", "RiskWorld preprocessing: nuScenes -> risk caches.", COMMANDS, argv)
 
 
 if __name__ == "__main__":

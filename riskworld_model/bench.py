@@ -1,0 +1,116 @@
+"""Network benchmark (paper sec. IV, candidate-count scalability): parameters and forward latency.
+
+Every figure is one JSON-ready dict:
+
+* ``model_params``: parameters per module and in total, for each named size;
+* ``model_latency``: batch-1 latency for each K and precision (fp32, bf16 autocast): the full
+  forward and, separately, the shared world prediction (RiskExpert + fusion + evolution), as
+  medians over timed iterations after warm-up, with the device synchronized around each call and
+  the device named; the visual frontend is excluded (inputs carry no visual features);
+* ``model_k_scaling``: the K = max / K = min ratio of both medians against the target 1.05
+  (paper: 44.16 -> 45.20 ms total, 13.76 -> 13.87 ms world from K = 1 to 24).
+
+The K values are timed round-robin (one call of each per round) so that drift of the machine
+affects them alike.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import platform
+import statistics
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import torch
+
+from riskprep.spec import CacheSpec
+from riskworld_model.config import SIZES, RiskWorldConfig
+from riskworld_model.model import RiskWorld, parameter_counts, synthetic_inputs
+
+K_SCALING_TARGET = 1.05
+"""Largest acceptable latency ratio K = 24 / K = 1 (DESIGN section 9)."""
+
+
+def device_name(device: torch.device) -> str:
+    """The GPU name, or the CPU model from /proc/cpuinfo (platform string elsewhere)."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def _timed(fn: Callable[[], object], device: torch.device) -> float:
+    """Milliseconds of one call, the device synchronized before and after."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return 1e3 * (time.perf_counter() - start)
+
+
+def bench_model(
+    spec: CacheSpec,
+    size: str = "tiny",
+    device: str = "cpu",
+    ks: tuple[int, ...] = (1, 6, 12, 24),
+    iters: int = 50,
+    warmup: int = 5,
+    precisions: tuple[str, ...] = ("fp32", "bf16"),
+    seed: int = 0,
+) -> Iterator[dict]:
+    """Yield the benchmark figures (see the module docstring).
+
+    Args:
+        spec: cache spec giving the data geometry.
+        size: the named size to time (parameter counts cover every size).
+        device: torch device string, e.g. ``cpu`` or ``cuda``.
+        ks: candidate counts to time.
+        iters: timed calls per K and precision.
+        warmup: untimed calls per K and precision first.
+        precisions: ``fp32`` and / or ``bf16`` (bfloat16 autocast).
+        seed: seed of the weights and the synthetic inputs.
+    """
+    unknown = [p for p in precisions if p not in ("fp32", "bf16")]
+    if unknown:
+        raise ValueError(f"unknown precision {unknown[0]!r} (fp32, bf16)")
+    for name in SIZES:
+        counts = parameter_counts(RiskWorld(RiskWorldConfig.from_spec(spec, name)))
+        for module, n in counts.items():
+            yield {"bench": "model_params", "size": name, "module": module, "params": n}
+
+    dev = torch.device(device)
+    torch.manual_seed(seed)
+    config = RiskWorldConfig.from_spec(spec, size)
+    model = RiskWorld(config).to(dev).eval()
+    inputs = {k: synthetic_inputs(config, batch=1, candidates=k, seed=seed, device=dev) for k in ks}
+    common = {"size": size, "device": dev.type, "device_name": device_name(dev), "batch": 1,
+              "grid": [config.grid_height, config.grid_width], "world_grid": [config.world_grid.height, config.world_grid.width]}
+    for precision in precisions:
+        autocast = torch.autocast(dev.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+        forward: dict[int, list[float]] = {k: [] for k in ks}
+        world: dict[int, list[float]] = {k: [] for k in ks}
+        with torch.inference_mode(), autocast:
+            for round_ in range(warmup + iters):
+                for k in ks:
+                    w = _timed(lambda: model.predict_world(inputs[k]), dev)
+                    f = _timed(lambda: model(inputs[k]), dev)
+                    if round_ >= warmup:
+                        world[k].append(w)
+                        forward[k].append(f)
+        medians = {k: (statistics.median(forward[k]), statistics.median(world[k])) for k in ks}
+        for k in ks:
+            yield {"bench": "model_latency", **common, "precision": precision, "K": k, "iters": iters,
+                   "forward_ms": round(medians[k][0], 3), "world_ms": round(medians[k][1], 3)}
+        lo, hi = min(ks), max(ks)
+        ratio = medians[hi][0] / medians[lo][0]
+        yield {"bench": "model_k_scaling", **common, "precision": precision, "K": [lo, hi],
+               "forward_ratio": round(ratio, 4), "world_ratio": round(medians[hi][1] / medians[lo][1], 4),
+               "target": K_SCALING_TARGET, "ok": ratio <= K_SCALING_TARGET}

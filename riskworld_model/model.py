@@ -1,0 +1,257 @@
+"""RiskWorld: the full network, wiring RiskExpert, fusion, BCS / CSR, evolution and PRI (paper sec. III).
+
+``RiskWorld(config)(inputs, variant, risk_features)`` takes a batch of dequantized cache arrays
+(`riskprep.schema`, with a leading batch axis B, float on the device):
+
+=============== ======================= ==================================================
+key             shape                   content
+=============== ======================= ==================================================
+risk_hist       (B, T_h, C, H, W)       DRF channels in [0, 1], oldest frame first
+map_layers      (B, M, H, W)            binary map layers
+actors          (B, A, T_h, F)          actor states (ACTOR_FEATURES), any A >= 1
+actors_mask     (B, A, T_h)             1 where annotated
+ego_hist        (B, T_h, 6)             ego states (EGO_FEATURES)
+command         (B,)                    long: 0 right, 1 left, 2 straight
+candidates      (B, K, T, 3)            x, y (m), heading (rad, CCW from +x); any K >= 1
+visual          (B, C_v, H_v, W_v)      only with ``visual = "precomputed"``
+=============== ======================= ==================================================
+
+and returns a dict of tensors (world grid ``H_w x W_w``: `RiskWorldConfig.world_grid`; J = 4 risk
+components: the 1/2/3 s prefixes and the tail; n = 3 prefixes):
+
+* selection: ``selected`` (B,) the chosen candidate, ``anchor`` (B,) k_C, ``bcs_choice`` (B,) the
+  same rule applied to BCS (sigmoid(c^B), BCS errors), ``triggered`` (B,), ``eligible`` (B, K),
+  ``objective`` (B, K) J_k on r^F;
+* scores: ``bcs_logits`` c^B and ``csr_logits`` c^C (B, K, T); ``bcs_errors`` and ``pred_errors``
+  l (B, K, n) in metres; ``p_csr`` p^C, ``p_future`` p^F, ``correction`` b, ``gain`` gamma,
+  ``bridge_logits`` z, ``rho_future``, ``rho_persistence``, ``delta_rho`` (B, K, T);
+  ``delta_evidence`` (B, K, T, d); ``risk_csr`` r^C and ``risk_future`` r^F (B, K, J);
+* world: ``risk_features`` R on the world grid after the ``risk_features`` switch and ``world`` W0
+  (B, world_width, H_w, W_w), ``coverage`` M (1, 1, H_w, W_w); the forecast ``occ`` O_0..O_T
+  (B, T+1, H_w, W_w), ``occ0_logits`` (B, H_w, W_w), ``scene`` S_0..S_T (B, T+1, S, H_w, W_w),
+  ``flow`` F_1..F_T (B, T, 2, H_w, W_w) backward displacement in metres, ``source_logits`` B_t and
+  ``sink_logits`` D_t (B, T, H_w, W_w); ``risk_fut_logits`` (B, T, C_f, H, W) RiskExpert's
+  reconstruction of ``risk_fut`` (computed from the unperturbed features).
+
+Targets on the risk grid (``occ``, ``flow``, ``source``, ``sink``) meet the world-grid outputs
+through `riskworld_model.grid.resample` (or pooling by ``feature_stride`` without visual features).
+
+Switches: ``variant="csr"`` returns the anchor as the selection (everything else unchanged);
+``"no_transport"`` forces F_t = 0 in the rollout; ``risk_features="zero"`` zeroes RiskExpert's
+features before fusion, ``"shuffle"`` rolls them by one sample along the batch (a fixed
+derangement for B >= 2; B = 1 is unchanged).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from riskworld_model.config import RiskWorldConfig
+from riskworld_model.evolution import OccupancyEvolution
+from riskworld_model.fusion import RiskVisualFusion
+from riskworld_model.intervention import (
+    PersistenceReferencedIntervention,
+    anchor_index,
+    constrained_replacement,
+    planning_risk_summary,
+)
+from riskworld_model.risk_expert import RiskExpert
+from riskworld_model.scorer import BaseCandidateScorer, CurrentStateRescoring
+
+VARIANTS = ("full", "csr", "no_transport")
+RISK_FEATURES = ("normal", "zero", "shuffle")
+
+STAGES: dict[str, tuple[str, ...]] = {
+    "all": ("",),
+    "risk_expert": ("risk_expert.",),
+    "scoring": ("fusion.", "bcs.", "csr."),
+    "evolution": ("evolution.",),
+    "intervention": ("intervention.",),
+    "calibration": ("intervention.bridge.",),
+}
+"""Training stages (paper sec. III-E) -> prefixes of the names of the parameters that train in them:
+RiskExpert pretraining, fusion with current-world scoring, occupancy evolution, then the final
+calibration of the incoming-risk bridge alone (`RiskWorld.set_trainable` also detaches the
+contrasts there). The paper does not say when the evidence encoder trains; ``intervention``
+(encoder and bridge together) is the stage for it."""
+
+
+class RiskWorld(nn.Module):
+    """The RiskWorld network (see the module docstring for inputs, outputs and switches)."""
+
+    def __init__(self, config: RiskWorldConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.risk_expert = RiskExpert(config)
+        self.fusion = RiskVisualFusion(config)
+        self.evolution = OccupancyEvolution(config)
+        self.bcs = BaseCandidateScorer(config)
+        self.csr = CurrentStateRescoring(config)
+        self.intervention = PersistenceReferencedIntervention(config)
+        self.detach_contrasts = False
+
+    def set_trainable(self, stage: str) -> None:
+        """Train only the modules of a stage in `STAGES`; freeze the rest.
+
+        ``"calibration"`` trains only the incoming-risk bridge and detaches the contrasts dE, d rho,
+        so that no gradient reaches the forecast, the evidence encoder or the scorers.
+        """
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r} (known: {', '.join(STAGES)})")
+        for name, param in self.named_parameters():
+            param.requires_grad_(name.startswith(STAGES[stage]))
+        self.detach_contrasts = stage == "calibration"
+
+    def check_inputs(self, inputs: dict[str, Tensor]) -> None:
+        """Raise ValueError naming the first missing or mis-shaped input."""
+        cfg = self.config
+        b = inputs["risk_hist"].shape[0] if "risk_hist" in inputs else None
+        expected = {
+            "risk_hist": (b, cfg.history, cfg.risk_channels, cfg.grid_height, cfg.grid_width),
+            "map_layers": (b, cfg.map_channels, cfg.grid_height, cfg.grid_width),
+            "actors": (b, None, cfg.history, None),
+            "actors_mask": (b, None, cfg.history),
+            "ego_hist": (b, cfg.history, None),
+            "command": (b,),
+            "candidates": (b, None, cfg.future, 3),
+        }
+        for key, shape in expected.items():
+            if key not in inputs:
+                raise ValueError(f"inputs[{key!r}] is missing")
+            got = tuple(inputs[key].shape)
+            if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
+                raise ValueError(f"inputs[{key!r}] has shape {got}, expected {tuple('*' if s is None else s for s in shape)}")
+        if inputs["actors"].shape[:3] != inputs["actors_mask"].shape:
+            raise ValueError("inputs['actors'] and inputs['actors_mask'] disagree on (B, A, T_h)")
+
+    def predict_world(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal") -> dict[str, Tensor]:
+        """The shared world prediction (RiskExpert + fusion + evolution), once per sample, for all K.
+
+        Returns the world keys of the module docstring.
+        """
+        if variant not in VARIANTS or risk_features not in RISK_FEATURES:
+            raise ValueError(f"variant must be one of {VARIANTS} and risk_features one of {RISK_FEATURES}")
+        risk, reconstruction = self.risk_expert(
+            inputs["risk_hist"], inputs["map_layers"], inputs["actors"], inputs["actors_mask"], inputs["ego_hist"]
+        )
+        if risk_features == "zero":
+            risk = torch.zeros_like(risk)
+        elif risk_features == "shuffle":
+            risk = torch.roll(risk, shifts=1, dims=0)
+        world, risk_on_world, coverage = self.fusion(risk, inputs.get("visual"))
+        forecast = self.evolution(world, zero_flow=variant == "no_transport")
+        return {
+            "risk_features": risk_on_world,
+            "world": world,
+            "coverage": coverage,
+            "risk_fut_logits": reconstruction,
+            **forecast,
+        }
+
+    def forward(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal") -> dict[str, Tensor]:
+        """Score, forecast, correct and select (see the module docstring)."""
+        cfg = self.config
+        self.check_inputs(inputs)
+        out = self.predict_world(inputs, variant, risk_features)
+        candidates = inputs["candidates"].float()
+        lattice = cfg.footprint.lattice(candidates, *cfg.footprint_lattice)
+        hidden, bcs_logits, bcs_errors = self.bcs(out["world"], lattice, candidates, inputs["command"].long(), inputs["ego_hist"])
+        csr_logits, errors = self.csr(hidden, lattice, out["occ"][:, 0], inputs["risk_hist"][:, -1])
+        bcs_logits, bcs_errors, csr_logits, errors = (x.float() for x in (bcs_logits, bcs_errors, csr_logits, errors))
+        pri = self.intervention(out["occ"], out["scene"], candidates, csr_logits, self.detach_contrasts)
+        p_csr = torch.sigmoid(csr_logits)
+        risk_csr = planning_risk_summary(p_csr, cfg.prefix_steps)
+        risk_future = planning_risk_summary(pri["p_future"], cfg.prefix_steps)
+        anchor = anchor_index(risk_csr, errors, cfg)
+        selection = constrained_replacement(risk_future, risk_csr, errors, pri["correction"], anchor, cfg)
+        if variant == "csr":
+            selection["selected"] = anchor
+        bcs_choice = anchor_index(planning_risk_summary(torch.sigmoid(bcs_logits), cfg.prefix_steps), bcs_errors, cfg)
+        out.update(pri)
+        out.update(selection)
+        out.update(
+            anchor=anchor,
+            bcs_choice=bcs_choice,
+            bcs_logits=bcs_logits,
+            bcs_errors=bcs_errors,
+            csr_logits=csr_logits,
+            pred_errors=errors,
+            p_csr=p_csr,
+            risk_csr=risk_csr,
+            risk_future=risk_future,
+        )
+        return out
+
+
+def parameter_counts(model: RiskWorld) -> dict[str, int]:
+    """Parameters per top-level module and ``total``."""
+    counts = {name: sum(p.numel() for p in module.parameters()) for name, module in model.named_children()}
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts
+
+
+def synthetic_inputs(
+    config: RiskWorldConfig,
+    batch: int = 1,
+    candidates: int | None = None,
+    actors: int = 16,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> dict[str, Tensor]:
+    """Random inputs with the shapes and value ranges of a dequantized cache batch (tests, benchmarks).
+
+    Risk fields are uniform in [0, 1] quantized to 1/255, map layers binary, actors scattered over
+    the grid with random headings and speeds (the last quarter absent), the ego driving forward at a
+    random speed, and K candidates fanning out from it at random speeds and lateral offsets.
+    """
+    cfg = config
+    k = cfg.candidates if candidates is None else candidates
+    gen = torch.Generator().manual_seed(seed)
+    th, t, h, w = cfg.history, cfg.future, cfg.grid_height, cfg.grid_width
+    dt = cfg.keyframe_interval
+
+    def uniform(*shape: int, lo: float = 0.0, hi: float = 1.0) -> Tensor:
+        return lo + (hi - lo) * torch.rand(*shape, generator=gen)
+
+    heading = uniform(batch, actors, 1, lo=-math.pi, hi=math.pi).expand(-1, -1, th)
+    speed = uniform(batch, actors, 1, hi=10.0)
+    ago = (torch.arange(th) - (th - 1)) * dt  # seconds relative to now, (T_h,)
+    x0 = uniform(batch, actors, 1, lo=cfg.x_min, hi=cfg.x_max)
+    y0 = uniform(batch, actors, 1, lo=cfg.y_min, hi=cfg.y_max)
+    vx, vy = speed * torch.cos(heading), speed * torch.sin(heading)
+    group = torch.nn.functional.one_hot(torch.randint(0, 3, (batch, actors), generator=gen), 3).float()
+    group = group[:, :, None].expand(-1, -1, th, -1)
+    actor_states = torch.cat(
+        [torch.stack([x0 + vx * ago, y0 + vy * ago, torch.cos(heading), torch.sin(heading), vx, vy,
+                      torch.full_like(vx, 4.5), torch.full_like(vx, 1.9)], dim=-1), group], dim=-1)
+    actors_mask = (torch.arange(actors) < max(1, 3 * actors // 4))[None, :, None].expand(batch, -1, th)
+
+    ego_speed = uniform(batch, 1, hi=12.0)
+    ego_y = ego_speed * ago
+    zeros = torch.zeros_like(ego_y)
+    ego_hist = torch.stack([zeros, ego_y, zeros, torch.ones_like(ego_y), zeros, ego_speed.expand(-1, th)], dim=-1)
+
+    steps = (torch.arange(1, t + 1) * dt)[None, None]  # (1, 1, T) seconds
+    cand_speed = uniform(batch, k, 1, hi=14.0)
+    lateral = uniform(batch, k, 1, lo=-4.0, hi=4.0)
+    cx = lateral * (steps / steps[..., -1:]) ** 2
+    cy = cand_speed * steps
+    path = torch.stack([cx, cy], dim=-1)
+    delta = torch.diff(torch.cat([torch.zeros_like(path[:, :, :1]), path], dim=2), dim=2)
+    cand_heading = torch.atan2(delta[..., 1], delta[..., 0])
+
+    inputs = {
+        "risk_hist": torch.round(255 * uniform(batch, th, cfg.risk_channels, h, w)) / 255,
+        "map_layers": (uniform(batch, cfg.map_channels, h, w) < 0.3).float(),
+        "actors": actor_states,
+        "actors_mask": actors_mask.to(torch.uint8),
+        "ego_hist": ego_hist,
+        "command": torch.randint(0, 3, (batch,), generator=gen),
+        "candidates": torch.cat([path, cand_heading[..., None]], dim=-1),
+    }
+    if cfg.visual == "precomputed":
+        inputs["visual"] = torch.randn(batch, cfg.visual_channels, *cfg.visual_shape, generator=gen)
+    return {key: value.to(device) for key, value in inputs.items()}

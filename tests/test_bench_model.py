@@ -1,0 +1,50 @@
+"""The `riskworld bench` subcommand and pipelines/bench_model.py (a short run on CPU)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from riskprep.spec import load_spec
+from riskworld_model.cli import main
+from riskworld_model.config import RiskWorldConfig
+from riskworld_model.model import RiskWorld, parameter_counts
+
+ROOT = Path(__file__).resolve().parents[1]
+MINI = ROOT / "cache_specs" / "mini.toml"
+
+
+def test_bench_json_lines(capsys):
+    rc = main(["bench", "--spec", str(MINI), "--iters", "2", "--warmup", "1", "--ks", "1,3", "--precisions", "fp32,bf16"])
+    assert rc == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    params = {(d["size"], d["module"]): d["params"] for d in lines if d["bench"] == "model_params"}
+    tiny = parameter_counts(RiskWorld(RiskWorldConfig.from_spec(load_spec(MINI), "tiny")))
+    assert {m: params[("tiny", m)] for m in tiny} == tiny
+    assert params[("paper", "total")] > 10 * tiny["total"]
+    latency = [d for d in lines if d["bench"] == "model_latency"]
+    assert sorted((d["precision"], d["K"]) for d in latency) == [("bf16", 1), ("bf16", 3), ("fp32", 1), ("fp32", 3)]
+    assert all(d["forward_ms"] > 0 and d["world_ms"] > 0 and d["device"] == "cpu" and d["device_name"] for d in latency)
+    scaling = [d for d in lines if d["bench"] == "model_k_scaling"]
+    assert len(scaling) == 2 and all(d["K"] == [1, 3] and d["target"] == 1.05 for d in scaling)
+    assert all(s["forward_ratio"] == pytest.approx(
+        next(d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 3)
+        / next(d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 1), rel=1e-2) for s in scaling)
+
+
+def test_bench_help_and_errors(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--help"])
+    assert exc.value.code == 0 and "--device" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["bench", "--ks", "0,2"])
+    assert main(["bench", "--spec", str(MINI), "--precisions", "fp8", "--iters", "1", "--warmup", "0", "--ks", "1"]) == 1
+
+
+def test_pipeline_script_help():
+    done = subprocess.run([sys.executable, str(ROOT / "pipelines" / "bench_model.py"), "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "candidate" in done.stdout
