@@ -28,19 +28,25 @@ def reference_path(speed: float, heading: float, steps: int, dt: float) -> np.nd
     return np.stack([speed * t * np.cos(heading), speed * t * np.sin(heading)], axis=-1)
 
 
-def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.ndarray:
-    """Headings (..., T) of paths (..., T, 2) starting at the origin with heading ``initial``.
-
-    The heading at step t is the direction from waypoint t-1 to waypoint t+1 (central difference,
-    the origin being waypoint 0), backward at the last step; where that displacement is shorter
-    than ``min_step`` metres (standing still) the previous heading is kept.
-    """
+def central_headings(xy: np.ndarray) -> np.ndarray:
+    """Headings (..., T) of paths (..., T, 2) that start at the origin: at step t the direction from
+    waypoint t-1 to waypoint t+1 (the origin being waypoint 0), backward at the last step."""
     xy = np.asarray(xy, dtype=np.float64)
     pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)  # (..., T+1, 2)
-    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)  # waypoint t+1 (last repeats)
-    d = nxt - pts[..., :-1, :]  # from waypoint t-1 to t+1, for t = 1..T
-    heading = np.arctan2(d[..., 1], d[..., 0])
-    moving = np.hypot(d[..., 0], d[..., 1]) >= min_step
+    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)  # waypoint t+1 (the last repeats)
+    d = nxt - pts[..., :-1, :]
+    return np.arctan2(d[..., 1], d[..., 0])
+
+
+def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.ndarray:
+    """`central_headings` of paths (..., T, 2) starting at the origin with heading ``initial``, except
+    that where the central displacement is shorter than ``min_step`` metres (standing still) the
+    previous heading is kept."""
+    xy = np.asarray(xy, dtype=np.float64)
+    pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)
+    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)
+    moving = np.linalg.norm(nxt - pts[..., :-1, :], axis=-1) >= min_step
+    heading = central_headings(xy)
     out = np.empty(xy.shape[:-1])
     prev = np.full(xy.shape[:-2], float(initial))
     for t in range(xy.shape[-2]):
