@@ -47,8 +47,11 @@ def main() -> None:
         summary = build_cache(BuildRequest(spec_path=args.spec, dataroot=root, version="v1.0-trainval",
                                            out=str(work / "caches"), logs=logs, workers=args.workers, progress=False))
         build_s = time.perf_counter() - t0
+        built = summary.samples * summary.built / summary.shards
         print(json.dumps({"bench": "build", "samples": summary.samples, "workers": args.workers,
                           "seconds": round(build_s, 2), "samples_per_s": round(summary.samples / build_s, 1),
+                          "work_units_seconds": round(summary.unit_seconds, 2),
+                          "work_units_samples_per_s": round(built / summary.unit_seconds, 1),
                           "target_samples_per_s": 100, "cache": summary.cache if args.keep else None}))
         report = inspect_cache(summary.cache)
         print(json.dumps({"bench": "cache_size", "bytes_per_sample": report["bytes_per_sample"],

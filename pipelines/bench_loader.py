@@ -1,7 +1,9 @@
 """Benchmark: torch loading from a risk cache on local disk, 2 workers, batch 16.
 
-Prints JSON lines for the map-style `RiskCacheDataset` and the `StreamingRiskDataset`: samples/s
-over one pass (all stored arrays) and the time to the first batch (DataLoader start included).
+Prints JSON lines for the map-style `RiskCacheDataset` and the `StreamingRiskDataset`, reading the
+network inputs (what inference reads, ~0.6 MB raw per sample) and all 21 stored arrays (~1.7 MB raw
+per sample): samples/s over one pass and the time to the first batch (DataLoader start included),
+the median of ``--repeats`` passes.
 Targets: >= 1,000 samples/s, first batch < 2 s. Builds a cache with `bench_build.py` settings
 unless ``--cache`` is given.
 """
@@ -17,6 +19,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
+"""What the network reads at inference (training stages add their targets)."""
 
 
 def _time_loader(dataset, workers: int, batch: int) -> dict:
@@ -42,6 +46,7 @@ def main() -> None:
     p.add_argument("--cache", help="an existing cache (default: build one)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--repeats", type=int, default=3, help="passes per setting; the median is reported")
     args = p.parse_args()
     from riskworld_model.data import RiskCacheDataset, StreamingRiskDataset
 
@@ -51,10 +56,13 @@ def main() -> None:
             out = subprocess.run([sys.executable, str(ROOT / "pipelines" / "bench_build.py"), "--keep", tmp],
                                  check=True, capture_output=True, text=True)
             cache = next(json.loads(l) for l in out.stdout.splitlines() if '"build"' in l)["cache"]
-        for name, ds in (("map_style", RiskCacheDataset(cache)), ("streaming", StreamingRiskDataset(cache))):
-            print(json.dumps({"bench": f"loader_{name}", "workers": args.workers, "batch": args.batch,
-                              **_time_loader(ds, args.workers, args.batch), "target_samples_per_s": 1000,
-                              "target_first_batch_s": 2.0}))
+        for fields_name, fields in (("network_inputs", INPUTS), ("all_arrays", None)):
+            for name, kind in (("map_style", RiskCacheDataset), ("streaming", StreamingRiskDataset)):
+                runs = [_time_loader(kind(cache, fields=fields), args.workers, args.batch) for _ in range(args.repeats)]
+                best = sorted(runs, key=lambda r: r["samples_per_s"])[len(runs) // 2]  # the median pass
+                print(json.dumps({"bench": f"loader_{name}", "fields": fields_name, "workers": args.workers,
+                                  "batch": args.batch, **best, "target_samples_per_s": 1000,
+                                  "target_first_batch_s": 2.0}))
 
 
 if __name__ == "__main__":

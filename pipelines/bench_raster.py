@@ -53,6 +53,16 @@ def _first_call(logs: Path, spec: Path, cache: str) -> dict:
     return {"import_s": round(imp, 3), "map_index_s": round(index, 3), "first_sample_s": round(first, 3)}
 
 
+def _median_of(repeats: int, fn) -> float:
+    """Median wall time (s) of ``repeats`` calls of ``fn`` (this machine is noisy)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
     import cv2
 
@@ -80,6 +90,7 @@ def main() -> None:
     p.add_argument("--blocks", default="6x4")
     p.add_argument("--spec", type=Path, default=ROOT / "cache_specs" / "nuscenes_drf.toml")
     p.add_argument("--samples", type=int, default=60, help="samples timed")
+    p.add_argument("--repeats", type=int, default=5, help="timed passes; the median is reported")
     args = p.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from nuscenes.map_expansion.map_api import NuScenesMap
@@ -104,10 +115,7 @@ def main() -> None:
         n_actors = np.mean([len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows])
         map_vertices = len(fr.map_index(logs.sample_location(0)).packed.xy)
 
-        t0 = time.perf_counter()
-        for r in rows:
-            fr.sample(int(r))
-        per_sample = (time.perf_counter() - t0) / len(rows)
+        per_sample = _median_of(args.repeats, lambda: [fr.sample(int(r)) for r in rows]) / len(rows)
         print(json.dumps({"bench": "raster_sample", "ms_per_sample": round(per_sample * 1e3, 3),
                           "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
                           "history": spec.time.history, "channels": len(spec.channels.risk),
@@ -120,20 +128,20 @@ def main() -> None:
             ego = ego_states(logs, np.array([r]), frame)
             contexts.append((int(r), frame, actor_states(logs, int(r), frame),
                              EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])))
-        t0 = time.perf_counter()
-        for r, frame, actors, pose in contexts:
-            ctx = MapContext.build(fr.map_raster(r, frame), spec)
-            frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
-        ours = (time.perf_counter() - t0) / len(contexts)
-        print(json.dumps({"bench": "raster_frame", "ms_per_frame": round(ours * 1e3, 3), "target_ms": 2.0}))
+        def one_frame() -> None:
+            for r, frame, actors, pose in contexts:
+                ctx = MapContext.build(fr.map_raster(r, frame), spec)
+                frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
+
+        ours = _median_of(args.repeats, one_frame) / len(contexts)
+        print(json.dumps({"bench": "raster_frame", "ms_per_frame": round(ours * 1e3, 3), "target_ms": 2.0,
+                          "what": "map layers + every channel of one frame, nothing shared"}))
 
         nmap = NuScenesMap(dataroot=str(root), map_name=logs.sample_location(0))
         devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
         _devkit_frame(nmap, contexts[0][1], fr.grid, contexts[0][2], devkit_layers)
-        t0 = time.perf_counter()
-        for r, frame, actors, _ in contexts:
-            _devkit_frame(nmap, frame, fr.grid, actors, devkit_layers)
-        devkit = (time.perf_counter() - t0) / len(contexts)
+        devkit = _median_of(args.repeats, lambda: [_devkit_frame(nmap, f, fr.grid, a, devkit_layers)
+                                                     for _, f, a, _ in contexts]) / len(contexts)
         print(json.dumps({"bench": "devkit_frame", "ms_per_frame": round(devkit * 1e3, 3),
                           "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
                           "speedup": round(devkit / ours, 1), "target_speedup": 20}))

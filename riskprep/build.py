@@ -1,9 +1,9 @@
 """Cache build: canonical logs -> risk cache, in work units of whole shards.
 
 A work unit is one shard: the contiguous cache rows ``k*S .. k*S + S - 1``. It computes every
-sample in memory, writes each array's shard in one call, reads the shard back and compares it
-with what it computed, and only then records completion in ``units/<k>.json`` (with the sha256
-of every file it wrote and the index rows of its samples). A rerun skips units whose record and
+sample in memory, encodes and writes each array's shard file once, reads the files back and checks
+their sha256 against the bytes it encoded, and only then records completion in ``units/<k>.json``
+(with those sha256 and the index rows of its samples). A rerun skips units whose record and
 files agree and redoes the others, so a killed build resumes where it stopped. A lock refuses a
 second concurrent builder. The manifest is written last.
 
@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+from numba import njit
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
@@ -44,13 +45,11 @@ from riskprep.store import (
     UNITS,
     BuildLock,
     CacheError,
-    ShardReader,
     cache_arrays,
     create_arrays,
     filesystem,
     join,
     sha256_of,
-    shard_file,
     write_json_atomic,
     write_shard,
 )
@@ -99,6 +98,7 @@ class BuildSummary:
     seconds: float
     bytes: int
     per_split: dict[str, int] = field(default_factory=dict)
+    unit_seconds: float = 0.0  # the parallel stage alone (work units), without start-up and the final writes
 
     def format(self) -> str:
         rate = self.built and (self.samples * self.built / max(self.shards, 1)) / max(self.seconds, 1e-9)
@@ -112,12 +112,23 @@ class BuildSummary:
 # ------------------------------------------------------------------------------------- one sample
 
 
+@njit(cache=True)
+def _to_uint8(value: np.ndarray, inv_scale: float) -> np.ndarray:
+    flat = value.ravel()
+    out = np.empty(flat.shape[0], dtype=np.uint8)
+    for i in range(flat.shape[0]):
+        out[i] = np.uint8(min(max(flat[i] * inv_scale + 0.5, 0.0), 255.0))  # round half up, clipped
+    return out.reshape(value.shape)
+
+
 def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
-    """Storage form of an array: ``round(clip(x / scale))`` for quantized fields, a cast otherwise."""
+    """Storage form of an array: ``floor(clip(x / scale) + 0.5)`` as uint8 for quantized fields
+    (round half up, one pass), a cast otherwise."""
     value = np.asarray(value)
     if scale is not None:
-        hi = np.iinfo(dtype).max
-        return np.round(np.clip(value / scale, 0, hi)).astype(dtype)
+        if dtype != "uint8":
+            raise ValueError(f"quantized arrays are stored as uint8, not {dtype}")
+        return _to_uint8(np.ascontiguousarray(value, dtype=np.float32), 1.0 / scale)
     return value.astype(dtype)
 
 
@@ -174,10 +185,6 @@ def _labeller(unit: Unit) -> Labeller:
     return _LABELLERS[key]
 
 
-def _unit_files(spec: CacheSpec, shard: int) -> list[str]:
-    return [shard_file(name, len(a.shape) + 1, shard) for name, a in cache_arrays(spec).items()]
-
-
 def run_unit(unit: Unit) -> dict[str, Any]:
     """Compute, write, verify and record one shard; returns its unit record."""
     labeller = _labeller(unit)
@@ -192,20 +199,11 @@ def run_unit(unit: Unit) -> dict[str, Any]:
         for k, v in info.items():
             meta.setdefault(k, []).append(v)
     fs, root = filesystem(unit.cache_url)
-    for rel in _unit_files(spec, unit.shard):  # never merge into a half-written shard of a killed build
-        if fs.exists(join(root, rel)):
-            fs.rm(join(root, rel))
-    write_shard(unit.cache_url, spec, unit.shard, buffers)
-    reader = ShardReader(unit.cache_url, arrays, spec.store.shard_size)
-    for name, buf in buffers.items():
-        if not np.array_equal(reader.read_shard(name, unit.shard, len(buf)), buf):
-            raise CacheError(f"{unit.cache_url}: shard {unit.shard} of '{name}' does not read back as written")
-    record = {
-        "shard": unit.shard,
-        "rows": [unit.start, unit.start + len(unit.rows)],
-        "files": {rel: sha256_of(fs, join(root, rel)) for rel in _unit_files(spec, unit.shard)},
-        "meta": meta,
-    }
+    written = write_shard(unit.cache_url, spec, unit.shard, buffers)
+    for rel, digest in written.items():  # verify: the files hold exactly the bytes encoded
+        if sha256_of(fs, join(root, rel)) != digest:
+            raise CacheError(f"{unit.cache_url}: shard {unit.shard} file {rel} does not read back as written")
+    record = {"shard": unit.shard, "rows": [unit.start, unit.start + len(unit.rows)], "files": written, "meta": meta}
     write_json_atomic(fs, join(root, UNITS, f"{unit.shard}.json"), record)
     return record
 
@@ -342,10 +340,12 @@ def build_cache(req: BuildRequest) -> BuildSummary:
                       spec.to_dict(), dumps_codebook(codebook)) for k in range((len(rows) + s - 1) // s)]
         done = {u.shard: rec for u in units if (rec := _finished(fs, root, u)) is not None}
         todo = [u for u in units if u.shard not in done]
+        t_units = time.perf_counter()
         with tqdm(total=len(rows), initial=sum(len(u.rows) for u in units if u.shard in done), unit="sample",
                   desc=f"build {spec.cache_dirname}", disable=not req.progress) as bar:
             for record in _run(todo, req, bar):
                 done[record["shard"]] = record
+        t_units = time.perf_counter() - t_units
         records = [done[k] for k in sorted(done)]
         _write_index(fs, root, records)
         total_bytes = sum(fs.size(join(root, rel)) for r in records for rel in r["files"])
@@ -354,7 +354,7 @@ def build_cache(req: BuildRequest) -> BuildSummary:
         lock.release()
     return BuildSummary(cache=cache_url, samples=len(rows), shards=len(units), built=len(todo),
                         skipped=len(units) - len(todo), seconds=time.perf_counter() - t0, bytes=total_bytes,
-                        per_split={k: int(len(v)) for k, v in by_split.items()})
+                        per_split={k: int(len(v)) for k, v in by_split.items()}, unit_seconds=t_units)
 
 
 def _write_index(fs, root: str, records: list[dict[str, Any]]) -> None:

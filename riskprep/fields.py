@@ -25,7 +25,7 @@ frames at the start of a scene repeat the earliest available keyframe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -39,11 +39,18 @@ from riskprep.raster.motion import accumulate_motion
 from riskprep.raster.normalize import normalize_field
 from riskprep.raster.pairs import closest_approach
 from riskprep.sources.base import GROUPS, CanonicalLogs
-from riskprep.spec import MAP_LAYERS, CacheSpec, PairSpec
+from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, PairSpec
 from riskprep.states import ActorStates, EgoStates, actor_states, ego_states, planning_frame
 
 VEHICLE, PEDESTRIAN, CYCLIST, STATIC = (GROUPS.index(g) for g in ("vehicle", "pedestrian", "cyclist", "static"))
 DYNAMIC = (VEHICLE, PEDESTRIAN, CYCLIST)
+
+
+def in_groups(group: np.ndarray, groups: tuple[int, ...]) -> np.ndarray:
+    """Boolean mask of the group codes in ``groups`` (a lookup table: np.isin is slow on small arrays)."""
+    table = np.zeros(len(GROUPS), dtype=bool)
+    table[list(groups)] = True
+    return table[group]
 
 
 @dataclass(frozen=True)
@@ -101,28 +108,35 @@ def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
     return out
 
 
+KERNEL_COLUMNS = ("amplitude", "length_factor", "width_factor", "speed_gain", "lateral_margin", "offroad_weight")
+
+
+@lru_cache(maxsize=8)
+def _kernel_table(motion: MotionSpec) -> np.ndarray:
+    """(len(GROUPS), 6) per-group kernel constants (`KERNEL_COLUMNS`); the static row is unused."""
+    table = np.zeros((len(GROUPS), len(KERNEL_COLUMNS)))
+    for code, cls in ((VEHICLE, motion.vehicle), (PEDESTRIAN, motion.pedestrian), (CYCLIST, motion.cyclist)):
+        table[code] = [getattr(cls, c) for c in KERNEL_COLUMNS]
+    return table
+
+
 def motion_raw(actors: ActorStates, groups: tuple[int, ...], drivable: np.ndarray, grid: RasterGrid,
                spec: CacheSpec) -> np.ndarray:
     """Sum of motion kernels ``eq:drf_motion_kernel`` over actors of ``groups`` (H, W) float64."""
     out = np.zeros((grid.height, grid.width))
-    a = actors.select(np.isin(actors.group, groups))
+    a = actors.select(in_groups(actors.group, groups))
     if not len(a.rows):
         return out
     ms = spec.motion
-    cls = {VEHICLE: ms.vehicle, PEDESTRIAN: ms.pedestrian, CYCLIST: ms.cyclist}
-    params = [cls[int(g)] for g in a.group]
-
-    def col(name: str) -> np.ndarray:
-        return np.array([getattr(p, name) for p in params], dtype=np.float64)
-
+    amp, lf, wf, gain, margin, offroad = _kernel_table(ms)[a.group].T
     heading = np.stack([np.cos(a.yaw), np.sin(a.yaw)], 1)
     v_long = np.sum(_clean_velocity(a.velocity) * heading, axis=1)
     speed = np.abs(v_long)
-    sx = col("length_factor") * a.length + col("speed_gain") * speed
-    sy = col("width_factor") * a.width + col("lateral_margin")
+    sx = lf * a.length + gain * speed
+    sy = wf * a.width + margin
     direction = ms.directional_gain * (1.0 - np.exp(-speed / ms.directional_speed)) * np.sign(v_long)
-    accumulate_motion(out, a.xy[:, 0].copy(), a.xy[:, 1].copy(), a.yaw, sx, sy, col("amplitude"), direction,
-                      col("offroad_weight"), drivable, ms.truncation, ms.eps, grid.x_min, grid.y_max, grid.res)
+    accumulate_motion(out, a.xy[:, 0].copy(), a.xy[:, 1].copy(), a.yaw, sx, sy, amp.copy(), direction,
+                      offroad.copy(), drivable, ms.truncation, ms.eps, grid.x_min, grid.y_max, grid.res)
     return out
 
 
@@ -141,7 +155,7 @@ def _pair_weights(ps: PairSpec) -> dict[int, float]:
 def interaction_raw(actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
     """Actor-actor closest-approach potential (H, W) float64."""
     ps = spec.interaction
-    a = actors.select(np.isin(actors.group, DYNAMIC))
+    a = actors.select(in_groups(actors.group, DYNAMIC))
     p, v = a.xy, _clean_velocity(a.velocity)
     r, w = 0.5 * a.width, _class_values(_pair_weights(ps), a.group)
     pairs = closest_approach(p, v, r, w, p, v, r, w, True, ps.horizon, ps.max_distance, ps.max_clearance,
@@ -152,7 +166,7 @@ def interaction_raw(actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> n
 def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
     """Ego-actor closest-approach potential (H, W) float64; the ego is its footprint centre."""
     ps = spec.ttc
-    a = actors.select(np.isin(actors.group, DYNAMIC))
+    a = actors.select(in_groups(actors.group, DYNAMIC))
     centre = ego.xy + spec.ego.lidar_offset * np.array([np.cos(ego.yaw), np.sin(ego.yaw)])
     pe, ve = centre[None, :], _clean_velocity(ego.velocity)[None, :]
     re, we = np.array([0.5 * spec.ego.width]), np.ones(1)
@@ -238,14 +252,12 @@ class FieldRasterizer:
     def map_raster(self, row: int, frame: Frame) -> MapRaster:
         return rasterize_map(self.map_index(self.logs.sample_location(row)), frame, self.grid, self.spec)
 
-    def frames(self, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...], ctx: MapContext,
-               frame: Frame) -> np.ndarray:
-        """Channels for keyframes ``rows`` in ``frame``: (len(rows), C, H, W) float32."""
+    def frames(self, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...], ctx: "SampleContext") -> np.ndarray:
+        """Channels for keyframes ``rows`` in the planning frame of ``ctx``: (len(rows), C, H, W) float32."""
         out = np.empty((len(rows), len(channels), self.grid.height, self.grid.width), dtype=np.float32)
         for k, r in enumerate(rows):
-            actors = actor_states(self.logs, int(r), frame)
             pose = EgoPose(ego.xy[k], float(ego.yaw[k]), ego.velocity[k])
-            out[k] = frame_channels(ctx, actors, pose, self.grid, self.spec, channels)
+            out[k] = frame_channels(ctx.maps, ctx.actors(self.logs, int(r)), pose, self.grid, self.spec, channels)
         return out
 
     def context(self, row: int) -> "SampleContext":
@@ -258,7 +270,7 @@ class FieldRasterizer:
         ctx = ctx or self.context(row)
         rows = history_rows(self.logs, row, self.spec.time.history)
         ego = ego_states(self.logs, rows, ctx.frame)
-        risk = self.frames(rows, ego, self.spec.channels.risk, ctx.maps, ctx.frame)
+        risk = self.frames(rows, ego, self.spec.channels.risk, ctx)
         keep = [MAP_LAYERS.index(m) for m in self.spec.channels.map]
         return {"risk_hist": risk, "map_layers": ctx.maps.raster.layers[keep]}
 
@@ -271,11 +283,19 @@ class SampleContext:
         row: the sample's row in the canonical samples table.
         frame: its planning frame.
         maps: its map raster and raw static-map risk.
+        _actors: memo of `actors` (history and future keyframes are needed several times).
     """
 
     row: int
     frame: Frame
     maps: MapContext
+    _actors: dict[int, ActorStates] = field(default_factory=dict, compare=False, repr=False)
+
+    def actors(self, logs: CanonicalLogs, row: int) -> ActorStates:
+        """Every box of keyframe ``row`` in this sample's frame, computed once per sample."""
+        if row not in self._actors:
+            self._actors[row] = actor_states(logs, row, self.frame)
+        return self._actors[row]
 
 
 def rasterize_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec) -> dict[str, np.ndarray]:

@@ -75,6 +75,12 @@ class Frame:
         """Yaw in this frame of global orientations given as quaternions (..., 4)."""
         return yaw_of(self.rotation @ quat_to_matrix(q))
 
+    def axis_yaws(self, axes: np.ndarray) -> np.ndarray:
+        """Yaw in this frame of global heading axes (..., 3) (the first column of an orientation's
+        rotation matrix): the same value as `yaws` of that orientation, without building matrices."""
+        r = self.rotation
+        return np.arctan2(axes @ r[1], axes @ r[0])
+
     def inverse(self) -> "Frame":
         """The transform from this frame back to global."""
         rt = self.rotation.T
@@ -94,8 +100,9 @@ def sensor_frame(ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray, cal_q:
 
 
 def lidar_origin_global(ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray) -> np.ndarray:
-    """Global position (3,) of the lidar origin: ``t_ego + R_ego @ t_cal``."""
-    return np.asarray(ego_t, np.float64) + quat_to_matrix(ego_q) @ np.asarray(cal_t, np.float64)
+    """Global position (..., 3) of the lidar origin: ``t_ego + R_ego @ t_cal`` (broadcasts over rows)."""
+    r = quat_to_matrix(ego_q)
+    return np.asarray(ego_t, np.float64) + np.einsum("...ij,...j->...i", r, np.asarray(cal_t, np.float64))
 
 
 def box_corners_xy(center: np.ndarray, length: np.ndarray, width: np.ndarray, yaw: np.ndarray) -> np.ndarray:

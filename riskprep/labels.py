@@ -36,7 +36,16 @@ from __future__ import annotations
 import numpy as np
 
 from riskprep.codebook import Codebook
-from riskprep.fields import CYCLIST, DYNAMIC, PEDESTRIAN, VEHICLE, FieldRasterizer, SampleContext, history_rows
+from riskprep.fields import (
+    CYCLIST,
+    DYNAMIC,
+    PEDESTRIAN,
+    VEHICLE,
+    FieldRasterizer,
+    SampleContext,
+    history_rows,
+    in_groups,
+)
 from riskprep.geometry import Frame
 from riskprep.raster.collide import footprint_collisions
 from riskprep.schema import ACTOR_FEATURES, BOX_FEATURES
@@ -48,6 +57,7 @@ from riskprep.states import (
     ego_speed_heading,
     ego_states,
     future_rows,
+    instance_slots,
 )
 from riskprep.targets import world_targets
 from riskprep.trajectory import command_of, path_headings, prefix_errors, reference_path
@@ -78,39 +88,37 @@ def candidate_set(speed: float, heading: float, command: int, codebook: Codebook
     return np.concatenate([xy, path_headings(xy, heading)[..., None]], axis=-1)
 
 
-def _actor_features(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) -> tuple[np.ndarray, np.ndarray]:
+def _actor_features(logs: CanonicalLogs, ctx: SampleContext, spec: CacheSpec) -> tuple[np.ndarray, np.ndarray]:
     a_max, th = spec.actors.max_actors, spec.time.history
     feats = np.zeros((a_max, th, len(ACTOR_FEATURES)), dtype=np.float32)
     mask = np.zeros((a_max, th), dtype=np.uint8)
-    now = actor_states(logs, row, frame)
+    now = ctx.actors(logs, ctx.row)
     dist = np.hypot(now.xy[:, 0], now.xy[:, 1])
-    keep = np.isin(now.group, DYNAMIC) & (dist <= spec.actors.radius)
-    order = np.lexsort((now.instance[keep], dist[keep]))[:a_max]
-    chosen = now.instance[keep][order]
-    slot = {int(i): k for k, i in enumerate(chosen)}
-    rows = history_rows(logs, row, th)
-    onehot = {VEHICLE: 8, PEDESTRIAN: 9, CYCLIST: 10}
+    keep = in_groups(now.group, DYNAMIC) & (dist <= spec.actors.radius)
+    chosen = now.instance[keep][np.lexsort((now.instance[keep], dist[keep]))[:a_max]]
+    rows = history_rows(logs, ctx.row, th)
+    onehot = np.zeros((len(ACTOR_FEATURES) - 8, 4), dtype=np.float32)  # group code -> one-hot columns
+    onehot[0, VEHICLE], onehot[1, PEDESTRIAN], onehot[2, CYCLIST] = 1.0, 1.0, 1.0
     for k, r in enumerate(rows):
         if k + 1 < th and r == rows[k + 1]:
             continue  # a repeated row stands for a keyframe before the scene start
-        st = actor_states(logs, int(r), frame)
-        vel = np.where(np.isfinite(st.velocity), st.velocity, 0.0)
-        for n, inst in enumerate(st.instance):
-            s = slot.get(int(inst))
-            if s is None:
-                continue
-            feats[s, k, :8] = (st.xy[n, 0], st.xy[n, 1], np.cos(st.yaw[n]), np.sin(st.yaw[n]), vel[n, 0], vel[n, 1],
-                               st.length[n], st.width[n])
-            feats[s, k, onehot[int(st.group[n])]] = 1.0
-            mask[s, k] = 1
+        st = ctx.actors(logs, int(r))
+        slot, found = instance_slots(chosen, st.instance)
+        if not found.any():
+            continue
+        s, sel = slot[found], found
+        vel = np.where(np.isfinite(st.velocity[sel]), st.velocity[sel], 0.0)
+        feats[s, k, :8] = np.column_stack([st.xy[sel], np.cos(st.yaw[sel]), np.sin(st.yaw[sel]), vel,
+                                           st.length[sel], st.width[sel]])
+        feats[s, k, 8:] = onehot[:, st.group[sel]].T
+        mask[s, k] = 1
     return feats, mask
 
 
-def _object_boxes(logs: CanonicalLogs, rows: np.ndarray, frame: Frame, spec: CacheSpec):
+def _object_boxes(logs: CanonicalLogs, rows: np.ndarray, ctx: SampleContext):
     """All objects at keyframes ``rows`` (t = 0..T): (N, T+1, 5) boxes, mask, category, lidar points."""
-    per_t = [actor_states(logs, int(r), frame) if r >= 0 else None for r in rows]
-    instances = sorted({int(i) for st in per_t if st is not None for i in st.instance})
-    index = {inst: k for k, inst in enumerate(instances)}
+    per_t = [ctx.actors(logs, int(r)) if r >= 0 else None for r in rows]
+    instances = np.unique(np.concatenate([st.instance for st in per_t if st is not None]))
     n, t_n = len(instances), len(rows)
     boxes = np.zeros((n, t_n, 5))
     pts = np.zeros((n, t_n))
@@ -119,13 +127,12 @@ def _object_boxes(logs: CanonicalLogs, rows: np.ndarray, frame: Frame, spec: Cac
     for t, st in enumerate(per_t):
         if st is None:
             continue
-        for j, inst in enumerate(st.instance):
-            k = index[int(inst)]
-            boxes[k, t] = (st.xy[j, 0], st.xy[j, 1], st.yaw[j], st.length[j], st.width[j])
-            pts[k, t] = st.lidar_pts[j]
-            mask[k, t] = 1
-            category[k] = logs.box_category[st.rows[j]]
-    return boxes, mask, category, pts, np.asarray(instances, dtype=np.int64)
+        k = np.searchsorted(instances, st.instance)
+        boxes[k, t] = np.column_stack([st.xy, st.yaw, st.length, st.width])
+        pts[k, t] = st.lidar_pts
+        mask[k, t] = 1
+        category[k] = logs.box_category[st.rows]
+    return boxes, mask, category, pts
 
 
 class Labeller:
@@ -145,13 +152,13 @@ class Labeller:
         speed, heading = ego_speed_heading(logs, row, frame)
         cands = candidate_set(speed, heading, command, self.codebook, spec)
         rows = np.r_[row, future_rows(logs, row, t_n)]
-        boxes, box_mask, category, pts, _ = _object_boxes(logs, rows, frame, spec)
+        boxes, box_mask, category, pts = _object_boxes(logs, rows, ctx)
         e = spec.ego
         coll = footprint_collisions(np.ascontiguousarray(cands[..., :2]), np.ascontiguousarray(cands[..., 2]),
                                     e.length, e.width, e.lidar_offset, np.ascontiguousarray(boxes[:, 1:]),
                                     np.ascontiguousarray(box_mask[:, 1:]))
         horizons = tuple(int(round(s / spec.time.keyframe_interval)) for s in (1.0, 2.0, 3.0))
-        actors, actors_mask = _actor_features(logs, row, frame, spec)
+        actors, actors_mask = _actor_features(logs, ctx, spec)
         out = {
             "ego_hist": ego_history(logs, row, frame, spec),
             "ego_fut": np.column_stack([fut.xy, fut.yaw]),
@@ -164,7 +171,7 @@ class Labeller:
             "actors": actors,
             "actors_mask": actors_mask,
             **self._fut_boxes(boxes, box_mask, category, pts),
-            **world_targets(logs, rows, frame, fut, ctx.maps, self.rasterizer.grid, spec),
+            **world_targets(logs, rows, ctx, fut, self.rasterizer.grid, spec),
         }
         return out
 

@@ -49,6 +49,15 @@ class ActorStates:
         return ActorStates(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
 
 
+def instance_slots(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each instance id in ``values``: its position in ``keys`` (unique ids) and whether it is there."""
+    if len(keys) == 0:
+        return np.zeros(len(values), dtype=np.int64), np.zeros(len(values), dtype=bool)
+    order = np.argsort(keys)
+    pos = np.clip(np.searchsorted(keys[order], values), 0, len(keys) - 1)
+    return order[pos], keys[order][pos] == values
+
+
 def planning_frame(logs: CanonicalLogs, row: int) -> Frame:
     """Global -> LIDAR_TOP frame of the keyframe at table row ``row``."""
     return sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
@@ -83,7 +92,7 @@ def actor_states(logs: CanonicalLogs, row: int, frame: Frame) -> ActorStates:
         instance=logs.box_instance[sl],
         group=logs.box_group[sl],
         xy=frame.points(logs.box_xyz[sl])[:, :2],
-        yaw=frame.yaws(logs.box_q[sl]),
+        yaw=frame.axis_yaws(logs.box_axis[sl]),
         length=logs.box_wlh[sl, 1],
         width=logs.box_wlh[sl, 0],
         velocity=vel,
@@ -112,8 +121,7 @@ def ego_states(logs: CanonicalLogs, rows: np.ndarray, frame: Frame) -> EgoStates
     rows = np.asarray(rows, dtype=np.int64)
 
     def origin(r: np.ndarray) -> np.ndarray:
-        g = np.stack([lidar_origin_global(logs.ego_t[i], logs.ego_q[i], logs.lidar_t[i]) for i in r])
-        return frame.points(g)[:, :2]
+        return frame.points(lidar_origin_global(logs.ego_t[r], logs.ego_q[r], logs.lidar_t[r]))[:, :2]
 
     xy = origin(rows)
     yaw = yaw_of(frame.rotation @ quat_to_matrix(logs.ego_q[rows]))  # the vehicle's forward (+x) axis

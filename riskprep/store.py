@@ -13,10 +13,12 @@
 The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...). Reading a cache needs
 only numpy, pyarrow, zarr (for its store metadata) and numcodecs; no devkit, numba or torch.
 
-Reads do not go through zarr's array API: a shard file is the concatenation of its chunks (bytes
-codec + zstd) followed by the shard index (offset, nbytes as little-endian uint64 per chunk, then a
-crc32c). `ShardReader` reads and caches that index once per shard and then fetches and decodes
-single chunks, which is several times faster than ``zarr.Array.__getitem__`` per sample.
+Shard files do not go through zarr's array API: a shard file is the concatenation of its chunks
+(bytes codec + zstd) followed by the shard index (offset, nbytes as little-endian uint64 per chunk,
+then a crc32c), zarr v3's ``sharding_indexed`` layout. `encode_shard` writes exactly that (zarr
+creates the metadata and reads the files like its own; a test checks it), and `ShardReader`
+reads and caches a shard's index once and then fetches and decodes single chunks: both are several
+times faster than zarr's per-call machinery (``zarr.Array.__setitem__`` / ``__getitem__``).
 """
 
 from __future__ import annotations
@@ -118,15 +120,41 @@ def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
                            compressors=ZstdCodec(level=spec.store.zstd_level), fill_value=0)
 
 
-def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> None:
-    """Write one whole shard (rows shard*S .. shard*S + n) of every array in one call each."""
-    import zarr
+def encode_shard(values: np.ndarray, shard_size: int, level: int) -> bytes:
+    """One shard file in zarr v3's ``sharding_indexed`` layout for our codec chain.
 
-    group = zarr.open_group(store=zarr_store(join(cache_url, ARRAYS)), mode="r+", zarr_format=3)
-    start = shard * spec.store.shard_size
-    with zarr.config.set({"array.write_empty_chunks": True}):  # every shard file exists, all-zero ones too
-        for name, buf in buffers.items():
-            group[name][start:start + len(buf)] = buf
+    ``values`` (n <= shard_size samples) become n chunks, each its little-endian bytes compressed by
+    zstd (no checksum), concatenated, followed by the index: ``(offset, nbytes)`` as little-endian
+    uint64 per chunk of the shard (``EMPTY`` for chunks past the end of the array) and the crc32c of
+    the index. Exactly what zarr writes for these arrays, and what zarr (and `ShardReader`) reads.
+    """
+    import google_crc32c
+
+    codec = Zstd(level=level, checksum=False)
+    little = values.astype(values.dtype.newbyteorder("<"), copy=False)
+    parts, index, offset = [], np.full((shard_size, 2), EMPTY, dtype="<u8"), 0
+    for k in range(len(values)):
+        blob = codec.encode(np.ascontiguousarray(little[k]))
+        parts.append(blob)
+        index[k] = (offset, len(blob))
+        offset += len(blob)
+    raw_index = index.tobytes()
+    return b"".join(parts) + raw_index + np.uint32(google_crc32c.value(raw_index)).astype("<u4").tobytes()
+
+
+def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> dict[str, str]:
+    """Write one whole shard of every array (one file each); returns relative path -> sha256 of
+    the bytes written. The arrays' zarr metadata must exist (`create_arrays`)."""
+    fs, root = filesystem(cache_url)
+    digests = {}
+    for name, buf in buffers.items():
+        rel = shard_file(name, buf.ndim, shard)
+        data = encode_shard(buf, spec.store.shard_size, spec.store.zstd_level)
+        fs.makedirs(posixpath.dirname(join(root, rel)), exist_ok=True)
+        with fs.open(join(root, rel), "wb") as f:
+            f.write(data)
+        digests[rel] = hashlib.sha256(data).hexdigest()
+    return digests
 
 
 def sha256_of(fs: fsspec.AbstractFileSystem, path: str) -> str:
@@ -148,7 +176,12 @@ class ShardReader:
         self.shard_size = shard_size
         self._fs_path: tuple[fsspec.AbstractFileSystem, str] | None = None
         self._index: dict[tuple[str, int], np.ndarray] = {}
+        self._fds: dict[str, int] = {}
         self._codec = Zstd()
+
+    def __del__(self) -> None:
+        for fd in getattr(self, "_fds", {}).values():
+            os.close(fd)
 
     def __getstate__(self) -> dict[str, Any]:  # DataLoader workers open their own files
         return {"cache_url": self.cache_url, "arrays": self.arrays, "shard_size": self.shard_size}
@@ -193,23 +226,40 @@ class ShardReader:
             self._index[key] = index
         return self._index[key]
 
-    def _decode(self, name: str, shard: int, raw: bytes) -> np.ndarray:
+    def _decode(self, name: str, shard: int, raw: bytes, out: np.ndarray | None = None) -> np.ndarray:
         a = self.arrays[name]
         try:
+            if out is not None:  # decode in place (``out`` is C-contiguous, little-endian)
+                self._codec.decode(raw, out=out.reshape(-1).view(np.uint8))
+                return out
             data = self._codec.decode(raw)
             return np.frombuffer(data, dtype=np.dtype(a.dtype).newbyteorder("<")).reshape(a.shape)
         except (RuntimeError, ValueError) as exc:
             raise CacheError(f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted ({exc})") from None
 
-    def read(self, name: str, row: int) -> np.ndarray:
-        """One sample of one array (a read-only view of freshly decoded bytes)."""
+    def _bytes(self, path: str, start: int, stop: int) -> bytes:
+        """Bytes [start, stop) of a file: ``os.pread`` on a cached descriptor for local files."""
+        from fsspec.implementations.local import LocalFileSystem
+
+        fs, _ = self.fs
+        if not isinstance(fs, LocalFileSystem):
+            return fs.cat_file(path, start=start, end=stop)
+        fd = self._fds.get(path)
+        if fd is None:
+            fd = self._fds[path] = os.open(path, os.O_RDONLY)
+        return os.pread(fd, stop - start, start)
+
+    def read(self, name: str, row: int, out: np.ndarray | None = None) -> np.ndarray:
+        """One sample of one array: freshly decoded (read-only), or decoded into ``out`` if given."""
         shard, k = divmod(row, self.shard_size)
         offset, nbytes = self.shard_index(name, shard)[k]
         a = self.arrays[name]
         if offset == EMPTY:
-            return np.zeros(a.shape, dtype=a.dtype)
-        fs, _ = self.fs
-        return self._decode(name, shard, fs.cat_file(self.path(name, shard), start=int(offset), end=int(offset + nbytes)))
+            if out is None:
+                return np.zeros(a.shape, dtype=a.dtype)
+            out[...] = 0
+            return out
+        return self._decode(name, shard, self._bytes(self.path(name, shard), int(offset), int(offset + nbytes)), out)
 
     def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
         """The first ``count`` samples of a shard, from one read of the whole file: (count, *shape)."""
@@ -342,6 +392,15 @@ class RiskCache:
         if not 0 <= row < len(self):
             raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
         return {name: self.reader.read(name, row) for name in self.arrays}
+
+    def read_into(self, rows: np.ndarray, out: dict[str, np.ndarray]) -> None:
+        """Decode samples ``rows`` straight into ``out[name][i]`` (C-contiguous (len(rows), *shape)
+        arrays of the storage dtypes, e.g. views of pinned or shared-memory tensors): no extra copy."""
+        for i, row in enumerate(rows):
+            if not 0 <= row < len(self):
+                raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
+            for name in out:
+                self.reader.read(name, int(row), out[name][i:i + 1])  # a view, also for 0-d samples
 
     @cached_property
     def columns(self) -> dict[str, np.ndarray]:

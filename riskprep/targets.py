@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from riskprep.fields import DYNAMIC, EgoPose, MapContext, frame_channels
+from riskprep.fields import DYNAMIC, EgoPose, SampleContext, frame_channels, in_groups
 from riskprep.raster.boxes import fill_boxes
 from riskprep.raster.flow import transport_targets
 from riskprep.raster.grid import RasterGrid
 from riskprep.sources.base import CanonicalLogs
 from riskprep.spec import CacheSpec
-from riskprep.states import ActorStates, EgoFuture, actor_states
-from riskprep.geometry import Frame
+from riskprep.states import ActorStates, EgoFuture, instance_slots
 
 
 def _box_rows(a: ActorStates) -> np.ndarray:
@@ -38,21 +37,16 @@ def _box_rows(a: ActorStates) -> np.ndarray:
 def _matched(a: ActorStates, b: ActorStates) -> np.ndarray:
     """Rows of b's boxes for a's instances (NaN where a's instance is not in b)."""
     out = np.full((len(a.rows), 5), np.nan)
-    where = {int(i): k for k, i in enumerate(b.instance)}
-    rows = _box_rows(b)
-    for k, inst in enumerate(a.instance):
-        j = where.get(int(inst))
-        if j is not None:
-            out[k] = rows[j]
+    slot, found = instance_slots(b.instance, a.instance)
+    out[found] = _box_rows(b)[slot[found]]
     return out
 
 
 def world_targets(
     logs: CanonicalLogs,
     rows: np.ndarray,
-    frame: Frame,
+    ctx: SampleContext,
     ego: EgoFuture,
-    ctx: MapContext,
     grid: RasterGrid,
     spec: CacheSpec,
 ) -> dict[str, np.ndarray]:
@@ -69,8 +63,8 @@ def world_targets(
         if r < 0:
             states.append(None)
             continue
-        everything = actor_states(logs, int(r), frame)
-        dyn = everything.select(np.isin(everything.group, DYNAMIC))
+        everything = ctx.actors(logs, int(r))
+        dyn = everything.select(in_groups(everything.group, DYNAMIC))
         states.append(dyn)
         mask = np.zeros((h, w))
         fill_boxes(mask, dyn.xy[:, 0], dyn.xy[:, 1], dyn.length, dyn.width, dyn.yaw, np.ones(len(dyn.rows)),
@@ -78,7 +72,7 @@ def world_targets(
         occ[t] = mask > 0
         if t >= 1:
             pose = EgoPose(ego.xy[t - 1], float(ego.yaw[t - 1]), _ego_velocity(ego, t - 1, spec))
-            risk_fut[t - 1] = frame_channels(ctx, everything, pose, grid, spec, spec.channels.risk_future)
+            risk_fut[t - 1] = frame_channels(ctx.maps, everything, pose, grid, spec, spec.channels.risk_future)
     for t in range(1, t_n + 1):
         now, before = states[t], states[t - 1]
         if now is None or before is None:

@@ -53,6 +53,20 @@ class RiskCacheDataset(Dataset):
         row = int(self.rows[i])
         return {**self.cache[row], "row": np.int64(row)}
 
+    def __getitems__(self, indices: list[int]) -> "Batch":
+        """A whole batch at once (the DataLoader calls this when it exists): every chunk is decoded
+        straight into the batch tensors, which live in shared memory inside DataLoader workers so
+        that handing the batch to the main process copies nothing."""
+        rows = self.rows[np.asarray(indices, dtype=np.int64)]
+        shared = get_worker_info() is not None
+        data = {}
+        for name, a in self.cache.arrays.items():
+            t = torch.empty((len(rows), *a.shape), dtype=_TORCH[a.dtype])
+            data[name] = t.share_memory_() if shared else t
+        self.cache.read_into(rows, {name: t.numpy() for name, t in data.items()})
+        data["row"] = torch.from_numpy(rows.copy())
+        return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()})
+
 
 def _rank_world() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
@@ -162,14 +176,21 @@ class Batch:
         return Batch(out, {k: None for k in self.scales})
 
 
-def collate(samples: list[dict[str, np.ndarray]], scales: dict[str, float | None] | None = None) -> Batch:
-    """Stack samples of `RiskCacheDataset` / `StreamingRiskDataset` into a `Batch`.
+_TORCH = {"uint8": torch.uint8, "int16": torch.int16, "float16": torch.float16, "float32": torch.float32,
+          "float64": torch.float64}
+
+
+def collate(samples: "list[dict[str, np.ndarray]] | Batch", scales: dict[str, float | None] | None = None) -> Batch:
+    """Stack samples of `RiskCacheDataset` / `StreamingRiskDataset` into a `Batch` (a batch that
+    `RiskCacheDataset.__getitems__` already assembled passes through).
 
     The dequantization factors come from the cache schema: risk_hist and risk_fut are uint8 with
     scale 1/255 in every cache of this schema version.
     """
     from riskprep.schema import QUANTIZED
 
+    if isinstance(samples, Batch):
+        return samples
     names = samples[0].keys()
     data = {n: torch.from_numpy(np.stack([np.asarray(s[n]) for s in samples])) for n in names}
     return Batch(data, {n: (scales or QUANTIZED).get(n) for n in names})

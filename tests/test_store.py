@@ -75,6 +75,29 @@ def test_round_trip_equals_direct_computation(built, toy, spec4):
     cache.verify()
 
 
+def test_zarr_reads_the_shards_like_its_own(built):
+    import zarr
+
+    group = zarr.open_group(str(Path(built.cache) / "arrays.zarr"), mode="r")
+    cache = RiskCache(built.cache)
+    for name in ("risk_hist", "ego_fut", "flow", "command", "fut_boxes_class"):
+        np.testing.assert_array_equal(group[name][10:30], np.stack([cache[r][name] for r in range(10, 30)]))
+    assert group["risk_hist"].shape[0] == len(cache) == 84
+
+
+def test_zarr_reads_a_partial_last_shard(spec4, toy_logs_dir, tmp_path):
+    import zarr
+
+    spec8 = tmp_path / "tiny8.toml"
+    spec8.write_text(spec4.read_text().replace("shard_size = 4", "shard_size = 8").replace('"tiny4"', '"tiny8"'))
+    summary = build_cache(_request(spec8, toy_logs_dir, tmp_path, workers=1))
+    assert summary.shards == 11  # 10 x 8 + 4
+    group = zarr.open_group(str(Path(summary.cache) / "arrays.zarr"), mode="r")
+    cache = RiskCache(summary.cache)
+    for name in ("occ", "candidates", "ego_fut_mask"):
+        np.testing.assert_array_equal(group[name][76:84], np.stack([cache[r][name] for r in range(76, 84)]))
+
+
 def test_rebuild_is_byte_identical_and_resume_skips_everything(built, spec4, toy_logs_dir, tmp_path):
     again = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert _digests(again.cache) == _digests(built.cache)
@@ -231,9 +254,24 @@ def test_split_filter_and_batch_dequantization(built):
     np.testing.assert_allclose(moved["risk_hist"].numpy(), batch["risk_hist"].numpy() / 255.0, rtol=1e-6)
     assert moved["flow"].dtype == torch.float32 and moved["command"].dtype == torch.int64
     assert moved["ego_fut"].dtype == torch.float64
+    fast = ds.__getitems__([0, 3, 5])  # the DataLoader's batched path decodes straight into the batch
+    slow = collate([ds[0], ds[3], ds[5]])
+    assert set(fast.data) == set(slow.data) and collate(fast) is fast
+    for name in slow.data:
+        assert torch.equal(fast[name], slow[name]), name
     stream = StreamingRiskDataset(built.cache, fields=("command",), split="val", shuffle=False)
     assert [int(s["row"]) for s in stream] == list(range(60, 84))
     with pytest.raises(ValueError, match="no samples"):
         RiskCacheDataset(built.cache, split="test")
     with pytest.raises(CacheError, match="no array 'nope'"):
         RiskCacheDataset(built.cache, fields=("nope",))
+
+
+def test_quantization_rounds_half_up_and_clips():
+    from riskprep.build import quantize
+
+    x = np.array([-0.1, 0.0, 0.5 / 255, 1.49 / 255, 1.5 / 255, 0.999, 1.0, 1.2], dtype=np.float32)
+    np.testing.assert_array_equal(quantize(x, "uint8", 1 / 255), [0, 0, 1, 1, 2, 255, 255, 255])
+    rng = np.random.default_rng(0).random((3, 7, 9)).astype(np.float32)
+    assert np.abs(quantize(rng, "uint8", 1 / 255) / 255.0 - rng).max() <= 0.5 / 255 + 1e-7
+    np.testing.assert_array_equal(quantize(np.array([1.7, -2.2]), "float16", None), np.array([1.7, -2.2], np.float16))

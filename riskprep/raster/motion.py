@@ -52,9 +52,20 @@ def accumulate_motion(
         r0, r1 = cell_span(row_of_y(cy[n] + ey, y_max, res), row_of_y(cy[n] - ey, y_max, res), h)
         c0, c1 = cell_span(col_of_x(cx[n] - ex, x_min, res), col_of_x(cx[n] + ex, x_min, res), w)
         kx, ky = 1.0 / (ax * ax + eps), 1.0 / (ay * ay + eps)
+        # Per row, the truncation ellipse u^2/sx^2 + v^2/sy^2 <= T^2 is qa*dx^2 + qb*dx + qc <= 0.
+        ia, ib = 1.0 / (ax * ax), 1.0 / (ay * ay)
+        qa = c * c * ia + s * s * ib
         for i in range(r0, r1):
             dy = cell_y(i, y_max, res) - cy[n]
-            for j in range(c0, c1):
+            qb = 2.0 * dy * c * s * (ia - ib)
+            qc = dy * dy * (s * s * ia + c * c * ib) - t2
+            disc = qb * qb - 4.0 * qa * qc
+            if disc < 0.0:
+                continue
+            root = math.sqrt(disc)
+            lo, hi = (-qb - root) / (2.0 * qa), (-qb + root) / (2.0 * qa)
+            j0, j1 = cell_span(col_of_x(cx[n] + lo, x_min, res), col_of_x(cx[n] + hi, x_min, res), w)
+            for j in range(max(j0, c0), min(j1, c1)):
                 dx = cell_x(j, x_min, res) - cx[n]
                 u = dx * c + dy * s
                 v = -dx * s + dy * c

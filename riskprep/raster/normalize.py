@@ -104,46 +104,13 @@ def percentile(values: np.ndarray, q: float) -> float:
     return _percentiles_inplace(values.copy(), q, q)[0]
 
 
-@njit(cache=True)
-def _scale(g: np.ndarray, q_low: float, q_high: float, degenerate: float, support_only: bool) -> np.ndarray:
-    """Percentile scaling of a log-compressed field g (1-D, >= 0) to float32 [0, 1]."""
-    gmax = 0.0
-    nonzero = 0
-    for i in range(g.shape[0]):
-        if g[i] > 0.0:
-            nonzero += 1
-            gmax = max(gmax, g[i])
-    out = np.zeros(g.shape[0], dtype=np.float32)
-    if gmax <= 0.0:
-        return out
-    if support_only:
-        domain = np.empty(nonzero, dtype=np.float64)
-        k = 0
-        for i in range(g.shape[0]):
-            if g[i] > 0.0:
-                domain[k] = g[i]
-                k += 1
-    else:
-        domain = g.copy()
-    lo, hi = _percentiles_inplace(domain, q_low, q_high)
-    if hi - lo <= degenerate:
-        inv = 1.0 / gmax
-        for i in range(g.shape[0]):
-            out[i] = g[i] * inv
-    else:
-        inv = 1.0 / (hi - lo)
-        for i in range(g.shape[0]):
-            out[i] = min(max((g[i] - lo) * inv, 0.0), 1.0)
-    return out
-
-
 def normalize_field(
     field: np.ndarray, q_low: float, q_high: float, log_scale: float, degenerate: float, support_only: bool
 ) -> np.ndarray:
     """N(field): ``g = log1p(max(field, 0) / log_scale)``, 5th-95th percentile scaling, clip to [0, 1].
 
     Args:
-        field: (H, W) raw nonnegative potential.
+        field: (H, W) raw nonnegative potential (float32 or float64).
         q_low, q_high: spatial percentiles, over the nonzero cells of g if ``support_only`` else
             over all cells.
         log_scale: scale of the log compression.
@@ -151,5 +118,52 @@ def normalize_field(
     Returns:
         (H, W) float32 in [0, 1]; an all-zero field stays zero.
     """
-    g = np.log1p(np.maximum(field, 0.0).ravel() / log_scale)  # numpy's vectorized log1p
-    return _scale(g, q_low, q_high, degenerate, support_only).reshape(field.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):  # negative cells: see _scale_log
+        g = np.log1p(np.ravel(field) * (1.0 / log_scale))  # numpy's vectorized log1p
+    return _scale_log(g, q_low, q_high, degenerate, support_only).reshape(np.shape(field))
+
+
+@njit(cache=True)
+def _scale_log(g: np.ndarray, q_low: float, q_high: float, degenerate: float, support_only: bool) -> np.ndarray:
+    """Percentile scaling of a log-compressed field g (1-D) to float32 [0, 1].
+
+    Cells with g <= 0 or NaN (a raw value <= 0) count as 0, which is ``max(field, 0)``. Only the
+    support is searched: percentiles over all cells follow from those of the support and the number
+    of zeros (the smallest values).
+    """
+    n = g.shape[0]
+    support = np.empty(n, dtype=np.float64)
+    m = 0
+    gmax = 0.0
+    for i in range(n):
+        x = g[i]
+        if x > 0.0:
+            support[m] = x
+            m += 1
+            if x > gmax:
+                gmax = x
+        else:
+            g[i] = 0.0
+    out = np.zeros(n, dtype=np.float32)
+    if m == 0:
+        return out
+    zeros = 0 if support_only else n - m
+    total = m + zeros
+    pos_lo, pos_hi = q_low / 100.0 * (total - 1), q_high / 100.0 * (total - 1)
+    k_lo, k_hi = int(math.floor(pos_lo)), int(math.floor(pos_hi))
+    ks = np.array([k_lo, min(k_lo + 1, total - 1), k_hi, min(k_hi + 1, total - 1)], dtype=np.int64)
+    stats = np.zeros(4, dtype=np.float64)  # order statistics below the zero count are 0
+    above = ks >= zeros
+    if above.any():
+        stats[above] = _order_stats(support[:m], ks[above] - zeros)
+    lo = stats[0] + (pos_lo - k_lo) * (stats[1] - stats[0])
+    hi = stats[2] + (pos_hi - k_hi) * (stats[3] - stats[2])
+    if hi - lo <= degenerate:
+        inv = 1.0 / gmax
+        for i in range(n):
+            out[i] = g[i] * inv
+    else:
+        inv = 1.0 / (hi - lo)
+        for i in range(n):
+            out[i] = min(max((g[i] - lo) * inv, 0.0), 1.0)
+    return out

@@ -27,6 +27,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from riskprep.geometry import quat_to_matrix
+
 LOGS_SCHEMA_VERSION = 1
 
 GROUPS = ("vehicle", "pedestrian", "cyclist", "static")
@@ -249,6 +251,7 @@ class CanonicalLogs:
         box_group: (M,) int8 group code, index into `GROUPS`.
         box_category: (M,) int16 category code, index into `CATEGORIES`.
         box_xyz, box_wlh, box_q, box_vel: (M, 3/3/4/3) float64 global-frame box columns.
+        box_axis: (M, 3) float64 global direction of each box's length (heading) axis.
         box_lidar_pts: (M,) int32.
     """
 
@@ -312,6 +315,7 @@ class CanonicalLogs:
         self.box_xyz = _vec(b, "translation", 3)
         self.box_wlh = _vec(b, "size", 3)
         self.box_q = _vec(b, "rotation", 4)
+        self.box_axis = quat_to_matrix(self.box_q)[..., 0] if len(self.box_q) else np.zeros((0, 3))
         self.box_vel = _vec(b, "velocity", 3)
         self.box_lidar_pts = b.column("num_lidar_pts").to_numpy().astype(np.int32)
 

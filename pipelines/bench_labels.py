@@ -1,0 +1,70 @@
+"""Benchmark: planning labels and world-model targets per sample, one core, default spec.
+
+Synthetic town at nuScenes density. Prints JSON lines: ``labels`` (everything `Labeller.label`
+computes: ego history / future / command, candidates, collision labels, prefix errors, actors,
+object boxes, occupancy / flow / source / sink) without the future risk fields, and
+``labels_with_risk_fut`` including the ``risk_fut`` rasterization of the T future frames.
+Target: <= 3 ms per sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _time(labeller, rows, contexts) -> float:
+    labeller.label(contexts[rows[0]])  # JIT warm-up
+    t0 = time.perf_counter()
+    for r in rows:
+        labeller.label(contexts[r])
+    return (time.perf_counter() - t0) / len(rows)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", type=int, default=6)
+    p.add_argument("--density", type=float, default=1.0)
+    p.add_argument("--samples", type=int, default=120)
+    p.add_argument("--spec", type=Path, default=ROOT / "cache_specs" / "nuscenes_drf.toml")
+    args = p.parse_args()
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    from riskprep.codebook import fit_codebook
+    from riskprep.fields import FieldRasterizer
+    from riskprep.labels import Labeller
+    from riskprep.sources import open_logs
+    from riskprep.sources.nuscenes import NuScenesSource
+    from riskprep.spec import load_spec
+    from riskprep.synthetic import SynthConfig, write_dataroot
+
+    spec = load_spec(args.spec)
+    with tempfile.TemporaryDirectory() as tmp:
+        root, logs_dir = Path(tmp) / "synth", Path(tmp) / "logs"
+        write_dataroot(root, SynthConfig(scenes=args.scenes, density=args.density))
+        NuScenesSource(root, "v1.0-trainval").extract(logs_dir, progress=False)
+        logs = open_logs(logs_dir)
+        codebook = fit_codebook(logs, spec)
+        rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int).tolist()
+        fr = FieldRasterizer(logs, spec)
+        contexts = {r: fr.context(r) for r in rows}
+        without = replace(spec, channels=replace(spec.channels, risk_future=()))
+        t_plain = _time(Labeller(logs, without, codebook, FieldRasterizer(logs, without)), rows, contexts)
+        t_full = _time(Labeller(logs, spec, codebook, fr), rows, contexts)
+        base = {"samples": len(rows), "target_ms": 3.0, "grid": [spec.grid.height, spec.grid.width],
+                "candidates": spec.candidates.count}
+        print(json.dumps({"bench": "labels", "ms_per_sample": round(t_plain * 1e3, 3), **base}))
+        print(json.dumps({"bench": "labels_with_risk_fut", "ms_per_sample": round(t_full * 1e3, 3),
+                          "risk_future_channels": list(spec.channels.risk_future), **base}))
+
+
+if __name__ == "__main__":
+    main()
