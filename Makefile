@@ -4,31 +4,42 @@
 #   VENV        virtual environment folder                      (.venv)
 #   TORCH       torch requirement installed before the package  (torch==2.13.0: a local CPU build here)
 #   TORCH_INDEX extra pip index for torch, e.g. https://download.pytorch.org/whl/cu128 for CUDA builds
-#   DATAROOT    nuScenes dataroot                               (out/synth, the synthetic town)
+#   DATAROOT    nuScenes dataroot                               ($(OUT)/synth, the synthetic town)
 #   VERSION     nuScenes version folder                         (v1.0-trainval)
 #   SPEC        cache spec                                      (cache_specs/mini.toml)
-#   OUT         output root for logs, caches, runs, reports     (out)
+#   OUT         output root for logs, caches, runs              (out)
+#   SCENES, DENSITY   synthetic town size and actor density     (16, 0.7)
+#   STEPS       training steps per stage                        (150)
+#   WORKERS     build workers / DataLoader workers              (2)
+#   DEVICE      torch device for train / eval                   (cpu)
+#   REPORT      evaluation report folder                        (report)
 
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
+OUT ?= out
 DATAROOT ?= $(OUT)/synth
 VERSION ?= v1.0-trainval
 SPEC ?= cache_specs/mini.toml
-OUT ?= out
-SCENES ?= 8
-DENSITY ?= 0.5
+SCENES ?= 16
+DENSITY ?= 0.7
+STEPS ?= 150
+WORKERS ?= 2
+DEVICE ?= cpu
+REPORT ?= report
+RUN ?= $(OUT)/run
 
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+CACHE = $(OUT)/$$($(VENV)/bin/riskprep spec $(SPEC) --dirname)
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install test demo synth extract bench clean help
+.PHONY: help install test demo synth extract cache train eval bench clean
 
 help:
-	@echo "make demo | test | synth | extract | bench | install | clean   (see README.md)"
+	@echo "make demo | test | synth | extract | cache | train | eval | bench | install | clean   (see README.md)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -42,17 +53,39 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-synth: $(STAMP)
+$(OUT)/synth/$(VERSION)/scene.json: | $(STAMP)
 	$(VENV)/bin/riskprep synth --out $(OUT)/synth --scenes $(SCENES) --density $(DENSITY) --version $(VERSION)
 
-extract: $(STAMP)
+synth: $(OUT)/synth/$(VERSION)/scene.json
+
+extract: $(STAMP) $(if $(filter $(DATAROOT),$(OUT)/synth),synth)
 	$(VENV)/bin/riskprep extract --dataroot $(DATAROOT) --version $(VERSION) --out $(OUT)/logs/$(notdir $(DATAROOT))-$(VERSION)
 
-demo: synth
-	$(VENV)/bin/riskprep extract --dataroot $(OUT)/synth --version $(VERSION) --out $(OUT)/logs/synth-$(VERSION)
+cache: $(STAMP) $(if $(filter $(DATAROOT),$(OUT)/synth),synth)
+	$(VENV)/bin/riskprep build --spec $(SPEC) --dataroot $(DATAROOT) --version $(VERSION) --out $(OUT) --workers $(WORKERS)
+
+train: $(STAMP)
+	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --out $(RUN) --workers $(WORKERS) --device $(DEVICE)
+
+eval: $(STAMP)
+	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE)
+
+demo: cache
+	$(VENV)/bin/riskprep inspect $(CACHE)
+	mkdir -p $(REPORT)
+	$(VENV)/bin/riskprep render $(CACHE) --index 0 --out $(REPORT)/cache_sample.png
+	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
+	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE)
+	@echo "report: $(REPORT)/report.md"
 
 bench: $(STAMP)
-	$(PY) pipelines/bench_extract.py
+	mkdir -p $(OUT)
+	$(PY) pipelines/bench_extract.py | tee $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_raster.py | tee -a $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_labels.py | tee -a $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_build.py | tee -a $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_loader.py | tee -a $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_model.py | tee -a $(OUT)/bench.jsonl
 
 clean:
-	rm -rf $(OUT) .cache .pytest_cache
+	rm -rf $(OUT) $(REPORT) .cache .pytest_cache

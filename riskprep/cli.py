@@ -41,6 +41,23 @@ def _run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_spec(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", type=Path, help="cache spec TOML")
+    p.add_argument("--dirname", action="store_true", help="print only the cache directory name <name>-<hash12>")
+
+
+def _run_spec(args: argparse.Namespace) -> int:
+    from riskprep.spec import load_spec, spec_hash
+
+    spec = load_spec(args.spec)
+    if args.dirname:
+        print(spec.cache_dirname)
+    else:
+        print(json.dumps({"cache_dirname": spec.cache_dirname, "spec_hash": spec_hash(spec), "spec": spec.to_dict()},
+                         indent=1))
+    return 0
+
+
 def _add_extract(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataroot", required=True, type=Path, help="nuScenes dataroot")
     p.add_argument("--version", required=True, help="e.g. v1.0-mini, v1.0-trainval")
@@ -179,6 +196,7 @@ def _run_eval_plan(args: argparse.Namespace) -> int:
 
 COMMANDS: dict[str, Command] = {
     "synth": ("write the synthetic nuScenes-format town (the embedded default dataset)", _add_synth, _run_synth),
+    "spec": ("print a resolved cache spec, its hash and its cache directory name", _add_spec, _run_spec),
     "extract": ("nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)", _add_extract, _run_extract),
     "build": ("build (or resume) a risk cache: extract, codebook, shards, index, manifest", _add_build, _run_build),
     "inspect": ("counts, channels, dtypes, sizes and statistics of a risk cache", _add_inspect, _run_inspect),

@@ -54,8 +54,72 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train(p: argparse.ArgumentParser) -> None:
+    from riskworld_model.config import SIZES
+    from riskworld_model.train import STAGE_ORDER
+
+    p.add_argument("--cache", required=True, help="risk cache to train on (its train split)")
+    p.add_argument("--stage", choices=(*STAGE_ORDER, "all"), default="all",
+                   help="training stage (paper sec. III-E); all runs them in order (default all)")
+    p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, metrics.jsonl")
+    p.add_argument("--steps", type=int, default=200, help="optimizer steps per stage (default 200)")
+    p.add_argument("--batch", type=int, default=16, help="global batch size over all ranks (default 16)")
+    p.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (default 1e-4)")
+    p.add_argument("--size", choices=sorted(SIZES), default="tiny", help="named model size (default tiny)")
+    p.add_argument("--seed", type=int, default=0, help="seed of weights and batch order (default 0)")
+    p.add_argument("--workers", type=int, default=2, help="DataLoader workers per rank (default 2)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu; under torchrun cuda uses the local rank)")
+    p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps (default 50)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from riskworld_model.train import TrainConfig, train
+
+    summary = train(TrainConfig(cache=args.cache, out=str(args.out), stage=args.stage, steps=args.steps,
+                                batch=args.batch, lr=args.lr, size=args.size, seed=args.seed, workers=args.workers,
+                                device=args.device, ckpt_every=args.ckpt_every, resume=args.resume,
+                                progress=not args.no_progress))
+    print(json.dumps(summary))
+    return 0
+
+
+def _add_eval(p: argparse.ArgumentParser) -> None:
+    from riskprep.evaluate import PROTOCOLS
+    from riskworld_model.model import RISK_FEATURES, VARIANTS
+
+    p.add_argument("--cache", required=True, help="risk cache holding the evaluation split")
+    p.add_argument("--ckpt", required=True, type=Path, help="checkpoint (e.g. RUN/model.pt)")
+    p.add_argument("--split", default="val", help="split to evaluate (default val)")
+    p.add_argument("--variant", choices=VARIANTS, default="full", help="inference variant of the main row (default full)")
+    p.add_argument("--risk-features", choices=RISK_FEATURES, default="normal",
+                   help="RiskExpert features of the main row (default normal)")
+    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="vad", help="planning-metric protocol (default vad)")
+    p.add_argument("--no-ablations", action="store_true", help="only the main row (skip Tables II and III, "
+                                                                "temporal order and candidate scalability)")
+    p.add_argument("--batch", type=int, default=8, help="inference batch size (default 8)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--out", type=Path, help="write report.json, report.md and figures into this folder")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint, format_report
+
+    report = evaluate_checkpoint(EvalRequest(
+        cache=args.cache, ckpt=str(args.ckpt), split=args.split, variant=args.variant,
+        risk_features=args.risk_features, protocol=args.protocol, ablations=not args.no_ablations,
+        batch=args.batch, device=args.device, out=str(args.out) if args.out else None))
+    print(json.dumps(report) if args.json else format_report(report))
+    return 0
+
+
 COMMANDS: dict[str, Command] = {
     "bench": ("network parameter counts and forward latency vs candidate count (JSON lines)", _add_bench, _run_bench),
+    "train": ("staged training from a cache: expert, scorer, evolution, calibration", _add_train, _run_train),
+    "eval": ("open-loop evaluation of a checkpoint: Table I row, ablations, temporal order, scalability",
+             _add_eval, _run_eval),
 }
 
 

@@ -160,18 +160,19 @@ class Batch:
         return Batch({k: v.pin_memory() for k, v in self.data.items()}, self.scales)
 
     def to(self, device: torch.device | str, non_blocking: bool = True) -> "Batch":
-        """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale, float16 -> float32,
-        ``command`` -> int64; everything else keeps its dtype (masks uint8, the GT path float64)."""
+        """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale; other uint8
+        (binary layers, masks) and float16 -> float32; ``command``, ``row`` and int16 codes -> int64;
+        float32 and float64 (the GT path) keep their dtype."""
         out = {}
         for name, t in self.data.items():
             t = t.to(device, non_blocking=non_blocking)
             scale = self.scales.get(name)
             if scale is not None:
                 t = t.float().mul_(scale)
-            elif t.dtype == torch.float16:
-                t = t.float()
-            elif name == "command":
+            elif name == "command" or t.dtype in (torch.int16, torch.int32, torch.int64):
                 t = t.long()
+            elif t.dtype in (torch.uint8, torch.float16):
+                t = t.float()
             out[name] = t
         return Batch(out, {k: None for k in self.scales})
 

@@ -93,17 +93,19 @@ class RiskWorld(nn.Module):
         self.intervention = PersistenceReferencedIntervention(config)
         self.detach_contrasts = False
 
-    def set_trainable(self, stage: str) -> None:
-        """Train only the modules of a stage in `STAGES`; freeze the rest.
+    def set_trainable(self, *stages: str) -> None:
+        """Train only the modules of the given stages of `STAGES`; freeze the rest.
 
         ``"calibration"`` trains only the incoming-risk bridge and detaches the contrasts dE, d rho,
         so that no gradient reaches the forecast, the evidence encoder or the scorers.
         """
-        if stage not in STAGES:
-            raise ValueError(f"unknown stage {stage!r} (known: {', '.join(STAGES)})")
+        unknown = [s for s in stages if s not in STAGES]
+        if unknown or not stages:
+            raise ValueError(f"unknown stage {unknown[0] if unknown else None!r} (known: {', '.join(STAGES)})")
+        prefixes = tuple(p for s in stages for p in STAGES[s])
         for name, param in self.named_parameters():
-            param.requires_grad_(name.startswith(STAGES[stage]))
-        self.detach_contrasts = stage == "calibration"
+            param.requires_grad_(name.startswith(prefixes))
+        self.detach_contrasts = stages == ("calibration",)
 
     def check_inputs(self, inputs: dict[str, Tensor]) -> None:
         """Raise ValueError naming the first missing or mis-shaped input."""

@@ -87,3 +87,14 @@ def synth_logs(synth_logs_dir):
     from riskprep.sources import open_logs
 
     return open_logs(synth_logs_dir)
+
+
+@pytest.fixture(scope="session")
+def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
+    """A risk cache of the toy logs at the mini spec (84 samples: train 60, val 24), built once."""
+    from riskprep.build import BuildRequest, build_cache
+
+    out = tmp_path_factory.mktemp("toy_cache")
+    summary = build_cache(BuildRequest(spec_path=SPECS / "mini.toml", dataroot=None, version="toy", out=str(out),
+                                       logs=toy_logs_dir, workers=1, progress=False))
+    return summary.cache

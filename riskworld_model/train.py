@@ -1,0 +1,264 @@
+"""Staged training from a risk cache (paper sec. III-E), single process or DDP under torchrun.
+
+Stages, in `STAGE_ORDER`, each with its loss (`riskworld_model.losses`) and trainable modules:
+
+=============  =======================================  ===========================================
+stage          trains                                   objective
+=============  =======================================  ===========================================
+expert         RiskExpert                               future risk-field reconstruction
+scorer         fusion, BCS, CSR                         current-world collision and error scoring
+evolution      evolution, PRI (evidence encoder+bridge) occupancy, flow, source/sink; p^F BCE
+calibration    the incoming-risk bridge only            L_cal, contrasts detached, event-balanced
+=============  =======================================  ===========================================
+
+AdamW (lr 1e-4 by default), global batch 16 split evenly over the ranks. Batches are drawn per
+step from a generator seeded by (seed, stage, step): the order does not depend on the process
+count or on where a run was interrupted, so ``resume`` continues the same run exactly. The
+calibration stage samples event-balanced: samples with a collision label among their candidates
+make up half of each batch in expectation.
+
+A run folder holds ``checkpoint.pt`` (the latest state: weights, the optimizer of the stage in
+progress, that stage and step, the steps done per stage, RNG),
+``metrics.jsonl`` (one line per step: stage, step, loss and its components, seconds) and, when
+every requested stage is done, ``model.pt`` (weights and config, for evaluation). Checkpoints load
+with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+from tqdm import tqdm
+
+from riskprep.store import RiskCache
+from riskworld_model.checkpoint import config_from_dict, config_to_dict, read_checkpoint, save_checkpoint
+from riskworld_model.config import RiskWorldConfig
+from riskworld_model.data import RiskCacheDataset, collate
+from riskworld_model.losses import STAGE_LOSSES
+from riskworld_model.model import RiskWorld
+
+STAGE_ORDER = ("expert", "scorer", "evolution", "calibration")
+STAGE_MODULES = {
+    "expert": ("risk_expert",),
+    "scorer": ("scoring",),
+    "evolution": ("evolution", "intervention"),
+    "calibration": ("calibration",),
+}
+"""Training stage -> `riskworld_model.model.STAGES` whose parameters it trains."""
+
+INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
+TARGETS = {
+    "expert": ("risk_fut", "ego_fut_mask"),
+    "scorer": ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask"),
+    "evolution": ("occ", "flow", "flow_mask", "source", "sink", "cand_coll", "cand_coll_mask", "ego_fut_mask"),
+    "calibration": ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask"),
+}
+"""Cache arrays each stage reads besides the network inputs."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run.
+
+    Attributes:
+        cache: risk cache; its ``train`` split is used.
+        out: run folder.
+        stage: one of `STAGE_ORDER`, or ``all`` for every stage in order.
+        steps: optimizer steps per stage.
+        batch: global batch size (over all ranks; must divide evenly).
+        lr: AdamW learning rate. weight_decay: AdamW weight decay.
+        size: named model size (`riskworld_model.config.SIZES`) of a new run.
+        seed: seed of the initial weights and of the batch order.
+        workers: DataLoader worker processes per rank.
+        device: ``cpu`` or ``cuda`` (under torchrun, the local rank's GPU).
+        ckpt_every: steps between checkpoints (and at each stage's end).
+        resume: continue from ``out/checkpoint.pt``: each stage runs from the steps it has done to
+            ``steps`` (an interrupted stage resumes, a finished one is skipped or, given more steps,
+            continued).
+        progress: show a progress bar (rank 0).
+    """
+
+    cache: str
+    out: str
+    stage: str = "all"
+    steps: int = 200
+    batch: int = 16
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    size: str = "tiny"
+    seed: int = 0
+    workers: int = 2
+    device: str = "cpu"
+    ckpt_every: int = 50
+    resume: bool = False
+    progress: bool = True
+
+
+class StepBatches(Sampler[list[int]]):
+    """Per-step batches of dataset indices: step s draws ``batch`` indices from a generator seeded by
+    (seed, stage, s) (with replacement when ``weights`` are given, by those probabilities), and this
+    rank takes every ``world``-th of them. Stateless, so a run resumes at any step exactly."""
+
+    def __init__(self, n: int, batch: int, seed: int, stage: int, start: int, stop: int, rank: int, world: int,
+                 weights: np.ndarray | None = None) -> None:
+        self.n, self.batch, self.seed, self.stage = n, batch, seed, stage
+        self.start, self.stop, self.rank, self.world, self.weights = start, stop, rank, world, weights
+
+    def __len__(self) -> int:
+        return max(self.stop - self.start, 0)
+
+    def __iter__(self):
+        for step in range(self.start, self.stop):
+            rng = np.random.default_rng([self.seed, self.stage, step])
+            if self.weights is not None:
+                idx = rng.choice(self.n, size=self.batch, replace=True, p=self.weights)
+            else:
+                idx = rng.choice(self.n, size=self.batch, replace=self.batch > self.n)
+            yield [int(i) for i in idx[self.rank::self.world]]
+
+
+def event_weights(cache: RiskCache, rows: np.ndarray) -> np.ndarray | None:
+    """Sampling probabilities that give samples with a collision label half of the mass (None if a
+    class is empty)."""
+    events = np.zeros(len(rows), dtype=bool)
+    reader = RiskCache(cache.url, ("cand_coll", "cand_coll_mask"))
+    position = {int(r): i for i, r in enumerate(rows)}
+    for shard in np.unique(rows // cache.spec.store.shard_size):
+        data = reader.read_shard(int(shard))
+        for k, row in enumerate(cache.shard_rows(int(shard))):
+            if row in position:
+                events[position[row]] = bool((data["cand_coll"][k] & data["cand_coll_mask"][k]).any())
+    n_pos = int(events.sum())
+    if n_pos in (0, len(events)):
+        return None
+    return np.where(events, 0.5 / n_pos, 0.5 / (len(events) - n_pos))
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(rank, world size, local rank); initializes the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if world == 1:
+        return 0, 1, 0
+    if not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    return torch.distributed.get_rank(), world, int(os.environ.get("LOCAL_RANK", 0))
+
+
+def _model_config(cfg: TrainConfig, cache: RiskCache, ckpt: dict[str, Any] | None) -> RiskWorldConfig:
+    if ckpt is not None:
+        return config_from_dict(ckpt["config"])
+    return RiskWorldConfig.from_spec(cache.spec, cfg.size)
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run the stages of ``cfg``; returns a summary (first and last loss per stage, model path)."""
+    if cfg.stage != "all" and cfg.stage not in STAGE_ORDER:
+        raise ValueError(f"stage must be one of {', '.join(STAGE_ORDER)} or all, got {cfg.stage!r}")
+    rank, world, local_rank = _distributed()
+    if cfg.batch % world:
+        raise ValueError(f"batch {cfg.batch} does not divide over {world} ranks")
+    device = torch.device(f"cuda:{local_rank}" if cfg.device == "cuda" and world > 1 else cfg.device)
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoint.pt"
+    ckpt = read_checkpoint(ckpt_path, "cpu") if cfg.resume and ckpt_path.exists() else None
+    if cfg.resume and ckpt is None and rank == 0:
+        print(f"riskworld train: no checkpoint in {out}, starting a new run")
+    cache = RiskCache(cfg.cache)
+    identity = {"manifest_hash12": cache.manifest["hash12"], "codebook": cache.manifest["codebook"]["hash"]}
+    if ckpt is not None and ckpt["cache"] != identity:
+        raise ValueError(f"{ckpt_path} was trained on cache {ckpt['cache']}, not {identity} ({cfg.cache}); "
+                         f"use another --out")
+    torch.manual_seed(cfg.seed)
+    model_cfg = _model_config(cfg, cache, ckpt)
+    model = RiskWorld(model_cfg)
+    done: dict[str, int] = {k: int(v) for k, v in ckpt["done"].items()} if ckpt else {}
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        torch.set_rng_state(ckpt["rng"])
+    model.to(device)
+    stages = STAGE_ORDER if cfg.stage == "all" else (cfg.stage,)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {"out": str(out), "stages": {}}
+    for stage in stages:
+        start = done.get(stage, 0)
+        if start >= cfg.steps:
+            continue
+        index = STAGE_ORDER.index(stage)
+        model.set_trainable(*STAGE_MODULES[stage])
+        params = [p for p in model.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        if start > 0 and ckpt is not None and ckpt["stage"] == stage:
+            optimizer.load_state_dict(ckpt["optimizer"])
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
+        dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + TARGETS[stage], split="train")
+        weights = event_weights(cache, dataset.rows) if stage == "calibration" else None
+        sampler = StepBatches(len(dataset), cfg.batch, cfg.seed, index, start, cfg.steps, rank, world, weights)
+        loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate)
+        losses = _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity)
+        done[stage] = cfg.steps
+        _save(out, model, model_cfg, optimizer, stage, cfg.steps, done, cfg, identity, rank)
+        summary["stages"][stage] = losses
+    if rank == 0:
+        save_checkpoint(out / "model.pt", {"model": model.state_dict(), "config": config_to_dict(model_cfg),
+                                           "stage": stages[-1], "step": done.get(stages[-1], 0), "done": done,
+                                           "train": _plain(cfg), "cache": identity})
+    summary["model"] = str(out / "model.pt")
+    summary["rank"] = rank
+    summary["param_sum"] = float(sum(p.detach().double().sum() for p in model.parameters()))
+    if world > 1:
+        torch.distributed.barrier()
+    return summary
+
+
+def _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity) -> dict:
+    loss_fn = STAGE_LOSSES[stage]
+    net.train()
+    first = last = None
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {stage}", unit="step", disable=not (cfg.progress and rank == 0))
+    with open(out / "metrics.jsonl", "a") if rank == 0 else contextlib.nullcontext() as log:
+        for step, batch in enumerate(loader, start=start):
+            t0 = time.perf_counter()
+            inputs = batch.to(device).data
+            result = net(inputs)
+            loss, parts = loss_fn(result, inputs, model.config)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            value = float(loss.detach())
+            first = value if first is None else first
+            last = value
+            if rank == 0:
+                log.write(json.dumps({"stage": stage, "step": step + 1, "loss": value, **parts,
+                                      "seconds": round(time.perf_counter() - t0, 4)}) + "\n")
+                log.flush()
+            bar.update(1)
+            if (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
+                _save(out, model, model.config, optimizer, stage, step + 1, {**done, stage: step + 1}, cfg, identity, rank)
+    bar.close()
+    return {"steps": cfg.steps, "first_loss": first, "last_loss": last}
+
+
+def _plain(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def _save(out, model, model_cfg, optimizer, stage, step, done, cfg, identity, rank) -> None:
+    if rank != 0:
+        return
+    save_checkpoint(out / "checkpoint.pt", {
+        "model": model.state_dict(), "config": config_to_dict(model_cfg), "optimizer": optimizer.state_dict(),
+        "stage": stage, "step": step, "done": dict(done), "train": _plain(cfg), "cache": identity,
+        "rng": torch.get_rng_state(),
+    })
