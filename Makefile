@@ -9,7 +9,8 @@
 #   SPEC        cache spec                                      (cache_specs/mini.toml)
 #   OUT         output root for logs, caches, runs              (out)
 #   SCENES, DENSITY   synthetic town size and actor density     (16, 0.7)
-#   STEPS       training steps per stage                        (150)
+#   STEPS, LR   training steps per stage, AdamW learning rate   (300, 1e-3: a tiny model trained for
+#               minutes; the paper's 1e-4 is `riskworld train`'s default for full-scale runs)
 #   WORKERS     build workers / DataLoader workers              (2)
 #   DEVICE      torch device for train / eval                   (cpu)
 #   REPORT      evaluation report folder                        (report)
@@ -24,7 +25,8 @@ VERSION ?= v1.0-trainval
 SPEC ?= cache_specs/mini.toml
 SCENES ?= 16
 DENSITY ?= 0.7
-STEPS ?= 150
+STEPS ?= 300
+LR ?= 1e-3
 WORKERS ?= 2
 DEVICE ?= cpu
 REPORT ?= report
@@ -65,7 +67,7 @@ cache: $(STAMP) $(if $(filter $(DATAROOT),$(OUT)/synth),synth)
 	$(VENV)/bin/riskprep build --spec $(SPEC) --dataroot $(DATAROOT) --version $(VERSION) --out $(OUT) --workers $(WORKERS)
 
 train: $(STAMP)
-	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --out $(RUN) --workers $(WORKERS) --device $(DEVICE)
+	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --lr $(LR) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
 
 eval: $(STAMP)
 	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE)
@@ -74,7 +76,7 @@ demo: cache
 	$(VENV)/bin/riskprep inspect $(CACHE)
 	mkdir -p $(REPORT)
 	$(VENV)/bin/riskprep render $(CACHE) --index 0 --out $(REPORT)/cache_sample.png
-	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
+	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --lr $(LR) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
 	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE)
 	@echo "report: $(REPORT)/report.md"
 

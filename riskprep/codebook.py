@@ -125,8 +125,12 @@ def _kmeans(x: np.ndarray, k: int, seed: int) -> np.ndarray:
     from sklearn.cluster import KMeans
     from sklearn.exceptions import ConvergenceWarning
 
-    with warnings.catch_warnings():  # fewer distinct futures than k: some prototypes repeat, as they should
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    from threadpoolctl import threadpool_limits
+
+    # One thread: the OpenMP reductions of a multi-threaded fit need not add up in the same order
+    # twice, and the codebook (hence every candidate) must be byte-identical from build to build.
+    with warnings.catch_warnings(), threadpool_limits(1):
+        warnings.simplefilter("ignore", ConvergenceWarning)  # fewer distinct futures than k: repeats are fine
         km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(x)
     sizes = np.bincount(km.labels_, minlength=k)
     order = np.lexsort((np.arange(k), -sizes))

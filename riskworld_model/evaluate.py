@@ -1,0 +1,545 @@
+"""Open-loop evaluation of a RiskWorld checkpoint on a cache split (paper sec. IV).
+
+``evaluate_checkpoint(EvalRequest(cache, ckpt))`` runs the network over the split in cache order
+(no shuffling) and scores the selected candidates with `riskprep.evaluate.score`, then builds:
+
+* ``main``: the Table I row (L2 in m and CR in % at 1 / 2 / 3 s and their mean under the chosen
+  protocol, parameters, FPS of the batch-1 forward, the device named);
+* ``references``: the cache's candidate set scored by its oracle (the lowest GT 3 s error,
+  ``cand_err[:, :, 2]``) and by the BCS choice (``bcs_choice`` of the main pass);
+
+and with ``ablations``:
+
+* ``risk_features``: Table II, variant full with RiskExpert features normal / zero / shuffle;
+* ``variants``: Table III, csr / no_transport / full with normal features;
+* ``temporal_order``: 3 s incoming-cell AUPRC with chronological vs shuffled history (the
+  current frame fixed, earlier frames permuted per sample by a seeded derangement), and the
+  paired-bootstrap 95 % CI of the difference (None where no incoming cell is positive);
+* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24.
+
+Incoming cells (temporal order): the GT ``occ`` of the risk grid is max-pooled to the world grid by
+``feature_stride`` (`riskworld_model.losses.to_world`); over the samples with a complete future,
+a cell is *incoming* if unoccupied at t = 0, and positive if occupied at t = T; it is scored by
+the predicted ``occ[:, T]``. AUPRC is sklearn's ``average_precision_score`` over all incoming
+cells of all those samples; the bootstrap resamples samples with replacement (the same draw for
+both orders, `BOOTSTRAP_DRAWS` draws, 2.5 / 97.5 percentiles) and computes the weighted AP with
+`RankedCells` (equal to sklearn's with sample weights, but sorted once).
+
+Every number except the timings is deterministic for a checkpoint, cache and request. Only
+risk-only checkpoints (``visual = "none"``) are supported: a request names no visual store.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from sklearn.metrics import average_precision_score
+from torch import Tensor
+
+from riskprep.evaluate import PROTOCOLS, EvalSet, load_eval_set, score
+from riskprep.store import RiskCache
+from riskworld_model.bench import _timed, device_name
+from riskworld_model.checkpoint import load_model
+from riskworld_model.data import RiskCacheDataset, collate
+from riskworld_model.losses import to_world
+from riskworld_model.model import RISK_FEATURES, VARIANTS, RiskWorld, parameter_counts
+from riskworld_model.report import FigureSample, write_figures
+from riskworld_model.train import INPUTS
+
+EVAL_FIELDS = INPUTS + ("cand_err", "occ")
+"""Cache arrays an evaluation pass reads (the inputs, the oracle's errors, the GT occupancy)."""
+
+HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
+"""Inputs with a history axis (oldest frame first) and its position."""
+
+SCALING_KS = (1, 6, 12, 24)
+JITTER_M = 0.25
+"""Lateral shift (m) of each further copy of the K cache candidates when K exceeds them."""
+FPS_SAMPLES = 32
+TIMING_WARMUP = 3
+TIMING_ITERS = 20
+BOOTSTRAP_DRAWS = 1000
+FIGURE_SAMPLES = 3
+HORIZONS = ("1s", "2s", "3s", "avg")
+
+
+@dataclass(frozen=True)
+class EvalRequest:
+    """One evaluation.
+
+    Attributes:
+        cache: risk cache folder holding the split.
+        ckpt: checkpoint path (`riskworld_model.checkpoint`).
+        split: split to evaluate.
+        variant: inference variant of the main row (`VARIANTS`).
+        risk_features: RiskExpert features of the main row (`RISK_FEATURES`).
+        protocol: planning-metric protocol (`riskprep.evaluate.PROTOCOLS`).
+        ablations: also Tables II and III, temporal order and candidate scalability.
+        batch: inference batch size (``shuffle`` features need >= 2).
+        device: torch device string.
+        out: folder for report.json, report.md and the figures, or None.
+        seed: seed of the history derangements and the bootstrap.
+    """
+
+    cache: str
+    ckpt: str
+    split: str = "val"
+    variant: str = "full"
+    risk_features: str = "normal"
+    protocol: str = "vad"
+    ablations: bool = True
+    batch: int = 8
+    device: str = "cpu"
+    out: str | None = None
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Inference:
+    """Per-sample results of one pass over a split, in dataset order (ascending cache rows).
+
+    Attributes:
+        rows: (N,) cache rows.
+        selected, anchor, bcs_choice, oracle: (N,) int64 candidate indices: the selection, the CSR
+            anchor k_C, the BCS choice, and the lowest GT 3 s error (``cand_err``).
+        candidates: (N, K, T, 3) float32 x, y (m), heading (rad).
+        pred_last: (N, H_w, W_w) float32 predicted occupancy O_T on the world grid.
+        gt_first, gt_last: (N, H_w, W_w) bool GT occupancy at t = 0 and T pooled to the world grid.
+    """
+
+    rows: np.ndarray
+    selected: np.ndarray
+    anchor: np.ndarray
+    bcs_choice: np.ndarray
+    oracle: np.ndarray
+    candidates: np.ndarray
+    pred_last: np.ndarray
+    gt_first: np.ndarray
+    gt_last: np.ndarray
+
+    def paths(self, choice: np.ndarray) -> np.ndarray:
+        """(N, T, 2) float64 x, y of the candidate ``choice`` (N,) of every sample."""
+        return self.candidates[np.arange(len(choice)), choice, :, :2].astype(np.float64)
+
+
+# ------------------------------------------------------------------------------------ inference
+
+
+def permute_history(inputs: dict[str, Tensor], order: Tensor) -> dict[str, Tensor]:
+    """Inputs with the earlier history frames of sample b reordered by ``order[b]``, the current frame kept.
+
+    Args:
+        inputs: network inputs (B first); the `HISTORY_AXES` inputs are permuted.
+        order: (B, T_h - 1) long, a permutation of 0..T_h-2 per sample (new frame i = old ``order[b, i]``).
+    """
+    b = torch.arange(order.shape[0], device=order.device)[:, None]
+    n = order.shape[1]
+    out = dict(inputs)
+    for key, axis in HISTORY_AXES.items():
+        x = inputs[key].movedim(axis, 1)
+        out[key] = torch.cat([x[b, order], x[:, n:]], dim=1).movedim(1, axis)
+    return out
+
+
+def derangements(n: int, frames: int, seed: int) -> np.ndarray:
+    """(n, frames) int64: one seeded permutation of 0..frames-1 per sample with no frame in place."""
+    if frames < 2:
+        raise ValueError(f"shuffling the history needs >= 2 earlier frames, got {frames}")
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, frames), dtype=np.int64)
+    for i in range(n):
+        p = rng.permutation(frames)
+        while (p == np.arange(frames)).any():
+            p = rng.permutation(frames)
+        out[i] = p
+    return out
+
+
+def _loader(dataset: RiskCacheDataset, batch: int) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=False, collate_fn=collate)
+
+
+def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, device: str, variant: str = "full",
+                  risk_features: str = "normal", history_order: np.ndarray | None = None) -> Inference:
+    """Run the network over ``dataset`` in order, under ``torch.inference_mode``.
+
+    ``risk_features="shuffle"`` rolls RiskExpert features by one sample within each batch, so it
+    needs ``batch >= 2`` (a final batch of one sample keeps its own features); the fixed order
+    makes it deterministic.
+
+    Args:
+        model: the network in eval mode on ``device``.
+        dataset: a `RiskCacheDataset` reading at least `EVAL_FIELDS`.
+        batch: samples per forward.
+        device: torch device string.
+        variant, risk_features: the inference switches of `RiskWorld.forward`.
+        history_order: (N, T_h - 1) per-sample permutations of the earlier history frames
+            (`permute_history`), or None for chronological history.
+    """
+    parts: dict[str, list[np.ndarray]] = {f: [] for f in Inference.__dataclass_fields__}
+    start = 0
+    with torch.inference_mode():
+        for raw in _loader(dataset, batch):
+            b = raw.to(device)
+            inputs = b.data
+            if history_order is not None:
+                order = torch.from_numpy(history_order[start:start + len(b)]).to(device)
+                inputs = permute_history(inputs, order)
+            out = model(inputs, variant, risk_features)
+            gt = to_world(b["occ"][:, [0, -1]], model.config, "max") > 0
+            values = {
+                "rows": b["row"], "selected": out["selected"], "anchor": out["anchor"],
+                "bcs_choice": out["bcs_choice"], "oracle": b["cand_err"][..., -1].argmin(-1),
+                "candidates": b["candidates"], "pred_last": out["occ"][:, -1].float(),
+                "gt_first": gt[:, 0], "gt_last": gt[:, 1],
+            }
+            for k, v in values.items():
+                parts[k].append(v.cpu().numpy())
+            start += len(b)
+    return Inference(**{k: np.concatenate(v) for k, v in parts.items()})
+
+
+# ----------------------------------------------------------------------------- incoming AUPRC
+
+
+@dataclass(frozen=True)
+class RankedCells:
+    """Binary cells sorted once by descending score, for (sample-weighted) average precision.
+
+    Attributes:
+        positive: (n,) bool, in descending score order.
+        sample: (n,) int64 sample index of each cell, same order.
+        last: (g,) index of the last cell of each group of tied scores.
+    """
+
+    positive: np.ndarray
+    sample: np.ndarray
+    last: np.ndarray
+
+    @classmethod
+    def rank(cls, labels: np.ndarray, scores: np.ndarray, sample: np.ndarray) -> "RankedCells":
+        """From (n,) labels, scores and sample indices."""
+        s = np.asarray(scores, dtype=np.float64)
+        order = np.argsort(-s, kind="stable")
+        s = s[order]
+        last = np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1] if len(s) else np.zeros(0, np.int64)
+        return cls(np.asarray(labels, dtype=bool)[order], np.asarray(sample, dtype=np.int64)[order], last)
+
+    def average_precision(self, weights: np.ndarray | None = None) -> float:
+        """AP = sum_i (R_i - R_{i-1}) P_i over the score thresholds, as sklearn's
+        ``average_precision_score``, with every cell weighted by ``weights[sample]`` (default 1);
+        NaN without a positive of non-zero weight. Integer weights keep every sum exact."""
+        w = np.ones(len(self.sample)) if weights is None else np.asarray(weights, dtype=np.float64)[self.sample]
+        tp = np.cumsum(np.where(self.positive, w, 0.0))[self.last]
+        predicted = np.cumsum(w)[self.last]
+        if len(tp) == 0 or tp[-1] <= 0:
+            return float("nan")
+        precision = np.divide(tp, predicted, out=np.zeros_like(tp), where=predicted > 0)
+        return float(np.sum(np.diff(tp / tp[-1], prepend=0.0) * precision))
+
+
+def incoming_cells(result: Inference, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labels (n,) bool, scores (n,) float32 and sample indices (n,) of the incoming cells of ``keep``
+    (positions into ``result``): unoccupied at t = 0, positive if occupied at t = T."""
+    first, last, pred = result.gt_first[keep], result.gt_last[keep], result.pred_last[keep]
+    incoming = ~first
+    sample = np.broadcast_to(np.arange(len(keep))[:, None, None], first.shape)
+    return last[incoming], pred[incoming], sample[incoming]
+
+
+def paired_bootstrap(a: RankedCells, b: RankedCells, n_samples: int, draws: int, seed: int) -> np.ndarray:
+    """(draws,) AP(a) - AP(b), each draw resampling the ``n_samples`` samples with replacement
+    (the same resample for both)."""
+    rng = np.random.default_rng(seed)
+    out = np.empty(draws)
+    for i in range(draws):
+        counts = np.bincount(rng.integers(0, n_samples, n_samples), minlength=n_samples)
+        out[i] = a.average_precision(counts) - b.average_precision(counts)
+    return out
+
+
+def _auprc(labels: np.ndarray, scores: np.ndarray) -> float | None:
+    """sklearn's average precision; None without a positive cell."""
+    return float(average_precision_score(labels, scores)) if labels.any() else None
+
+
+def temporal_order(chronological: Inference, shuffled: Inference, keep: np.ndarray, seed: int,
+                   draws: int = BOOTSTRAP_DRAWS) -> dict[str, Any]:
+    """The temporal-order experiment on samples ``keep`` (see the module docstring)."""
+    labels, chrono_scores, sample = incoming_cells(chronological, keep)
+    _, shuffled_scores, _ = incoming_cells(shuffled, keep)
+    diffs = paired_bootstrap(RankedCells.rank(labels, chrono_scores, sample),
+                             RankedCells.rank(labels, shuffled_scores, sample), len(keep), draws, seed)
+    a, b = _auprc(labels, chrono_scores), _auprc(labels, shuffled_scores)
+    finite = diffs[np.isfinite(diffs)]
+    ci = [float(v) for v in np.percentile(finite, [2.5, 97.5])] if len(finite) else None
+    return {"chronological": a, "shuffled": b, "difference": None if a is None else a - b, "ci95": ci,
+            "n_samples": int(len(keep)),
+            "n_cells": int(len(labels)), "n_positive": int(labels.sum()), "draws": draws, "seed": seed,
+            "shuffle": "per-sample seeded derangement of history frames 0..T_h-2, current frame fixed"}
+
+
+# ------------------------------------------------------------------------------------- timings
+
+
+def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
+    """(B, k, T, 3) from (B, K0, T, 3): the first k of the K0, then further copies shifted right by
+    `JITTER_M` metres per copy (deterministic)."""
+    k0 = candidates.shape[1]
+    index = torch.arange(k, device=candidates.device)
+    shift = torch.zeros(k, 1, 3, device=candidates.device, dtype=candidates.dtype)
+    shift[:, 0, 0] = JITTER_M * (index // k0).to(candidates.dtype)
+    return candidates[:, index % k0] + shift
+
+
+def _median_ms(fn, device: torch.device, iters: int) -> float:
+    return statistics.median(_timed(fn, device) for _ in range(iters))
+
+
+def measure_fps(model: RiskWorld, dataset: RiskCacheDataset, device: str, variant: str, risk_features: str,
+                n: int = FPS_SAMPLES, warmup: int = TIMING_WARMUP) -> dict[str, Any]:
+    """Samples per second of the full forward at batch 1 over the first ``n`` samples, inputs on the
+    device beforehand, after ``warmup`` untimed calls (data loading excluded)."""
+    dev = torch.device(device)
+    samples = [dataset.__getitems__([i]).to(dev).data for i in range(min(n, len(dataset)))]
+    with torch.inference_mode():
+        for _ in range(warmup):
+            model(samples[0], variant, risk_features)
+        ms = [_timed(lambda s=s: model(s, variant, risk_features), dev) for s in samples]
+    return {"fps": 1e3 * len(ms) / sum(ms), "fps_samples": len(ms), "fps_warmup": warmup}
+
+
+def measure_scalability(model: RiskWorld, inputs: dict[str, Tensor], device: str, ks: tuple[int, ...] = SCALING_KS,
+                        iters: int = TIMING_ITERS, warmup: int = TIMING_WARMUP) -> dict[str, Any]:
+    """Median batch-1 milliseconds of the forward and of the shared world prediction per K
+    (candidates from `repeat_candidates`), and the K = max / K = min ratios."""
+    dev = torch.device(device)
+    per_k = {k: {**inputs, "candidates": repeat_candidates(inputs["candidates"], k)} for k in ks}
+    rows = []
+    with torch.inference_mode():
+        for k in ks:
+            for _ in range(warmup):
+                model(per_k[k])
+            rows.append({"K": k, "forward_ms": _median_ms(lambda: model(per_k[k]), dev, iters),
+                         "world_ms": _median_ms(lambda: model.predict_world(per_k[k]), dev, iters)})
+    lo, hi = rows[0], rows[-1]
+    return {"rows": rows, "iters": iters, "warmup": warmup, "batch": 1,
+            "forward_ratio": hi["forward_ms"] / lo["forward_ms"], "world_ratio": hi["world_ms"] / lo["world_ms"]}
+
+
+# ---------------------------------------------------------------------------------- evaluation
+
+
+class _Passes:
+    """Inference passes and their scores, each computed once per (variant, risk features, history)."""
+
+    def __init__(self, model: RiskWorld, dataset: RiskCacheDataset, es: EvalSet, req: EvalRequest) -> None:
+        self.model, self.dataset, self.es, self.req = model, dataset, es, req
+        self._runs: dict[tuple[str, str, bool], Inference] = {}
+        self._rows: dict[tuple[str, str], dict[str, Any]] = {}
+
+    def run(self, variant: str, risk_features: str = "normal", shuffled_history: bool = False) -> Inference:
+        key = (variant, risk_features, shuffled_history)
+        if key not in self._runs:
+            order = None
+            if shuffled_history:
+                order = derangements(len(self.dataset), self.model.config.history - 1, self.req.seed)
+            self._runs[key] = run_inference(self.model, self.dataset, self.req.batch, self.req.device, variant,
+                                            risk_features, order)
+        return self._runs[key]
+
+    def row(self, variant: str, risk_features: str = "normal") -> dict[str, Any]:
+        """The scores of a pass's selection, plus the share of samples where it differs from the anchor."""
+        if (variant, risk_features) not in self._rows:
+            r = self.run(variant, risk_features)
+            self._rows[variant, risk_features] = {
+                "variant": variant, "risk_features": risk_features,
+                **score(self.es, r.paths(r.selected), self.req.protocol),
+                "replaced": float(np.mean(r.selected != r.anchor)),
+            }
+        return self._rows[variant, risk_features]
+
+
+def _check(req: EvalRequest) -> None:
+    if req.variant not in VARIANTS or req.risk_features not in RISK_FEATURES or req.protocol not in PROTOCOLS:
+        raise ValueError(f"variant must be one of {VARIANTS}, risk_features one of {RISK_FEATURES}, "
+                         f"protocol one of {tuple(PROTOCOLS)}")
+    if req.batch < 1:
+        raise ValueError(f"batch must be >= 1, got {req.batch}")
+
+
+def _command(req: EvalRequest) -> str:
+    parts = ["riskworld eval", f"--cache {req.cache}", f"--ckpt {req.ckpt}", f"--split {req.split}",
+             f"--variant {req.variant}", f"--risk-features {req.risk_features}", f"--protocol {req.protocol}",
+             f"--batch {req.batch}", f"--device {req.device}"]
+    if not req.ablations:
+        parts.append("--no-ablations")
+    if req.out:
+        parts.append(f"--out {req.out}")
+    return " ".join(parts)
+
+
+def _identity(req: EvalRequest, cache: RiskCache, ckpt: dict[str, Any], n: int) -> dict[str, Any]:
+    return {
+        "command": _command(req),
+        "seed": req.seed,
+        "cache": {"path": cache.url, "name": cache.manifest["name"], "hash12": cache.manifest["hash12"],
+                  "codebook_hash": cache.manifest["codebook"]["hash"], "split": req.split, "n_split_samples": n},
+        "checkpoint": {"path": req.ckpt, "stage": ckpt.get("stage"), "step": ckpt.get("step"),
+                       "done": dict(ckpt.get("done", {})), "trained_on": dict(ckpt.get("cache", {}))},
+    }
+
+
+def _reference_rows(es: EvalSet, main: Inference, protocol: str) -> dict[str, dict[str, Any]]:
+    return {name: {"selection": name, **score(es, main.paths(choice), protocol)}
+            for name, choice in (("oracle", main.oracle), ("bcs", main.bcs_choice))}
+
+
+def _figure_samples(passes: _Passes, es: EvalSet) -> list[FigureSample]:
+    """Up to `FIGURE_SAMPLES` samples, those with a complete future where Full and CSR differ first,
+    rerun (variant full, normal features: batch-independent) to get their occupancy forecasts."""
+    full = passes.run("full")
+    rank = np.lexsort((np.arange(len(full.rows)), ~es.mask.all(1), full.selected == full.anchor))
+    positions = sorted(rank[:FIGURE_SAMPLES].tolist())
+    model, dev = passes.model, passes.req.device
+    b = passes.dataset.__getitems__(positions).to(dev)
+    with torch.inference_mode():
+        out = model(b.data)
+    return [FigureSample(
+        token=str(es.tokens[p]), risk=b["risk_hist"][i, -1].cpu().numpy(), layers=b["map_layers"][i].cpu().numpy(),
+        occupancy=b["occ"][i].cpu().numpy(), candidates=b["candidates"][i, :, :, :2].cpu().numpy(),
+        selected=int(out["selected"][i]), anchor=int(out["anchor"][i]), gt=es.gt[p], gt_mask=es.mask[p],
+        predicted=out["occ"][i].float().cpu().numpy(),
+    ) for i, p in enumerate(positions)]
+
+
+def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
+    """The evaluation report of a checkpoint on a cache split (keys in the module docstring, plus
+    ``command``, ``seed``, ``cache``, ``checkpoint`` and, with ``out``, ``figures``)."""
+    _check(req)
+    model, ckpt = load_model(req.ckpt, req.device)
+    if model.config.visual != "none":
+        raise ValueError(f"{req.ckpt}: visual={model.config.visual!r} needs a visual store; evaluate supports "
+                         "risk-only checkpoints")
+    cache = RiskCache(req.cache)
+    es = load_eval_set(cache, req.split)
+    dataset = RiskCacheDataset(req.cache, EVAL_FIELDS, split=req.split)
+    passes = _Passes(model, dataset, es, req)
+    main = passes.run(req.variant, req.risk_features)
+    if not np.array_equal(cache.columns["token"][main.rows], es.tokens):
+        raise RuntimeError(f"{req.cache}: dataset and evaluation set disagree on the sample order")
+    report: dict[str, Any] = _identity(req, cache, ckpt, len(dataset))
+    report["protocol"] = req.protocol
+    dev = torch.device(req.device)
+    report["main"] = {**passes.row(req.variant, req.risk_features), "params": parameter_counts(model)["total"],
+                      **measure_fps(model, dataset, req.device, req.variant, req.risk_features),
+                      "device": dev.type, "device_name": device_name(dev)}
+    report["references"] = _reference_rows(es, main, req.protocol)
+    if req.ablations:
+        report["risk_features"] = [passes.row("full", rf) for rf in RISK_FEATURES]
+        report["variants"] = [passes.row(v) for v in ("csr", "no_transport", "full")]
+        report["temporal_order"] = temporal_order(passes.run("full"), passes.run("full", shuffled_history=True),
+                                                  np.flatnonzero(es.mask.all(1)), req.seed)
+        first = dataset.__getitems__([0]).to(dev).data
+        report["scalability"] = {**measure_scalability(model, first, req.device), "device": dev.type,
+                                 "device_name": device_name(dev)}
+    if req.out:
+        out = Path(req.out)
+        figures = write_figures(_figure_samples(passes, es), model.config.world_grid, cache.spec, out)
+        report["figures"] = [p.name for p in figures]
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+        (out / "report.md").write_text(format_markdown(report))
+    return report
+
+
+# ------------------------------------------------------------------------------------- tables
+
+
+def _f(value: float | None, digits: int = 3) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def _metrics(row: dict[str, Any]) -> list[str]:
+    return [_f(row["L2"][h]) for h in HORIZONS] + [_f(row["CR"][h]) for h in HORIZONS]
+
+
+METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
+ABLATION_MARKS = {"csr": ("no", "-"), "no_transport": ("yes", "no"), "full": ("yes", "yes")}
+"""Table III: whether PRI and flow transport are on in each variant."""
+
+
+def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]], str]]:
+    """(title, header, rows, note) of every table of a report."""
+    m = report["main"]
+    n = f"n = {m['n_samples']} ({m['denominator']}); L2 in m, CR in %"
+    tables = [
+        ("Table I: planning (main row)", ["variant", "risk features", "params (M)", "FPS"] + METRIC_HEADER,
+         [[m["variant"], m["risk_features"], _f(m["params"] / 1e6, 3), _f(m["fps"], 1)] + _metrics(m)],
+         f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; FPS at batch 1 over "
+         f"{m['fps_samples']} samples on {m['device']} ({m['device_name']})"),
+        ("Reference: the cache's candidate set", ["selection"] + METRIC_HEADER,
+         [[name] + _metrics(r) for name, r in report["references"].items()],
+         "oracle: the candidate with the lowest GT 3 s error; bcs: the BCS choice of the main pass"),
+    ]
+    if "risk_features" in report:
+        tables.append(("Table II: RiskExpert features at inference (variant full)",
+                       ["risk features", "L2 avg", "CR avg", "replaced"],
+                       [[r["risk_features"], _f(r["L2"]["avg"]), _f(r["CR"]["avg"]), _f(r["replaced"])]
+                        for r in report["risk_features"]], "replaced: share of samples where PRI replaced the anchor"))
+        tables.append(("Table III: PRI and flow transport", ["variant", "PRI", "FT", "L2 avg"]
+                       + [f"CR {h}" for h in HORIZONS],
+                       [[r["variant"], *ABLATION_MARKS[r["variant"]], _f(r["L2"]["avg"])]
+                        + [_f(r["CR"][h]) for h in HORIZONS] for r in report["variants"]], ""))
+        t = report["temporal_order"]
+        tables.append(("Temporal order: 3 s incoming-cell AUPRC", ["history", "AUPRC"],
+                       [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],
+                       f"difference {_f(t['difference'], 4)}, paired bootstrap 95% CI "
+                       f"[{', '.join(_f(v, 4) for v in t['ci95'] or (None, None))}] ({t['draws']} draws); "
+                       f"{t['n_samples']} samples, "
+                       f"{t['n_cells']} incoming cells, {t['n_positive']} positive"))
+        s = report["scalability"]
+        tables.append(("Candidate-count scalability (batch 1)", ["K", "forward ms", "world ms"],
+                       [[str(r["K"]), _f(r["forward_ms"], 2), _f(r["world_ms"], 2)] for r in s["rows"]],
+                       f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: forward x{_f(s['forward_ratio'])}, "
+                       f"world x{_f(s['world_ratio'])}; medians of {s['iters']} calls on {s['device']} "
+                       f"({s['device_name']})"))
+    return tables
+
+
+def _identity_lines(report: dict[str, Any]) -> list[str]:
+    c, k = report["cache"], report["checkpoint"]
+    return [f"command: {report['command']} (seed {report['seed']})",
+            f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), split {c['split']} "
+            f"({c['n_split_samples']} samples)",
+            f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
+            f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
+            f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})"]
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """Human-readable text tables of a report (like `riskprep.evaluate.format_result`)."""
+    blocks = ["\n".join(_identity_lines(report))]
+    for title, header, rows, note in _tables(report):
+        widths = [max(len(x) for x in col) for col in zip(header, *rows)]
+        lines = [title] + ["  ".join(x.rjust(w) for x, w in zip(r, widths)) for r in [header, *rows]]
+        blocks.append("\n".join(lines + ([note] if note else [])))
+    return "\n\n".join(blocks)
+
+
+def format_markdown(report: dict[str, Any]) -> str:
+    """report.md: the identity, markdown tables mirroring Tables I-III and the other experiments, figures."""
+    parts = ["# RiskWorld evaluation", "\n".join(f"- {line}" for line in _identity_lines(report))]
+    for title, header, rows, note in _tables(report):
+        table = [f"| {' | '.join(header)} |", f"|{'|'.join('---' for _ in header)}|"]
+        table += [f"| {' | '.join(r)} |" for r in rows]
+        parts.append(f"## {title}\n\n" + "\n".join(table) + (f"\n\n{note}" if note else ""))
+    if "figures" in report:
+        parts.append("## Figures\n\n" + "\n".join(f"![{name}]({name})" for name in report["figures"]))
+    return "\n\n".join(parts) + "\n"

@@ -1,0 +1,202 @@
+"""Checkpoint evaluation on the toy cache: deterministic rows, the oracle and CSR rows against values
+computed by hand, the AUPRC helper against sklearn, the history shuffle, the report files, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import average_precision_score
+
+from riskprep.evaluate import load_eval_set, score
+from riskprep.store import RiskCache
+from riskworld_model.checkpoint import config_to_dict, load_model, save_checkpoint
+from riskworld_model.cli import main
+from riskworld_model.config import RiskWorldConfig
+from riskworld_model.data import RiskCacheDataset
+from riskworld_model.evaluate import (
+    EVAL_FIELDS,
+    JITTER_M,
+    SCALING_KS,
+    EvalRequest,
+    Inference,
+    RankedCells,
+    derangements,
+    evaluate_checkpoint,
+    format_report,
+    permute_history,
+    repeat_candidates,
+    run_inference,
+    temporal_order,
+)
+from riskworld_model.model import RiskWorld
+
+
+@pytest.fixture(scope="module")
+def ckpt(toy_cache, tmp_path_factory) -> str:
+    """An untrained, seeded tiny model saved as a checkpoint."""
+    torch.manual_seed(0)
+    config = RiskWorldConfig.from_spec(RiskCache(toy_cache).spec, "tiny")
+    path = tmp_path_factory.mktemp("eval_ckpt") / "model.pt"
+    save_checkpoint(path, {"model": RiskWorld(config).state_dict(), "config": config_to_dict(config), "stage": "none",
+                           "step": 0, "done": {}, "train": {}, "cache": {}})
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def full(toy_cache, ckpt, tmp_path_factory):
+    """The report with ablations and files, and its folder."""
+    out = tmp_path_factory.mktemp("eval_out")
+    return evaluate_checkpoint(EvalRequest(toy_cache, ckpt, out=str(out))), out
+
+
+def _untimed(report: dict) -> dict:
+    main_row = {k: v for k, v in report["main"].items() if k != "fps"}
+    return {**{k: v for k, v in report.items() if k not in ("main", "scalability", "command")}, "main": main_row}
+
+
+def test_evaluation_is_deterministic(toy_cache, ckpt, full):
+    a = evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
+    b = evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
+    assert _untimed(a) == _untimed(b)
+    assert _untimed(a)["main"] == _untimed(full[0])["main"]
+    assert _untimed(a)["references"] == _untimed(full[0])["references"]
+    normal = full[0]["risk_features"][0]
+    assert (normal["L2"], normal["CR"]) == (a["main"]["L2"], a["main"]["CR"])
+
+
+def test_oracle_row_equals_the_cand_err_minimum(toy_cache, full):
+    cache = RiskCache(toy_cache, ("cand_err", "candidates", "ego_fut", "ego_fut_mask"))
+    rows = [cache[int(r)] for r in cache.select(split="val", full_future=True)]
+    err = np.stack([r["cand_err"] for r in rows]).astype(np.float64)  # (N, K, 3)
+    best = err[:, :, 2].argmin(1)
+    oracle = full[0]["references"]["oracle"]
+    assert oracle["n_samples"] == len(rows) == 14
+    for j, h in enumerate(("1s", "2s", "3s")):
+        assert oracle["L2"][h] == pytest.approx(err[np.arange(len(rows)), best, j].mean(), abs=1e-5)
+    # the same from the candidates and the GT path: mean over the 6 steps of the waypoint distance
+    by_hand = np.mean([np.linalg.norm(r["candidates"][k, :, :2] - r["ego_fut"][:, :2], axis=-1).mean()
+                       for r, k in zip(rows, best)])
+    assert oracle["L2"]["3s"] == pytest.approx(by_hand, rel=1e-6)
+    assert oracle["L2"]["3s"] <= full[0]["references"]["bcs"]["L2"]["3s"] <= full[0]["main"]["L2"]["3s"] + 1e-9
+
+
+def test_csr_selects_the_anchor_and_its_row_scores_the_anchors(toy_cache, ckpt, full):
+    model, _ = load_model(ckpt)
+    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split="val")
+    csr, full_pass = (run_inference(model, ds, 8, "cpu", v) for v in ("csr", "full"))
+    np.testing.assert_array_equal(csr.selected, csr.anchor)
+    np.testing.assert_array_equal(csr.anchor, full_pass.anchor)
+    es = load_eval_set(RiskCache(toy_cache), "val")
+    expected = score(es, full_pass.paths(full_pass.anchor), "vad")
+    row = next(r for r in full[0]["variants"] if r["variant"] == "csr")
+    assert (row["L2"], row["CR"], row["replaced"]) == (expected["L2"], expected["CR"], 0.0)
+
+
+def test_average_precision_matches_sklearn_with_ties_and_weights():
+    labels = np.array([1, 0, 1, 1, 0, 0, 1, 0], bool)
+    scores = np.array([0.9, 0.8, 0.8, 0.3, 0.3, 0.1, 0.05, 0.05])
+    sample = np.array([0, 0, 1, 1, 2, 2, 2, 0])
+    ranked = RankedCells.rank(labels, scores, sample)
+    assert ranked.average_precision() == pytest.approx(average_precision_score(labels, scores), abs=1e-12)
+    counts = np.array([2, 0, 3])
+    assert ranked.average_precision(counts) == pytest.approx(
+        average_precision_score(labels, scores, sample_weight=counts[sample]), abs=1e-12)
+    # by hand: thresholds 0.9 (P 1, R 1/2), 0.5 (P 1/2, R 1/2), 0.1 (P 2/3, R 1)
+    assert RankedCells.rank(np.array([1, 0, 1], bool), np.array([0.9, 0.5, 0.1]), np.zeros(3, int)
+                            ).average_precision() == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert np.isnan(RankedCells.rank(np.zeros(3, bool), np.arange(3.0), np.zeros(3, int)).average_precision())
+
+
+def _inference(pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray) -> Inference:
+    n = len(pred_last)
+    zeros = np.zeros(n, np.int64)
+    return Inference(rows=np.arange(n), selected=zeros, anchor=zeros, bcs_choice=zeros, oracle=zeros,
+                     candidates=np.zeros((n, 1, 6, 3), np.float32), pred_last=pred_last, gt_first=gt_first,
+                     gt_last=gt_last)
+
+
+def test_temporal_order_scores_incoming_cells_only():
+    rng = np.random.default_rng(3)
+    first = rng.random((6, 4, 4)) < 0.3
+    last = rng.random((6, 4, 4)) < 0.4
+    good = np.where(last, 0.7, 0.2) + 0.1 * rng.random((6, 4, 4))  # separates the incoming positives
+    bad = rng.random((6, 4, 4))
+    keep = np.array([0, 2, 3, 5])
+    t = temporal_order(_inference(good, first, last), _inference(bad, first, last), keep, seed=1, draws=200)
+    incoming = ~first[keep]
+    assert t["n_cells"] == incoming.sum() and t["n_positive"] == last[keep][incoming].sum()
+    assert t["chronological"] == pytest.approx(average_precision_score(last[keep][incoming], good[keep][incoming]))
+    assert t["chronological"] == pytest.approx(1.0)
+    assert t["shuffled"] == pytest.approx(average_precision_score(last[keep][incoming], bad[keep][incoming]))
+    assert t["difference"] == pytest.approx(t["chronological"] - t["shuffled"])
+    assert 0.0 <= t["ci95"][0] <= t["ci95"][1]
+    assert temporal_order(_inference(good, first, last), _inference(bad, first, last), keep, seed=1, draws=200) == t
+
+
+def test_history_shuffle_keeps_the_current_frame_and_moves_all_inputs_alike():
+    order = derangements(50, 3, seed=0)
+    assert (np.sort(order, 1) == np.arange(3)).all() and not (order == np.arange(3)).any()
+    np.testing.assert_array_equal(order, derangements(50, 3, seed=0))
+    frame = torch.arange(4.0)  # the value of every input is its history frame index
+    inputs = {"risk_hist": frame.view(1, 4, 1, 1, 1).expand(2, 4, 2, 3, 3),
+              "ego_hist": frame.view(1, 4, 1).expand(2, 4, 6),
+              "actors": frame.view(1, 1, 4, 1).expand(2, 5, 4, 11),
+              "actors_mask": frame.view(1, 1, 4).expand(2, 5, 4),
+              "command": torch.tensor([0, 2])}
+    perm = torch.tensor([[1, 2, 0], [2, 0, 1]])
+    out = permute_history(inputs, perm)
+    for b in range(2):
+        expected = torch.tensor([*perm[b].tolist(), 3.0])
+        assert torch.equal(out["risk_hist"][b, :, 0, 0, 0], expected)
+        assert torch.equal(out["ego_hist"][b, :, 0], expected)
+        assert torch.equal(out["actors"][b, 4, :, 0], expected)
+        assert torch.equal(out["actors_mask"][b, 0], expected)
+    assert out["command"] is inputs["command"]
+
+
+def test_repeated_candidates_are_shifted_copies():
+    cands = torch.randn(1, 12, 6, 3)
+    out = repeat_candidates(cands, 24)
+    assert torch.equal(out[:, :12], cands) and torch.equal(repeat_candidates(cands, 6), cands[:, :6])
+    assert torch.allclose(out[:, 12:, :, 0], cands[..., 0] + JITTER_M)
+    assert torch.equal(out[:, 12:, :, 1:], cands[..., 1:])
+
+
+def test_report_files_and_tables(toy_cache, full):
+    report, out = full
+    assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(report))
+    md = (out / "report.md").read_text()
+    c = RiskCache(toy_cache).manifest
+    m = report["main"]
+    main_row = f"| full | normal | {m['params'] / 1e6:.3f} | {m['fps']:.1f} | {m['L2']['1s']:.3f} |"
+    assert main_row in md
+    assert c["hash12"] in md and c["codebook"]["hash"][:12] in md and "stage none, step 0" in md
+    for row in ("| oracle |", "| bcs |", "| zero |", "| shuffle |", "| csr | no | - |", "| no_transport | yes | no |",
+                "| chronological |", "| 24 |"):
+        assert row in md
+    assert [r["K"] for r in report["scalability"]["rows"]] == list(SCALING_KS)
+    assert [r["risk_features"] for r in report["risk_features"]] == ["normal", "zero", "shuffle"]
+    assert report["temporal_order"]["n_samples"] == 14
+    assert len(report["figures"]) == 3
+    for name in report["figures"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
+    assert "Table III: PRI and flow transport" in format_report(report)
+
+
+def test_cli_eval(toy_cache, ckpt, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", "--help"])
+    assert exc.value.code == 0 and "--no-ablations" in capsys.readouterr().out
+    assert main(["eval", "--cache", toy_cache, "--ckpt", ckpt, "--no-ablations"]) == 0
+    text = capsys.readouterr().out
+    report = evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
+    lines = text.splitlines()
+    row = lines[lines.index("Table I: planning (main row)") + 2].split()
+    assert row[:2] == ["full", "normal"]
+    assert row[4:12] == [f"{report['main'][m][h]:.3f}" for m in ("L2", "CR") for h in ("1s", "2s", "3s", "avg")]
+    assert "Table II" not in text
+    assert main(["eval", "--cache", toy_cache, "--ckpt", ckpt + ".missing", "--no-ablations"]) == 1
+    assert "no such checkpoint" in capsys.readouterr().err
