@@ -313,4 +313,4 @@ def format_result(r: dict[str, Any]) -> str:
     return (f"protocol {r['protocol']}: {PROTOCOLS[r['protocol']]}\n"
             f"n = {r['n_samples']} ({r['denominator']})\n"
             f"L2 (m)  " + "  ".join(f"{k} {r['L2'][k]:.3f}" for k in h) + "\n"
-            f"CR (%)  " + "  ".join(f"{k} {r['CR'][k]:.3f}" for k in h))
+            "CR (%)  " + "  ".join(f"{k} {r['CR'][k]:.3f}" for k in h))

@@ -52,7 +52,6 @@ from riskprep.schema import ACTOR_FEATURES, BOX_FEATURES
 from riskprep.sources.base import CanonicalLogs
 from riskprep.spec import CacheSpec
 from riskprep.states import (
-    actor_states,
     ego_future,
     ego_speed_heading,
     ego_states,

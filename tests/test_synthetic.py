@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import shapely
 from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
