@@ -407,10 +407,6 @@ class RiskCache:
         """The index as numpy columns."""
         return {name: self.index.column(name).to_numpy(zero_copy_only=False) for name in self.index.column_names}
 
-    @property
-    def n_shards(self) -> int:
-        return int(self.manifest["counts"]["shards"])
-
     def shard_rows(self, shard: int) -> range:
         s = self.spec.store.shard_size
         return range(shard * s, min((shard + 1) * s, len(self)))

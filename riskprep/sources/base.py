@@ -337,9 +337,6 @@ class CanonicalLogs:
         """Location of the sample at table row ``row``."""
         return self.samples.column("location")[row].as_py()
 
-    def scene_rows(self, row: int) -> np.ndarray:
-        """Rows of every sample in the scene of sample ``row``, in time order."""
-        return np.flatnonzero(self.sample_scene == self.sample_scene[row])
 
 
 def open_logs(path: str | Path) -> CanonicalLogs:
