@@ -45,6 +45,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from riskprep.geometry import box_corners_xy
 from riskprep.sources.base import CATEGORIES
 from riskprep.store import RiskCache
 from riskprep.trajectory import central_headings
@@ -108,7 +109,7 @@ def load_eval_set(cache: RiskCache, split: str | None = "val") -> EvalSet:
         for f in fields:
             data[f].append(part[f][keep])
     cat = np.concatenate(data["fut_boxes_class"])
-    names = np.where(cat >= 0, np.asarray(CATEGORIES + ("",), dtype=object)[np.where(cat >= 0, cat, -1)], "")
+    names = np.asarray(CATEGORIES + ("",), dtype=object)[cat]  # code -1 (empty slot) -> ""
     return EvalSet(
         tokens=cache.columns["token"][rows],
         gt=np.concatenate(data["ego_fut"])[..., :2].astype(np.float64),
@@ -175,9 +176,8 @@ def footprint_cells() -> tuple[np.ndarray, np.ndarray]:
 
 
 def _corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    local = np.array([[length / 2, width / 2], [-length / 2, width / 2], [-length / 2, -width / 2], [length / 2, -width / 2]])
-    return local @ np.array([[c, s], [-s, c]]) + (x, y)
+    """(4, 2) corners of one box (`riskprep.geometry.box_corners_xy`)."""
+    return box_corners_xy(np.array([[x, y]]), np.array([length]), np.array([width]), np.array([yaw]))[0]
 
 
 def _fill(raster: np.ndarray, corners: np.ndarray, flip_y: bool) -> None:
@@ -245,7 +245,8 @@ def _polygon_hits(es: EvalSet, i: int, xy: np.ndarray) -> np.ndarray:
             continue
         centre = xy[t - 1] + EGO_OFFSET * np.array([math.cos(yaw[t - 1]), math.sin(yaw[t - 1])])
         ego = shapely.Polygon(_corners(*centre, yaw[t - 1], EGO_LENGTH, EGO_WIDTH))
-        boxes = shapely.polygons([_corners(*row[:5]) for row in b[sel, t]])
+        rows = b[sel, t]
+        boxes = shapely.polygons(box_corners_xy(rows[:, :2], rows[:, 3], rows[:, 4], rows[:, 2]))
         hits[t - 1] = bool(shapely.intersects(ego, boxes).any())
     return hits
 

@@ -89,9 +89,15 @@ def test_boundary_cells_clip_to_the_grid_border():
     border = _set([("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)], gt=LEFT4)
     border.boxes[0, 0, 1:, 1] = 49.9  # moved to the top edge after t = 0 (its t = 0 box passes the range filter)
     assert score(border, far[None], "vad")["CR"]["1s"] == 100.0
-    # round-half-even at a corner exactly on a half cell: x = 0.75 -> (0.75 + 50) / 0.5 = 101.5 -> 102
-    half = _set([("vehicle.car", 5, _still(0.75 + 0.25, 20.0, 0.0), 0.5, 0.5)])
-    assert score(half, STRAIGHT[None] + [[1.75, 0.0]], "vad")["CR"]["avg"] == 0.0
+    # Round half to even (numpy, as VAD): a box whose left edge is x = -1.75 has its corner at column
+    # round((x + 50) / 0.5) = round(96.5) = 96 (half-up would give 97). A prediction along x = -2.5
+    # covers columns int(-5 + c) = 93..96, so it hits under VAD's rounding; 1 cm further right (96.52
+    # -> 97) it misses. The box spans y in [9.5, 10.5] (rows 79..81), met at y = 8, 10, 12.
+    path = STRAIGHT + [-2.5, 0.0]
+    for left, hits in ((-1.75, True), (-1.74, False)):
+        box = _set([("vehicle.car", 5, _still(left + 0.5, 10.0, 0.0), 1.0, 1.0)])
+        cr = score(box, path[None], "vad")["CR"]
+        assert (cr["3s"] == pytest.approx(100 * 3 / 6)) if hits else (cr["avg"] == 0.0), (left, cr)
 
 
 def test_the_three_protocols_disagree_where_their_rules_differ():
