@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -66,13 +65,11 @@ def _median_of(repeats: int, fn) -> float:
 def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
     import cv2
 
-    a = frame.rotation[:2, :2]
-    inv = np.linalg.inv(a)
-    centre = inv @ (np.array([(grid.x_min + grid.x_max) / 2, (grid.y_min + grid.y_max) / 2]) - frame.translation[:2])
-    ex = inv @ np.array([1.0, 0.0])
-    patch = (centre[0], centre[1], grid.y_max - grid.y_min, grid.x_max - grid.x_min)
-    nmap.get_map_mask(patch, math.degrees(math.atan2(ex[1], ex[0])), layers, canvas_size=(grid.height, grid.width))
     from riskprep.geometry import box_corners_xy
+    from riskprep.maps import devkit_patch
+
+    patch, angle = devkit_patch(frame, grid)
+    nmap.get_map_mask(patch, angle, layers, canvas_size=(grid.height, grid.width))
 
     corners = box_corners_xy(actors.xy, actors.length, actors.width, actors.yaw)
     px = np.stack([(corners[..., 0] - grid.x_min) / grid.res, (grid.y_max - corners[..., 1]) / grid.res], -1)

@@ -216,3 +216,22 @@ def rasterize_map(index: MapIndex, frame: Frame, grid: RasterGrid, spec: CacheSp
             if layer in DISTANCE_LAYERS:
                 distance[layer] = dist
     return MapRaster(layers, distance)
+
+
+def devkit_patch(frame: Frame, grid: RasterGrid) -> tuple[tuple[float, float, float, float], float]:
+    """``(patch_box, patch_angle_deg)`` for nuscenes-devkit's ``NuScenesMap.get_map_mask`` that covers
+    our grid around ``frame`` with ``canvas_size = (H, W)``: its rows then run along +y (reverse them
+    for our row order) and its columns along +x.
+
+    cv2 puts a pixel's centre at the integer coordinate, so the devkit's pixel k stands for the patch
+    coordinate k * res where our cell k stands for (k + 0.5) * res; the patch centre is shifted by
+    half a cell along both axes so that both sample the same points.
+    """
+    a = frame.rotation[:2, :2]  # ground points: local = a @ global + t
+    inv = np.linalg.inv(a)
+    half = 0.5 * grid.res
+    local = np.array([(grid.x_min + grid.x_max) / 2 + half, (grid.y_min + grid.y_max) / 2 + half])
+    centre = inv @ (local - frame.translation[:2])
+    ex = inv @ np.array([1.0, 0.0])
+    angle = float(np.degrees(np.arctan2(ex[1], ex[0])))
+    return (float(centre[0]), float(centre[1]), grid.y_max - grid.y_min, grid.x_max - grid.x_min), angle

@@ -10,7 +10,8 @@ import numpy as np
 from riskprep.spec import CacheSpec
 
 
-def _axes_grid(n: int, cols: int, size: float):
+def axes_grid(n: int, cols: int, size: float):
+    """(pyplot, figure, the first n axes) of a grid with ``cols`` columns, spare axes hidden (Agg backend)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,7 +43,7 @@ def render_channels(risk: np.ndarray, layers: np.ndarray, spec: CacheSpec, out: 
     extent = (g.x_min, g.x_max, g.y_min, g.y_max)
     names = [f"risk: {c}" for c in spec.channels.risk] + [f"map: {m}" for m in spec.channels.map]
     images = list(risk) + list(layers.astype(np.float32))
-    plt, fig, axes = _axes_grid(len(images), cols=4, size=3.2)
+    plt, fig, axes = axes_grid(len(images), cols=4, size=3.2)
     mappable = None
     for ax, name, img in zip(axes, names, images):
         mappable = ax.imshow(img, extent=extent, origin="upper", vmin=0.0, vmax=1.0, cmap="magma", interpolation="nearest")

@@ -56,6 +56,23 @@ def _timed(fn: Callable[[], object], device: torch.device) -> float:
     return 1e3 * (time.perf_counter() - start)
 
 
+def time_candidate_counts(model: RiskWorld, inputs: dict[int, dict[str, torch.Tensor]], device: torch.device,
+                          iters: int, warmup: int) -> dict[int, tuple[float, float]]:
+    """Median milliseconds ``(forward, shared world prediction)`` per K of ``inputs`` (K -> batch),
+    the K values timed round-robin (one call of each per round) so that drift affects them alike."""
+    forward: dict[int, list[float]] = {k: [] for k in inputs}
+    world: dict[int, list[float]] = {k: [] for k in inputs}
+    with torch.inference_mode():
+        for round_ in range(warmup + iters):
+            for k, batch in inputs.items():
+                w = _timed(lambda: model.predict_world(batch), device)
+                f = _timed(lambda: model(batch), device)
+                if round_ >= warmup:
+                    world[k].append(w)
+                    forward[k].append(f)
+    return {k: (statistics.median(forward[k]), statistics.median(world[k])) for k in inputs}
+
+
 def bench_model(
     spec: CacheSpec,
     size: str = "tiny",
@@ -95,17 +112,8 @@ def bench_model(
               "grid": [config.grid_height, config.grid_width], "world_grid": [config.world_grid.height, config.world_grid.width]}
     for precision in precisions:
         autocast = torch.autocast(dev.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
-        forward: dict[int, list[float]] = {k: [] for k in ks}
-        world: dict[int, list[float]] = {k: [] for k in ks}
-        with torch.inference_mode(), autocast:
-            for round_ in range(warmup + iters):
-                for k in ks:
-                    w = _timed(lambda: model.predict_world(inputs[k]), dev)
-                    f = _timed(lambda: model(inputs[k]), dev)
-                    if round_ >= warmup:
-                        world[k].append(w)
-                        forward[k].append(f)
-        medians = {k: (statistics.median(forward[k]), statistics.median(world[k])) for k in ks}
+        with autocast:
+            medians = time_candidate_counts(model, inputs, dev, iters, warmup)
         for k in ks:
             yield {"bench": "model_latency", **common, "precision": precision, "K": k, "iters": iters,
                    "forward_ms": round(medians[k][0], 3), "world_ms": round(medians[k][1], 3)}

@@ -32,7 +32,6 @@ risk-only checkpoints (``visual = "none"``) are supported: a request names no vi
 from __future__ import annotations
 
 import json
-import statistics
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,7 +43,7 @@ from torch import Tensor
 
 from riskprep.evaluate import PROTOCOLS, EvalSet, load_eval_set, score
 from riskprep.store import RiskCache
-from riskworld_model.bench import _timed, device_name
+from riskworld_model.bench import _timed, device_name, time_candidate_counts
 from riskworld_model.checkpoint import load_model
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.losses import to_world
@@ -298,10 +297,6 @@ def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
     return candidates[:, index % k0] + shift
 
 
-def _median_ms(fn, device: torch.device, iters: int) -> float:
-    return statistics.median(_timed(fn, device) for _ in range(iters))
-
-
 def measure_fps(model: RiskWorld, dataset: RiskCacheDataset, device: str, variant: str, risk_features: str,
                 n: int = FPS_SAMPLES, warmup: int = TIMING_WARMUP) -> dict[str, Any]:
     """Samples per second of the full forward at batch 1 over the first ``n`` samples, inputs on the
@@ -318,16 +313,11 @@ def measure_fps(model: RiskWorld, dataset: RiskCacheDataset, device: str, varian
 def measure_scalability(model: RiskWorld, inputs: dict[str, Tensor], device: str, ks: tuple[int, ...] = SCALING_KS,
                         iters: int = TIMING_ITERS, warmup: int = TIMING_WARMUP) -> dict[str, Any]:
     """Median batch-1 milliseconds of the forward and of the shared world prediction per K
-    (candidates from `repeat_candidates`), and the K = max / K = min ratios."""
-    dev = torch.device(device)
+    (candidates from `repeat_candidates`; `riskworld_model.bench.time_candidate_counts`), and the
+    K = max / K = min ratios."""
     per_k = {k: {**inputs, "candidates": repeat_candidates(inputs["candidates"], k)} for k in ks}
-    rows = []
-    with torch.inference_mode():
-        for k in ks:
-            for _ in range(warmup):
-                model(per_k[k])
-            rows.append({"K": k, "forward_ms": _median_ms(lambda: model(per_k[k]), dev, iters),
-                         "world_ms": _median_ms(lambda: model.predict_world(per_k[k]), dev, iters)})
+    medians = time_candidate_counts(model, per_k, torch.device(device), iters, warmup)
+    rows = [{"K": k, "forward_ms": medians[k][0], "world_ms": medians[k][1]} for k in ks]
     lo, hi = rows[0], rows[-1]
     return {"rows": rows, "iters": iters, "warmup": warmup, "batch": 1,
             "forward_ratio": hi["forward_ms"] / lo["forward_ms"], "world_ratio": hi["world_ms"] / lo["world_ms"]}

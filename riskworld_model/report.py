@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from riskprep.render import _axes_grid, draw_ego, render_channels
+from riskprep.render import axes_grid, draw_ego, render_channels
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Grid
 
@@ -83,7 +83,7 @@ def _save(plt, fig, out: Path) -> Path:
 
 def plan_figure(samples: list[FigureSample], spec: CacheSpec, out: str | Path) -> Path:
     """Candidates, the selected one, the CSR anchor and GT over map and occupancy, one panel per sample."""
-    plt, fig, axes = _axes_grid(len(samples), cols=min(3, len(samples)), size=4.2)
+    plt, fig, axes = axes_grid(len(samples), cols=min(3, len(samples)), size=4.2)
     drivable = spec.channels.map.index("drivable_area") if "drivable_area" in spec.channels.map else None
     for ax, s in zip(axes, samples):
         occupied = s.occupancy[0] > 0
@@ -108,7 +108,7 @@ def evolution_figure(sample: FigureSample, world: Grid, spec: CacheSpec, out: st
     """The predicted occupancy O_1..O_T on the world grid with the GT outlined and the planned path, one
     panel per step."""
     steps = sample.predicted.shape[0] - 1
-    plt, fig, axes = _axes_grid(steps, cols=min(3, steps), size=3.4)
+    plt, fig, axes = axes_grid(steps, cols=min(3, steps), size=3.4)
     path = sample.candidates[sample.selected]
     mappable = None
     for t, ax in enumerate(axes, start=1):

@@ -21,7 +21,6 @@ Why the devkit oracle needs tolerances (and the shapely one does not):
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -29,7 +28,7 @@ import shapely
 
 from riskprep.fields import VEHICLE, EgoPose, FieldRasterizer, MapContext, frame_channels, motion_raw, occupancy_raw
 from riskprep.geometry import box_corners_xy
-from riskprep.maps import MapIndex, rasterize_map
+from riskprep.maps import MapIndex, devkit_patch, rasterize_map
 from riskprep.raster.grid import RasterGrid
 from riskprep.sources import open_logs
 from riskprep.spec import LINE_LAYERS, MAP_LAYERS, POLYGON_LAYERS, load_spec
@@ -138,23 +137,6 @@ def devkit_line_patch(monkeypatch):
     monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(mask_for_lines))
 
 
-def _devkit_patch(frame):
-    """patch_box, patch_angle (deg) of our grid for NuScenesMap.get_map_mask.
-
-    cv2 puts pixel k's centre at the integer coordinate k, i.e. the devkit's pixel k stands for the
-    patch coordinate k * res, whereas our cell k stands for (k + 0.5) * res. Shifting the patch
-    centre by half a cell along both patch axes makes both pixel grids sample the same points.
-    """
-    a = frame.rotation[:2, :2]
-    inv = np.linalg.inv(a)
-    half = 0.5 * GRID.res
-    local = np.array([(GRID.x_min + GRID.x_max) / 2 + half, (GRID.y_min + GRID.y_max) / 2 + half])
-    centre = inv @ (local - frame.translation[:2])
-    ex = inv @ np.array([1.0, 0.0])
-    angle = math.degrees(math.atan2(ex[1], ex[0]))
-    return (centre[0], centre[1], GRID.y_max - GRID.y_min, GRID.x_max - GRID.x_min), angle
-
-
 def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
     from nuscenes.map_expansion.map_api import NuScenesMap
 
@@ -169,7 +151,7 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
             index[loc] = MapIndex(logs.map_table(loc))
         frame = planning_frame(logs, row)
         ours = rasterize_map(index[loc], frame, GRID, SPEC)
-        patch, angle = _devkit_patch(frame)
+        patch, angle = devkit_patch(frame, GRID)
         masks = maps[loc].get_map_mask(patch, angle, devkit_layers, canvas_size=(GRID.height, GRID.width))
         devkit = {m: masks[k][::-1] > 0 for k, m in enumerate(devkit_layers)}  # devkit row 0 = rear edge
         drv = devkit["drivable_area"]
