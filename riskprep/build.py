@@ -101,11 +101,12 @@ class BuildSummary:
     unit_seconds: float = 0.0  # the parallel stage alone (work units), without start-up and the final writes
 
     def format(self) -> str:
-        rate = self.built and (self.samples * self.built / max(self.shards, 1)) / max(self.seconds, 1e-9)
+        built_samples = self.samples * self.built / max(self.shards, 1)  # shards are equal but the last
+        rate = built_samples / max(self.unit_seconds, 1e-9) if self.built else 0.0
         return (f"cache: {self.cache}\n"
                 f"samples: {self.samples} ({', '.join(f'{k}={v}' for k, v in self.per_split.items())}), "
                 f"shards: {self.shards} (built {self.built}, already done {self.skipped})\n"
-                f"time: {self.seconds:.1f} s ({rate:.1f} samples/s), size: {self.bytes / 2**20:.1f} MiB "
+                f"time: {self.seconds:.1f} s ({rate:.1f} samples/s in the work units), size: {self.bytes / 2**20:.1f} MiB "
                 f"({self.bytes / max(self.samples, 1) / 1024:.1f} KiB per sample)")
 
 
