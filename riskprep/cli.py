@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from riskprep.commands import Command, run
+from riskprep.commands import Command, print_json_line, run
 
 
 def _blocks(text: str) -> tuple[int, int]:
@@ -190,7 +190,10 @@ def _run_eval_plan(args: argparse.Namespace) -> int:
     from riskprep.evaluate import evaluate_predictions, format_result
 
     result = evaluate_predictions(args.cache, args.pred, args.protocol, None if args.split == "all" else args.split)
-    print(json.dumps({k: result[k] for k in ("protocol", "n_samples", "L2", "CR")}) if args.json else format_result(result))
+    if args.json:
+        print_json_line({k: result[k] for k in ("protocol", "n_samples", "L2", "CR")})
+    else:
+        print(format_result(result))
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Callable
 
@@ -29,3 +30,10 @@ def run(prog: str, description: str, commands: dict[str, Command], argv: list[st
     except (FileNotFoundError, KeyError, ValueError, RuntimeError) as exc:
         print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
         return 1
+
+
+def print_json_line(obj: object) -> None:
+    """Print ``obj`` as one JSON line in a single write, so that lines from parallel processes
+    sharing one stdout (torchrun ranks, say) never interleave, buffered or not."""
+    sys.stdout.write(json.dumps(obj) + "\n")
+    sys.stdout.flush()

@@ -7,11 +7,10 @@ one entry and two small functions.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from riskprep.commands import Command, run
+from riskprep.commands import Command, print_json_line, run
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -50,7 +49,7 @@ def _run_bench(args: argparse.Namespace) -> int:
     spec = CacheSpec() if args.spec is None else load_spec(args.spec)
     precisions = tuple(p.strip() for p in args.precisions.split(",") if p.strip())
     for line in bench_model(spec, args.size, args.device, args.ks, args.iters, args.warmup, precisions, args.seed):
-        print(json.dumps(line), flush=True)
+        print_json_line(line)
     return 0
 
 
@@ -81,7 +80,7 @@ def _run_train(args: argparse.Namespace) -> int:
                                 batch=args.batch, lr=args.lr, size=args.size, seed=args.seed, workers=args.workers,
                                 device=args.device, ckpt_every=args.ckpt_every, resume=args.resume,
                                 progress=not args.no_progress))
-    print(json.dumps(summary))
+    print_json_line(summary)
     return 0
 
 
@@ -111,7 +110,10 @@ def _run_eval(args: argparse.Namespace) -> int:
         cache=args.cache, ckpt=str(args.ckpt), split=args.split, variant=args.variant,
         risk_features=args.risk_features, protocol=args.protocol, ablations=not args.no_ablations,
         batch=args.batch, device=args.device, out=str(args.out) if args.out else None))
-    print(json.dumps(report) if args.json else format_report(report))
+    if args.json:
+        print_json_line(report)
+    else:
+        print(format_report(report))
     return 0
 
 
