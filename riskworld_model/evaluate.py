@@ -15,7 +15,8 @@ and with ``ablations``:
 * ``temporal_order``: 3 s incoming-cell AUPRC with chronological vs shuffled history (the
   current frame fixed, earlier frames permuted per sample by a seeded derangement), and the
   paired-bootstrap 95 % CI of the difference (None where no incoming cell is positive);
-* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24.
+* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24;
+* ``pri``: why PRI did or did not replace the anchor in the main pass (`pri_diagnostics`).
 
 Incoming cells (temporal order): the GT ``occ`` of the risk grid is max-pooled to the world grid by
 ``feature_stride`` (`riskworld_model.losses.to_world`); over the samples with a complete future,
@@ -46,13 +47,14 @@ from riskprep.store import RiskCache
 from riskworld_model.bench import _timed, device_name, time_candidate_counts
 from riskworld_model.checkpoint import load_model
 from riskworld_model.data import RiskCacheDataset, collate
-from riskworld_model.losses import to_world
+from riskworld_model.losses import collision_label_mask, to_world
 from riskworld_model.model import RISK_FEATURES, VARIANTS, RiskWorld, parameter_counts
 from riskworld_model.report import FigureSample, write_figures
 from riskworld_model.train import INPUTS
 
-EVAL_FIELDS = INPUTS + ("cand_err", "occ")
-"""Cache arrays an evaluation pass reads (the inputs, the oracle's errors, the GT occupancy)."""
+EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
+"""Cache arrays an evaluation pass reads (the inputs, the oracle's errors, the GT occupancy, the
+collision labels of the PRI diagnostics)."""
 
 HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
 """Inputs with a history axis (oldest frame first) and its position."""
@@ -110,6 +112,13 @@ class Inference:
         candidates: (N, K, T, 3) float32 x, y (m), heading (rad).
         pred_last: (N, H_w, W_w) float32 predicted occupancy O_T on the world grid.
         gt_first, gt_last: (N, H_w, W_w) bool GT occupancy at t = 0 and T pooled to the world grid.
+        triggered: (N,) bool, the trigger rule fired for the anchor.
+        alternative: (N,) bool, some k != k_C satisfies eq:replacement_constraints.
+        anchor_corrected: (N,) bool, the anchor's correction b is positive at some step.
+        anchor_increase: (N, J) float32 r^F - r^C of the anchor per risk component.
+        anchor_labelled: (N, T) bool, the anchor's collision label is valid at that step.
+        anchor_collides: (N, T) bool GT collision label of the anchor (False where not labelled).
+        anchor_rho_future, anchor_rho_persistence: (N, T) float32 rho^F, rho^C of the anchor.
     """
 
     rows: np.ndarray
@@ -121,6 +130,14 @@ class Inference:
     pred_last: np.ndarray
     gt_first: np.ndarray
     gt_last: np.ndarray
+    triggered: np.ndarray
+    alternative: np.ndarray
+    anchor_corrected: np.ndarray
+    anchor_increase: np.ndarray
+    anchor_labelled: np.ndarray
+    anchor_collides: np.ndarray
+    anchor_rho_future: np.ndarray
+    anchor_rho_persistence: np.ndarray
 
     def paths(self, choice: np.ndarray) -> np.ndarray:
         """(N, T, 2) float64 x, y of the candidate ``choice`` (N,) of every sample."""
@@ -192,11 +209,18 @@ def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, devic
                 inputs = permute_history(inputs, order)
             out = model(inputs, variant, risk_features)
             gt = to_world(b["occ"][:, [0, -1]], model.config, "max") > 0
+            at = torch.arange(len(b), device=out["anchor"].device), out["anchor"]
             values = {
                 "rows": b["row"], "selected": out["selected"], "anchor": out["anchor"],
                 "bcs_choice": out["bcs_choice"], "oracle": b["cand_err"][..., -1].argmin(-1),
                 "candidates": b["candidates"], "pred_last": out["occ"][:, -1].float(),
                 "gt_first": gt[:, 0], "gt_last": gt[:, 1],
+                "triggered": out["triggered"], "alternative": out["eligible"].any(-1),
+                "anchor_corrected": (out["correction"][at] > 0).any(-1),
+                "anchor_increase": (out["risk_future"] - out["risk_csr"])[at],
+                "anchor_labelled": collision_label_mask(b)[at],
+                "anchor_collides": (b["cand_coll"].bool() & collision_label_mask(b))[at],
+                "anchor_rho_future": out["rho_future"][at], "anchor_rho_persistence": out["rho_persistence"][at],
             }
             for k, v in values.items():
                 parts[k].append(v.cpu().numpy())
@@ -285,6 +309,36 @@ def temporal_order(chronological: Inference, shuffled: Inference, keep: np.ndarr
 
 
 # ------------------------------------------------------------------------------------- timings
+
+
+def _share(flags: np.ndarray) -> float | None:
+    return float(flags.mean()) if flags.size else None
+
+
+def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
+    """Why PRI did or did not replace the CSR anchor in a pass (shares are of all samples unless named).
+
+    ``triggered``: the trigger rule fired; ``replaced``: it fired and some alternative was eligible
+    (the selection then differs from the anchor); ``anchor_corrected``: b > 0 at some anchor step;
+    ``anchor_increase_mean`` / ``_max``: max_j (r^F - r^C) of the anchor over the samples, to set
+    against the margin eta; ``anchor_collides``: the anchor's GT collision label is set at some step,
+    and ``triggered_when_colliding`` the trigger share among those samples; ``rho`` the mean rho^F
+    and rho^C of the anchor over its labelled steps that collide and those that do not (PRI can
+    only raise the risk where the forecast occupancy exceeds the persistence one).
+    """
+    hit = r.anchor_collides.any(1)
+    increase = r.anchor_increase.max(1)
+    free = r.anchor_labelled & ~r.anchor_collides
+    rho = {name: {"steps": int(m.sum()), "future": _share(r.anchor_rho_future[m]),
+                  "persistence": _share(r.anchor_rho_persistence[m])}
+           for name, m in (("colliding", r.anchor_collides), ("free", free))}
+    return {
+        "n_samples": len(r.rows), "margin": margin,
+        "triggered": _share(r.triggered), "alternative": _share(r.alternative),
+        "replaced": _share(r.triggered & r.alternative), "anchor_corrected": _share(r.anchor_corrected),
+        "anchor_increase_mean": float(increase.mean()), "anchor_increase_max": float(increase.max()),
+        "anchor_collides": _share(hit), "triggered_when_colliding": _share(r.triggered[hit]), "rho": rho,
+    }
 
 
 def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
@@ -434,6 +488,7 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     if req.ablations:
         report["risk_features"] = [passes.row("full", rf) for rf in RISK_FEATURES]
         report["variants"] = [passes.row(v) for v in ("csr", "no_transport", "full")]
+        report["pri"] = pri_diagnostics(main, model.config.risk_margin)
         report["temporal_order"] = temporal_order(passes.run("full"), passes.run("full", shuffled_history=True),
                                                   np.flatnonzero(es.mask.all(1)), req.seed)
         first = dataset.__getitems__([0]).to(dev).data
@@ -487,6 +542,7 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                        + [f"CR {h}" for h in HORIZONS],
                        [[r["variant"], *ABLATION_MARKS[r["variant"]], _f(r["L2"]["avg"])]
                         + [_f(r["CR"][h]) for h in HORIZONS] for r in report["variants"]], ""))
+        tables.append(_pri_table(report["pri"]))
         t = report["temporal_order"]
         tables.append(("Temporal order: 3 s incoming-cell AUPRC", ["history", "AUPRC"],
                        [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],
@@ -501,6 +557,21 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                        f"world x{_f(s['world_ratio'])}; medians of {s['iters']} calls on {s['device']} "
                        f"({s['device_name']})"))
     return tables
+
+
+def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
+    rho = d["rho"]
+    rows = [["trigger fires", _f(d["triggered"])], ["an alternative is eligible", _f(d["alternative"])],
+            ["replaced (both)", _f(d["replaced"])], ["anchor correction b > 0 at some step", _f(d["anchor_corrected"])],
+            ["anchor max_j (r^F - r^C), mean / max", f"{_f(d['anchor_increase_mean'], 4)} / "
+                                                    f"{_f(d['anchor_increase_max'], 4)} (eta {d['margin']})"],
+            ["anchor collides (GT labels)", _f(d["anchor_collides"])],
+            ["trigger fires when the anchor collides", _f(d["triggered_when_colliding"])]]
+    rows += [[f"anchor rho^F / rho^C, {name} steps (n = {v['steps']})", f"{_f(v['future'])} / {_f(v['persistence'])}"]
+             for name, v in rho.items()]
+    return ("PRI diagnostics (main pass)", ["quantity", "value"], rows,
+            f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its forecast occupancy "
+            "rho^F exceeds the persistence rho^C")
 
 
 def _identity_lines(report: dict[str, Any]) -> list[str]:

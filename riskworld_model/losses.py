@@ -93,7 +93,7 @@ def _balanced_bce(logits: Tensor, y: Tensor, mask: Tensor) -> Tensor:
     return torch.stack(terms).mean() if terms else loss.sum() * 0.0
 
 
-def _step_mask(batch) -> Tensor:
+def collision_label_mask(batch) -> Tensor:
     """(B, K, T) validity of collision labels: a labelled candidate step of an existing keyframe."""
     return batch["cand_coll_mask"].bool() & batch["ego_fut_mask"].bool()[:, None, :]
 
@@ -114,7 +114,7 @@ def expert_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple
 def scorer_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
     """Fusion and current-world scoring: collision BCE (BCS, CSR) and prefix-error smooth-L1."""
     y = batch["cand_coll"].float()
-    m = _step_mask(batch)
+    m = collision_label_mask(batch)
     hm = _horizon_mask(batch, config)[:, None, :]
     parts = {
         "bcs_bce": masked_mean(F.binary_cross_entropy_with_logits(out["bcs_logits"], y, reduction="none"), m),
@@ -141,7 +141,7 @@ def evolution_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tu
     source = _balanced_bce(out["source_logits"], to_world(batch["source"].float(), config, "max"), steps)
     sink = _balanced_bce(out["sink_logits"], to_world(batch["sink"].float(), config, "max"), steps)
     y = batch["cand_coll"].float()
-    pri = masked_mean(_bce_prob(out["p_future"], y), _step_mask(batch))
+    pri = masked_mean(_bce_prob(out["p_future"], y), collision_label_mask(batch))
     parts = {"occ0_bce": occ0, "occ_bce": occ_t, "flow_l1": flow, "source_bce": source, "sink_bce": sink,
              "pri_bce": pri}
     return sum(parts.values()), _logged(parts)
@@ -180,7 +180,7 @@ def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
     * <b^2>: the mean squared correction over valid candidate steps.
     """
     p, y = out["p_future"], batch["cand_coll"].float()
-    m = _step_mask(batch)
+    m = collision_label_mask(batch)
     full = batch["ego_fut_mask"].bool().all(dim=1)  # (B,)
     r = out["risk_future"]  # (B, K, J)
     bce = masked_mean(_bce_prob(p, y), m)

@@ -27,6 +27,7 @@ from riskworld_model.evaluate import (
     evaluate_checkpoint,
     format_report,
     permute_history,
+    pri_diagnostics,
     repeat_candidates,
     run_inference,
     temporal_order,
@@ -110,12 +111,39 @@ def test_average_precision_matches_sklearn_with_ties_and_weights():
     assert np.isnan(RankedCells.rank(np.zeros(3, bool), np.arange(3.0), np.zeros(3, int)).average_precision())
 
 
-def _inference(pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray) -> Inference:
+def _inference(pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray, **pri: np.ndarray) -> Inference:
     n = len(pred_last)
-    zeros = np.zeros(n, np.int64)
+    zeros, flags, steps = np.zeros(n, np.int64), np.zeros(n, bool), np.zeros((n, 6), bool)
+    fields = dict(triggered=flags, alternative=flags, anchor_corrected=flags, anchor_increase=np.zeros((n, 4), np.float32),
+                  anchor_labelled=steps, anchor_collides=steps, anchor_rho_future=np.zeros((n, 6), np.float32),
+                  anchor_rho_persistence=np.zeros((n, 6), np.float32))
     return Inference(rows=np.arange(n), selected=zeros, anchor=zeros, bcs_choice=zeros, oracle=zeros,
                      candidates=np.zeros((n, 1, 6, 3), np.float32), pred_last=pred_last, gt_first=gt_first,
-                     gt_last=gt_last)
+                     gt_last=gt_last, **{**fields, **pri})
+
+
+def test_pri_diagnostics_by_hand():
+    empty = np.zeros((4, 2, 2))
+    labelled = np.array([[1, 1, 1, 1, 0, 0]] * 4, bool)  # the last two steps have no label
+    collides = np.zeros((4, 6), bool)
+    collides[1, 3] = collides[2, 2] = collides[2, 3] = True
+    rho_f = np.tile(np.arange(6, dtype=np.float32) / 10, (4, 1))  # 0.0 .. 0.5 by step
+    rho_c = np.full((4, 6), 0.2, np.float32)
+    increase = np.array([[0, 0, 0, 0.01], [0, 0.03, 0, 0], [0, 0, 0, 0], [-0.01, 0, 0, 0.005]], np.float32)
+    d = pri_diagnostics(_inference(empty, empty > 0, empty > 0, triggered=np.array([0, 1, 1, 0], bool),
+                                   alternative=np.array([1, 1, 0, 0], bool), anchor_corrected=np.array([1, 1, 1, 0], bool),
+                                   anchor_increase=increase, anchor_labelled=labelled, anchor_collides=collides,
+                                   anchor_rho_future=rho_f, anchor_rho_persistence=rho_c), margin=0.02)
+    assert d["n_samples"] == 4 and d["margin"] == 0.02
+    assert (d["triggered"], d["alternative"], d["replaced"], d["anchor_corrected"]) == (0.5, 0.5, 0.25, 0.75)
+    assert d["anchor_increase_mean"] == pytest.approx((0.01 + 0.03 + 0 + 0.005) / 4)
+    assert d["anchor_increase_max"] == pytest.approx(0.03)
+    assert d["anchor_collides"] == 0.5 and d["triggered_when_colliding"] == 1.0  # samples 1 and 2
+    assert d["rho"]["colliding"] == {"steps": 3, "future": pytest.approx((0.3 + 0.2 + 0.3) / 3),
+                                     "persistence": pytest.approx(0.2)}
+    # free labelled steps: 4 per sample over steps 0..3, minus the three colliding ones
+    assert d["rho"]["free"]["steps"] == 13
+    assert d["rho"]["free"]["future"] == pytest.approx((4 * (0 + 0.1 + 0.2 + 0.3) - 0.8) / 13)
 
 
 def test_temporal_order_scores_incoming_cells_only():
@@ -184,6 +212,10 @@ def test_report_files_and_tables(toy_cache, full):
     for name in report["figures"]:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
     assert "Table III: PRI and flow transport" in format_report(report)
+    full_row = next(r for r in report["variants"] if r["variant"] == "full")
+    assert report["pri"]["replaced"] == full_row["replaced"]  # the diagnostics agree with the selections
+    assert report["pri"]["n_samples"] == report["cache"]["n_split_samples"]
+    assert "| trigger fires |" in md
 
 
 def test_cli_eval(toy_cache, ckpt, capsys):
