@@ -16,7 +16,11 @@ from shapely.ops import unary_union
 from riskprep.synthetic import SynthConfig, write_dataroot
 from riskprep.synthetic.config import LOCATIONS
 from riskprep.synthetic.dataroot import generate
-from riskprep.synthetic.scenario import EGO_CENTRE_AHEAD, EGO_SIZE
+from riskprep.synthetic.config import SIM_DT
+from riskprep.synthetic.scenario import EGO_CENTRE_AHEAD, EGO_SIZE, plan_index, scene_plans, simulate_scene
+from riskprep.synthetic.tables import split_scene_names
+from riskprep.synthetic.town import build_town
+from riskprep.synthetic.traffic import MAX_DECEL
 
 VERSION = "v1.0-trainval"
 DEFAULT = SynthConfig()
@@ -315,6 +319,30 @@ def test_box_overlap_matches_shapely():
     boxes = box_corners_xy(centres, length, width, yaw)
     want = np.array([Polygon(ego).intersects(Polygon(b)) for b in boxes])
     assert 50 < want.sum() < 350 and np.array_equal(boxes_overlap(ego, boxes), want)
+
+
+def test_each_split_spreads_over_the_plans(nusc):
+    # 6 train scenes take plans 0, 1, 2, 4, 5, 6 (j * 8 // 6); 2 val scenes plans 0 and 4
+    assert [plan_index(0, j, 6) for j in range(6)] == [0, 1, 2, 4, 5, 6]
+    assert [plan_index(0, j, 12) for j in range(12)] == [0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3]  # cycles from 8 on
+    assert plan_index(3, 1, 2) == 7
+    from nuscenes.utils.splits import create_splits_scenes
+
+    val = set(create_splits_scenes()["val"])
+    val_plans = [s["description"].split("(")[1].split(")")[0] for s in nusc.scene if s["name"] in val]
+    assert val_plans == ["left on green", "jaywalker ahead"]
+
+
+def test_no_vehicle_brakes_beyond_the_emergency_limit():
+    # The no-collision clamp of the car-following model must never have to bite: merges wait at
+    # the line, lane changes need room, jaywalkers do not step out in front of a car that cannot stop.
+    town = build_town(DEFAULT)
+    plans = scene_plans([split for _, split in split_scene_names(DEFAULT)], DEFAULT.seed)
+    for i, plan in enumerate(plans):
+        tracks = simulate_scene(town, DEFAULT, i, plan)
+        vehicles = np.array([k == "vehicle" for k in tracks.kinds])
+        decel = -np.diff(tracks.speed[:, vehicles], axis=0) / SIM_DT
+        assert np.nanmax(decel) <= MAX_DECEL + 1e-9, f"scene {i}: {np.nanmax(decel):.1f} m/s^2"
 
 
 def test_risk_summary(synth):

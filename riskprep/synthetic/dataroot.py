@@ -25,7 +25,7 @@ import numpy as np
 from .annotate import annotate_scene
 from .config import LOCATIONS, SynthConfig
 from .mapexp import stub_map, town_map
-from .scenario import PLANS, simulate_scene
+from .scenario import PLANS, scene_plans, simulate_scene
 from .standard import attribute_records, category_records, visibility_records
 from .tables import (
     LIDAR_SENSOR_TOKEN, SCENE_GAP_S, SCENES_PER_LOG, Tables, keyframe_timestamps, lidar_calibration, split_scene_names,
@@ -102,6 +102,7 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
     town = build_town(config)
     town_obj = town_map(town, config.location)
     names = split_scene_names(config)
+    plans_of = scene_plans([split for _, split in names], config.seed)
     tables = Tables()
     rng = np.random.default_rng([config.seed, 104729])
     logs: list[tuple[str, int, str]] = []
@@ -114,7 +115,7 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
         start = log[1] + (i % SCENES_PER_LOG) * SCENE_GAP_S * 1_000_000
         timestamps = keyframe_timestamps(start, rng)
         calibration = lidar_calibration(rng)
-        tracks = simulate_scene(town, config, i)
+        tracks = simulate_scene(town, config, i, plans_of[i])
         times_s = (np.array(timestamps) - timestamps[0]) * 1e-6
         ann = annotate_scene(tracks, times_s, np.array(calibration[0][:2]), config.annotation_range_m,
                              np.random.default_rng([config.seed, i, 15485863]))

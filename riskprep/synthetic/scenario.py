@@ -1,8 +1,12 @@
 """One 20 s scene: the ego's plan and route, the actors around it, and their simulated tracks.
 
-Scene ``i`` follows plan ``PLANS[(i + seed) % len(PLANS)]``, so any ``len(PLANS)`` consecutive
-scenes cover every plan: the ego turns left and right, goes straight, starts from standstill,
-stops behind a queue at a red light and brakes for a jaywalker. The plan fixes the ego's
+Each split draws its plans on its own (`plan_index`): the ``j``-th of its ``n`` scenes follows
+``PLANS[(seed + j) % len(PLANS)]`` once ``n >= len(PLANS)`` (any ``len(PLANS)`` consecutive scenes
+of the split cover every plan), and ``PLANS[(seed + j * len(PLANS) // n) % len(PLANS)]`` below
+that, so that a small val split spreads over the list (4 val scenes: a left turn, a stop behind a
+queue, a jaywalker and the cut-ins) instead of repeating whatever plans its scene positions hit.
+Over the plans the ego turns left and right, goes straight, starts from standstill, stops behind
+a queue at a red light and brakes for a jaywalker. The plan fixes the ego's
 manoeuvre at its first intersection, its lane, start distance and speed, and when that
 approach turns green; the rest emerges from the simulation.
 
@@ -14,6 +18,8 @@ bicycles, pedestrians on walkways and crosswalks, and jaywalkers. ``density`` sc
 """
 
 from __future__ import annotations
+
+from collections import Counter
 
 import math
 from dataclasses import dataclass, replace
@@ -137,10 +143,10 @@ class _Static:
 class _Builder:
     """Places the actors of one scene and runs the simulations."""
 
-    def __init__(self, town: Town, config: SynthConfig, index: int, rng: np.random.Generator) -> None:
+    def __init__(self, town: Town, config: SynthConfig, plan: Plan, rng: np.random.Generator) -> None:
         self.town, self.rng = town, rng
         self.density = config.density
-        self.plan = PLANS[(index + config.seed) % len(PLANS)]
+        self.plan = plan
         self.times = np.arange(SIM_STEPS) * SIM_DT
         self.statics: list[_Static] = []
 
@@ -618,7 +624,26 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def simulate_scene(town: Town, config: SynthConfig, index: int) -> SceneTracks:
-    """Plan, populate and simulate scene ``index`` (deterministic in ``config.seed`` and ``index``)."""
+def plan_index(seed: int, ordinal: int, split_scenes: int) -> int:
+    """Index into `PLANS` of the ``ordinal``-th of the ``split_scenes`` scenes of a split."""
+    n = len(PLANS)
+    step = ordinal if split_scenes >= n else ordinal * n // split_scenes
+    return (seed + step) % n
+
+
+def scene_plans(splits: list[str], seed: int) -> list[Plan]:
+    """The plan of every scene from the split of every scene (`plan_index` within each split)."""
+    sizes = Counter(splits)
+    seen: Counter = Counter()
+    plans = []
+    for split in splits:
+        plans.append(PLANS[plan_index(seed, seen[split], sizes[split])])
+        seen[split] += 1
+    return plans
+
+
+def simulate_scene(town: Town, config: SynthConfig, index: int, plan: Plan) -> SceneTracks:
+    """Populate and simulate scene ``index`` under ``plan`` (deterministic in ``config.seed``,
+    ``index`` and the plan)."""
     rng = np.random.default_rng([config.seed, index, 7919])
-    return _Builder(town, config, index, rng).build()
+    return _Builder(town, config, plan, rng).build()

@@ -50,6 +50,11 @@ AMBER_DECEL = 3.5
 """Drivers stop at amber if they can with this deceleration, m/s^2."""
 TURN_APPROACH_DECEL = 2.0
 """Deceleration drivers plan with toward the turning speed of a coming connector, m/s^2."""
+LC_START_CLEAR = 20.0
+"""No lane change while the vehicle's rear is this close to its link's start, m: followers on
+the connector behind are not yet on the target lane."""
+LC_SAFE_DECEL = 3.0
+"""A lane changer needs room to match its new leader's speed at this deceleration, m/s^2."""
 LANE_CHANGE_S = 3.0
 """Shortest duration of a lane change, s (cut-ins are faster)."""
 CUT_IN_S = 2.2
@@ -66,6 +71,8 @@ TRACK_GAP = 8.0
 """Where a cutter next to the ego settles before cutting in: gap ahead of the ego's front, m."""
 PED_CORRIDOR = 2.8
 """Lateral distance from a lane's centre within which a pedestrian blocks that lane, m."""
+JAY_YIELD_DECEL = 4.0
+"""A jaywalker steps out only if every vehicle it would block can stop at this deceleration, m/s^2."""
 PED_MARGIN = 1.5
 """Extra distance drivers keep to a pedestrian, m."""
 MOVE_WEIGHTS = {"straight": 0.55, "right": 0.25, "left": 0.20}
@@ -227,6 +234,7 @@ class TrafficSim:
         self.p_node = np.array([p.node for p in paths])
         self.p_heading = np.array([town.links[p.link].heading if p.link >= 0 else -1 for p in paths])
         self.p_conn = self.p_link < 0
+        self.p_exit = np.array([p.successors[0] if p.link < 0 and p.successors else -1 for p in paths])
         approach = (self.p_link >= 0) & (self.p_node >= 0)
         self.p_stop = np.where(approach, self.p_len - (STOP_LINE[0] - BOX), np.inf)
         self.siblings = {p.index: tuple(q for q in paths[p.predecessors[0]].successors if q != p.index)
@@ -362,7 +370,8 @@ class TrafficSim:
 
         A jaywalker starts when its trigger fires (the ego about to reach the crossing point, or
         the start time) and no vehicle stands on its crossing line; it pauses while a vehicle
-        body is right in its way. The walkers on the road are collected as (road, road_s, u, du)
+        body is right in its way or a vehicle in a lane it is about to block could not stop
+        (`_can_yield`). The walkers on the road are collected as (road, road_s, u, du)
         for the obstacle entries."""
         out = np.full((4, len(self.jaywalkers)), np.nan)
         on_road = np.zeros(len(self.jaywalkers), dtype=bool)
@@ -378,8 +387,9 @@ class TrafficSim:
                     go = c["path"][0] == jw.ego_path and 0 < gap < v * v / (2 * 3.0) + 2.0 * v + 6.0
                 else:
                     go = t >= jw.t_start
-                self._jay_started[j] = go and self._clear(jw, u, direction, 2.0)
-            moving = self._jay_started[j] and direction * (jw.u_to - u) > 0 and self._clear(jw, u, direction, 0.3)
+                self._jay_started[j] = go and self._clear(jw, u, direction, 2.0) and self._can_yield(jw, u, direction)
+            moving = (self._jay_started[j] and direction * (jw.u_to - u) > 0 and self._clear(jw, u, direction, 0.3)
+                      and self._can_yield(jw, u, direction))
             r = self.town.roads[jw.road]
             ux, uy = HEADINGS[r.heading]
             out[:, j] = (r.start[0] + jw.road_s * ux - u * uy, r.start[1] + jw.road_s * uy + u * ux,
@@ -391,19 +401,41 @@ class TrafficSim:
                 self._jay_u[j] = u + direction * min(jw.speed * self.dt, abs(jw.u_to - u))
         return out, on_road
 
-    def _clear(self, jw: Jaywalker, u: float, direction: float, margin: float) -> bool:
-        """No vehicle body within ``margin`` (m, along the road) of the jaywalker's line in the
-        next metre of its walk (people do not walk into the side of a car)."""
+    def _road_vehicles(self, jw: Jaywalker) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vehicles on the jaywalker's road off the connectors: ids, their canonical lateral
+        positions (m) and the along-lane position of the jaywalker's line on their lane (m)."""
         c = self._cols
         n = len(self.vehicles)
         ids = np.nonzero(c["alive"][:n] & (self.p_link[c["path"][:n]] // 2 == jw.road)
                          & ~self.p_conn[c["path"][:n]])[0]
-        if not len(ids):
-            return True
         sign = np.where(self.p_link[c["path"][ids]] % 2 == 0, 1.0, -1.0)  # forward link of the road or not
         s_cross = np.where(sign > 0, jw.road_s, self.town.roads[jw.road].length - jw.road_s)
-        centre = sign * (np.array([lane_offset(int(k)) for k in self.p_lane[c["path"][ids]]])
-                         + c["bias"][ids] + c["lat"][ids])  # canonical lateral position
+        centre = sign * (np.array([lane_offset(int(k)) for k in self.p_lane[c["path"][ids]]], dtype=np.float64)
+                         + c["bias"][ids] + c["lat"][ids])
+        return ids, centre, s_cross
+
+    def _can_yield(self, jw: Jaywalker, u: float, direction: float) -> bool:
+        """Every vehicle approaching the line in the lanes the walker blocks on stepping out (the
+        corridor of `_ped_entries`) can stop short of it at `JAY_YIELD_DECEL`: people do not step
+        out in front of a car that cannot stop."""
+        ids, centre, s_cross = self._road_vehicles(jw)
+        if not len(ids):
+            return True
+        c = self._cols
+        d = direction * (centre - u)
+        blocked = np.abs(d) < PED_CORRIDOR + np.where(d > 0, 2.5 * jw.speed + jw.speed * self.dt, 0.0)  # after this step
+        to_line = s_cross - (c["s"][ids] + c["half"][ids]) - (0.5 + PED_MARGIN)
+        v = c["v"][ids]
+        late = (to_line > -2 * c["half"][ids]) & (to_line < v * v / (2 * JAY_YIELD_DECEL) + MIN_GAP)
+        return not bool(np.any(blocked & late))
+
+    def _clear(self, jw: Jaywalker, u: float, direction: float, margin: float) -> bool:
+        """No vehicle body within ``margin`` (m, along the road) of the jaywalker's line in the
+        next metre of its walk (people do not walk into the side of a car)."""
+        ids, centre, s_cross = self._road_vehicles(jw)
+        if not len(ids):
+            return True
+        c = self._cols
         half_w = 1.3  # vehicle half width plus the walker's
         lo, hi = sorted((u, u + direction * 1.0))
         across = (centre + half_w > lo) & (centre - half_w < hi)
@@ -518,9 +550,20 @@ class TrafficSim:
         f, found = ent.first(c["nxt2"][ids][on])
         room = 2 * h[on] + 3.0 + (CROSSWALK[1] - BOX)  # clear of the exit crosswalk
         blocked = found & ent.vehicle[f] & (ent.v[f] < 2.0) & (ent.s[f] - ent.half[f] < room) & (d[on] < 25.0)
-        must = (state == signals.STOP) | ((state == signals.CAUTION) & can_stop) | blocked
+        merging = self._merge_conflicts(c["nxt"][ids][on])
+        must = (state == signals.STOP) | ((state == signals.CAUTION) & can_stop) | blocked | (merging & can_stop)
         out[np.nonzero(on)[0][must]] = np.maximum(d[on][must], 0.05)
         return out
+
+    def _merge_conflicts(self, connectors: np.ndarray) -> np.ndarray:
+        """Whether another connector into the same exit lane as each of ``connectors`` holds a
+        vehicle: a driver who can still stop waits at the line until it has merged."""
+        c = self._cols
+        n = len(self.vehicles)
+        held = np.unique(c["path"][:n][c["alive"][:n] & self.p_conn[c["path"][:n]]])
+        exits = self.p_exit[np.maximum(connectors, 0)]
+        return np.array([(k >= 0) & np.any((self.p_exit[held] == e) & (held != k))
+                         for k, e in zip(connectors, exits)], dtype=bool)
 
     def _step(self, k: int, t: float) -> None:
         c = self._cols
@@ -606,7 +649,8 @@ class TrafficSim:
         s, h, v = c["s"][i], c["half"][i], c["v"][i]
         back, ahead = ent.around(target, s)
         lead_gap = ent.s[ahead] - ent.half[ahead] - (s + h) if ahead >= 0 else np.inf
-        if lead_gap < max(3.0, 0.4 * v):
+        closing = max(0.0, v - ent.v[ahead]) if ahead >= 0 else 0.0
+        if lead_gap < max(3.0, 0.4 * v) + closing ** 2 / (2 * LC_SAFE_DECEL):
             return False, lead_gap
         if back >= 0:
             vf = ent.v[back]
@@ -633,8 +677,8 @@ class TrafficSim:
             if mandatory and c["cut_in"][i]:
                 continue  # a cutter waits for its chance next to the ego (`_cut_ins`) or goes straight
             duration = _lane_change_time(c["v"][i], LANE_CHANGE_S, MAX_SLIP_DEG[0])
-            if rem < max(30.0, c["v"][i] * duration + 10.0):
-                continue
+            if rem < max(30.0, c["v"][i] * duration + 10.0) or c["s"][i] - c["half"][i] < LC_START_CLEAR:
+                continue  # near the link's start, followers still on a connector are not seen
             if not mandatory:
                 _, ahead = ent.around(p, c["s"][i] + 1e-6)
                 if ahead < 0:
@@ -688,6 +732,8 @@ class TrafficSim:
         for i in cutters:
             i = int(i)
             vi, rem = c["v"][i], self.p_len[c["path"][i]] - c["s"][i]
+            if c["s"][i] - c["half"][i] < LC_START_CLEAR:
+                continue  # as in `_lane_changes`: followers on the connector behind are not seen
             if c["path"][i] == ego_p:
                 if c["s"][i] < c["s"][0] and rem > 45.0 and vi > 2.0:
                     side = self.town.links[self.p_link[ego_p]].lanes[1 - self.p_lane[ego_p]]
