@@ -561,9 +561,9 @@ class TrafficSim:
         c = self._cols
         n = len(self.vehicles)
         held = np.unique(c["path"][:n][c["alive"][:n] & self.p_conn[c["path"][:n]]])
-        exits = self.p_exit[np.maximum(connectors, 0)]
-        return np.array([(k >= 0) & np.any((self.p_exit[held] == e) & (held != k))
-                         for k, e in zip(connectors, exits)], dtype=bool)
+        per_exit = np.bincount(self.p_exit[held], minlength=len(self.p_exit))  # held connectors per exit lane
+        others = per_exit[self.p_exit[np.maximum(connectors, 0)]] - np.isin(connectors, held)
+        return (connectors >= 0) & self.p_conn[np.maximum(connectors, 0)] & (others > 0)
 
     def _step(self, k: int, t: float) -> None:
         c = self._cols
