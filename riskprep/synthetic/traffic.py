@@ -9,20 +9,25 @@ Every vehicle (the ego included) drives along `Path` centre lines with a longitu
    lane whose corridor they are in or walking into.
 2. The leader of each vehicle is the nearest entry ahead on its path or, looking ahead
    `LOOKAHEAD` metres, on the next two paths of its route. Red lights (and amber ones the driver
-   can still stop for) and an exit lane queued too close to leave the exit crosswalk clear are a
-   standing leader at the stop line (or at the end of the connector).
+   can still stop for), an exit lane queued too close to leave the exit crosswalk clear, and
+   (for a driver who can still stop) another connector into the same exit lane holding a vehicle
+   are a standing leader at the stop line (or at the end of the connector).
 3. ACC-model acceleration (IDM with the constant-acceleration heuristic) toward the desired
    speed, capped by the turning speed of the coming connector; the advance is clamped so that no
    vehicle's front ever comes within `MIN_GAP` of its leader's rear: followers cannot collide,
-   whatever happens ahead.
+   whatever happens ahead. The rules around it keep the clamp from ever having to bite: no
+   vehicle brakes harder than `MAX_DECEL` (tested).
 4. Lane changes (checked every half second): mandatory when the next movement needs the other
    lane (left turns from lane 0, right turns from lane 1), discretionary behind a slow leader,
-   both only into a gap that the new follower accepts; the lateral offset decays smoothly over
+   both only into a gap that the new follower accepts and that leaves room to match the new
+   leader's speed at `LC_SAFE_DECEL`, and never within `LC_START_CLEAR` of the link's start
+   (followers still on the connector behind are not seen); the lateral offset decays smoothly over
    a time that keeps the heading within `MAX_SLIP_DEG`. Vehicles flagged ``cut_in`` ride next to
    the ego a few metres ahead of it and change into its lane when the gap allows, forcing it to
    brake; behind it in its lane they first pull out to overtake.
 5. Jaywalkers wait at the curb until the ego approaches (or until a given time) and the crossing
-   line is free of vehicles, then cross, pausing when a vehicle body is in their way.
+   line is free of vehicles, then cross, pausing when a vehicle body is in their way or a vehicle
+   in a lane they are about to block could not stop at `JAY_YIELD_DECEL`.
 """
 
 from __future__ import annotations
