@@ -428,7 +428,8 @@ class TrafficSim:
             return True
         c = self._cols
         d = direction * (centre - u)
-        blocked = np.abs(d) < PED_CORRIDOR + np.where(d > 0, 2.5 * jw.speed + jw.speed * self.dt, 0.0)  # after this step
+        reach = 2.5 * jw.speed + jw.speed * self.dt  # the corridor ahead of the walker after this step
+        blocked = np.abs(d) < PED_CORRIDOR + np.where(d > 0, reach, 0.0)
         to_line = s_cross - (c["s"][ids] + c["half"][ids]) - (0.5 + PED_MARGIN)
         v = c["v"][ids]
         late = (to_line > -2 * c["half"][ids]) & (to_line < v * v / (2 * JAY_YIELD_DECEL) + MIN_GAP)
