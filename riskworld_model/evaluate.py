@@ -47,6 +47,7 @@ from riskprep.store import RiskCache
 from riskworld_model.bench import _timed, device_name, time_candidate_counts
 from riskworld_model.checkpoint import load_model
 from riskworld_model.data import RiskCacheDataset, collate
+from riskworld_model.intervention import at_candidate
 from riskworld_model.losses import collision_label_mask, to_world
 from riskworld_model.model import RISK_FEATURES, VARIANTS, RiskWorld, parameter_counts
 from riskworld_model.report import FigureSample, write_figures
@@ -209,18 +210,20 @@ def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, devic
                 inputs = permute_history(inputs, order)
             out = model(inputs, variant, risk_features)
             gt = to_world(b["occ"][:, [0, -1]], model.config, "max") > 0
-            at = torch.arange(len(b), device=out["anchor"].device), out["anchor"]
+            anchor = out["anchor"]
+            labelled = collision_label_mask(b)
             values = {
                 "rows": b["row"], "selected": out["selected"], "anchor": out["anchor"],
                 "bcs_choice": out["bcs_choice"], "oracle": b["cand_err"][..., -1].argmin(-1),
                 "candidates": b["candidates"], "pred_last": out["occ"][:, -1].float(),
                 "gt_first": gt[:, 0], "gt_last": gt[:, 1],
                 "triggered": out["triggered"], "alternative": out["eligible"].any(-1),
-                "anchor_corrected": (out["correction"][at] > 0).any(-1),
-                "anchor_increase": (out["risk_future"] - out["risk_csr"])[at],
-                "anchor_labelled": collision_label_mask(b)[at],
-                "anchor_collides": (b["cand_coll"].bool() & collision_label_mask(b))[at],
-                "anchor_rho_future": out["rho_future"][at], "anchor_rho_persistence": out["rho_persistence"][at],
+                "anchor_corrected": (at_candidate(out["correction"], anchor) > 0).any(-1),
+                "anchor_increase": at_candidate(out["risk_future"] - out["risk_csr"], anchor),
+                "anchor_labelled": at_candidate(labelled, anchor),
+                "anchor_collides": at_candidate(b["cand_coll"].bool() & labelled, anchor),
+                "anchor_rho_future": at_candidate(out["rho_future"], anchor),
+                "anchor_rho_persistence": at_candidate(out["rho_persistence"], anchor),
             }
             for k, v in values.items():
                 parts[k].append(v.cpu().numpy())

@@ -107,7 +107,7 @@ def anchor_index(csr_risk: Tensor, errors: Tensor, config: RiskWorldConfig) -> T
     return selection_objective(csr_risk, errors, config).argmin(-1)
 
 
-def _at(x: Tensor, index: Tensor) -> Tensor:
+def at_candidate(x: Tensor, index: Tensor) -> Tensor:
     """x[b, index[b]] for x (B, K, ...) and index (B,) -> (B, ...)."""
     return x[torch.arange(x.shape[0], device=x.device), index]
 
@@ -125,10 +125,10 @@ def intervention_trigger(future_risk: Tensor, csr_risk: Tensor, b: Tensor, ancho
     Returns:
         (B,) bool.
     """
-    r_f, r_c = _at(future_risk, anchor), _at(csr_risk, anchor)
+    r_f, r_c = at_candidate(future_risk, anchor), at_candidate(csr_risk, anchor)
     tau = r_f.new_tensor(config.risk_thresholds)
     exceeds = (r_f > r_c + config.risk_margin) | ((r_c <= tau) & (tau < r_f))
-    return (_at(b, anchor) > 0).any(-1) & exceeds.any(-1)
+    return (at_candidate(b, anchor) > 0).any(-1) & exceeds.any(-1)
 
 
 def replacement_constraints(future_risk: Tensor, errors: Tensor, anchor: Tensor, config: RiskWorldConfig) -> Tensor:
@@ -145,7 +145,7 @@ def replacement_constraints(future_risk: Tensor, errors: Tensor, anchor: Tensor,
     Returns:
         (B, K) bool, False at the anchor.
     """
-    r_a, l_a = _at(future_risk, anchor)[:, None], _at(errors, anchor)[:, None]
+    r_a, l_a = at_candidate(future_risk, anchor)[:, None], at_candidate(errors, anchor)[:, None]
     mean, mean_a = weighted_mean(errors, config.error_prefix_weights), weighted_mean(l_a, config.error_prefix_weights)
     not_anchor = torch.arange(errors.shape[1], device=errors.device)[None] != anchor[:, None]
     return (

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.grid import resample
+from riskworld_model.intervention import at_candidate
 
 
 @dataclass(frozen=True)
@@ -194,15 +195,15 @@ def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
     rank = _hinge_pairs(r[..., len(config.prefix_steps) - 1], any3 & ranked, ~any3 & ranked, w.margin)
     false_safe = masked_mean(F.relu(w.false_safe - r.amax(dim=-1)), any3 & ranked)
     kb = out["bcs_choice"].long()
-    rb = r.gather(1, kb[:, None, None].expand(-1, 1, r.shape[-1]))[:, 0]  # (B, J)
-    yb = _prefix_labels(y, config, "max").gather(1, kb[:, None, None].expand(-1, 1, r.shape[-1]))[:, 0]
+    rb = at_candidate(r, kb)  # (B, J)
+    yb = at_candidate(_prefix_labels(y, config, "max"), kb)
     hazard = masked_mean(_bce_prob(rb, yb), full[:, None])
     err = batch["cand_err"][..., -1]  # (B, K) GT 3 s error
-    err_b = err.gather(1, kb[:, None])
+    err_b = at_candidate(err, kb)[:, None]
     near = (err <= err_b + w.error_window) & ranked
-    any_b = any3.gather(1, kb[:, None])
+    any_b = at_candidate(any3, kb)[:, None]
     r3 = r[..., len(config.prefix_steps) - 1]
-    r3b = r3.gather(1, kb[:, None])
+    r3b = at_candidate(r3, kb)[:, None]
     safer = near & ~any3 & any_b  # k safer than the BCS choice: want r_k + margin <= r_b
     riskier = near & any3 & ~any_b  # k riskier: want r_k >= r_b + margin
     pairwise = masked_mean(F.relu(w.margin - (r3b - r3)), safer) + masked_mean(F.relu(w.margin - (r3 - r3b)), riskier)
