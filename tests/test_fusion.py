@@ -39,16 +39,23 @@ def test_none_is_identity():
         fusion(risk, torch.zeros(2, 5, 16, 16))
 
 
-def test_identical_grid_resamples_to_identity_and_applies_gain():
+def _fuse(extent: tuple[float, float, float, float]):
+    """Fusion of seeded risk and visual features on a 16 x 16 visual grid over ``extent``:
+    (config, risk, world, resampled risk R, coverage M, residual delta)."""
     torch.manual_seed(0)
-    cfg = _visual((-16.0, 16.0, -12.0, 20.0), (16, 16))
+    cfg = _visual(extent, (16, 16))
     fusion = RiskVisualFusion(cfg)
     risk = _risk(cfg)
     visual = torch.randn(2, 5, 16, 16, generator=torch.Generator().manual_seed(1))
     world, r, coverage = fusion(risk, visual)
+    delta = fusion.visual_risk_residual(fusion.visual_proj(visual), r, coverage)
+    return cfg, risk, world, r, coverage, delta
+
+
+def test_identical_grid_resamples_to_identity_and_applies_gain():
+    cfg, risk, world, r, coverage, delta = _fuse((-16.0, 16.0, -12.0, 20.0))
     torch.testing.assert_close(r, risk, rtol=0, atol=1e-6)
     assert bool((coverage == 1).all())
-    delta = fusion.visual_risk_residual(fusion.visual_proj(visual), r, coverage)
     torch.testing.assert_close(world, r + cfg.fusion_gain * delta)
     assert (world - r).abs().max() > 0
 
@@ -56,16 +63,10 @@ def test_identical_grid_resamples_to_identity_and_applies_gain():
 def test_shifted_visual_grid_reads_the_risk_grid_by_the_frame_transform():
     """A visual grid one feature cell (2 m) to the right: column j reads risk column j + 1; the last
     column is outside the risk grid (M = 0, R = 0, the full residual applies)."""
-    torch.manual_seed(0)
-    cfg = _visual((-14.0, 18.0, -12.0, 20.0), (16, 16))
-    fusion = RiskVisualFusion(cfg)
-    risk = _risk(cfg)
-    visual = torch.randn(2, 5, 16, 16, generator=torch.Generator().manual_seed(1))
-    world, r, coverage = fusion(risk, visual)
+    cfg, risk, world, r, coverage, delta = _fuse((-14.0, 18.0, -12.0, 20.0))
     torch.testing.assert_close(r[..., :-1], risk[..., 1:], rtol=0, atol=1e-6)
     assert r[..., -1].abs().max() == 0
     assert coverage[..., :-1].min() == 1 and coverage[..., -1].max() == 0
-    delta = fusion.visual_risk_residual(fusion.visual_proj(visual), r, coverage)
     torch.testing.assert_close(world[..., -1], delta[..., -1])
     torch.testing.assert_close(world[..., :-1], r[..., :-1] + cfg.fusion_gain * delta[..., :-1])
 
