@@ -236,6 +236,7 @@ class TrafficSim:
         paths = town.paths
         self.p_link = np.array([p.link for p in paths])
         self.p_lane = np.array([p.lane for p in paths])
+        self.p_offset = np.array([lane_offset(int(p.lane)) for p in paths], dtype=np.float64)
         self.p_node = np.array([p.node for p in paths])
         self.p_heading = np.array([town.links[p.link].heading if p.link >= 0 else -1 for p in paths])
         self.p_conn = self.p_link < 0
@@ -415,8 +416,7 @@ class TrafficSim:
                          & ~self.p_conn[c["path"][:n]])[0]
         sign = np.where(self.p_link[c["path"][ids]] % 2 == 0, 1.0, -1.0)  # forward link of the road or not
         s_cross = np.where(sign > 0, jw.road_s, self.town.roads[jw.road].length - jw.road_s)
-        centre = sign * (np.array([lane_offset(int(k)) for k in self.p_lane[c["path"][ids]]], dtype=np.float64)
-                         + c["bias"][ids] + c["lat"][ids])
+        centre = sign * (self.p_offset[c["path"][ids]] + c["bias"][ids] + c["lat"][ids])
         return ids, centre, s_cross
 
     def _can_yield(self, jw: Jaywalker, u: float, direction: float) -> bool:
@@ -640,7 +640,7 @@ class TrafficSim:
         c = self._cols
         src = int(c["path"][i])
         c["lc_src"][i], c["path"][i] = src, target
-        c["lc_off0"][i] = lane_offset(int(self.p_lane[src])) - lane_offset(int(self.p_lane[target])) + c["lat"][i]
+        c["lc_off0"][i] = self.p_offset[src] - self.p_offset[target] + c["lat"][i]
         c["lat"][i], c["lc_t"][i], c["lc_dur"][i] = c["lc_off0"][i], 0.0, duration
         c["nxt"][i], c["nxt2"][i] = self._successors(i)
         self.lane_changes += 1
