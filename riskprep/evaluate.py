@@ -101,21 +101,15 @@ def load_eval_set(cache: RiskCache, split: str | None = "val") -> EvalSet:
     rows = cache.select(split=split)
     if len(rows) == 0:
         raise ValueError(f"{cache.url}: no samples in split {split!r}")
-    reader_cache = RiskCache(cache.url, fields)
-    data = {f: [] for f in fields}
-    for shard in np.unique(rows // cache.spec.store.shard_size):
-        part = reader_cache.read_shard(int(shard))
-        keep = np.isin(np.asarray(cache.shard_rows(int(shard))), rows)
-        for f in fields:
-            data[f].append(part[f][keep])
-    cat = np.concatenate(data["fut_boxes_class"])
+    data = cache.read_rows(rows, fields)
+    cat = data["fut_boxes_class"]
     names = np.asarray(CATEGORIES + ("",), dtype=object)[cat]  # code -1 (empty slot) -> ""
     return EvalSet(
         tokens=cache.columns["token"][rows],
-        gt=np.concatenate(data["ego_fut"])[..., :2].astype(np.float64),
-        mask=np.concatenate(data["ego_fut_mask"]).astype(bool),
-        boxes=np.concatenate(data["fut_boxes"]).astype(np.float64),
-        box_mask=np.concatenate(data["fut_boxes_mask"]).astype(bool),
+        gt=data["ego_fut"][..., :2].astype(np.float64),
+        mask=data["ego_fut_mask"].astype(bool),
+        boxes=data["fut_boxes"].astype(np.float64),
+        box_mask=data["fut_boxes_mask"].astype(bool),
         names=names,
     )
 

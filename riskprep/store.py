@@ -205,26 +205,32 @@ class ShardReader:
         Raises:
             CacheError: naming the shard file if it is missing, too short or its index checksum fails.
         """
-        import google_crc32c
-
         key = (name, shard)
         if key not in self._index:
             fs, _ = self.fs
             path = self.path(name, shard)
-            n = self.shard_size
+            tail = 16 * self.shard_size + 4
             try:
                 size = fs.size(path)
-                raw = fs.cat_file(path, start=max(size - (16 * n + 4), 0), end=size)
+                raw = fs.cat_file(path, start=max(size - tail, 0), end=size)
             except FileNotFoundError:
                 raise CacheError(f"{path}: shard {shard} of '{name}' is missing") from None
-            if len(raw) != 16 * n + 4 or np.uint32(google_crc32c.value(raw[:-4])).tobytes() != raw[-4:]:
-                raise CacheError(f"{path}: shard {shard} of '{name}' is truncated or corrupted (index checksum)")
-            index = np.frombuffer(raw[:-4], dtype="<u8").reshape(n, 2)
-            used = index[:, 0] != EMPTY
-            if np.any(index[used, 0] + index[used, 1] > size - (16 * n + 4)):
-                raise CacheError(f"{path}: shard {shard} of '{name}' is truncated (chunks beyond the data)")
-            self._index[key] = index
+            self._index[key] = self._parse_index(name, shard, raw, size)
         return self._index[key]
+
+    def _parse_index(self, name: str, shard: int, raw: bytes, size: int) -> np.ndarray:
+        """The checked (S, 2) index from the last ``16 S + 4`` bytes ``raw`` of a ``size``-byte shard file."""
+        import google_crc32c
+
+        n = self.shard_size
+        path = self.path(name, shard)
+        if len(raw) != 16 * n + 4 or np.uint32(google_crc32c.value(raw[:-4])).tobytes() != raw[-4:]:
+            raise CacheError(f"{path}: shard {shard} of '{name}' is truncated or corrupted (index checksum)")
+        index = np.frombuffer(raw[:-4], dtype="<u8").reshape(n, 2)
+        used = index[:, 0] != EMPTY
+        if np.any(index[used, 0] + index[used, 1] > size - (16 * n + 4)):
+            raise CacheError(f"{path}: shard {shard} of '{name}' is truncated (chunks beyond the data)")
+        return index
 
     def _decode(self, name: str, shard: int, raw: bytes, out: np.ndarray | None = None) -> np.ndarray:
         a = self.arrays[name]
@@ -264,8 +270,15 @@ class ShardReader:
     def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
         """The first ``count`` samples of a shard, from one read of the whole file: (count, *shape)."""
         fs, _ = self.fs
-        data = fs.cat_file(self.path(name, shard))
-        index = self.shard_index(name, shard)
+        path = self.path(name, shard)
+        try:
+            data = fs.cat_file(path)
+        except FileNotFoundError:
+            raise CacheError(f"{path}: shard {shard} of '{name}' is missing") from None
+        key = (name, shard)
+        if key not in self._index:  # the index is in the bytes just read
+            self._index[key] = self._parse_index(name, shard, data[-(16 * self.shard_size + 4):], len(data))
+        index = self._index[key]
         a = self.arrays[name]
         out = np.zeros((count, *a.shape), dtype=a.dtype)
         for k in range(count):
@@ -411,10 +424,27 @@ class RiskCache:
         s = self.spec.store.shard_size
         return range(shard * s, min((shard + 1) * s, len(self)))
 
-    def read_shard(self, shard: int) -> dict[str, np.ndarray]:
-        """Every selected array of a whole shard, one file read each: name -> (n, *shape)."""
+    def read_shard(self, shard: int, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """The selected arrays (or ``fields`` among them) of a whole shard, one file read each:
+        name -> (n, *shape)."""
+        names = tuple(self.arrays) if fields is None else fields
+        unknown = [f for f in names if f not in self.arrays]
+        if unknown:
+            raise KeyError(f"{self.url}: arrays {unknown} are not among the opened ones {sorted(self.arrays)}")
         n = len(self.shard_rows(shard))
-        return {name: self.reader.read_shard(name, shard, n) for name in self.arrays}
+        return {name: self.reader.read_shard(name, shard, n) for name in names}
+
+    def read_rows(self, rows: np.ndarray, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """The selected arrays (or ``fields``) of ``rows`` (ascending), shard by shard with one
+        file read per shard and array: name -> (len(rows), *shape)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        parts: dict[str, list[np.ndarray]] = {}
+        for shard in np.unique(rows // self.spec.store.shard_size):
+            data = self.read_shard(int(shard), fields)
+            keep = np.isin(np.asarray(self.shard_rows(int(shard))), rows)
+            for name, value in data.items():
+                parts.setdefault(name, []).append(value[keep])
+        return {name: np.concatenate(v) for name, v in parts.items()}
 
     def select(self, split: str | None = None, scenes: list[str] | None = None,
                full_future: bool | None = None) -> np.ndarray:

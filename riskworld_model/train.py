@@ -130,14 +130,8 @@ class StepBatches(Sampler[list[int]]):
 def event_weights(cache: RiskCache, rows: np.ndarray) -> np.ndarray | None:
     """Sampling probabilities that give samples with a collision label half of the mass (None if a
     class is empty)."""
-    events = np.zeros(len(rows), dtype=bool)
-    reader = RiskCache(cache.url, ("cand_coll", "cand_coll_mask"))
-    position = {int(r): i for i, r in enumerate(rows)}
-    for shard in np.unique(rows // cache.spec.store.shard_size):
-        data = reader.read_shard(int(shard))
-        for k, row in enumerate(cache.shard_rows(int(shard))):
-            if row in position:
-                events[position[row]] = bool((data["cand_coll"][k] & data["cand_coll_mask"][k]).any())
+    data = cache.read_rows(rows, ("cand_coll", "cand_coll_mask"))
+    events = (data["cand_coll"] & data["cand_coll_mask"]).reshape(len(rows), -1).any(1)
     n_pos = int(events.sum())
     if n_pos in (0, len(events)):
         return None

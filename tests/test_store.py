@@ -84,6 +84,19 @@ def test_zarr_reads_the_shards_like_its_own(built):
     assert group["risk_hist"].shape[0] == len(cache) == 84
 
 
+def test_read_rows_equals_per_sample_reads(built):
+    cache = RiskCache(built.cache)
+    rows = np.array([0, 3, 31, 32, 70, 83])  # across shards, the partial last one included
+    data = cache.read_rows(rows, ("cand_coll", "ego_fut"))
+    assert set(data) == {"cand_coll", "ego_fut"}
+    for name, value in data.items():
+        np.testing.assert_array_equal(value, np.stack([cache[int(r)][name] for r in rows]))
+    fresh = RiskCache(built.cache)  # whole-shard read first: its index comes from the same bytes
+    np.testing.assert_array_equal(fresh.read_shard(2)["flow"][1], cache[2 * cache.spec.store.shard_size + 1]["flow"])
+    with pytest.raises(KeyError, match="not among the opened"):
+        RiskCache(built.cache, ("ego_fut",)).read_shard(0, ("flow",))
+
+
 def test_zarr_reads_a_partial_last_shard(spec4, toy_logs_dir, tmp_path):
     import zarr
 

@@ -88,20 +88,24 @@ def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _percentiles_inplace(a: np.ndarray, q_low: float, q_high: float) -> tuple[float, float]:
-    """numpy's linear percentiles q_low <= q_high of 1-D ``a``."""
-    n = a.shape[0]
-    pos_lo, pos_hi = q_low / 100.0 * (n - 1), q_high / 100.0 * (n - 1)
+def _linear_percentiles(values: np.ndarray, zeros: int, q_low: float, q_high: float) -> tuple[float, float]:
+    """numpy's linear percentiles q_low <= q_high of ``zeros`` zeros together with the 1-D
+    ``values`` (all > 0 when ``zeros`` > 0: the zeros are then the smallest values)."""
+    total = values.shape[0] + zeros
+    pos_lo, pos_hi = q_low / 100.0 * (total - 1), q_high / 100.0 * (total - 1)
     k_lo, k_hi = int(math.floor(pos_lo)), int(math.floor(pos_hi))
-    ks = np.array([k_lo, min(k_lo + 1, n - 1), k_hi, min(k_hi + 1, n - 1)], dtype=np.int64)
-    v = _order_stats(a, ks)
-    return v[0] + (pos_lo - k_lo) * (v[1] - v[0]), v[2] + (pos_hi - k_hi) * (v[3] - v[2])
+    ks = np.array([k_lo, min(k_lo + 1, total - 1), k_hi, min(k_hi + 1, total - 1)], dtype=np.int64)
+    stats = np.zeros(4, dtype=np.float64)  # order statistics below the zero count are 0
+    above = ks >= zeros
+    if above.any():
+        stats[above] = _order_stats(values, ks[above] - zeros)
+    return stats[0] + (pos_lo - k_lo) * (stats[1] - stats[0]), stats[2] + (pos_hi - k_hi) * (stats[3] - stats[2])
 
 
 @njit(cache=True)
 def percentile(values: np.ndarray, q: float) -> float:
-    """numpy's default (linear) percentile ``q`` in [0, 100] of a 1-D float64 array (copied)."""
-    return _percentiles_inplace(values.copy(), q, q)[0]
+    """numpy's default (linear) percentile ``q`` in [0, 100] of a 1-D float64 array."""
+    return _linear_percentiles(values, 0, q, q)[0]
 
 
 def normalize_field(
@@ -147,17 +151,7 @@ def _scale_log(g: np.ndarray, q_low: float, q_high: float, degenerate: float, su
     out = np.zeros(n, dtype=np.float32)
     if m == 0:
         return out
-    zeros = 0 if support_only else n - m
-    total = m + zeros
-    pos_lo, pos_hi = q_low / 100.0 * (total - 1), q_high / 100.0 * (total - 1)
-    k_lo, k_hi = int(math.floor(pos_lo)), int(math.floor(pos_hi))
-    ks = np.array([k_lo, min(k_lo + 1, total - 1), k_hi, min(k_hi + 1, total - 1)], dtype=np.int64)
-    stats = np.zeros(4, dtype=np.float64)  # order statistics below the zero count are 0
-    above = ks >= zeros
-    if above.any():
-        stats[above] = _order_stats(support[:m], ks[above] - zeros)
-    lo = stats[0] + (pos_lo - k_lo) * (stats[1] - stats[0])
-    hi = stats[2] + (pos_hi - k_hi) * (stats[3] - stats[2])
+    lo, hi = _linear_percentiles(support[:m], 0 if support_only else n - m, q_low, q_high)
     if hi - lo <= degenerate:
         inv = 1.0 / gmax
         for i in range(n):
