@@ -48,10 +48,12 @@ from riskprep.store import (
     cache_arrays,
     create_arrays,
     filesystem,
+    first_bad_file,
     join,
     sha256_of,
     write_json_atomic,
     write_shard,
+    write_text_atomic,
 )
 
 
@@ -217,11 +219,7 @@ def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
     record = json.loads(fs.cat_file(path))
     if record.get("rows") != [unit.start, unit.start + len(unit.rows)]:
         return None
-    for rel, digest in record["files"].items():
-        full = join(root, rel)
-        if not fs.exists(full) or sha256_of(fs, full) != digest:
-            return None
-    return record
+    return None if first_bad_file(fs, root, record["files"]) else record
 
 
 # ------------------------------------------------------------------------------------ the build
@@ -266,8 +264,7 @@ def _codebook(req: BuildRequest, fs, root: str, logs, spec: CacheSpec) -> Codebo
             raise CacheError(f"{path}: the cache was started with codebook {existing.hash[:12]}, not {given.hash[:12]}")
         return existing
     codebook = given or fit_codebook(logs, spec)
-    with fs.open(path, "w") as f:
-        f.write(dumps_codebook(codebook))
+    write_text_atomic(fs, path, dumps_codebook(codebook))  # a killed build leaves no torn codebook
     return codebook
 
 

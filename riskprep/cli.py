@@ -91,7 +91,7 @@ def _run_render(args: argparse.Namespace) -> int:
 
         cache = RiskCache(args.cache, fields=("risk_hist", "map_layers"))
         sample = cache[args.index]
-        risk, layers, spec = sample["risk_hist"][-1] / 255.0, sample["map_layers"], cache.spec
+        risk, layers, spec = sample["risk_hist"][-1] * cache.arrays["risk_hist"].scale, sample["map_layers"], cache.spec
         c = cache.columns
         title = f"{c['token'][args.index]}  {c['scene'][args.index]} #{c['index_in_scene'][args.index]}  (row {args.index})"
     elif args.logs and args.sample:

@@ -27,12 +27,17 @@ from typing import Any
 import numpy as np
 
 from riskprep.sources.base import CanonicalLogs
+from riskprep.schema import COMMANDS
 from riskprep.spec import CacheSpec, canonical_json
 from riskprep.states import ego_future, ego_speed_heading, planning_frame
 from riskprep.trajectory import command_of, reference_path
 
 CODEBOOK_SCHEMA = 1
-COMMAND_NAMES = ("right", "left", "straight")
+
+
+def speed_bin(edges: np.ndarray, speed: float) -> int:
+    """Index of the speed bin (lower ``edges``, m/s) holding ``speed``; clipped to the first and last."""
+    return int(np.clip(np.searchsorted(edges, speed, side="right") - 1, 0, len(edges) - 1))
 
 
 class CodebookError(ValueError):
@@ -63,7 +68,7 @@ class Codebook:
     hash: str
 
     def speed_bin(self, speed: float) -> int:
-        return int(np.clip(np.searchsorted(self.speed_bins, speed, side="right") - 1, 0, len(self.speed_bins) - 1))
+        return speed_bin(self.speed_bins, speed)
 
     def residuals(self, speed: float, command: int) -> np.ndarray:
         """(P, T, 2) prototypes of the group of ``speed`` (m/s) and ``command``."""
@@ -94,7 +99,7 @@ def train_futures(logs: CanonicalLogs, spec: CacheSpec) -> TrainFutures:
             continue
         speed, heading = ego_speed_heading(logs, row, frame)
         res.append(fut.xy - reference_path(speed, heading, steps, dt))
-        bins.append(int(np.clip(np.searchsorted(edges, speed, side="right") - 1, 0, len(edges) - 1)))
+        bins.append(speed_bin(edges, speed))
         cmds.append(command_of(fut.xy, fut.mask))
     shape = (len(res), steps, 2)
     return TrainFutures(np.asarray(res, dtype=np.float64).reshape(shape), np.asarray(bins, int), np.asarray(cmds, int))
@@ -154,8 +159,8 @@ def fit_codebook(logs: CanonicalLogs, spec: CacheSpec) -> Codebook:
     flat = data.residuals.reshape(len(data.residuals), -1)
     protos = np.zeros((n_bins, 3, p, steps, 2))
     counts = np.zeros((n_bins, 3), dtype=np.int64)
-    pooled = [["" for _ in range(3)] for _ in range(n_bins)]
-    for command in range(3):
+    pooled = [["" for _ in COMMANDS] for _ in range(n_bins)]
+    for command in range(len(COMMANDS)):
         mine = data.command == command
         commands = [command] if mine.sum() >= p else [0, 1, 2]
         use = np.isin(data.command, commands)
@@ -165,7 +170,7 @@ def fit_codebook(logs: CanonicalLogs, spec: CacheSpec) -> Codebook:
             if sel.sum() < p:  # only possible when every bin of the command together is too small
                 sel = use
             centres = _kmeans(flat[sel], p, cb.seed).reshape(p, steps, 2)
-            label = f"bins {bins[0]}-{bins[-1]}, commands {'+'.join(COMMAND_NAMES[c] for c in commands)}"
+            label = f"bins {bins[0]}-{bins[-1]}, commands {'+'.join(COMMANDS[c] for c in commands)}"
             for b in bins:
                 protos[b, command] = centres
                 counts[b, command] = int(sel.sum())
@@ -236,18 +241,18 @@ def render_codebook(codebook: Codebook, spec: CacheSpec, path: str | Path) -> Pa
     import matplotlib.pyplot as plt
 
     n_bins = len(codebook.speed_bins)
-    fig, axes = plt.subplots(3, n_bins, figsize=(2.4 * n_bins, 7.5), squeeze=False)
+    fig, axes = plt.subplots(len(COMMANDS), n_bins, figsize=(2.4 * n_bins, 7.5), squeeze=False)
     steps, dt = codebook.prototypes.shape[-2], codebook.keyframe_interval
     for b in range(n_bins):
         speed = codebook.speed_bins[b] if b + 1 == n_bins else 0.5 * (codebook.speed_bins[b] + codebook.speed_bins[b + 1])
         ref = reference_path(speed, np.pi / 2, steps, dt)
-        for c in range(3):
+        for c in range(len(COMMANDS)):
             ax = axes[c, b]
             for k, res in enumerate(codebook.prototypes[b, c]):
                 line = np.vstack([[0, 0], ref + res])
                 ax.plot(line[:, 0], line[:, 1], "-o", ms=2, lw=1.2 if k else 2.2)
             ax.plot(np.r_[0, ref[:, 0]], np.r_[0, ref[:, 1]], "k:", lw=1)
-            ax.set_title(f"{COMMAND_NAMES[c]}, v~{speed:.1f} m/s\nn={codebook.counts[b, c]}", fontsize=7)
+            ax.set_title(f"{COMMANDS[c]}, v~{speed:.1f} m/s\nn={codebook.counts[b, c]}", fontsize=7)
             ax.set_aspect("equal", adjustable="datalim")
             ax.tick_params(labelsize=6)
     fig.suptitle(f"codebook {codebook.hash[:12]} ({codebook.n_train} train futures); dotted: reference", fontsize=9)

@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from riskprep.geometry import Frame, lidar_origin_global, quat_to_matrix, sensor_frame, yaw_of
+from riskprep.geometry import Frame, lidar_origin_global, sensor_frame
 from riskprep.sources.base import CanonicalLogs
 
 MAX_TIME_DIFF = 1.5
@@ -124,7 +124,7 @@ def ego_states(logs: CanonicalLogs, rows: np.ndarray, frame: Frame) -> EgoStates
         return frame.points(lidar_origin_global(logs.ego_t[r], logs.ego_q[r], logs.lidar_t[r]))[:, :2]
 
     xy = origin(rows)
-    yaw = yaw_of(frame.rotation @ quat_to_matrix(logs.ego_q[rows]))  # the vehicle's forward (+x) axis
+    yaw = frame.yaws(logs.ego_q[rows])  # the vehicle's forward (+x) axis
     prev = logs.prev_row[rows]
     velocity = np.full((len(rows), 2), np.nan)
     has = prev >= 0

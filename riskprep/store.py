@@ -161,6 +161,18 @@ def sha256_of(fs: fsspec.AbstractFileSystem, path: str) -> str:
     return hashlib.sha256(fs.cat_file(path)).hexdigest()
 
 
+def first_bad_file(fs: fsspec.AbstractFileSystem, root: str, files: dict[str, str]) -> tuple[str, str] | None:
+    """The first of ``files`` (relative path -> sha256, in sorted order) that is missing or differs,
+    with ``"missing"`` or ``"corrupted (sha256 differs)"``; None when all match."""
+    for rel, digest in sorted(files.items()):
+        path = join(root, rel)
+        if not fs.exists(path):
+            return rel, "missing"
+        if sha256_of(fs, path) != digest:
+            return rel, "corrupted (sha256 differs)"
+    return None
+
+
 class ShardReader:
     """Direct chunk reads from zarr v3 shard files, with each shard's index read once.
 
@@ -288,12 +300,17 @@ class ShardReader:
         return out
 
 
-def write_json_atomic(fs: fsspec.AbstractFileSystem, path: str, data: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename."""
+def write_text_atomic(fs: fsspec.AbstractFileSystem, path: str, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
     tmp = path + ".tmp"
     with fs.open(tmp, "w") as f:
-        f.write(json.dumps(data, indent=1, sort_keys=True) + "\n")
+        f.write(text)
     fs.mv(tmp, path)
+
+
+def write_json_atomic(fs: fsspec.AbstractFileSystem, path: str, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename."""
+    write_text_atomic(fs, path, json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
 @dataclass(frozen=True)
@@ -466,9 +483,6 @@ class RiskCache:
             CacheError: naming the first shard file that is missing or differs.
         """
         for shard in sorted(self.manifest["shards"], key=int):
-            for rel, digest in sorted(self.manifest["shards"][shard]["files"].items()):
-                path = join(self.root, rel)
-                if not self.fs.exists(path):
-                    raise CacheError(f"{self.url}: shard {shard} file {rel} is missing")
-                if sha256_of(self.fs, path) != digest:
-                    raise CacheError(f"{self.url}: shard {shard} file {rel} is corrupted (sha256 differs)")
+            bad = first_bad_file(self.fs, self.root, self.manifest["shards"][shard]["files"])
+            if bad is not None:
+                raise CacheError(f"{self.url}: shard {shard} file {bad[0]} is {bad[1]}")
