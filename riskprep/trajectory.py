@@ -28,13 +28,19 @@ def reference_path(speed: float, heading: float, steps: int, dt: float) -> np.nd
     return np.stack([speed * t * np.cos(heading), speed * t * np.sin(heading)], axis=-1)
 
 
-def central_headings(xy: np.ndarray) -> np.ndarray:
-    """Headings (..., T) of paths (..., T, 2) that start at the origin: at step t the direction from
-    waypoint t-1 to waypoint t+1 (the origin being waypoint 0), backward at the last step."""
+def _central_steps(xy: np.ndarray) -> np.ndarray:
+    """(..., T, 2) displacements from waypoint t-1 to waypoint t+1 of paths (..., T, 2) that start at
+    the origin (waypoint 0); backward at the last step."""
     xy = np.asarray(xy, dtype=np.float64)
     pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)  # (..., T+1, 2)
     nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)  # waypoint t+1 (the last repeats)
-    d = nxt - pts[..., :-1, :]
+    return nxt - pts[..., :-1, :]
+
+
+def central_headings(xy: np.ndarray) -> np.ndarray:
+    """Headings (..., T) of paths (..., T, 2) that start at the origin: at step t the direction from
+    waypoint t-1 to waypoint t+1 (the origin being waypoint 0), backward at the last step."""
+    d = _central_steps(xy)
     return np.arctan2(d[..., 1], d[..., 0])
 
 
@@ -42,14 +48,12 @@ def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.n
     """`central_headings` of paths (..., T, 2) starting at the origin with heading ``initial``, except
     that where the central displacement is shorter than ``min_step`` metres (standing still) the
     previous heading is kept."""
-    xy = np.asarray(xy, dtype=np.float64)
-    pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)
-    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)
-    moving = np.linalg.norm(nxt - pts[..., :-1, :], axis=-1) >= min_step
-    heading = central_headings(xy)
-    out = np.empty(xy.shape[:-1])
-    prev = np.full(xy.shape[:-2], float(initial))
-    for t in range(xy.shape[-2]):
+    d = _central_steps(xy)
+    moving = np.linalg.norm(d, axis=-1) >= min_step
+    heading = np.arctan2(d[..., 1], d[..., 0])
+    out = np.empty(d.shape[:-1])
+    prev = np.full(d.shape[:-2], float(initial))
+    for t in range(d.shape[-2]):
         prev = np.where(moving[..., t], heading[..., t], prev)
         out[..., t] = prev
     return out
