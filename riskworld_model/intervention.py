@@ -59,13 +59,16 @@ def incoming_risk_correction(
     return gamma, b, torch.sigmoid(csr_logits + b)
 
 
-def planning_risk_summary(p: Tensor, prefix_steps: tuple[int, ...]) -> Tensor:
+def planning_risk_summary(p: Tensor, prefix_steps: tuple[int, ...], reduce: str = "mean") -> Tensor:
     """eq:planning_risk_summary: (B, K, T) per-step probabilities -> (B, K, J) risk components.
 
     Components: r_h = mean of p over the first n_h steps for each prefix, then the tail
-    r_tail = 1 - (1 - p_{T-1})(1 - p_T).
+    r_tail = 1 - (1 - p_{T-1})(1 - p_T). ``reduce="max"`` takes the prefix maximum instead (the
+    "collides within the prefix" labels of step labels).
     """
-    prefixes = [p[..., :n].mean(-1) for n in prefix_steps]
+    if reduce not in ("mean", "max"):
+        raise ValueError(f"reduce must be 'mean' or 'max', got {reduce!r}")
+    prefixes = [(p[..., :n].mean(-1) if reduce == "mean" else p[..., :n].amax(-1)) for n in prefix_steps]
     tail = 1.0 - (1.0 - p[..., -2]) * (1.0 - p[..., -1])
     return torch.stack([*prefixes, tail], dim=-1)
 

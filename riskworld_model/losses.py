@@ -25,7 +25,7 @@ from torch import Tensor
 
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.grid import resample
-from riskworld_model.intervention import at_candidate
+from riskworld_model.intervention import at_candidate, planning_risk_summary
 
 
 @dataclass(frozen=True)
@@ -148,15 +148,6 @@ def evolution_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tu
     return sum(parts.values()), _logged(parts)
 
 
-def _prefix_labels(y: Tensor, config: RiskWorldConfig, reduce: str) -> Tensor:
-    """(B, K, J) labels of the risk components: per prefix the mean (or max) of the step labels,
-    and the tail 1 - (1 - y_{T-1})(1 - y_T)."""
-    pick = (lambda z: z.mean(dim=-1)) if reduce == "mean" else (lambda z: z.amax(dim=-1))
-    prefixes = [pick(y[..., :n]) for n in config.prefix_steps]
-    tail = 1 - (1 - y[..., -2]) * (1 - y[..., -1])
-    return torch.stack([*prefixes, tail], dim=-1)
-
-
 def _hinge_pairs(r: Tensor, worse: Tensor, better: Tensor, margin: float) -> Tensor:
     """Mean over pairs (i worse, j better) within a sample of max(0, margin - (r_i - r_j)): (B, K) inputs."""
     diff = r[:, :, None] - r[:, None, :]  # r_i - r_j
@@ -185,24 +176,24 @@ def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
     full = batch["ego_fut_mask"].bool().all(dim=1)  # (B,)
     r = out["risk_future"]  # (B, K, J)
     bce = masked_mean(_bce_prob(p, y), m)
-    brier = masked_mean((r - _prefix_labels(y, config, "mean")) ** 2, full[:, None, None])
+    brier = masked_mean((r - planning_risk_summary(y, config.prefix_steps)) ** 2, full[:, None, None])
     pt = torch.where(y > 0, p, 1 - p).clamp(1e-6, 1.0)
     focal_terms = -((1 - pt) ** w.gamma) * torch.log(pt) * m
     focal = masked_mean(focal_terms, m)
     hard = focal_terms.flatten(1).topk(min(w.hard, focal_terms[0].numel()), dim=1).values.mean()
     any3 = (y * m).amax(dim=-1) > 0  # (B, K): collides within the horizon
     ranked = full[:, None]
-    rank = _hinge_pairs(r[..., len(config.prefix_steps) - 1], any3 & ranked, ~any3 & ranked, w.margin)
+    r3 = r[..., len(config.prefix_steps) - 1]  # (B, K) the 3 s prefix component
+    rank = _hinge_pairs(r3, any3 & ranked, ~any3 & ranked, w.margin)
     false_safe = masked_mean(F.relu(w.false_safe - r.amax(dim=-1)), any3 & ranked)
     kb = out["bcs_choice"].long()
     rb = at_candidate(r, kb)  # (B, J)
-    yb = at_candidate(_prefix_labels(y, config, "max"), kb)
+    yb = at_candidate(planning_risk_summary(y, config.prefix_steps, "max"), kb)
     hazard = masked_mean(_bce_prob(rb, yb), full[:, None])
     err = batch["cand_err"][..., -1]  # (B, K) GT 3 s error
     err_b = at_candidate(err, kb)[:, None]
     near = (err <= err_b + w.error_window) & ranked
     any_b = at_candidate(any3, kb)[:, None]
-    r3 = r[..., len(config.prefix_steps) - 1]
     r3b = at_candidate(r3, kb)[:, None]
     safer = near & ~any3 & any_b  # k safer than the BCS choice: want r_k + margin <= r_b
     riskier = near & any3 & ~any_b  # k riskier: want r_k >= r_b + margin

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -56,6 +57,11 @@ def test_risk_summary_hand_values():
     p = torch.tensor([[[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]]])
     r = planning_risk_summary(p, (2, 4, 6))
     torch.testing.assert_close(r, torch.tensor([[[0.15, 0.25, 0.35, 1 - 0.5 * 0.4]]]))
+    y = torch.tensor([[[0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]])  # step labels
+    labels = planning_risk_summary(y, (2, 4, 6), "max")
+    torch.testing.assert_close(labels, torch.tensor([[[1.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]]]))
+    with pytest.raises(ValueError, match="reduce"):
+        planning_risk_summary(p, (2, 4, 6), "sum")
 
 
 def test_objective_and_anchor_hand_values():
