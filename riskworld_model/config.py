@@ -29,7 +29,10 @@ from typing import Any
 
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Footprint, Grid
-from riskworld_model.visual import VISUAL_MODES
+
+VISUAL_MODES = ("none", "precomputed")
+"""Visual frontends: ``none`` (risk only, fusion is the identity) or ``precomputed`` BEV features
+(`riskworld_model.visual`)."""
 
 
 @dataclass(frozen=True)

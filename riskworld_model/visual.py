@@ -25,10 +25,6 @@ import zarr
 
 from riskworld_model.grid import Grid
 
-VISUAL_MODES = ("none", "precomputed")
-"""Visual frontends: ``none`` (risk only, fusion is the identity) or ``precomputed`` BEV features."""
-
-
 class PrecomputedBEV:
     """Read-only access to a precomputed BEV feature store (see the module docstring).
 
