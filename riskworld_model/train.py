@@ -174,8 +174,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError(f"{ckpt_path} was trained on cache {ckpt['cache']}, not {identity} ({cfg.cache}); "
                          f"use another --out")
     torch.manual_seed(cfg.seed)
-    model_cfg = _model_config(cfg, cache, ckpt)
-    model = RiskWorld(model_cfg)
+    model = RiskWorld(_model_config(cfg, cache, ckpt))
     done: dict[str, int] = {k: int(v) for k, v in ckpt["done"].items()} if ckpt else {}
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -202,12 +201,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate)
         losses = _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity)
         done[stage] = cfg.steps
-        _save(out, model, model_cfg, optimizer, stage, cfg.steps, done, cfg, identity, rank)
+        _save(out, model, optimizer, stage, cfg.steps, done, cfg, identity, rank)
         summary["stages"][stage] = losses
     if rank == 0:
-        save_checkpoint(out / "model.pt", {"model": model.state_dict(), "config": config_to_dict(model_cfg),
-                                           "stage": stages[-1], "step": done.get(stages[-1], 0), "done": done,
-                                           "train": _plain(cfg), "cache": identity})
+        save_checkpoint(out / "model.pt", _payload(model, stages[-1], done.get(stages[-1], 0), done, cfg, identity))
     summary["model"] = str(out / "model.pt")
     summary["rank"] = rank
     summary["param_sum"] = float(sum(p.detach().double().sum() for p in model.parameters()))
@@ -239,20 +236,19 @@ def _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, d
                 log.flush()
             bar.update(1)
             if (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
-                _save(out, model, model.config, optimizer, stage, step + 1, {**done, stage: step + 1}, cfg, identity, rank)
+                _save(out, model, optimizer, stage, step + 1, {**done, stage: step + 1}, cfg, identity, rank)
     bar.close()
     return {"steps": cfg.steps, "first_loss": first, "last_loss": last}
 
 
-def _plain(cfg: TrainConfig) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)
+def _payload(model, stage: str, step: int, done: dict[str, int], cfg: TrainConfig, identity) -> dict[str, Any]:
+    """What ``model.pt`` holds; the resumable ``checkpoint.pt`` adds the optimizer and RNG state."""
+    return {"model": model.state_dict(), "config": config_to_dict(model.config), "stage": stage, "step": step,
+            "done": dict(done), "train": dataclasses.asdict(cfg), "cache": identity}
 
 
-def _save(out, model, model_cfg, optimizer, stage, step, done, cfg, identity, rank) -> None:
+def _save(out, model, optimizer, stage, step, done, cfg, identity, rank) -> None:
     if rank != 0:
         return
-    save_checkpoint(out / "checkpoint.pt", {
-        "model": model.state_dict(), "config": config_to_dict(model_cfg), "optimizer": optimizer.state_dict(),
-        "stage": stage, "step": step, "done": dict(done), "train": _plain(cfg), "cache": identity,
-        "rng": torch.get_rng_state(),
-    })
+    save_checkpoint(out / "checkpoint.pt", {**_payload(model, stage, step, done, cfg, identity),
+                                            "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state()})
