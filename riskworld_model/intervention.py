@@ -262,9 +262,7 @@ class PersistenceReferencedIntervention(nn.Module):
         persistence = sample_points(fields[:, 0], grid, points)
         return future, persistence, mask
 
-    def forward(
-        self, occ: Tensor, scene: Tensor, candidates: Tensor, csr_logits: Tensor, detach_contrasts: bool
-    ) -> dict[str, Tensor]:
+    def forward(self, occ: Tensor, scene: Tensor, candidates: Tensor, csr_logits: Tensor) -> dict[str, Tensor]:
         """Corrections for every candidate and step.
 
         Args:
@@ -272,7 +270,6 @@ class PersistenceReferencedIntervention(nn.Module):
             scene: S_0..S_T, (B, T+1, S, H_w, W_w).
             candidates: (B, K, T, 3).
             csr_logits: c^C, (B, K, T).
-            detach_contrasts: detach dE and d rho (the calibration stage).
 
         Returns:
             ``p_future`` p^F, ``correction`` b, ``gain`` gamma, ``bridge_logits`` z,
@@ -286,8 +283,6 @@ class PersistenceReferencedIntervention(nn.Module):
         rho_f = torch.where(mask, future[..., 0], 0.0).amax(-1).float()
         rho_c = torch.where(mask, persistence[..., 0], 0.0).amax(-1).float()
         delta_e, delta_rho = (e_f - e_c).float(), rho_f - rho_c
-        if detach_contrasts:
-            delta_e, delta_rho = delta_e.detach(), delta_rho.detach()
         z = self.bridge(delta_e, delta_rho).float()
         gamma, b, p_future = incoming_risk_correction(csr_logits.float(), z, delta_e, delta_rho, self.config.bridge_scale)
         return {

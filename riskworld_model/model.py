@@ -91,13 +91,13 @@ class RiskWorld(nn.Module):
         self.bcs = BaseCandidateScorer(config)
         self.csr = CurrentStateRescoring(config)
         self.intervention = PersistenceReferencedIntervention(config)
-        self.detach_contrasts = False
 
     def set_trainable(self, *stages: str) -> None:
         """Train only the modules of the given stages of `STAGES`; freeze the rest.
 
-        ``"calibration"`` trains only the incoming-risk bridge and detaches the contrasts dE, d rho,
-        so that no gradient reaches the forecast, the evidence encoder or the scorers.
+        ``"calibration"`` trains only the incoming-risk bridge: with everything upstream frozen, the
+        contrasts dE, d rho carry no gradient, so none reaches the forecast, the evidence encoder
+        or the scorers.
         """
         unknown = [s for s in stages if s not in STAGES]
         if unknown or not stages:
@@ -105,7 +105,6 @@ class RiskWorld(nn.Module):
         prefixes = tuple(p for s in stages for p in STAGES[s])
         for name, param in self.named_parameters():
             param.requires_grad_(name.startswith(prefixes))
-        self.detach_contrasts = stages == ("calibration",)
 
     def check_inputs(self, inputs: dict[str, Tensor]) -> None:
         """Raise ValueError naming the first missing or mis-shaped input."""
@@ -163,7 +162,7 @@ class RiskWorld(nn.Module):
         hidden, bcs_logits, bcs_errors = self.bcs(out["world"], lattice, candidates, inputs["command"].long(), inputs["ego_hist"])
         csr_logits, errors = self.csr(hidden, lattice, out["occ"][:, 0], inputs["risk_hist"][:, -1])
         bcs_logits, bcs_errors, csr_logits, errors = (x.float() for x in (bcs_logits, bcs_errors, csr_logits, errors))
-        pri = self.intervention(out["occ"], out["scene"], candidates, csr_logits, self.detach_contrasts)
+        pri = self.intervention(out["occ"], out["scene"], candidates, csr_logits)
         p_csr = torch.sigmoid(csr_logits)
         risk_csr = planning_risk_summary(p_csr, cfg.prefix_steps)
         risk_future = planning_risk_summary(pri["p_future"], cfg.prefix_steps)

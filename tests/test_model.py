@@ -129,7 +129,9 @@ def test_calibration_stage_trains_only_the_bridge(inputs):
         else:
             assert not p.requires_grad and p.grad is None, name
     model.set_trainable("all")
-    assert all(p.requires_grad for p in model.parameters()) and not model.detach_contrasts
+    assert all(p.requires_grad for p in model.parameters())
+    again = model(inputs)  # trained end to end, the contrasts carry gradients again
+    assert again["delta_evidence"].requires_grad and again["delta_rho"].requires_grad
     with pytest.raises(ValueError, match="stage"):
         model.set_trainable("nope")
 
