@@ -74,8 +74,8 @@ STAGES: dict[str, tuple[str, ...]] = {
 }
 """Training stages (paper sec. III-E) -> prefixes of the names of the parameters that train in them:
 RiskExpert pretraining, fusion with current-world scoring, occupancy evolution, then the final
-calibration of the incoming-risk bridge alone (`RiskWorld.set_trainable` also detaches the
-contrasts there). The paper does not say when the evidence encoder trains; ``intervention``
+calibration of the incoming-risk bridge alone (everything upstream frozen, so the contrasts
+carry no gradient there). The paper does not say when the evidence encoder trains; ``intervention``
 (encoder and bridge together) is the stage for it."""
 
 
