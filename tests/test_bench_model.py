@@ -23,8 +23,12 @@ def test_bench_json_lines(capsys):
     assert rc == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     params = {(d["size"], d["module"]): d["params"] for d in lines if d["bench"] == "model_params"}
-    tiny = parameter_counts(RiskWorld(RiskWorldConfig.from_spec(load_spec(MINI), "tiny")))
+    net = RiskWorld(RiskWorldConfig.from_spec(load_spec(MINI), "tiny"))
+    tiny = parameter_counts(net)
     assert {m: params[("tiny", m)] for m in tiny} == tiny
+    # against torch's own count: every parameter belongs to exactly one listed module
+    assert params[("tiny", "total")] == sum(p.numel() for p in net.parameters())
+    assert params[("tiny", "total")] == sum(v for (size, m), v in params.items() if size == "tiny" and m != "total")
     assert params[("paper", "total")] > 10 * tiny["total"]
     latency = [d for d in lines if d["bench"] == "model_latency"]
     assert sorted((d["precision"], d["K"]) for d in latency) == [("bf16", 1), ("bf16", 3), ("fp32", 1), ("fp32", 3)]
@@ -34,6 +38,7 @@ def test_bench_json_lines(capsys):
     assert all(s["forward_ratio"] == pytest.approx(
         next(d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 3)
         / next(d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 1), rel=1e-2) for s in scaling)
+    assert all(s["ok"] == (s["forward_ratio"] <= s["target"]) for s in scaling)
 
 
 def test_bench_help_and_errors(capsys):

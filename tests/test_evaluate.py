@@ -64,6 +64,8 @@ def test_known_collision_by_hand():
     for protocol in ("vad", "sparsedrive", "uniad"):
         zero = score(es, es.gt.copy(), protocol)
         assert zero["CR"]["avg"] == 0.0 and zero["L2"]["avg"] == 0.0
+        ahead = score(es, es.gt + [0.0, 1.0], protocol)  # every waypoint 1 m ahead: L2 exactly 1 m
+        assert ahead["L2"] == pytest.approx({"1s": 1.0, "2s": 1.0, "3s": 1.0, "avg": 1.0})
 
 
 def test_a_step_where_the_gt_collides_is_not_counted():
@@ -143,6 +145,8 @@ def test_predictions_file_round_trip_and_errors(tmp_path):
     path = write_predictions(tmp_path / "p.parquet", {"a": STRAIGHT, "b": LEFT4})
     back = read_predictions(path)
     np.testing.assert_array_equal(back["a"], STRAIGHT)
+    assert set(back) == {"a", "b"}
+    np.testing.assert_array_equal(back["b"], LEFT4)
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -169,6 +173,11 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     assert set(result) == {"protocol", "n_samples", "L2", "CR"}
     assert result["protocol"] == "vad" and result["n_samples"] == 275
     assert result["L2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0} and result["CR"]["avg"] == 0.0
+    write_predictions(tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0])))  # 1 m to the right
+    assert main(["eval-plan", "--cache", str(cache), "--pred", str(tmp_path / "right.parquet"), "--protocol", "vad",
+                 "--split", "train", "--json"]) == 0
+    right = json.loads(capsys.readouterr().out)
+    assert right["L2"] == pytest.approx({"1s": 1.0, "2s": 1.0, "3s": 1.0, "avg": 1.0})
     write_predictions(tmp_path / "short.parquet", dict(zip(es.tokens[:-1], es.gt[:-1])))
     with pytest.raises(PredictionError, match="no prediction for 1 of 323 samples"):
         evaluate_predictions(str(cache), tmp_path / "short.parquet", "vad", split="train")

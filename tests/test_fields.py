@@ -172,9 +172,11 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
                 precision = (a & _dilate(_dilate(b))).sum() / a.sum()
                 stats[layer].append((min(recall, precision), None))
     assert sum(len(v) for v in stats.values()) >= 20
+    if logs.meta["version"] == "v1.0-trainval":  # the synthetic town holds every layer: none goes unchecked
+        assert all(stats[m] for m in MAP_LAYERS), {m: len(v) for m, v in stats.items()}
     for layer, values in stats.items():
         if not values:
-            continue
+            continue  # absent from the real mini maps' sampled patches (both sides agree: asserted above)
         bound = 0.95 if layer in POLYGON_LAYERS else 0.90
         assert min(v[0] for v in values) >= bound, (layer, values)
         if layer in WIDE_LAYERS:

@@ -257,6 +257,15 @@ def test_label_sample_names_shapes_and_dtypes_follow_the_schema(real_logs):
         if name in arrays:
             assert np.shape(arr) == arrays[name].shape, name
             assert np.can_cast(np.asarray(arr).dtype, np.float64), name
+            got, spec = np.asarray(arr), arrays[name]
+            if spec.scale is not None or np.dtype(spec.dtype).kind == "f":  # quantized later, or floats
+                assert got.dtype.kind == "f", name
+            elif name == "command":
+                assert got.dtype.kind in "iu" and int(got) in (0, 1, 2), name
+            elif spec.dtype == "uint8":  # masks and labels: binary
+                assert got.dtype.kind in "bu" and set(np.unique(got).tolist()) <= {0, 1}, name
+            else:
+                assert got.dtype.kind in "iu" and np.can_cast(got.dtype, spec.dtype), name
     assert set(arrays) - {"risk_hist", "map_layers"} <= set(out)
     assert out["actors_mask"].sum() > 20 and out["fut_boxes_mask"].sum() > 50
     assert (out["fut_boxes_class"] >= 0).sum() == (out["fut_boxes_mask"].sum(1) > 0).sum()

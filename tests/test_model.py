@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -75,6 +76,13 @@ def test_output_shapes(full):
     occ = full["occ"][:, 1:]
     assert occ.min() >= CFG.occupancy_eps and occ.max() <= 1 - CFG.occupancy_eps
     assert full["flow"].abs().max() <= CFG.flow_scale
+    # values against a numpy reference: p^C = sigmoid(c^C), and eq:planning_risk_summary over it
+    torch.testing.assert_close(full["p_csr"], torch.sigmoid(full["csr_logits"]))
+    p = full["p_csr"].double().numpy()
+    n = CFG.prefix_steps
+    ref = np.stack([p[..., :n[0]].mean(-1), p[..., :n[1]].mean(-1), p[..., :n[2]].mean(-1),
+                    1 - (1 - p[..., -2]) * (1 - p[..., -1])], -1)
+    np.testing.assert_allclose(full["risk_csr"].numpy(), ref, atol=1e-6)
 
 
 def test_rollout_runs_once_for_any_k_and_is_shared(model, inputs, full):
@@ -152,9 +160,12 @@ def test_outputs_deterministic_under_seed(inputs, full):
         assert torch.equal(again[key], full[key]), key
 
 
-def test_csr_variant_returns_the_anchor_and_nothing_else_changes(model, inputs, full):
+def test_csr_variant_returns_the_anchor_and_nothing_else_changes(inputs):
+    model = build(0, CFG.replace(bridge_scale=10.0))  # strong corrections: PRI replaces some anchor
     with torch.no_grad():
+        full = model(inputs)
         out = model(inputs, variant="csr")
+    assert (full["selected"] != full["anchor"]).any()  # else the CSR switch would be untested
     assert torch.equal(out["selected"], full["anchor"])
     for key in full:
         if key != "selected":

@@ -37,11 +37,15 @@ from riskworld_model.model import RiskWorld
 
 @pytest.fixture(scope="module")
 def ckpt(toy_cache, tmp_path_factory) -> str:
-    """An untrained, seeded tiny model saved as a checkpoint."""
+    """An untrained, seeded tiny model saved as a checkpoint, with strong incoming-risk corrections
+    (a large beta and a positive bridge bias) so that PRI replaces some anchors."""
     torch.manual_seed(0)
-    config = RiskWorldConfig.from_spec(RiskCache(toy_cache).spec, "tiny")
+    config = RiskWorldConfig.from_spec(RiskCache(toy_cache).spec, "tiny", bridge_scale=10.0)
+    model = RiskWorld(config)
+    with torch.no_grad():
+        model.intervention.bridge.head.bias.fill_(6.0)
     path = tmp_path_factory.mktemp("eval_ckpt") / "model.pt"
-    save_checkpoint(path, {"model": RiskWorld(config).state_dict(), "config": config_to_dict(config), "stage": "none",
+    save_checkpoint(path, {"model": model.state_dict(), "config": config_to_dict(config), "stage": "none",
                            "step": 0, "done": {}, "train": {}, "cache": {}})
     return str(path)
 
@@ -88,6 +92,7 @@ def test_csr_selects_the_anchor_and_its_row_scores_the_anchors(toy_cache, ckpt, 
     model, _ = load_model(ckpt)
     ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split="val")
     csr, full_pass = (run_inference(model, ds, 8, "cpu", v) for v in ("csr", "full"))
+    assert (full_pass.selected != full_pass.anchor).any()  # PRI replaces: CSR differs from Full
     np.testing.assert_array_equal(csr.selected, csr.anchor)
     np.testing.assert_array_equal(csr.anchor, full_pass.anchor)
     es = load_eval_set(RiskCache(toy_cache), "val")
@@ -213,7 +218,7 @@ def test_report_files_and_tables(toy_cache, full):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
     assert "Table III: PRI and flow transport" in format_report(report)
     full_row = next(r for r in report["variants"] if r["variant"] == "full")
-    assert report["pri"]["replaced"] == full_row["replaced"]  # the diagnostics agree with the selections
+    assert report["pri"]["replaced"] == full_row["replaced"] > 0  # the diagnostics agree with the selections
     assert report["pri"]["n_samples"] == report["cache"]["n_split_samples"]
     assert "| trigger fires |" in md
 

@@ -265,6 +265,7 @@ def test_split_filter_and_batch_dequantization(built):
     moved = batch.to("cpu")
     np.testing.assert_allclose(moved["risk_hist"].numpy(), batch["risk_hist"].numpy() / 255.0, rtol=1e-6)
     assert moved["flow"].dtype == torch.float32 and moved["command"].dtype == torch.int64
+    assert torch.equal(moved["flow"], batch["flow"].float()) and torch.equal(moved["command"], batch["command"].long())
     assert moved["ego_fut"].dtype == torch.float64
     fast = ds.__getitems__([0, 3, 5])  # the DataLoader's batched path decodes straight into the batch
     slow = collate([ds[0], ds[3], ds[5]])

@@ -233,8 +233,8 @@ def test_map_layers(synth, nmap):
     assert lane and nmap.get_outgoing_lane_ids(lane)
     assert any(nmap.get_next_roads(x, y - 2.0).values())
     assert len(nmap.discretize_centerlines(1.0)) == len(nmap.lane) + len(nmap.lane_connector)
-    parked = [a for a in nmap.carpark_area]
-    assert parked
+    carparks = [nmap.extract_polygon(a["polygon_token"]) for a in nmap.carpark_area]
+    assert carparks and all(p.is_valid and p.area > 100.0 for p in carparks)  # two 5.5 m slot rows and an aisle
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     for loc in LOCATIONS:
