@@ -183,19 +183,25 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
             assert min(v[1] for v in values) >= 0.90, (layer, values)
 
 
-def test_occupancy_matches_shapely_rasterization(logs):
+def _occupancy_oracle(actors) -> np.ndarray:
+    """Shapely: per group the union of the oriented boxes at the cell centres, groups summed."""
     x, y = GRID.centers()
+    oracle = np.zeros(x.shape)
+    for g in (0, 1, 2):
+        sel = actors.group == g
+        polys = [shapely.Polygon(c) for c in box_corners_xy(actors.xy[sel], actors.length[sel],
+                                                               actors.width[sel], actors.yaw[sel])]
+        if polys:
+            oracle += shapely.intersects_xy(shapely.unary_union(polys), x, y)
+    return oracle
+
+
+def test_occupancy_matches_shapely_rasterization(logs):
     for row in _sample_rows(logs, 6):
         frame = planning_frame(logs, row)
         actors = actor_states(logs, row, frame)
         ours = occupancy_raw(actors, GRID)
-        oracle = np.zeros(x.shape)
-        for g in (0, 1, 2):
-            sel = actors.group == g
-            polys = [shapely.Polygon(c) for c in box_corners_xy(actors.xy[sel], actors.length[sel],
-                                                                   actors.width[sel], actors.yaw[sel])]
-            if polys:
-                oracle += shapely.intersects_xy(shapely.unary_union(polys), x, y)
+        oracle = _occupancy_oracle(actors)
         np.testing.assert_array_equal(ours, oracle)
         assert ours.max() >= 1
 
@@ -256,6 +262,11 @@ def test_channel_order_and_shapes_follow_the_spec(logs):
     np.testing.assert_array_equal(sub[0], out["risk_hist"][-1, 1])  # current frame is last
     np.testing.assert_array_equal(sub[1], out["risk_hist"][-1, 6])
     np.testing.assert_array_equal(out["map_layers"][0], maps.layer("drivable_area"))
+    for k, name in enumerate(SPEC.channels.map):  # every layer in the spec's order
+        np.testing.assert_array_equal(out["map_layers"][k], maps.layer(name), err_msg=name)
+    # the current frame's occupancy channel against the shapely union oracle, scaled
+    np.testing.assert_allclose(out["risk_hist"][-1, 1], _occupancy_oracle(actors) / SPEC.normalize.occupancy_max,
+                               atol=1e-7)
     with pytest.raises(KeyError, match="not in canonical logs"):
         rasterize_sample(logs, "nope", SPEC)
     assert LINE_LAYERS == MAP_LAYERS[6:]
