@@ -39,7 +39,8 @@ VISUAL_MODES = ("none", "precomputed")
 class RiskWorldConfig:
     """Every setting of the RiskWorld network.
 
-    The module widths have no defaults: take them from a named size (`SIZES`, `from_spec`).
+    The module widths and the data geometry have no defaults: `from_spec` takes the widths from a
+    named size (`SIZES`) and the geometry from the cache spec, so neither can drift from its source.
 
     Attributes:
         encoder_widths: widths of RiskExpert's convolutional encoder: a stride-1 stem, then one
@@ -74,10 +75,9 @@ class RiskWorldConfig:
         map_channels: M, layers of ``map_layers``.
         occupancy_channel: index of the ``occupancy`` channel in ``risk_hist`` (current-state
             evidence of CSR), or None when the cache has none.
-        ego_length: ego footprint length along the heading, metres. Default 4.084.
-        ego_width: ego footprint width, metres. Default 1.85.
+        ego_length: ego footprint length along the heading, metres (the spec's ``ego.length``).
+        ego_width: ego footprint width, metres.
         ego_lidar_offset: footprint centre ahead of the lidar origin along the heading, metres.
-            Default 0.5.
         visual: visual frontend, one of `VISUAL_MODES`. Default ``none``.
         visual_channels: C_v of the precomputed BEV features (0 with ``none``).
         visual_extent: (x_min, x_max, y_min, y_max) of the visual grid in the planning frame,
@@ -121,23 +121,23 @@ class RiskWorldConfig:
     query_patch: int
     query_spacing: float
 
-    grid_height: int = 128
-    grid_width: int = 128
-    x_min: float = -32.0
-    x_max: float = 32.0
-    y_min: float = -24.0
-    y_max: float = 40.0
-    history: int = 4
-    future: int = 6
-    keyframe_interval: float = 0.5
-    candidates: int = 12
-    risk_channels: int = 7
-    future_risk_channels: int = 4
-    map_channels: int = 9
-    occupancy_channel: int | None = 1
-    ego_length: float = 4.084
-    ego_width: float = 1.85
-    ego_lidar_offset: float = 0.5
+    grid_height: int
+    grid_width: int
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    history: int
+    future: int
+    keyframe_interval: float
+    candidates: int
+    risk_channels: int
+    future_risk_channels: int
+    map_channels: int
+    occupancy_channel: int | None
+    ego_length: float
+    ego_width: float
+    ego_lidar_offset: float
 
     visual: str = "none"
     visual_channels: int = 0
