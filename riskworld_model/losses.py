@@ -56,7 +56,9 @@ class CalibrationWeights:
 
 
 def _logged(parts: dict[str, Tensor]) -> dict[str, float]:
-    return {k: float(v.detach()) for k, v in parts.items()}
+    """The components as floats, with one device-to-host copy for all of them."""
+    values = torch.stack([v.detach().float() for v in parts.values()]).tolist()
+    return dict(zip(parts, values))
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
