@@ -14,6 +14,7 @@
 #   WORKERS     build workers / DataLoader workers              (2)
 #   DEVICE      torch device for train / eval                   (cpu)
 #   REPORT      evaluation report folder                        (report)
+#   PROFILE     `make repro` profile: cpu (tiny, ~45 min on 2 cores) or gpu (paper size)   (cpu)
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -31,6 +32,7 @@ WORKERS ?= 2
 DEVICE ?= cpu
 REPORT ?= report
 RUN ?= $(OUT)/run
+PROFILE ?= cpu
 
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -38,10 +40,10 @@ CACHE = $(OUT)/$$($(VENV)/bin/riskprep spec $(SPEC) --dirname)
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test demo synth extract cache train eval bench clean
+.PHONY: help install test demo synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | test | synth | extract | cache | train | eval | bench | install | clean   (see README.md)"
+	@echo "make demo | test | synth | extract | cache | train | eval | bench | repro | install | clean   (see README.md)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -88,6 +90,9 @@ bench: $(STAMP)
 	$(PY) pipelines/bench_build.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_loader.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_model.py | tee -a $(OUT)/bench.jsonl
+
+repro: $(STAMP)
+	$(VENV)/bin/riskworld repro --profile $(PROFILE) --out $(OUT)/repro-$(PROFILE) --report $(REPORT) --device $(DEVICE)
 
 clean:
 	rm -rf $(OUT) $(REPORT) .cache .pytest_cache

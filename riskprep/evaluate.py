@@ -263,25 +263,43 @@ def _summary(values: dict[str, float]) -> dict[str, float]:
     return {**values, "avg": float(np.mean(list(values.values())))}
 
 
-def score(es: EvalSet, pred: np.ndarray, protocol: str) -> dict[str, Any]:
-    """Metrics of ``pred`` (N, 6, 2) under ``protocol``; CR in percent. See the module docstring."""
+def _prefix_means(x: np.ndarray) -> np.ndarray:
+    """(n, 6) per-step values -> (n, 3) their means over the steps up to 1 / 2 / 3 s."""
+    return np.stack([x[:, :k].mean(axis=1) for k in HORIZONS.values()], axis=1)
+
+
+def sample_scores(es: EvalSet, pred: np.ndarray, protocol: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-sample metrics of ``pred`` (N, 6, 2) under ``protocol``, whose means over the samples are
+    `score` (paired comparisons and bootstraps over samples start from these).
+
+    Returns:
+        ``keep`` (n,) int64 the positions of the samples the protocol counts, and (n, 3) float64
+        ``l2`` (m) and ``collision`` (share of colliding steps in [0, 1], not %) at 1 / 2 / 3 s:
+        means over the steps up to each horizon (``vad``, ``sparsedrive``) or the values at it
+        (``uniad``).
+    """
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     if protocol == "uniad":
+        keep = np.arange(len(es.tokens))
         l2, col = _per_step(es, pred, protocol)
-        n = len(es.tokens)
         l2 = np.where(es.mask, l2, 0.0)
-        L2 = {h: float(l2[:, k - 1].sum() / n) for h, k in HORIZONS.items()}
-        CR = {h: float(100.0 * col[:, k - 1].sum() / n) for h, k in HORIZONS.items()}
-        denominator = "all samples (GT-masked), values at steps 2/4/6"
-    else:
-        full = es.mask.all(axis=1)
-        sub = EvalSet(*(getattr(es, f)[full] for f in EvalSet.__dataclass_fields__))
-        l2, col = _per_step(sub, pred[full], protocol)
-        n = int(full.sum())
-        L2 = {h: float(l2[:, :k].mean(axis=1).mean()) if n else float("nan") for h, k in HORIZONS.items()}
-        CR = {h: float(100.0 * col[:, :k].mean(axis=1).mean()) if n else float("nan") for h, k in HORIZONS.items()}
-        denominator = "samples with a complete 6-keyframe future, means over steps up to each horizon"
+        steps = [k - 1 for k in HORIZONS.values()]
+        return keep, l2[:, steps], col[:, steps].astype(np.float64)
+    keep = np.flatnonzero(es.mask.all(axis=1))
+    sub = EvalSet(*(getattr(es, f)[keep] for f in EvalSet.__dataclass_fields__))
+    l2, col = _per_step(sub, pred[keep], protocol)
+    return keep, _prefix_means(l2), _prefix_means(col.astype(np.float64))
+
+
+def score(es: EvalSet, pred: np.ndarray, protocol: str) -> dict[str, Any]:
+    """Metrics of ``pred`` (N, 6, 2) under ``protocol``; CR in percent. See the module docstring."""
+    keep, l2, col = sample_scores(es, pred, protocol)
+    n = len(keep)
+    L2 = {h: float(l2[:, i].mean()) if n else float("nan") for i, h in enumerate(HORIZONS)}
+    CR = {h: float(100.0 * col[:, i].mean()) if n else float("nan") for i, h in enumerate(HORIZONS)}
+    denominator = ("all samples (GT-masked), values at steps 2/4/6" if protocol == "uniad"
+                   else "samples with a complete 6-keyframe future, means over steps up to each horizon")
     return {"protocol": protocol, "n_samples": n, "denominator": denominator, "L2": _summary(L2), "CR": _summary(CR)}
 
 

@@ -13,14 +13,18 @@ from pathlib import Path
 from riskprep.commands import Command, print_json_line, run
 
 
-def _int_list(text: str) -> tuple[int, ...]:
+def _int_list(text: str, minimum: int = 1) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 1,6,12,24, got {text!r}") from exc
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"candidate counts must be >= 1, got {text!r}")
+    if not values or min(values) < minimum:
+        raise argparse.ArgumentTypeError(f"every value must be >= {minimum}, got {text!r}")
     return values
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    return _int_list(text, minimum=0)
 
 
 def _add_bench(p: argparse.ArgumentParser) -> None:
@@ -55,11 +59,11 @@ def _run_bench(args: argparse.Namespace) -> int:
 
 def _add_train(p: argparse.ArgumentParser) -> None:
     from riskworld_model.config import SIZES
-    from riskworld_model.train import STAGE_ORDER
+    from riskworld_model.stages import STAGES
 
     p.add_argument("--cache", required=True, help="risk cache to train on (its train split)")
-    p.add_argument("--stage", choices=(*STAGE_ORDER, "all"), default="all",
-                   help="training stage (paper sec. III-E); all runs them in order (default all)")
+    p.add_argument("--stage", choices=(*STAGES, "all"), default="all",
+                   help="training stage (paper sec. III-E, riskworld_model/stages.py); all runs them in order (default all)")
     p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, metrics.jsonl")
     p.add_argument("--steps", type=int, default=200, help="optimizer steps per stage (default 200)")
     p.add_argument("--batch", type=int, default=16, help="global batch size over all ranks (default 16)")
@@ -70,6 +74,10 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="torch device (default cpu; under torchrun cuda uses the local rank)")
     p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps (default 50)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--pri-bce", action="store_true",
+                   help="also train PRI in the evolution stage with a BCE of p^F (not in the paper; default off)")
+    p.add_argument("--holdout-every", type=int, default=0,
+                   help="keep every k-th train scene for the calibration stage only (not in the paper; default 0: off)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -79,7 +87,8 @@ def _run_train(args: argparse.Namespace) -> int:
     summary = train(TrainConfig(cache=args.cache, out=str(args.out), stage=args.stage, steps=args.steps,
                                 batch=args.batch, lr=args.lr, size=args.size, seed=args.seed, workers=args.workers,
                                 device=args.device, ckpt_every=args.ckpt_every, resume=args.resume,
-                                progress=not args.no_progress))
+                                progress=not args.no_progress, pri_bce=args.pri_bce,
+                                holdout_every=args.holdout_every))
     print_json_line(summary)
     return 0
 
@@ -97,9 +106,16 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="vad", help="planning-metric protocol (default vad)")
     p.add_argument("--no-ablations", action="store_true", help="only the main row (skip Tables II and III, "
                                                                 "temporal order and candidate scalability)")
+    p.add_argument("--no-experiments", action="store_true",
+                   help="with the ablations, skip the temporal-order experiment and the candidate scalability")
     p.add_argument("--batch", type=int, default=8, help="inference batch size (default 8)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--out", type=Path, help="write report.json, report.md and figures into this folder")
+    p.add_argument("--write-preds", type=Path,
+                   help="write one predictions parquet per scored selection into this folder (full.parquet, "
+                        "csr.parquet, ..., bcs.parquet, oracle.parquet; rescore with riskprep eval-plan)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the history and cross-scene feature shuffles and of the bootstrap (default 0)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
@@ -109,11 +125,40 @@ def _run_eval(args: argparse.Namespace) -> int:
     report = evaluate_checkpoint(EvalRequest(
         cache=args.cache, ckpt=str(args.ckpt), split=args.split, variant=args.variant,
         risk_features=args.risk_features, protocol=args.protocol, ablations=not args.no_ablations,
-        batch=args.batch, device=args.device, out=str(args.out) if args.out else None))
+        experiments=not args.no_experiments,
+        batch=args.batch, device=args.device, out=str(args.out) if args.out else None, seed=args.seed,
+        write_preds=str(args.write_preds) if args.write_preds else None))
     if args.json:
         print_json_line(report)
     else:
         print(format_report(report))
+    return 0
+
+
+def _add_repro(p: argparse.ArgumentParser) -> None:
+    from riskworld_model.repro import PROFILES
+
+    p.add_argument("--profile", choices=sorted(PROFILES), default="cpu",
+                   help="cpu: tiny model, 24-scene town, 3 seeds, ~45 min on 2 cores; gpu: paper size (default cpu)")
+    p.add_argument("--out", type=Path, default=None, help="town, cache, runs and predictions (default out/repro-PROFILE)")
+    p.add_argument("--report", type=Path, default=Path("report"), help="folder of repro.md and repro.json (default report)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--seeds", type=_seed_list, default=None, help="training seeds, e.g. 0,1,2 (default: the profile's)")
+    p.add_argument("--pri-bce", action="store_true", help="train PRI with the p^F BCE in the evolution stage (not in the paper)")
+
+
+def _run_repro(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from riskworld_model.repro import PROFILES, run_repro
+
+    profile = PROFILES[args.profile]
+    if args.seeds is not None:
+        profile = dataclasses.replace(profile, seeds=args.seeds)
+    out = args.out or Path("out") / f"repro-{profile.name}"
+    result = run_repro(profile, out, args.report, Path(__file__).resolve().parents[1], args.device, args.pri_bce)
+    print(f"report: {args.report / 'repro.md'}; checks: "
+          + ", ".join(f"{k} {'ok' if v else 'NOT SHOWN'}" for k, v in result["checks"].items()))
     return 0
 
 
@@ -122,6 +167,8 @@ COMMANDS: dict[str, Command] = {
     "train": ("staged training from a cache: expert, scorer, evolution, calibration", _add_train, _run_train),
     "eval": ("open-loop evaluation of a checkpoint: Table I row, ablations, temporal order, scalability",
              _add_eval, _run_eval),
+    "repro": ("the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, the paper's orderings",
+              _add_repro, _run_repro),
 }
 
 

@@ -9,7 +9,8 @@
   at the paper's input scale);
 * **method constants** of the paper's equations (eta, tau_j, delta_mean, delta_prefix, w_max,
   w_avg, beta, alpha, s_F, eps, g), with the defaults documented below. The paper does not publish
-  their values; the defaults are starting points to be tuned on a validation split.
+  their values; the defaults are starting points, to be tuned (if at all) on a held-out part of the
+  train split, never on val. ``make repro`` uses them untuned (`riskworld_model.repro`).
 
 Grids (all in the planning frame, x right, y forward, metres; DESIGN section 3):
 

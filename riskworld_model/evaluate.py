@@ -10,8 +10,12 @@
 
 and with ``ablations``:
 
-* ``risk_features``: Table II, variant full with RiskExpert features normal / zero / shuffle;
-* ``variants``: Table III, csr / no_transport / full with normal features;
+* ``risk_features``: Table II, variant full with RiskExpert features normal / zero / shuffle
+  (``shuffle``: every sample gets RiskExpert's features of another sample of the split, from
+  another scene, by `cross_scene_donors`; ``zero``: R = 0; everything else stays the sample's own,
+  see `riskworld_model.model`);
+* ``variants``: Table III, csr / no_transport / full with normal features (csr scores the anchors
+  of the full pass: the csr variant changes nothing but the selection);
 * ``temporal_order``: 3 s incoming-cell AUPRC with chronological vs shuffled history (the
   current frame fixed, earlier frames permuted per sample by a seeded derangement), and the
   paired-bootstrap 95 % CI of the difference (None where no incoming cell is positive);
@@ -26,12 +30,19 @@ cells of all those samples; the bootstrap resamples samples with replacement (th
 both orders, `BOOTSTRAP_DRAWS` draws, 2.5 / 97.5 percentiles) and computes the weighted AP with
 `RankedCells` (equal to sklearn's with sample weights, but sorted once).
 
+With ``write_preds`` every scored selection is also written as a predictions parquet
+(`riskprep.evaluate.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
+``no_transport.parquet``, ``full_zero.parquet``, ``full_shuffle.parquet``) and by reference
+(``bcs.parquet``, ``oracle.parquet``), so that ``riskprep eval-plan`` or any other implementation
+of a metric can rescore each row.
+
 Every number except the timings is deterministic for a checkpoint, cache and request. Only
 risk-only checkpoints (``visual = "none"``) are supported: a request names no visual store.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,16 +53,16 @@ import torch
 from sklearn.metrics import average_precision_score
 from torch import Tensor
 
-from riskprep.evaluate import PROTOCOLS, EvalSet, load_eval_set, score
+from riskprep.evaluate import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
 from riskprep.store import RiskCache
 from riskworld_model.bench import _timed, device_name, time_candidate_counts
 from riskworld_model.checkpoint import load_model
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.intervention import at_candidate
 from riskworld_model.losses import collision_label_mask, to_world
-from riskworld_model.model import RISK_FEATURES, VARIANTS, RiskWorld, parameter_counts
+from riskworld_model.model import EXPERT_INPUTS, RISK_FEATURES, VARIANTS, RiskWorld, parameter_counts
 from riskworld_model.report import FigureSample, write_figures
-from riskworld_model.train import INPUTS
+from riskworld_model.stages import INPUTS
 
 EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
 """Cache arrays an evaluation pass reads (the inputs, the oracle's errors, the GT occupancy, the
@@ -82,11 +93,14 @@ class EvalRequest:
         variant: inference variant of the main row (`VARIANTS`).
         risk_features: RiskExpert features of the main row (`RISK_FEATURES`).
         protocol: planning-metric protocol (`riskprep.evaluate.PROTOCOLS`).
-        ablations: also Tables II and III, temporal order and candidate scalability.
-        batch: inference batch size (``shuffle`` features need >= 2).
+        ablations: also Tables II and III and the PRI diagnostics.
+        experiments: with ``ablations``, also the temporal-order experiment and the candidate-count
+            scalability.
+        batch: inference batch size.
         device: torch device string.
         out: folder for report.json, report.md and the figures, or None.
-        seed: seed of the history derangements and the bootstrap.
+        seed: seed of the history derangements, the cross-scene feature shuffle and the bootstrap.
+        write_preds: folder for one predictions parquet per scored selection, or None.
     """
 
     cache: str
@@ -96,10 +110,12 @@ class EvalRequest:
     risk_features: str = "normal"
     protocol: str = "vad"
     ablations: bool = True
+    experiments: bool = True
     batch: int = 8
     device: str = "cpu"
     out: str | None = None
     seed: int = 0
+    write_preds: str | None = None
 
 
 @dataclass(frozen=True)
@@ -182,13 +198,41 @@ def _loader(dataset: RiskCacheDataset, batch: int) -> torch.utils.data.DataLoade
     return torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=False, collate_fn=collate)
 
 
-def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, device: str, variant: str = "full",
-                  risk_features: str = "normal", history_order: np.ndarray | None = None) -> Inference:
-    """Run the network over ``dataset`` in order, under ``torch.inference_mode``.
+class ShuffleError(ValueError):
+    """A split cannot be shuffled across scenes (one scene holds more than half of its samples)."""
 
-    ``risk_features="shuffle"`` rolls RiskExpert features by one sample within each batch, so it
-    needs ``batch >= 2`` (a final batch of one sample keeps its own features); the fixed order
-    makes it deterministic.
+
+def cross_scene_donors(scenes: np.ndarray, seed: int) -> np.ndarray:
+    """A seeded permutation of the N samples that never maps a sample to one of its own scene.
+
+    The scenes are laid end to end in a random order, each one's samples in a random order; every
+    sample takes as donor the sample m places further along that ring (m = the size of the largest
+    scene), which lies in another scene as long as no scene holds more than half of the samples.
+
+    Args:
+        scenes: (N,) scene of each sample.
+        seed: the seed.
+
+    Returns:
+        (N,) int64 donor positions.
+    """
+    n = len(scenes)
+    _, inverse, counts = np.unique(scenes, return_inverse=True, return_counts=True)
+    m = int(counts.max()) if n else 0
+    if 2 * m > n:
+        raise ShuffleError(f"a cross-scene shuffle needs every scene to hold at most half of the {n} samples; "
+                         f"one holds {m}")
+    rng = np.random.default_rng(seed)
+    ring = np.lexsort((rng.random(n), rng.permutation(len(counts))[inverse]))  # ring position -> sample
+    donors = np.empty(n, dtype=np.int64)
+    donors[ring] = ring[(np.arange(n) + m) % n]
+    return donors
+
+
+def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, device: str, variant: str = "full",
+                  risk_features: str = "normal", history_order: np.ndarray | None = None,
+                  donors: np.ndarray | None = None) -> Inference:
+    """Run the network over ``dataset`` in order, under ``torch.inference_mode``.
 
     Args:
         model: the network in eval mode on ``device``.
@@ -198,6 +242,8 @@ def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, devic
         variant, risk_features: the inference switches of `RiskWorld.forward`.
         history_order: (N, T_h - 1) per-sample permutations of the earlier history frames
             (`permute_history`), or None for chronological history.
+        donors: (N,) dataset positions whose RiskExpert features each sample receives, needed by
+            (and only by) ``risk_features="shuffle"`` (`cross_scene_donors`).
     """
     parts: dict[str, list[np.ndarray]] = {f: [] for f in Inference.__dataclass_fields__}
     start = 0
@@ -208,7 +254,11 @@ def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, devic
             if history_order is not None:
                 order = torch.from_numpy(history_order[start:start + len(b)]).to(device)
                 inputs = permute_history(inputs, order)
-            out = model(inputs, variant, risk_features)
+            donor = None
+            if donors is not None:
+                given = dataset.__getitems__(donors[start:start + len(b)].tolist()).to(device)
+                donor = {key: given[key] for key in EXPERT_INPUTS}
+            out = model(inputs, variant, risk_features, donor)
             gt = to_world(b["occ"][:, [0, -1]], model.config, "max") > 0
             anchor = out["anchor"]
             labelled = collision_label_mask(b)
@@ -383,22 +433,37 @@ def measure_scalability(model: RiskWorld, inputs: dict[str, Tensor], device: str
 # ---------------------------------------------------------------------------------- evaluation
 
 
-class _Passes:
-    """Inference passes and their scores, each computed once per (variant, risk features, history)."""
+def pass_name(variant: str, risk_features: str = "normal") -> str:
+    """The name of a pass's row and predictions file: the variant, then any non-normal features."""
+    return variant if risk_features == "normal" else f"{variant}_{risk_features}"
 
-    def __init__(self, model: RiskWorld, dataset: RiskCacheDataset, es: EvalSet, req: EvalRequest) -> None:
-        self.model, self.dataset, self.es, self.req = model, dataset, es, req
+
+class _Passes:
+    """Inference passes and their scores, each computed once per (variant, risk features, history).
+
+    The csr variant changes only the selection (to the anchor), so its pass is the full pass with
+    the anchors selected."""
+
+    def __init__(self, model: RiskWorld, dataset: RiskCacheDataset, es: EvalSet, req: EvalRequest,
+                 scenes: np.ndarray) -> None:
+        self.model, self.dataset, self.es, self.req, self.scenes = model, dataset, es, req, scenes
         self._runs: dict[tuple[str, str, bool], Inference] = {}
         self._rows: dict[tuple[str, str], dict[str, Any]] = {}
 
     def run(self, variant: str, risk_features: str = "normal", shuffled_history: bool = False) -> Inference:
         key = (variant, risk_features, shuffled_history)
         if key not in self._runs:
-            order = None
+            if variant == "csr":
+                full = self.run("full", risk_features, shuffled_history)
+                self._runs[key] = dataclasses.replace(full, selected=full.anchor)
+                return self._runs[key]
+            order = donors = None
             if shuffled_history:
                 order = derangements(len(self.dataset), self.model.config.history - 1, self.req.seed)
+            if risk_features == "shuffle":
+                donors = cross_scene_donors(self.scenes, self.req.seed)
             self._runs[key] = run_inference(self.model, self.dataset, self.req.batch, self.req.device, variant,
-                                            risk_features, order)
+                                            risk_features, order, donors)
         return self._runs[key]
 
     def row(self, variant: str, risk_features: str = "normal") -> dict[str, Any]:
@@ -412,6 +477,27 @@ class _Passes:
             }
         return self._rows[variant, risk_features]
 
+    def selections(self) -> dict[str, np.ndarray]:
+        """``pass_name`` -> (N, T, 2) selected paths of every scored pass, then ``bcs`` and ``oracle``."""
+        paths = {pass_name(v, rf): self.run(v, rf).paths(self.run(v, rf).selected) for v, rf in self._rows}
+        main = self.run(self.req.variant, self.req.risk_features)
+        return {**paths, "bcs": main.paths(main.bcs_choice), "oracle": main.paths(main.oracle)}
+
+
+def write_prediction_files(selections: dict[str, np.ndarray], tokens: np.ndarray, out: Path) -> list[Path]:
+    """One predictions parquet per selection, ``out/<name>.parquet`` (`riskprep.evaluate` format)."""
+    out.mkdir(parents=True, exist_ok=True)
+    return [write_predictions(out / f"{name}.parquet", dict(zip(tokens.tolist(), paths)))
+            for name, paths in selections.items()]
+
+
+def _feature_row(passes: _Passes, risk_features: str) -> dict[str, Any]:
+    """Table II's row of ``risk_features``, or the reason why the split cannot be shuffled."""
+    try:
+        return passes.row("full", risk_features)
+    except ShuffleError as exc:
+        return {"variant": "full", "risk_features": risk_features, "unavailable": str(exc)}
+
 
 def _check(req: EvalRequest) -> None:
     if req.variant not in VARIANTS or req.risk_features not in RISK_FEATURES or req.protocol not in PROTOCOLS:
@@ -424,11 +510,15 @@ def _check(req: EvalRequest) -> None:
 def _command(req: EvalRequest) -> str:
     parts = ["riskworld eval", f"--cache {req.cache}", f"--ckpt {req.ckpt}", f"--split {req.split}",
              f"--variant {req.variant}", f"--risk-features {req.risk_features}", f"--protocol {req.protocol}",
-             f"--batch {req.batch}", f"--device {req.device}"]
+             f"--batch {req.batch}", f"--device {req.device}", f"--seed {req.seed}"]
     if not req.ablations:
         parts.append("--no-ablations")
+    elif not req.experiments:
+        parts.append("--no-experiments")
     if req.out:
         parts.append(f"--out {req.out}")
+    if req.write_preds:
+        parts.append(f"--write-preds {req.write_preds}")
     return " ".join(parts)
 
 
@@ -477,7 +567,7 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     cache = RiskCache(req.cache)
     es = load_eval_set(cache, req.split)
     dataset = RiskCacheDataset(req.cache, EVAL_FIELDS, split=req.split)
-    passes = _Passes(model, dataset, es, req)
+    passes = _Passes(model, dataset, es, req, cache.columns["scene"][dataset.rows])
     main = passes.run(req.variant, req.risk_features)
     if not np.array_equal(cache.columns["token"][main.rows], es.tokens):
         raise RuntimeError(f"{req.cache}: dataset and evaluation set disagree on the sample order")
@@ -489,14 +579,18 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
                       "device": dev.type, "device_name": device_name(dev)}
     report["references"] = _reference_rows(es, main, req.protocol)
     if req.ablations:
-        report["risk_features"] = [passes.row("full", rf) for rf in RISK_FEATURES]
-        report["variants"] = [passes.row(v) for v in ("csr", "no_transport", "full")]
+        report["risk_features"] = [_feature_row(passes, rf) for rf in RISK_FEATURES]
+        report["variants"] = [passes.row(v) for v in VARIANT_ORDER]
         report["pri"] = pri_diagnostics(main, model.config.risk_margin)
+    if req.ablations and req.experiments:
         report["temporal_order"] = temporal_order(passes.run("full"), passes.run("full", shuffled_history=True),
                                                   np.flatnonzero(es.mask.all(1)), req.seed)
         first = dataset.__getitems__([0]).to(dev).data
         report["scalability"] = {**measure_scalability(model, first, req.device), "device": dev.type,
                                  "device_name": device_name(dev)}
+    if req.write_preds:
+        files = write_prediction_files(passes.selections(), es.tokens, Path(req.write_preds))
+        report["predictions"] = {"folder": req.write_preds, "files": [p.name for p in files]}
     if req.out:
         out = Path(req.out)
         figures = write_figures(_figure_samples(passes, es), model.config.world_grid, cache.spec, out)
@@ -519,8 +613,11 @@ def _metrics(row: dict[str, Any]) -> list[str]:
 
 
 METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
-ABLATION_MARKS = {"csr": ("no", "-"), "no_transport": ("yes", "no"), "full": ("yes", "yes")}
-"""Table III: whether PRI and flow transport are on in each variant."""
+VARIANT_ORDER = ("csr", "no_transport", "full")
+ABLATION_MARKS = {"bcs": ("-", "no", "-"), "csr": ("yes", "no", "-"), "no_transport": ("yes", "yes", "no"),
+                  "full": ("yes", "yes", "yes")}
+"""Table III: whether CSR, PRI and flow transport are on in each selection (bcs: the base scorer's
+choice, by the anchor rule on its own scores)."""
 
 
 def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]], str]]:
@@ -540,12 +637,22 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
         tables.append(("Table II: RiskExpert features at inference (variant full)",
                        ["risk features", "L2 avg", "CR avg", "replaced"],
                        [[r["risk_features"], _f(r["L2"]["avg"]), _f(r["CR"]["avg"]), _f(r["replaced"])]
-                        for r in report["risk_features"]], "replaced: share of samples where PRI replaced the anchor"))
-        tables.append(("Table III: PRI and flow transport", ["variant", "PRI", "FT", "L2 avg"]
-                       + [f"CR {h}" for h in HORIZONS],
-                       [[r["variant"], *ABLATION_MARKS[r["variant"]], _f(r["L2"]["avg"])]
-                        + [_f(r["CR"][h]) for h in HORIZONS] for r in report["variants"]], ""))
+                        if "unavailable" not in r else [r["risk_features"], "n/a", "n/a", "n/a"]
+                        for r in report["risk_features"]],
+                       "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample from another "
+                       "scene (seeded cross-scene permutation); the weights, candidates, command and ego context, and "
+                       "CSR's direct read of the current occupancy channel stay the sample's own; replaced: share of "
+                       "samples where PRI replaced the anchor"
+                       + "".join(f"; {r['risk_features']}: {r['unavailable']}" for r in report["risk_features"]
+                                 if "unavailable" in r)))
+        rows = [("bcs", report["references"]["bcs"], None)] + [(r["variant"], r, r["replaced"]) for r in report["variants"]]
+        tables.append(("Table III: does each stage help? BCS choice, CSR anchor, No-Transport, Full",
+                       ["selection", "CSR", "PRI", "FT"] + METRIC_HEADER + ["replaced"],
+                       [[name, *ABLATION_MARKS[name]] + _metrics(r) + [_f(rep)] for name, r, rep in rows],
+                       "one checkpoint, one sample set; replaced: share of samples where the selection is not the "
+                       "CSR anchor"))
         tables.append(_pri_table(report["pri"]))
+    if "temporal_order" in report:
         t = report["temporal_order"]
         tables.append(("Temporal order: 3 s incoming-cell AUPRC", ["history", "AUPRC"],
                        [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],

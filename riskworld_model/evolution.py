@@ -1,11 +1,14 @@
 """Flow-guided occupancy evolution (paper sec. III-C: eq:shared_transport, eq:motion_recurrence,
 eq:occupancy_correction).
 
-From the current world representation W0 (world grid):
+From the current world representation W0 (world grid), `CurrentState` gives
 
-    S_0 = f_scene(W0),   O_0 = sigmoid(f_O(S_0)),   m_0 = C = S_0 + f_C(W0);
+    S_0 = f_scene(W0),   O_0 = sigmoid(f_O(S_0)),
 
-then for t = 1..T:
+the current-state evidence that CSR reads and PRI repeats as its persistence reference (it trains
+with current-world scoring, `riskworld_model.stages`); `OccupancyEvolution` starts from
+m_0 = C = S_0 + f_C(W0) and, for t = 1..T:
+
 
     F_t = s_F tanh(f_F(m_{t-1}))                                   (metres, (dx, dy))
     O~_t = Pi_eps(W(O_{t-1}, F_t)),  m~_t = W(m_{t-1}, F_t),  S_t = W(S_{t-1}, F_t)
@@ -67,15 +70,28 @@ class ConvGRU(nn.Module):
         return (1 - z) * h + z * n
 
 
+class CurrentState(nn.Module):
+    """The current state from W0: S_0 = f_scene(W0) and the O_0 logits f_O(S_0)."""
+
+    def __init__(self, config: RiskWorldConfig) -> None:
+        super().__init__()
+        d, s = config.world_width, config.scene_width
+        self.scene = nn.Sequential(ConvBlock(d, s), ResidualBlock(s))
+        self.occupancy = nn.Conv2d(s, 1, 3, padding=1)
+
+    def forward(self, world: Tensor) -> tuple[Tensor, Tensor]:
+        """W0 (B, world_width, H_w, W_w) -> S_0 (B, S, H_w, W_w) and the O_0 logits (B, H_w, W_w) float32."""
+        scene = self.scene(world)
+        return scene, self.occupancy(scene)[:, 0].float()
+
+
 class OccupancyEvolution(nn.Module):
-    """The shared rollout: W0 (B, world_width, H_w, W_w) -> {(O_t, S_t)}_{t=0..T}, F_t, B_t, D_t."""
+    """The shared rollout: W0 and the current state (S_0, O_0) -> {(O_t, S_t)}_{t=0..T}, F_t, B_t, D_t."""
 
     def __init__(self, config: RiskWorldConfig) -> None:
         super().__init__()
         d, s = config.world_width, config.scene_width
         self.config = config
-        self.scene = nn.Sequential(ConvBlock(d, s), ResidualBlock(s))
-        self.occupancy = nn.Conv2d(s, 1, 3, padding=1)
         self.context = nn.Conv2d(d, s, 1)
         self.flow = nn.Sequential(ConvBlock(s, s), nn.Conv2d(s, 2, 3, padding=1))
         self.time = nn.Parameter(0.02 * torch.randn(config.future, s))
@@ -83,11 +99,6 @@ class OccupancyEvolution(nn.Module):
         self.update = ConvGRU(s)
         self.source = nn.Conv2d(s, 1, 3, padding=1)
         self.sink = nn.Conv2d(s, 1, 3, padding=1)
-
-    def initial_state(self, world: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """S_0 = f_scene(W0), the O_0 logits f_O(S_0), and C = m_0 = S_0 + f_C(W0)."""
-        scene = self.scene(world)
-        return scene, self.occupancy(scene)[:, 0].float(), scene + self.context(world)
 
     def displacement(self, motion: Tensor) -> Tensor:
         """F_t = s_F tanh(f_F(m_{t-1})): (B, 2, H_w, W_w) backward displacement (dx, dy) in metres."""
@@ -132,11 +143,13 @@ class OccupancyEvolution(nn.Module):
         delta = self.config.correction_scale * (torch.tanh(source) - torch.tanh(sink))
         return clip_occupancy(occ_moved + delta, self.config.occupancy_eps), source, sink
 
-    def forward(self, world: Tensor, zero_flow: bool = False) -> dict[str, Tensor]:
+    def forward(self, world: Tensor, scene: Tensor, occ0_logits: Tensor, zero_flow: bool = False) -> dict[str, Tensor]:
         """Roll out T steps.
 
         Args:
             world: W0, (B, world_width, H_w, W_w).
+            scene: S_0, (B, S, H_w, W_w) from `CurrentState`.
+            occ0_logits: the O_0 logits, (B, H_w, W_w) from `CurrentState`.
             zero_flow: force F_t = 0 (the No-Transport ablation).
 
         Returns:
@@ -145,7 +158,7 @@ class OccupancyEvolution(nn.Module):
             F_1..F_T in metres, ``source_logits`` and ``sink_logits`` (B, T, H_w, W_w) B_1..B_T,
             D_1..D_T.
         """
-        scene, occ0_logits, context = self.initial_state(world)
+        context = scene + self.context(world)  # C = m_0
         occ0 = torch.sigmoid(occ0_logits)
         occ, motion = occ0, context
         out: dict[str, list[Tensor]] = {"occ": [occ0], "scene": [scene], "flow": [], "source_logits": [], "sink_logits": []}

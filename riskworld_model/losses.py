@@ -7,10 +7,11 @@ world-grid outputs through `to_world`. Masks: a future step counts only where it
 
 * ``expert``: RiskExpert's future risk-field reconstruction, BCE on the soft targets ``risk_fut``.
 * ``scorer``: fusion and current-world scoring: BCE of the BCS and CSR collision logits on
-  ``cand_coll``, smooth-L1 of both prefix-error heads on ``cand_err``.
-* ``evolution``: occupancy supervision (BCE, O_0 from its logits, O_t for t >= 1), masked
-  smooth-L1 on the backward flow, balanced BCE on source / sink events; plus BCE of p^F on the
-  collision labels, which trains PRI's evidence encoder (frozen in calibration) with the bridge.
+  ``cand_coll``, smooth-L1 of both prefix-error heads on ``cand_err``, and BCE of the current
+  occupancy O_0 (from its logits) on ``occ[0]``, the current-state evidence CSR reads.
+* ``evolution``: the paper's three terms: occupancy BCE of O_t for t >= 1, masked smooth-L1 on the
+  backward flow, balanced BCE on source / sink events. ``evolution_pri_loss`` adds a BCE of p^F on
+  the collision labels (not in the paper; the ``--pri-bce`` option of `riskworld_model.stages`).
 * ``calibration`` (``eq:calibration_objective``): L_BCE + L_Brier + lambda_f L_focal + L_hard +
   lambda_a L_aux + lambda_r <b^2>, on p^F; see `calibration_loss`.
 """
@@ -115,25 +116,25 @@ def expert_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple
 
 
 def scorer_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
-    """Fusion and current-world scoring: collision BCE (BCS, CSR) and prefix-error smooth-L1."""
+    """Current-world scoring: collision BCE (BCS, CSR), prefix-error smooth-L1, and the O_0 BCE."""
     y = batch["cand_coll"].float()
     m = collision_label_mask(batch)
     hm = _horizon_mask(batch, config)[:, None, :]
+    occ0 = to_world(batch["occ"][:, 0].float(), config, "mean")  # soft occupancy on the world grid
     parts = {
         "bcs_bce": masked_mean(F.binary_cross_entropy_with_logits(out["bcs_logits"], y, reduction="none"), m),
         "csr_bce": masked_mean(F.binary_cross_entropy_with_logits(out["csr_logits"], y, reduction="none"), m),
         "bcs_err": masked_mean(F.smooth_l1_loss(out["bcs_errors"], batch["cand_err"], reduction="none"), hm),
         "csr_err": masked_mean(F.smooth_l1_loss(out["pred_errors"], batch["cand_err"], reduction="none"), hm),
+        "occ0_bce": F.binary_cross_entropy_with_logits(out["occ0_logits"], occ0),
     }
     return sum(parts.values()), _logged(parts)
 
 
-def evolution_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
-    """Occupancy, masked flow, balanced source/sink events, and p^F on the collision labels."""
+def _evolution_parts(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> dict[str, Tensor]:
     valid = batch["ego_fut_mask"].bool()  # (B, T): future step t exists
-    occ = to_world(batch["occ"].float(), config, "mean")  # soft occupancy on the world grid
-    occ0 = F.binary_cross_entropy_with_logits(out["occ0_logits"], occ[:, 0])
-    occ_t = masked_mean(_bce_prob(out["occ"][:, 1:], occ[:, 1:]), valid[:, :, None, None])
+    occ = to_world(batch["occ"][:, 1:].float(), config, "mean")  # soft occupancy on the world grid
+    occ_t = masked_mean(_bce_prob(out["occ"][:, 1:], occ), valid[:, :, None, None])
     fmask = batch["flow_mask"].float()
     fsum = to_world(batch["flow"] * fmask[:, :, None], config, "mean")
     fcnt = to_world(fmask, config, "mean")[:, :, None]
@@ -143,10 +144,20 @@ def evolution_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tu
     steps = valid[:, :, None, None]
     source = _balanced_bce(out["source_logits"], to_world(batch["source"].float(), config, "max"), steps)
     sink = _balanced_bce(out["sink_logits"], to_world(batch["sink"].float(), config, "max"), steps)
-    y = batch["cand_coll"].float()
-    pri = masked_mean(_bce_prob(out["p_future"], y), collision_label_mask(batch))
-    parts = {"occ0_bce": occ0, "occ_bce": occ_t, "flow_l1": flow, "source_bce": source, "sink_bce": sink,
-             "pri_bce": pri}
+    return {"occ_bce": occ_t, "flow_l1": flow, "source_bce": source, "sink_bce": sink}
+
+
+def evolution_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
+    """Occupancy evolution (the paper's terms): O_t BCE, masked flow smooth-L1, balanced source/sink BCE."""
+    parts = _evolution_parts(out, batch, config)
+    return sum(parts.values()), _logged(parts)
+
+
+def evolution_pri_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
+    """`evolution_loss` plus BCE of p^F on the collision labels, whose gradient trains PRI's evidence
+    encoder and bridge and reaches the evolution module through the contrasts (not in the paper)."""
+    pri = masked_mean(_bce_prob(out["p_future"], batch["cand_coll"].float()), collision_label_mask(batch))
+    parts = {**_evolution_parts(out, batch, config), "pri_bce": pri}
     return sum(parts.values()), _logged(parts)
 
 
@@ -206,12 +217,3 @@ def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
              "correction": w.correction * correction}
     logged = _logged({**parts, "rank": rank, "false_safe": false_safe, "hazard": hazard, "pairwise": pairwise})
     return sum(parts.values()), logged
-
-
-STAGE_LOSSES = {
-    "expert": expert_loss,
-    "scorer": scorer_loss,
-    "evolution": evolution_loss,
-    "calibration": calibration_loss,
-}
-"""Training stage -> loss."""

@@ -38,8 +38,11 @@ through `riskworld_model.grid.resample` (or pooling by ``feature_stride`` withou
 
 Switches: ``variant="csr"`` returns the anchor as the selection (everything else unchanged);
 ``"no_transport"`` forces F_t = 0 in the rollout; ``risk_features="zero"`` zeroes RiskExpert's
-features before fusion, ``"shuffle"`` rolls them by one sample along the batch (a fixed
-derangement for B >= 2; B = 1 is unchanged).
+features R before fusion, ``"shuffle"`` replaces them by RiskExpert's features of other samples,
+the ``donor`` inputs (row b of the donor batch gives sample b its features). Either way only R
+changes: the visual input, the candidates, the command and ego context of BCS, CSR's direct read
+of the current ``occupancy`` channel, and every weight stay the sample's own (paper Table II:
+"keeping model weights, visual inputs, candidate trajectories, and the selector fixed").
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ import torch
 from torch import Tensor, nn
 
 from riskworld_model.config import RiskWorldConfig
-from riskworld_model.evolution import OccupancyEvolution
+from riskworld_model.evolution import CurrentState, OccupancyEvolution
 from riskworld_model.fusion import RiskVisualFusion
 from riskworld_model.intervention import (
     PersistenceReferencedIntervention,
@@ -63,20 +66,10 @@ from riskworld_model.scorer import BaseCandidateScorer, CurrentStateRescoring
 
 VARIANTS = ("full", "csr", "no_transport")
 RISK_FEATURES = ("normal", "zero", "shuffle")
-
-STAGES: dict[str, tuple[str, ...]] = {
-    "all": ("",),
-    "risk_expert": ("risk_expert.",),
-    "scoring": ("fusion.", "bcs.", "csr."),
-    "evolution": ("evolution.",),
-    "intervention": ("intervention.",),
-    "calibration": ("intervention.bridge.",),
-}
-"""Training stages (paper sec. III-E) -> prefixes of the names of the parameters that train in them:
-RiskExpert pretraining, fusion with current-world scoring, occupancy evolution, then the final
-calibration of the incoming-risk bridge alone (everything upstream frozen, so the contrasts
-carry no gradient there). The paper does not say when the evidence encoder trains; ``intervention``
-(encoder and bridge together) is the stage for it."""
+OUTPUTS = ("reconstruction", "scores", "forecast", "selection")
+"""How far `RiskWorld.forward` runs (``until``)."""
+EXPERT_INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist")
+"""The inputs RiskExpert reads (those of a ``donor`` batch)."""
 
 
 class RiskWorld(nn.Module):
@@ -87,24 +80,25 @@ class RiskWorld(nn.Module):
         self.config = config
         self.risk_expert = RiskExpert(config)
         self.fusion = RiskVisualFusion(config)
+        self.current = CurrentState(config)
         self.evolution = OccupancyEvolution(config)
         self.bcs = BaseCandidateScorer(config)
         self.csr = CurrentStateRescoring(config)
         self.intervention = PersistenceReferencedIntervention(config)
 
-    def set_trainable(self, *stages: str) -> None:
-        """Train only the modules of the given stages of `STAGES`; freeze the rest.
+    def set_trainable(self, prefixes: tuple[str, ...]) -> None:
+        """Train only the parameters whose names start with one of ``prefixes`` (``("",)``: all);
+        freeze the rest (the stages of `riskworld_model.stages`).
 
-        ``"calibration"`` trains only the incoming-risk bridge: with everything upstream frozen, the
-        contrasts dE, d rho carry no gradient, so none reaches the forecast, the evidence encoder
-        or the scorers.
+        With only ``intervention.bridge.`` trainable (calibration), the contrasts dE, d rho carry
+        no gradient, so none reaches the forecast, the evidence encoder or the scorers.
         """
-        unknown = [s for s in stages if s not in STAGES]
-        if unknown or not stages:
-            raise ValueError(f"unknown stage {unknown[0] if unknown else None!r} (known: {', '.join(STAGES)})")
-        prefixes = tuple(p for s in stages for p in STAGES[s])
+        known = {name for name, _ in self.named_modules()} | {name for name, _ in self.named_parameters()}
+        unknown = [p for p in prefixes if p and p.rstrip(".") not in known]
+        if not prefixes or unknown:
+            raise ValueError(f"{unknown[0] if unknown else 'no prefix'!r} names no module or parameter of the model")
         for name, param in self.named_parameters():
-            param.requires_grad_(name.startswith(prefixes))
+            param.requires_grad_(name.startswith(tuple(prefixes)))
 
     def check_inputs(self, inputs: dict[str, Tensor]) -> None:
         """Raise ValueError naming the first missing or mis-shaped input."""
@@ -128,40 +122,70 @@ class RiskWorld(nn.Module):
         if inputs["actors"].shape[:3] != inputs["actors_mask"].shape:
             raise ValueError("inputs['actors'] and inputs['actors_mask'] disagree on (B, A, T_h)")
 
-    def predict_world(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal") -> dict[str, Tensor]:
-        """The shared world prediction (RiskExpert + fusion + evolution), once per sample, for all K.
+    def current_world(self, inputs: dict[str, Tensor], risk_features: str = "normal",
+                      donor: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+        """RiskExpert (with the ``risk_features`` switch), fusion and the current state (S_0, O_0).
 
-        Returns the world keys of the module docstring.
+        ``donor`` (the `EXPERT_INPUTS` of other samples, batch first) is needed by, and only by,
+        ``risk_features="shuffle"``. Returns ``risk_features``, ``world``, ``coverage``,
+        ``risk_fut_logits``, ``scene0`` S_0 and ``occ0_logits``.
         """
-        if variant not in VARIANTS or risk_features not in RISK_FEATURES:
-            raise ValueError(f"variant must be one of {VARIANTS} and risk_features one of {RISK_FEATURES}")
-        risk, reconstruction = self.risk_expert(
-            inputs["risk_hist"], inputs["map_layers"], inputs["actors"], inputs["actors_mask"], inputs["ego_hist"]
-        )
+        if risk_features not in RISK_FEATURES:
+            raise ValueError(f"risk_features must be one of {RISK_FEATURES}, got {risk_features!r}")
+        if (donor is not None) != (risk_features == "shuffle"):
+            raise ValueError("risk_features='shuffle' needs donor inputs, and only it takes them")
+        risk, reconstruction = self.risk_expert(*(inputs[key] for key in EXPERT_INPUTS))
         if risk_features == "zero":
             risk = torch.zeros_like(risk)
         elif risk_features == "shuffle":
-            risk = torch.roll(risk, shifts=1, dims=0)
+            risk = self.risk_expert(*(donor[key] for key in EXPERT_INPUTS))[0]
         world, risk_on_world, coverage = self.fusion(risk, inputs.get("visual"))
-        forecast = self.evolution(world, zero_flow=variant == "no_transport")
-        return {
-            "risk_features": risk_on_world,
-            "world": world,
-            "coverage": coverage,
-            "risk_fut_logits": reconstruction,
-            **forecast,
-        }
+        scene, occ0_logits = self.current(world)
+        return {"risk_features": risk_on_world, "world": world, "coverage": coverage,
+                "risk_fut_logits": reconstruction, "scene0": scene, "occ0_logits": occ0_logits}
 
-    def forward(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal") -> dict[str, Tensor]:
-        """Score, forecast, correct and select (see the module docstring)."""
+    def predict_world(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal",
+                      donor: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+        """The shared world prediction (RiskExpert + fusion + current state + evolution), once per
+        sample, for all K (``donor`` as in `current_world`). Returns the world keys of the module docstring."""
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        out = self.current_world(inputs, risk_features, donor)
+        scene = out.pop("scene0")
+        forecast = self.evolution(out["world"], scene, out["occ0_logits"], zero_flow=variant == "no_transport")
+        return {**out, **forecast}
+
+    def forward(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal",
+                donor: dict[str, Tensor] | None = None, until: str = "selection") -> dict[str, Tensor]:
+        """Score, forecast, correct and select (see the module docstring; ``donor`` as in `current_world`).
+
+        ``until`` stops early for training stages that need less (`riskworld_model.stages`):
+        ``"reconstruction"`` returns only ``risk_fut_logits``; ``"scores"`` the current world and
+        the BCS / CSR scores (``bcs_logits``, ``bcs_errors``, ``csr_logits``, ``pred_errors``,
+        ``occ0_logits``, no forecast); ``"forecast"`` the world keys of `predict_world` (no
+        scores); ``"selection"`` everything.
+        """
         cfg = self.config
         self.check_inputs(inputs)
-        out = self.predict_world(inputs, variant, risk_features)
+        if until not in OUTPUTS:
+            raise ValueError(f"until must be one of {OUTPUTS}, got {until!r}")
+        if until == "reconstruction":
+            return {"risk_fut_logits": self.risk_expert(*(inputs[key] for key in EXPERT_INPUTS))[1]}
+        if until == "scores":
+            out = self.current_world(inputs, risk_features, donor)
+            del out["scene0"]
+        else:
+            out = self.predict_world(inputs, variant, risk_features, donor)
+            if until == "forecast":
+                return out
         candidates = inputs["candidates"].float()
         lattice = cfg.footprint.lattice(candidates, *cfg.footprint_lattice)
         hidden, bcs_logits, bcs_errors = self.bcs(out["world"], lattice, candidates, inputs["command"].long(), inputs["ego_hist"])
-        csr_logits, errors = self.csr(hidden, lattice, out["occ"][:, 0], inputs["risk_hist"][:, -1])
+        csr_logits, errors = self.csr(hidden, lattice, torch.sigmoid(out["occ0_logits"]), inputs["risk_hist"][:, -1])
         bcs_logits, bcs_errors, csr_logits, errors = (x.float() for x in (bcs_logits, bcs_errors, csr_logits, errors))
+        out.update(bcs_logits=bcs_logits, bcs_errors=bcs_errors, csr_logits=csr_logits, pred_errors=errors)
+        if until == "scores":
+            return out
         pri = self.intervention(out["occ"], out["scene"], candidates, csr_logits)
         p_csr = torch.sigmoid(csr_logits)
         risk_csr = planning_risk_summary(p_csr, cfg.prefix_steps)
@@ -173,17 +197,7 @@ class RiskWorld(nn.Module):
         bcs_choice = anchor_index(planning_risk_summary(torch.sigmoid(bcs_logits), cfg.prefix_steps), bcs_errors, cfg)
         out.update(pri)
         out.update(selection)
-        out.update(
-            anchor=anchor,
-            bcs_choice=bcs_choice,
-            bcs_logits=bcs_logits,
-            bcs_errors=bcs_errors,
-            csr_logits=csr_logits,
-            pred_errors=errors,
-            p_csr=p_csr,
-            risk_csr=risk_csr,
-            risk_future=risk_future,
-        )
+        out.update(anchor=anchor, bcs_choice=bcs_choice, p_csr=p_csr, risk_csr=risk_csr, risk_future=risk_future)
         return out
 
 

@@ -1,15 +1,7 @@
 """Staged training from a risk cache (paper sec. III-E), single process or DDP under torchrun.
 
-Stages, in `STAGE_ORDER`, each with its loss (`riskworld_model.losses`) and trainable modules:
-
-=============  =======================================  ===========================================
-stage          trains                                   objective
-=============  =======================================  ===========================================
-expert         RiskExpert                               future risk-field reconstruction
-scorer         fusion, BCS, CSR                         current-world collision and error scoring
-evolution      evolution, PRI (evidence encoder+bridge) occupancy, flow, source/sink; p^F BCE
-calibration    the incoming-risk bridge only            L_cal, contrasts detached, event-balanced
-=============  =======================================  ===========================================
+Stages in the order of `riskworld_model.stages.STAGES`, the one table of what each stage trains,
+on which loss, from which cache arrays (``pri_bce`` swaps in the evolution stage with the p^F BCE).
 
 AdamW (lr 1e-4 by default), global batch 16 split evenly over the ranks. Batches are drawn per
 step from a generator seeded by (seed, stage, step): the order does not depend on the process
@@ -44,27 +36,8 @@ from riskprep.store import RiskCache
 from riskworld_model.checkpoint import config_from_dict, config_to_dict, read_checkpoint, save_checkpoint
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
-from riskworld_model.losses import STAGE_LOSSES
 from riskworld_model.model import RiskWorld
-
-STAGE_ORDER = ("expert", "scorer", "evolution", "calibration")
-STAGE_MODULES = {
-    "expert": ("risk_expert",),
-    "scorer": ("scoring",),
-    "evolution": ("evolution", "intervention"),
-    "calibration": ("calibration",),
-}
-"""Training stage -> `riskworld_model.model.STAGES` whose parameters it trains."""
-
-INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
-TARGETS = {
-    "expert": ("risk_fut", "ego_fut_mask"),
-    "scorer": ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask"),
-    "evolution": ("occ", "flow", "flow_mask", "source", "sink", "cand_coll", "cand_coll_mask", "ego_fut_mask"),
-    "calibration": ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask"),
-}
-"""Cache arrays each stage reads besides the network inputs."""
-
+from riskworld_model.stages import INPUTS, STAGES, Stage, stage_table
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -73,7 +46,7 @@ class TrainConfig:
     Attributes:
         cache: risk cache; its ``train`` split is used.
         out: run folder.
-        stage: one of `STAGE_ORDER`, or ``all`` for every stage in order.
+        stage: a stage of `riskworld_model.stages.STAGES`, or ``all`` for every stage in order.
         steps: optimizer steps per stage.
         batch: global batch size (over all ranks; must divide evenly).
         lr: AdamW learning rate. weight_decay: AdamW weight decay.
@@ -86,6 +59,13 @@ class TrainConfig:
             ``steps`` (an interrupted stage resumes, a finished one is skipped or, given more steps,
             continued).
         progress: show a progress bar (rank 0).
+        pri_bce: train PRI in the evolution stage with a BCE of p^F (`riskworld_model.stages`;
+            not in the paper). Default False.
+        holdout_every: hold every k-th scene of the train split out of the stages that fit the
+            network; the stages marked ``heldout`` (calibration) train on those scenes only, so
+            the bridge learns from the scorer's errors on scenes it has not fitted (`holdout_scenes`;
+            not in the paper, which does not say on which data the bridge is calibrated). 0 (the
+            default): every stage trains on the whole train split.
     """
 
     cache: str
@@ -102,16 +82,19 @@ class TrainConfig:
     ckpt_every: int = 50
     resume: bool = False
     progress: bool = True
+    pri_bce: bool = False
+    holdout_every: int = 0
 
 
 class StepBatches(Sampler[list[int]]):
-    """Per-step batches of dataset indices: step s draws ``batch`` indices from a generator seeded by
-    (seed, stage, s) (with replacement when ``weights`` are given, by those probabilities), and this
-    rank takes every ``world``-th of them. Stateless, so a run resumes at any step exactly."""
+    """Per-step batches of dataset indices from ``pool``: step s draws ``batch`` of them with a
+    generator seeded by (seed, stage, s) (with replacement when ``weights`` over the pool are given,
+    by those probabilities), and this rank takes every ``world``-th. Stateless, so a run resumes at
+    any step exactly."""
 
-    def __init__(self, n: int, batch: int, seed: int, stage: int, start: int, stop: int, rank: int, world: int,
-                 weights: np.ndarray | None = None) -> None:
-        self.n, self.batch, self.seed, self.stage = n, batch, seed, stage
+    def __init__(self, pool: np.ndarray, batch: int, seed: int, stage: int, start: int, stop: int, rank: int,
+                 world: int, weights: np.ndarray | None = None) -> None:
+        self.pool, self.n, self.batch, self.seed, self.stage = np.asarray(pool), len(pool), batch, seed, stage
         self.start, self.stop, self.rank, self.world, self.weights = start, stop, rank, world, weights
 
     def __len__(self) -> int:
@@ -124,7 +107,20 @@ class StepBatches(Sampler[list[int]]):
                 idx = rng.choice(self.n, size=self.batch, replace=True, p=self.weights)
             else:
                 idx = rng.choice(self.n, size=self.batch, replace=self.batch > self.n)
-            yield [int(i) for i in idx[self.rank::self.world]]
+            yield [int(i) for i in self.pool[idx[self.rank::self.world]]]
+
+
+def holdout_scenes(scenes: np.ndarray, every: int) -> np.ndarray:
+    """(N,) bool: the rows of every ``every``-th scene, counted in order of first appearance from the
+    first; all False when ``every`` is 0."""
+    if every < 0:
+        raise ValueError(f"holdout_every must be >= 0, got {every}")
+    if every == 0:
+        return np.zeros(len(scenes), dtype=bool)
+    names, first, inverse = np.unique(scenes, return_index=True, return_inverse=True)
+    rank = np.empty(len(names), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(names))
+    return rank[inverse] % every == 0
 
 
 def event_weights(cache: RiskCache, rows: np.ndarray) -> np.ndarray | None:
@@ -157,8 +153,8 @@ def _model_config(cfg: TrainConfig, cache: RiskCache, ckpt: dict[str, Any] | Non
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run the stages of ``cfg``; returns a summary (first and last loss per stage, model path)."""
-    if cfg.stage != "all" and cfg.stage not in STAGE_ORDER:
-        raise ValueError(f"stage must be one of {', '.join(STAGE_ORDER)} or all, got {cfg.stage!r}")
+    if cfg.stage != "all" and cfg.stage not in STAGES:
+        raise ValueError(f"stage must be one of {', '.join(STAGES)} or all, got {cfg.stage!r}")
     rank, world, local_rank = _distributed()
     if cfg.batch % world:
         raise ValueError(f"batch {cfg.batch} does not divide over {world} ranks")
@@ -180,31 +176,37 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         model.load_state_dict(ckpt["model"])
         torch.set_rng_state(ckpt["rng"])
     model.to(device)
-    stages = STAGE_ORDER if cfg.stage == "all" else (cfg.stage,)
+    table = stage_table(cfg.pri_bce)
+    names = list(table) if cfg.stage == "all" else [cfg.stage]
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"out": str(out), "stages": {}}
-    for stage in stages:
-        start = done.get(stage, 0)
+    for name in names:
+        stage = table[name]
+        start = done.get(name, 0)
         if start >= cfg.steps:
             continue
-        index = STAGE_ORDER.index(stage)
-        model.set_trainable(*STAGE_MODULES[stage])
+        model.set_trainable(stage.trains)
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        if start > 0 and ckpt is not None and ckpt["stage"] == stage:
+        if start > 0 and ckpt is not None and ckpt["stage"] == name:
             optimizer.load_state_dict(ckpt["optimizer"])
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
-        dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + TARGETS[stage], split="train")
-        weights = event_weights(cache, dataset.rows) if stage == "calibration" else None
-        sampler = StepBatches(len(dataset), cfg.batch, cfg.seed, index, start, cfg.steps, rank, world, weights)
+        dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + stage.reads, split="train")
+        held = holdout_scenes(cache.columns["scene"][dataset.rows], cfg.holdout_every)
+        pool = np.flatnonzero(held == stage.heldout) if cfg.holdout_every else np.arange(len(dataset))
+        if len(pool) == 0:
+            raise ValueError(f"stage {name}: holdout_every={cfg.holdout_every} leaves it no train sample")
+        weights = event_weights(cache, dataset.rows[pool]) if stage.balanced else None
+        sampler = StepBatches(pool, cfg.batch, cfg.seed, list(table).index(name), start, cfg.steps, rank,
+                              world, weights)
         loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate)
         losses = _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity)
-        done[stage] = cfg.steps
-        _save(out, model, optimizer, stage, cfg.steps, done, cfg, identity, rank)
-        summary["stages"][stage] = losses
+        done[name] = cfg.steps
+        _save(out, model, optimizer, name, cfg.steps, done, cfg, identity, rank)
+        summary["stages"][name] = losses
     if rank == 0:
-        save_checkpoint(out / "model.pt", _payload(model, stages[-1], done.get(stages[-1], 0), done, cfg, identity))
+        save_checkpoint(out / "model.pt", _payload(model, names[-1], done.get(names[-1], 0), done, cfg, identity))
     summary["model"] = str(out / "model.pt")
     summary["rank"] = rank
     summary["param_sum"] = float(sum(p.detach().double().sum() for p in model.parameters()))
@@ -213,17 +215,17 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     return summary
 
 
-def _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity) -> dict:
-    loss_fn = STAGE_LOSSES[stage]
+def _run_stage(stage: Stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity) -> dict:
     net.train()
     first = last = None
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {stage}", unit="step", disable=not (cfg.progress and rank == 0))
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {stage.name}", unit="step",
+               disable=not (cfg.progress and rank == 0))
     with open(out / "metrics.jsonl", "a") if rank == 0 else contextlib.nullcontext() as log:
         for step, batch in enumerate(loader, start=start):
             t0 = time.perf_counter()
             inputs = batch.to(device).data
-            result = net(inputs)
-            loss, parts = loss_fn(result, inputs, model.config)
+            result = net(inputs, until=stage.until)
+            loss, parts = stage.loss(result, inputs, model.config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -231,12 +233,12 @@ def _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, d
             first = value if first is None else first
             last = value
             if rank == 0:
-                log.write(json.dumps({"stage": stage, "step": step + 1, "loss": value, **parts,
+                log.write(json.dumps({"stage": stage.name, "step": step + 1, "loss": value, **parts,
                                       "seconds": round(time.perf_counter() - t0, 4)}) + "\n")
                 log.flush()
             bar.update(1)
             if (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
-                _save(out, model, optimizer, stage, step + 1, {**done, stage: step + 1}, cfg, identity, rank)
+                _save(out, model, optimizer, stage.name, step + 1, {**done, stage.name: step + 1}, cfg, identity, rank)
     bar.close()
     return {"steps": cfg.steps, "first_loss": first, "last_loss": last}
 

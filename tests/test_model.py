@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 from riskprep.spec import CacheSpec, load_spec
 from riskworld_model.config import RiskWorldConfig
-from riskworld_model.model import RiskWorld, synthetic_inputs
+from riskworld_model.model import EXPERT_INPUTS, RiskWorld, synthetic_inputs
+from riskworld_model.stages import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = RiskWorldConfig.from_spec(load_spec(ROOT / "cache_specs" / "mini.toml"), "tiny")
@@ -126,7 +127,7 @@ def test_correction_fires_where_occupancy_rises(full):
 
 def test_calibration_stage_trains_only_the_bridge(inputs):
     model = build()
-    model.set_trainable("calibration")
+    model.set_trainable(STAGES["calibration"].trains)
     out = model(inputs)
     assert not out["delta_evidence"].requires_grad and not out["delta_rho"].requires_grad
     loss = sum(v.float().mean() for v in out.values() if v.requires_grad)
@@ -136,12 +137,12 @@ def test_calibration_stage_trains_only_the_bridge(inputs):
             assert p.requires_grad and p.grad is not None and p.grad.abs().sum() > 0, name
         else:
             assert not p.requires_grad and p.grad is None, name
-    model.set_trainable("all")
+    model.set_trainable(("",))
     assert all(p.requires_grad for p in model.parameters())
     again = model(inputs)  # trained end to end, the contrasts carry gradients again
     assert again["delta_evidence"].requires_grad and again["delta_rho"].requires_grad
-    with pytest.raises(ValueError, match="stage"):
-        model.set_trainable("nope")
+    with pytest.raises(ValueError, match="nope"):
+        model.set_trainable(("nope.",))
 
 
 def test_every_parameter_is_wired(inputs):
@@ -196,14 +197,23 @@ def test_zeroed_risk_features(model, inputs, full):
     assert not torch.allclose(out["bcs_logits"], full["bcs_logits"])
 
 
-def test_shuffled_risk_features_roll_across_the_batch(model, inputs, full):
+def test_shuffled_risk_features_come_from_the_donor_samples_only(model, inputs, full):
+    rolled = {key: inputs[key].roll(1, dims=0) for key in EXPERT_INPUTS}
     with torch.no_grad():
-        out = model(inputs, risk_features="shuffle")
-    assert torch.equal(out["risk_features"], full["risk_features"].roll(1, dims=0))
+        out = model(inputs, risk_features="shuffle", donor=rolled)
+        own = model(inputs, risk_features="shuffle", donor={key: inputs[key] for key in EXPERT_INPUTS})
+    torch.testing.assert_close(out["risk_features"], full["risk_features"].roll(1, dims=0))
     assert torch.equal(out["risk_fut_logits"], full["risk_fut_logits"])
     for key in ("occ", "scene", "flow"):  # sample 0 now evolves sample 2's world
         torch.testing.assert_close(out[key], full[key].roll(1, dims=0), rtol=1e-4, atol=1e-4)
     assert not torch.allclose(out["bcs_logits"], full["bcs_logits"])
+    assert not torch.allclose(out["csr_logits"], full["csr_logits"].roll(1, dims=0))  # CSR still reads its own frame
+    for key in full:  # a sample that donates to itself is the normal pass: nothing else was swapped
+        torch.testing.assert_close(own[key], full[key], rtol=0, atol=0, msg=key)
+    with pytest.raises(ValueError, match="donor"):
+        model(inputs, risk_features="shuffle")
+    with pytest.raises(ValueError, match="donor"):
+        model(inputs, donor=rolled)
 
 
 def test_inputs_are_checked(model, inputs):
@@ -226,3 +236,18 @@ def test_bf16_autocast_keeps_occupancy_and_probabilities_in_float32(model, input
     assert occ.min() >= CFG.occupancy_eps and occ.max() <= 1 - CFG.occupancy_eps
     assert (out["p_future"] >= out["p_csr"]).all()
     assert (out["occ"] - full["occ"]).abs().mean() < 0.01  # bf16 stays close to fp32 on average
+
+
+def test_early_stops_return_what_the_full_forward_returns(model, inputs, full):
+    with torch.no_grad():
+        scores = model(inputs, until="scores")
+        reconstruction = model(inputs, until="reconstruction")
+        forecast = model(inputs, until="forecast")
+    assert set(reconstruction) == {"risk_fut_logits"}
+    assert torch.equal(reconstruction["risk_fut_logits"], full["risk_fut_logits"])
+    assert {"bcs_logits", "csr_logits", "pred_errors", "occ0_logits", "world"} <= set(scores) and "occ" not in scores
+    assert set(forecast) == set(WORLD_KEYS)
+    for key in [*scores, *forecast]:
+        assert torch.equal({**scores, **forecast}[key], full[key]), key
+    with pytest.raises(ValueError, match="until"):
+        model(inputs, until="world")

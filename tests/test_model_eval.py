@@ -23,6 +23,8 @@ from riskworld_model.evaluate import (
     EvalRequest,
     Inference,
     RankedCells,
+    ShuffleError,
+    cross_scene_donors,
     derangements,
     evaluate_checkpoint,
     format_report,
@@ -54,7 +56,7 @@ def ckpt(toy_cache, tmp_path_factory) -> str:
 def full(toy_cache, ckpt, tmp_path_factory):
     """The report with ablations and files, and its folder."""
     out = tmp_path_factory.mktemp("eval_out")
-    return evaluate_checkpoint(EvalRequest(toy_cache, ckpt, out=str(out))), out
+    return evaluate_checkpoint(EvalRequest(toy_cache, ckpt, out=str(out), write_preds=str(out / "preds"))), out
 
 
 def _untimed(report: dict) -> dict:
@@ -207,16 +209,18 @@ def test_report_files_and_tables(toy_cache, full):
     main_row = f"| full | normal | {m['params'] / 1e6:.3f} | {m['fps']:.1f} | {m['L2']['1s']:.3f} |"
     assert main_row in md
     assert c["hash12"] in md and c["codebook"]["hash"][:12] in md and "stage none, step 0" in md
-    for row in ("| oracle |", "| bcs |", "| zero |", "| shuffle |", "| csr | no | - |", "| no_transport | yes | no |",
-                "| chronological |", "| 24 |"):
+    for row in ("| oracle |", "| bcs | - | no | - |", "| zero |", "| shuffle | n/a |", "| csr | yes | no | - |",
+                "| no_transport | yes | yes | no |", "| full | yes | yes | yes |", "| chronological |", "| 24 |"):
         assert row in md
+    # the toy val split has one scene of 20 of its 24 samples: no cross-scene shuffle, said so
+    assert "unavailable" in report["risk_features"][2] and "one holds 20" in md
     assert [r["K"] for r in report["scalability"]["rows"]] == list(SCALING_KS)
     assert [r["risk_features"] for r in report["risk_features"]] == ["normal", "zero", "shuffle"]
     assert report["temporal_order"]["n_samples"] == 14
     assert len(report["figures"]) == 3
     for name in report["figures"]:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
-    assert "Table III: PRI and flow transport" in format_report(report)
+    assert "Table III: does each stage help?" in format_report(report)
     full_row = next(r for r in report["variants"] if r["variant"] == "full")
     assert report["pri"]["replaced"] == full_row["replaced"] > 0  # the diagnostics agree with the selections
     assert report["pri"]["n_samples"] == report["cache"]["n_split_samples"]
@@ -237,3 +241,45 @@ def test_cli_eval(toy_cache, ckpt, capsys):
     assert "Table II" not in text
     assert main(["eval", "--cache", toy_cache, "--ckpt", ckpt + ".missing", "--no-ablations"]) == 1
     assert "no such checkpoint" in capsys.readouterr().err
+
+
+def test_cross_scene_donors_are_a_seeded_permutation_across_scenes():
+    scenes = np.array(["a"] * 5 + ["b"] * 3 + ["c"] * 4 + ["d"] * 1 + ["e"] * 5)
+    for seed in range(20):
+        donors = cross_scene_donors(scenes, seed)
+        assert sorted(donors.tolist()) == list(range(len(scenes)))  # a permutation: every sample donates once
+        assert (scenes[donors] != scenes).all()  # never a sample of its own scene
+        np.testing.assert_array_equal(donors, cross_scene_donors(scenes, seed))
+    assert len({tuple(cross_scene_donors(scenes, s)) for s in range(20)}) > 10  # the seed matters
+    halves = np.array(["a", "a", "b", "b"])  # the tightest feasible case: each scene holds half
+    assert (halves[cross_scene_donors(halves, 0)] != halves).all()
+    with pytest.raises(ShuffleError, match="one holds 3"):
+        cross_scene_donors(np.array(["a", "a", "a", "b", "c"]), 0)
+
+
+def test_shuffled_features_come_from_the_donor_positions(toy_cache, ckpt):
+    model, _ = load_model(ckpt)
+    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split=None)  # 84 samples in 5 scenes: shuffle-able
+    normal = run_inference(model, ds, 8, "cpu")
+    own = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=np.arange(len(ds)))
+    for field in ("selected", "anchor", "bcs_choice", "pred_last", "anchor_increase"):  # each batch got its own rows
+        np.testing.assert_array_equal(getattr(own, field), getattr(normal, field), err_msg=field)
+    donors = cross_scene_donors(RiskCache(toy_cache).columns["scene"][ds.rows], 0)
+    shuffled = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=donors)
+    assert not np.array_equal(shuffled.pred_last, normal.pred_last)
+    np.testing.assert_array_equal(shuffled.candidates, normal.candidates)  # the candidates stay the sample's own
+
+
+def test_written_predictions_rescore_to_the_report_rows(toy_cache, full, capsys):
+    from riskprep.cli import main as riskprep_main
+
+    report, out = full
+    rows = {"bcs": report["references"]["bcs"], "oracle": report["references"]["oracle"],
+            **{r["variant"]: r for r in report["variants"]},
+            **{f"full_{r['risk_features']}": r for r in report["risk_features"][1:] if "unavailable" not in r}}
+    assert sorted(report["predictions"]["files"]) == sorted(f"{name}.parquet" for name in rows)
+    for name, row in rows.items():
+        assert riskprep_main(["eval-plan", "--cache", toy_cache, "--pred", str(out / "preds" / f"{name}.parquet"),
+                              "--protocol", "vad", "--json"]) == 0
+        rescored = json.loads(capsys.readouterr().out)
+        assert (rescored["L2"], rescored["CR"], rescored["n_samples"]) == (row["L2"], row["CR"], row["n_samples"]), name

@@ -1,5 +1,6 @@
-"""Staged training: every stage's loss falls on a fixed batch, only the right modules train,
-a resumed run equals an uninterrupted one, DDP under torchrun keeps the ranks in step."""
+"""Staged training: every stage's loss falls on a fixed batch, each stage trains exactly the
+parameters of its row in the stage table, nothing CSR reads trains after the scorer stage, a
+resumed run equals an uninterrupted one, DDP under torchrun keeps the ranks in step."""
 
 from __future__ import annotations
 
@@ -17,52 +18,113 @@ from riskprep.store import RiskCache
 from riskworld_model.checkpoint import load_model, read_checkpoint
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
-from riskworld_model.losses import STAGE_LOSSES
-from riskworld_model.model import STAGES, RiskWorld
-from riskworld_model.train import INPUTS, STAGE_MODULES, STAGE_ORDER, TARGETS, StepBatches, TrainConfig, train
+from riskworld_model.model import RiskWorld
+from riskworld_model.stages import INPUTS, PRI_BCE_EVOLUTION, STAGES, stage_table
+from riskworld_model.train import StepBatches, TrainConfig, holdout_scenes, train
 
 from conftest import ROOT
 
 
 def _fixed_batch(cache, stage, n=8):
-    ds = RiskCacheDataset(cache, fields=INPUTS + TARGETS[stage], split="train")
+    ds = RiskCacheDataset(cache, fields=INPUTS + stage.reads, split="train")
     return collate([ds[i] for i in range(n)]).to("cpu").data
 
 
-@pytest.mark.parametrize("stage", STAGE_ORDER)
-def test_a_few_steps_lower_the_loss_of_every_stage(stage, toy_cache):
+def _model(cache) -> RiskWorld:
     torch.manual_seed(0)
-    model = RiskWorld(RiskWorldConfig.from_spec(RiskCache(toy_cache).spec, "tiny"))
-    model.set_trainable(*STAGE_MODULES[stage])
+    return RiskWorld(RiskWorldConfig.from_spec(RiskCache(cache).spec, "tiny"))
+
+
+@pytest.mark.parametrize("stage", [*STAGES.values(), PRI_BCE_EVOLUTION], ids=[*STAGES, "evolution_pri_bce"])
+def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache):
+    model = _model(toy_cache)
+    model.set_trainable(stage.trains)
     before = {k: v.detach().clone() for k, v in model.named_parameters()}
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     batch = _fixed_batch(toy_cache, stage)
     losses = []
     for _ in range(12):
-        loss, parts = STAGE_LOSSES[stage](model(batch), batch, model.config)
+        loss, parts = stage.loss(model(batch, until=stage.until), batch, model.config)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         losses.append(float(loss.detach()))
         assert all(np.isfinite(v) for v in parts.values())
     assert losses[-1] < losses[0], losses
-    prefixes = tuple(p for s in STAGE_MODULES[stage] for p in STAGES[s])
-    for name, param in model.named_parameters():
-        changed = not torch.equal(param.detach(), before[name])
-        if not name.startswith(prefixes):
-            assert not changed, f"{stage} changed frozen {name}"
-    assert any(not torch.equal(p.detach(), before[n]) for n, p in model.named_parameters() if n.startswith(prefixes))
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p.detach(), before[n])}
+    listed = {n for n, _ in model.named_parameters() if n.startswith(stage.trains)}
+    assert listed and changed == listed  # no frozen parameter moved, no listed one was left without a gradient
+
+
+def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
+    model = _model(toy_cache)
+    batch = _fixed_batch(toy_cache, STAGES["scorer"])
+    named = list(model.named_parameters())
+    grads = torch.autograd.grad(model(batch)["csr_logits"].sum(), [p for _, p in named], allow_unused=True)
+    reads = {n for (n, _), g in zip(named, grads) if g is not None and g.abs().sum() > 0}
+    assert any(n.startswith("current.") for n in reads)  # CSR reads the predicted O_0
+    order = list(STAGES)
+    for pri_bce in (False, True):
+        table = stage_table(pri_bce)
+        up_to = tuple(p for s in order[: order.index("scorer") + 1] for p in table[s].trains)
+        assert all(n.startswith(up_to) for n in reads)
+        for later in order[order.index("scorer") + 1:]:
+            assert not [n for n in reads if n.startswith(table[later].trains)], later
+    # the same, end to end through train(): CSR's parameters after the scorer stage are those of model.pt
+    common = dict(cache=toy_cache, out=str(tmp_path / "run"), steps=2, batch=4, workers=0, progress=False,
+                  resume=True, pri_bce=True)
+    for stage in order[: order.index("scorer") + 1]:
+        train(TrainConfig(stage=stage, **common))
+    scored = read_checkpoint(tmp_path / "run" / "model.pt")["model"]
+    train(TrainConfig(**common))  # the remaining stages
+    final = read_checkpoint(tmp_path / "run" / "model.pt")
+    assert final["done"] == {s: 2 for s in order}
+    assert all(torch.equal(final["model"][n], scored[n]) for n in reads)
+    assert not all(torch.equal(final["model"][n], scored[n]) for n in final["model"])  # later stages did train
 
 
 def test_batches_do_not_depend_on_ranks_or_interruptions():
-    whole = list(StepBatches(50, 8, seed=3, stage=1, start=0, stop=6, rank=0, world=1))
-    split = [list(StepBatches(50, 8, 3, 1, 0, 6, r, 2)) for r in (0, 1)]
+    pool = np.arange(50)
+    whole = list(StepBatches(pool, 8, seed=3, stage=1, start=0, stop=6, rank=0, world=1))
+    split = [list(StepBatches(pool, 8, 3, 1, 0, 6, r, 2)) for r in (0, 1)]
     for step in range(6):
         assert sorted(split[0][step] + split[1][step]) == sorted(whole[step])
-    assert list(StepBatches(50, 8, 3, 1, 4, 6, 0, 1)) == whole[4:]
+    assert list(StepBatches(pool, 8, 3, 1, 4, 6, 0, 1)) == whole[4:]
     weights = np.r_[np.full(5, 0.5 / 5), np.full(45, 0.5 / 45)]  # the first 5 samples are events
-    drawn = np.concatenate(list(StepBatches(50, 16, 0, 3, 0, 200, 0, 1, weights)))
+    drawn = np.concatenate(list(StepBatches(pool, 16, 0, 3, 0, 200, 0, 1, weights)))
     assert 0.45 < np.mean(drawn < 5) < 0.55  # event-balanced: half of the batch in expectation
+    odd = np.arange(1, 50, 2)  # a pool draws from its members only, by the same generator
+    assert list(StepBatches(odd, 8, 3, 1, 0, 6, 0, 1))[2] == [int(odd[i]) for i in
+                                                             np.random.default_rng([3, 1, 2]).choice(25, 8, replace=False)]
+
+
+def test_holdout_scenes_every_kth_in_order_of_appearance():
+    scenes = np.array(["s3", "s3", "s1", "s1", "s1", "s7", "s2", "s2", "s9"])  # appearance: s3 s1 s7 s2 s9
+    np.testing.assert_array_equal(holdout_scenes(scenes, 2), [1, 1, 0, 0, 0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(holdout_scenes(scenes, 3), [1, 1, 0, 0, 0, 0, 1, 1, 0])
+    assert not holdout_scenes(scenes, 0).any()
+    with pytest.raises(ValueError, match="holdout_every"):
+        holdout_scenes(scenes, -1)
+
+
+def test_with_a_holdout_only_calibration_sees_the_held_out_scenes(toy_cache, tmp_path, monkeypatch):
+    import riskworld_model.train as train_module
+
+    calls: list[set] = []  # the scenes of the batches each stage draws, in stage order
+    cache = RiskCache(toy_cache)
+    original = train_module.DataLoader
+
+    def recording(dataset, batch_sampler, **kwargs):
+        calls.append({cache.columns["scene"][dataset.rows[i]] for b in batch_sampler for i in b})
+        return original(dataset, batch_sampler=batch_sampler, **kwargs)
+
+    monkeypatch.setattr(train_module, "DataLoader", recording)
+    train(TrainConfig(cache=toy_cache, out=str(tmp_path / "run"), steps=3, batch=4, workers=0, progress=False,
+                      holdout_every=3))  # train scenes in order: train-0 (held out), train-1, train-2
+    seen = dict(zip(STAGES, calls, strict=True))
+    assert seen["calibration"] == {"scene-train-0"}
+    for stage in ("expert", "scorer", "evolution"):
+        assert seen[stage] <= {"scene-train-1", "scene-train-2"}, stage
 
 
 def _state(path):

@@ -1,0 +1,97 @@
+"""The training stages (paper sec. III-E) as one table: what each trains, on which loss, from which arrays.
+
+The paper: "The training of RiskWorld starts from pretraining RiskExpert through future risk-field
+reconstruction. Training then proceeds to risk-visual fusion and current-world scoring, followed
+by occupancy evolution. [...] During final calibration, the representation, evolution module,
+evidence encoders, and current-world scorer are frozen. [...] only the incoming-risk bridge is
+optimized."
+
+=============  ==========================================  ==========================================
+stage          trains (parameter-name prefixes)            loss (`riskworld_model.losses`)
+=============  ==========================================  ==========================================
+expert         ``risk_expert.``                            future risk-field reconstruction
+scorer         ``fusion.``, ``bcs.``, ``csr.``,            BCS / CSR collision BCE and prefix-error
+               ``current.``                                smooth-L1, O_0 BCE on ``occ[0]``
+evolution      ``evolution.``                              O_t BCE, masked flow, source/sink BCE
+calibration    ``intervention.bridge.``                    L_cal, event-balanced batches (held-out
+                                                           scenes with ``holdout_every``)
+=============  ==========================================  ==========================================
+
+**Where the current state trains (our reading).** CSR rescores with current-state evidence, the
+predicted current occupancy O_0 = sigma(f_O(S_0)), S_0 = f_scene(W0) (`evolution.CurrentState`,
+the model's ``current`` module). The paper places f_scene and f_O in the evolution section, but if
+they trained in the evolution stage, CSR (frozen after the scorer stage) would have been fitted on
+the O_0 of random weights and would then read a different O_0. So the current state trains with
+current-world scoring, supervised by ``occ[0]``, and is frozen afterwards: nothing CSR reads changes
+after the scorer stage (tested). The evolution stage starts from that fixed (S_0, O_0) and learns
+the motion context f_C, the flow, the ConvGRU and the source/sink heads; the persistence reference
+of PRI, which repeats (O_0, S_0), is fixed too.
+
+**The evidence encoder.** The paper names no loss that trains it and freezes it in calibration.
+By default it keeps its seeded initialization (a fixed random projection of the query patches; the
+bridge learns which contrasts matter). ``pri_bce=True`` (``riskworld train --pri-bce``) swaps in
+`PRI_BCE_EVOLUTION`: the evolution stage also trains PRI (evidence encoder and bridge) with a BCE
+of p^F on the collision labels, a term the paper does not list.
+
+**Calibration data (our choice; the paper does not say).** The bridge corrects CSR's collision
+logits, so it can only learn from CSR's errors. On the scenes CSR was fitted on those errors are
+much smaller than on new scenes (on a small train split CSR nearly memorizes its labels), and a
+bridge calibrated there learns to stay silent. ``holdout_every = k`` keeps every k-th train scene
+out of the stages that fit the network and calibrates the bridge on those scenes only (stages with
+``heldout``); the default 0 trains every stage on the whole train split.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from riskworld_model.losses import calibration_loss, evolution_loss, evolution_pri_loss, expert_loss, scorer_loss
+
+INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
+"""Cache arrays the network reads (`riskworld_model.model`)."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One training stage.
+
+    Attributes:
+        name: the stage's name (``riskworld train --stage``).
+        trains: prefixes of the names of the parameters that train; every other one is frozen.
+        loss: ``(forward output, batch, config) -> (total, logged components)``.
+        reads: cache arrays the loss reads besides `INPUTS`.
+        until: how far the forward runs (`riskworld_model.model.OUTPUTS`): no further than the loss needs.
+        balanced: draw event-balanced batches (samples with a collision label make half of each).
+        heldout: with ``holdout_every`` (`riskworld_model.train.TrainConfig`), train on the held-out
+            scenes of the train split only; the other stages then never see them.
+    """
+
+    name: str
+    trains: tuple[str, ...]
+    loss: Callable
+    reads: tuple[str, ...]
+    until: str = "selection"
+    balanced: bool = False
+    heldout: bool = False
+
+
+_SCORING = ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask")
+_EVOLUTION = ("occ", "flow", "flow_mask", "source", "sink", "ego_fut_mask")
+
+STAGES: dict[str, Stage] = {s.name: s for s in (
+    Stage("expert", ("risk_expert.",), expert_loss, ("risk_fut", "ego_fut_mask"), until="reconstruction"),
+    Stage("scorer", ("fusion.", "bcs.", "csr.", "current."), scorer_loss, (*_SCORING, "occ"), until="scores"),
+    Stage("evolution", ("evolution.",), evolution_loss, _EVOLUTION, until="forecast"),
+    Stage("calibration", ("intervention.bridge.",), calibration_loss, _SCORING, balanced=True, heldout=True),
+)}
+"""The stages in training order."""
+
+PRI_BCE_EVOLUTION = Stage("evolution", ("evolution.", "intervention."), evolution_pri_loss,
+                          (*_EVOLUTION, "cand_coll", "cand_coll_mask"))
+"""The evolution stage of ``pri_bce=True``: also PRI, with the p^F BCE."""
+
+
+def stage_table(pri_bce: bool = False) -> dict[str, Stage]:
+    """`STAGES`, with `PRI_BCE_EVOLUTION` as the evolution stage when ``pri_bce``."""
+    return {**STAGES, "evolution": PRI_BCE_EVOLUTION} if pri_bce else dict(STAGES)
