@@ -614,7 +614,7 @@ def _metrics(row: dict[str, Any]) -> list[str]:
 
 METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
 VARIANT_ORDER = ("csr", "no_transport", "full")
-ABLATION_MARKS = {"bcs": ("-", "no", "-"), "csr": ("yes", "no", "-"), "no_transport": ("yes", "yes", "no"),
+ABLATION_MARKS = {"bcs": ("no", "no", "-"), "csr": ("yes", "no", "-"), "no_transport": ("yes", "yes", "no"),
                   "full": ("yes", "yes", "yes")}
 """Table III: whether CSR, PRI and flow transport are on in each selection (bcs: the base scorer's
 choice, by the anchor rule on its own scores)."""

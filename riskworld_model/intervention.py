@@ -214,13 +214,23 @@ class EvidenceEncoder(nn.Module):
         return self.out(self.patch(points.flatten(-2)) + condition)
 
 
+BRIDGE_INIT_Z = 1.0
+"""Initial bias of the bridge's output z. The gain gamma = [softplus(z) - log 2]_+ and its gradient
+are zero wherever z <= 0, so a bridge whose z starts negative for every input never trains: with the
+default init, one of the first three ``make repro`` seeds calibrated a bridge that stayed at b = 0.
+Starting at z = 1 (gamma = 0.63) the gain is alive at the start of calibration and L_cal decides
+where it goes to zero. The paper gives no initialization."""
+
+
 class IncomingRiskBridge(nn.Module):
-    """The incoming-risk bridge: a GRU over the steps of the contrasts [dE, d rho] -> z_{k,t}."""
+    """The incoming-risk bridge: a GRU over the steps of the contrasts [dE, d rho] -> z_{k,t}
+    (the output bias starts at `BRIDGE_INIT_Z`)."""
 
     def __init__(self, config: RiskWorldConfig) -> None:
         super().__init__()
         self.temporal = nn.GRU(config.evidence_width + 1, config.bridge_width, batch_first=True)
         self.head = nn.Linear(config.bridge_width, 1)
+        nn.init.constant_(self.head.bias, BRIDGE_INIT_Z)  # draws no random number: other weights unchanged
 
     def forward(self, delta_evidence: Tensor, delta_rho: Tensor) -> Tensor:
         """Contrasts (B, K, T, d) and (B, K, T) -> z (B, K, T)."""

@@ -251,3 +251,15 @@ def test_early_stops_return_what_the_full_forward_returns(model, inputs, full):
         assert torch.equal({**scores, **forecast}[key], full[key]), key
     with pytest.raises(ValueError, match="until"):
         model(inputs, until="world")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_fresh_bridge_has_a_live_gain(seed, inputs):
+    """gamma = [softplus(z) - log 2]_+ has no gradient where z <= 0: at init z must be positive."""
+    model = build(seed, bridge_bias=None)  # the model's own initialization
+    model.set_trainable(STAGES["calibration"].trains)
+    out = model(inputs)
+    live = out["gain"] > 0
+    assert live.float().mean() > 0.9
+    out["correction"].sum().backward()
+    assert model.intervention.bridge.head.bias.grad.abs() > 0

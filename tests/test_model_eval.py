@@ -209,7 +209,7 @@ def test_report_files_and_tables(toy_cache, full):
     main_row = f"| full | normal | {m['params'] / 1e6:.3f} | {m['fps']:.1f} | {m['L2']['1s']:.3f} |"
     assert main_row in md
     assert c["hash12"] in md and c["codebook"]["hash"][:12] in md and "stage none, step 0" in md
-    for row in ("| oracle |", "| bcs | - | no | - |", "| zero |", "| shuffle | n/a |", "| csr | yes | no | - |",
+    for row in ("| oracle |", "| bcs | no | no | - |", "| zero |", "| shuffle | n/a |", "| csr | yes | no | - |",
                 "| no_transport | yes | yes | no |", "| full | yes | yes | yes |", "| chronological |", "| 24 |"):
         assert row in md
     # the toy val split has one scene of 20 of its 24 samples: no cross-scene shuffle, said so
