@@ -139,7 +139,7 @@ def _add_repro(p: argparse.ArgumentParser) -> None:
     from riskworld_model.repro import PROFILES
 
     p.add_argument("--profile", choices=sorted(PROFILES), default="cpu",
-                   help="cpu: tiny model, 24-scene town, 3 seeds, ~45 min on 2 cores; gpu: paper size (default cpu)")
+                   help="cpu: tiny model, 48-scene town, 3 seeds, ~45 min on 2 cores; gpu: paper size (default cpu)")
     p.add_argument("--out", type=Path, default=None, help="town, cache, runs and predictions (default out/repro-PROFILE)")
     p.add_argument("--report", type=Path, default=Path("report"), help="folder of repro.md and repro.json (default report)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")

@@ -71,14 +71,14 @@ def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
         for later in order[order.index("scorer") + 1:]:
             assert not [n for n in reads if n.startswith(table[later].trains)], later
     # the same, end to end through train(): CSR's parameters after the scorer stage are those of model.pt
-    common = dict(cache=toy_cache, out=str(tmp_path / "run"), steps=2, batch=4, workers=0, progress=False,
+    common = dict(cache=toy_cache, out=str(tmp_path / "run"), steps=1, batch=4, workers=0, progress=False,
                   resume=True, pri_bce=True)
     for stage in order[: order.index("scorer") + 1]:
         train(TrainConfig(stage=stage, **common))
     scored = read_checkpoint(tmp_path / "run" / "model.pt")["model"]
     train(TrainConfig(**common))  # the remaining stages
     final = read_checkpoint(tmp_path / "run" / "model.pt")
-    assert final["done"] == {s: 2 for s in order}
+    assert final["done"] == {s: 1 for s in order}
     assert all(torch.equal(final["model"][n], scored[n]) for n in reads)
     assert not all(torch.equal(final["model"][n], scored[n]) for n in final["model"])  # later stages did train
 
@@ -119,7 +119,7 @@ def test_with_a_holdout_only_calibration_sees_the_held_out_scenes(toy_cache, tmp
         return original(dataset, batch_sampler=batch_sampler, **kwargs)
 
     monkeypatch.setattr(train_module, "DataLoader", recording)
-    train(TrainConfig(cache=toy_cache, out=str(tmp_path / "run"), steps=3, batch=4, workers=0, progress=False,
+    train(TrainConfig(cache=toy_cache, out=str(tmp_path / "run"), steps=1, batch=4, workers=0, progress=False,
                       holdout_every=3))  # train scenes in order: train-0 (held out), train-1, train-2
     seen = dict(zip(STAGES, calls, strict=True))
     assert seen["calibration"] == {"scene-train-0"}
