@@ -153,8 +153,7 @@ class OccupancyEvolution(nn.Module):
             zero_flow: force F_t = 0 (the No-Transport ablation).
 
         Returns:
-            ``occ`` (B, T+1, H_w, W_w) O_0..O_T in [0, 1] (O_0 unclipped), ``occ0_logits``
-            (B, H_w, W_w), ``scene`` (B, T+1, S, H_w, W_w) S_0..S_T, ``flow`` (B, T, 2, H_w, W_w)
+            ``occ`` (B, T+1, H_w, W_w) O_0..O_T in [0, 1] (O_0 unclipped), ``scene`` (B, T+1, S, H_w, W_w) S_0..S_T, ``flow`` (B, T, 2, H_w, W_w)
             F_1..F_T in metres, ``source_logits`` and ``sink_logits`` (B, T, H_w, W_w) B_1..B_T,
             D_1..D_T.
         """
@@ -169,6 +168,4 @@ class OccupancyEvolution(nn.Module):
             occ, source, sink = self.occupancy_correction(occ_moved, motion)
             for key, value in zip(out, (occ, scene, flow, source, sink)):
                 out[key].append(value)
-        result = {key: torch.stack(values, dim=1) for key, values in out.items()}
-        result["occ0_logits"] = occ0_logits
-        return result
+        return {key: torch.stack(values, dim=1) for key, values in out.items()}
