@@ -7,6 +7,12 @@ their sha256 against the bytes it encoded, and only then records completion in `
 files agree and redoes the others, so a killed build resumes where it stopped. A lock refuses a
 second concurrent builder. The manifest is written last.
 
+Faults: a write that fails (disk full, read-only or vanished folder) raises `CacheError` naming the
+shard or file, and its unit is not recorded; Ctrl-C or SIGTERM (`riskprep.commands.run` turns it
+into ``KeyboardInterrupt``) stops the workers, releases the lock and records nothing partial; a
+unit recorded by another content version refuses the resume, naming both versions. A rerun after
+any of these resumes to the bytes of a clean build.
+
 Units run through joblib: locally on loky processes, or on a Dask distributed cluster through
 joblib's dask backend (``backend="dask"``; a ``LocalCluster`` of ``workers`` processes when no
 scheduler address is given). Both compute the same bytes.
@@ -26,22 +32,25 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from numba import njit
 import pyarrow.parquet as pq
+from numba import njit
 from tqdm import tqdm
 
 import riskprep
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
+from riskprep.errors import InputError
 from riskprep.fields import FieldRasterizer
 from riskprep.labels import Labeller
 from riskprep.sources import open_logs
-from riskprep.spec import SCHEMA_VERSION, CacheSpec, load_spec, spec_from_dict, spec_hash
+from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store import (
+    ARRAYS,
     CODEBOOK,
     INDEX,
     INDEX_SCHEMA,
     LOCK,
     MANIFEST,
+    MANIFEST_DIGEST,
     UNITS,
     BuildLock,
     CacheError,
@@ -50,11 +59,15 @@ from riskprep.store import (
     filesystem,
     first_bad_file,
     join,
+    manifest_digest,
     sha256_of,
+    write_bytes_atomic,
     write_json_atomic,
     write_shard,
     write_text_atomic,
+    writing,
 )
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION
 
 
 @dataclass(frozen=True)
@@ -206,9 +219,15 @@ def run_unit(unit: Unit) -> dict[str, Any]:
     for rel, digest in written.items():  # verify: the files hold exactly the bytes encoded
         if sha256_of(fs, join(root, rel)) != digest:
             raise CacheError(f"{unit.cache_url}: shard {unit.shard} file {rel} does not read back as written")
-    record = {"shard": unit.shard, "rows": [unit.start, unit.start + len(unit.rows)], "files": written, "meta": meta}
-    write_json_atomic(fs, join(root, UNITS, f"{unit.shard}.json"), record)
+    record = {"shard": unit.shard, "rows": [unit.start, unit.start + len(unit.rows)], "files": written, "meta": meta,
+              **VERSIONS}
+    with writing(f"{unit.cache_url}: shard {unit.shard} unit record"):
+        write_json_atomic(fs, join(root, UNITS, f"{unit.shard}.json"), record)
     return record
+
+
+VERSIONS = {"content_version": CONTENT_VERSION, "extractor_version": EXTRACTOR_VERSION}
+"""The versions a unit record and a manifest carry (`riskprep.versions`)."""
 
 
 def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
@@ -216,7 +235,15 @@ def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
     path = join(root, UNITS, f"{unit.shard}.json")
     if not fs.exists(path):
         return None
-    record = json.loads(fs.cat_file(path))
+    try:
+        record = json.loads(fs.cat_file(path))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return None  # unreadable: the unit is simply redone
+    built = {k: record.get(k) for k in VERSIONS}
+    if built != VERSIONS:
+        raise CacheError(f"{path}: shard {unit.shard} was built by content version {built['content_version']}, "
+                         f"extractor version {built['extractor_version']}; this riskprep is {VERSIONS['content_version']}, "
+                         f"{VERSIONS['extractor_version']}; rebuild: remove {root} and rerun riskprep build")
     if record.get("rows") != [unit.start, unit.start + len(unit.rows)]:
         return None
     return None if first_bad_file(fs, root, record["files"]) else record
@@ -303,7 +330,7 @@ def _run(units: list[Unit], req: BuildRequest, progress: tqdm) -> list[dict[str,
             if cluster is not None:
                 cluster.close()
     if req.backend != "loky":
-        raise ValueError(f"backend must be loky or dask, got {req.backend!r}")
+        raise InputError(f"backend must be loky or dask, got {req.backend!r}")
     records = []
     parallel = Parallel(n_jobs=req.workers, backend="loky", return_as="generator_unordered")
     for record in parallel(delayed(run_unit)(u) for u in units):
@@ -321,18 +348,20 @@ def build_cache(req: BuildRequest) -> BuildSummary:
     fs, out_root = filesystem(req.out)
     root = join(out_root, spec.cache_dirname)
     cache_url = join(req.out.rstrip("/"), spec.cache_dirname)
-    fs.makedirs(join(root, UNITS), exist_ok=True)
-    lock = BuildLock(fs, join(root, LOCK))
-    lock.acquire()
+    with writing(f"output root {req.out}"):
+        fs.makedirs(join(root, UNITS), exist_ok=True)
+        lock = BuildLock(fs, join(root, LOCK))
+        lock.acquire()
     try:
         by_split = _selected_rows(logs, req.splits)
         rows = np.concatenate([by_split[s] for s in req.splits]).astype(np.int64)
         if len(rows) == 0:
             raise CacheError(f"{logs_dir}: no samples in splits {', '.join(req.splits)}")
-        if fs.exists(join(root, MANIFEST)):
-            fs.rm(join(root, MANIFEST))  # the cache is being (re)built: not readable until the end
-        codebook = _codebook(req, fs, root, logs, spec)
-        create_arrays(cache_url, spec, len(rows))
+        with writing(f"{cache_url}: manifest, codebook and array metadata"):
+            if fs.exists(join(root, MANIFEST)):
+                fs.rm(join(root, MANIFEST))  # the cache is being (re)built: not readable until the end
+            codebook = _codebook(req, fs, root, logs, spec)
+            create_arrays(cache_url, spec, len(rows))
         s = spec.store.shard_size
         units = [Unit(k, k * s, tuple(int(r) for r in rows[k * s:(k + 1) * s]), cache_url, str(logs_dir),
                       spec.to_dict(), dumps_codebook(codebook)) for k in range((len(rows) + s - 1) // s)]
@@ -345,9 +374,10 @@ def build_cache(req: BuildRequest) -> BuildSummary:
                 done[record["shard"]] = record
         t_units = time.perf_counter() - t_units
         records = [done[k] for k in sorted(done)]
-        _write_index(fs, root, records)
-        total_bytes = sum(fs.size(join(root, rel)) for r in records for rel in r["files"])
-        _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes)
+        with writing(f"{cache_url}: index and manifest"):
+            _write_index(fs, root, records)
+            total_bytes = sum(fs.size(join(root, rel)) for r in records for rel in r["files"])
+            _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes)
     finally:
         lock.release()
     return BuildSummary(cache=cache_url, samples=len(rows), shards=len(units), built=len(todo),
@@ -364,8 +394,9 @@ def _write_index(fs, root: str, records: list[dict[str, Any]]) -> None:
         for k, v in r["meta"].items():
             cols[k] += v
     table = pa.Table.from_pydict(cols, schema=INDEX_SCHEMA)
-    with fs.open(join(root, INDEX), "wb") as f:
-        pq.write_table(table, f)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    write_bytes_atomic(fs, join(root, INDEX), sink.getvalue().to_pybytes())
 
 
 def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes) -> None:
@@ -373,8 +404,10 @@ def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split
 
     arrays = cache_arrays(spec)
     full = sum(sum(r["meta"]["has_full_future"]) for r in records)
+    metadata = [join(ARRAYS, "zarr.json")] + [join(ARRAYS, name, "zarr.json") for name in arrays]
     manifest = {
         "schema_version": SCHEMA_VERSION,
+        **VERSIONS,
         "riskprep_version": riskprep.__version__,
         "zarr_version": zarr.__version__,
         "numpy_version": np.__version__,
@@ -396,5 +429,6 @@ def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split
         "skip_counts": logs.meta.get("skip_counts", {}),
         "skips": logs.meta.get("skips", []),
         "shards": {str(r["shard"]): {"rows": r["rows"], "files": r["files"]} for r in records},
+        "files": {rel: sha256_of(fs, join(root, rel)) for rel in (INDEX, CODEBOOK, *metadata)},
     }
-    write_json_atomic(fs, join(root, MANIFEST), manifest)
+    write_json_atomic(fs, join(root, MANIFEST), {**manifest, MANIFEST_DIGEST: manifest_digest(manifest)})

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from riskprep.commands import Command, print_json_line, run
+from riskprep.errors import InputError
 
 
 def _blocks(text: str) -> tuple[int, int]:
@@ -90,6 +91,8 @@ def _run_render(args: argparse.Namespace) -> int:
         from riskprep.store import RiskCache
 
         cache = RiskCache(args.cache, fields=("risk_hist", "map_layers"))
+        if not 0 <= args.index < len(cache):
+            raise InputError(f"--index {args.index}: {args.cache} holds rows 0..{len(cache) - 1}")
         sample = cache[args.index]
         risk, layers, spec = sample["risk_hist"][-1] * cache.arrays["risk_hist"].scale, sample["map_layers"], cache.spec
         c = cache.columns
@@ -100,13 +103,15 @@ def _run_render(args: argparse.Namespace) -> int:
         from riskprep.spec import load_spec
 
         logs, spec = open_logs(args.logs), load_spec(args.spec)
+        if args.sample.isdigit() and int(args.sample) >= len(logs.sample_tokens):
+            raise InputError(f"--sample {args.sample}: the logs hold {len(logs.sample_tokens)} samples")
         token = logs.sample_tokens[int(args.sample)] if args.sample.isdigit() else args.sample
         arrays = rasterize_sample(logs, token, spec)
         risk, layers = arrays["risk_hist"][-1], arrays["map_layers"]
-        row = logs.sample_row[token]
+        row = logs.row_of(token)
         title = f"{token}  {logs.samples.column('scene_name')[row]} #{logs.sample_index[row]}"
     else:
-        raise ValueError("give a CACHE, or --logs and --sample")
+        raise InputError("give a CACHE, or --logs and --sample")
     print(render_channels(risk, layers, spec, args.out, title + "  (current frame)"))
     return 0
 
@@ -183,15 +188,20 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
                    help="predictions parquet: sample_token (string), traj (12 float64: x1, y1, ..., x6, y6)")
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="vad", help="metric protocol (default vad)")
     p.add_argument("--split", default="val", help="split to score (default val; 'all' for every sample)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--allow-missing", action="store_true",
+                   help="score only the samples that have a prediction (default: every sample the protocol "
+                        "scores must have one); reports how many of them were scored")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR)")
 
 
 def _run_eval_plan(args: argparse.Namespace) -> int:
     from riskprep.evaluate import evaluate_predictions, format_result
 
-    result = evaluate_predictions(args.cache, args.pred, args.protocol, None if args.split == "all" else args.split)
+    result = evaluate_predictions(args.cache, args.pred, args.protocol, None if args.split == "all" else args.split,
+                                  allow_missing=args.allow_missing)
     if args.json:
-        print_json_line({k: result[k] for k in ("protocol", "n_samples", "L2", "CR")})
+        print_json_line({k: result[k] for k in ("protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR")})
     else:
         print(format_result(result))
     return 0

@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from riskprep.sources.base import CanonicalLogs
+from riskprep.errors import CodebookError
 from riskprep.schema import COMMANDS
+from riskprep.sources.base import CanonicalLogs
 from riskprep.spec import CacheSpec, canonical_json
 from riskprep.states import ego_future, ego_speed_heading, planning_frame
 from riskprep.trajectory import command_of, reference_path
@@ -38,10 +39,6 @@ CODEBOOK_SCHEMA = 1
 def speed_bin(edges: np.ndarray, speed: float) -> int:
     """Index of the speed bin (lower ``edges``, m/s) holding ``speed``; clipped to the first and last."""
     return int(np.clip(np.searchsorted(edges, speed, side="right") - 1, 0, len(edges) - 1))
-
-
-class CodebookError(ValueError):
-    """A codebook cannot be fitted (too few training futures) or a file is not a valid codebook."""
 
 
 @dataclass(frozen=True)
@@ -129,7 +126,6 @@ def _kmeans(x: np.ndarray, k: int, seed: int) -> np.ndarray:
 
     from sklearn.cluster import KMeans
     from sklearn.exceptions import ConvergenceWarning
-
     from threadpoolctl import threadpool_limits
 
     # One thread: the OpenMP reductions of a multi-threaded fit need not add up in the same order

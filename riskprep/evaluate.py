@@ -3,7 +3,15 @@
 Predictions of any planner are scored against the cache's GT (``ego_fut`` in float64, the object
 boxes ``fut_boxes``). All trajectories are in the planning frame (current LIDAR_TOP: x right,
 y forward, metres), 6 waypoints at the future keyframes. A predictions file is a parquet table with
-columns ``sample_token`` (string) and ``traj`` (list of 12 float64: x1, y1, ..., x6, y6).
+columns ``sample_token`` (string) and ``traj`` (list of 12 float64: x1, y1, ..., x6, y6; integer
+values, large or fixed-size lists are accepted; other columns are ignored): each token at most
+once, no nulls, NaN, inf or coordinate beyond +-1e5 m (`MAX_ABS`). It must cover exactly the
+samples the protocol scores in the evaluated split (`scored_rows`: those with a complete future for
+``vad`` and ``sparsedrive``, all for ``uniad``). Predictions for the split's other samples are
+ignored (``n_ignored``); a token outside the split is an error, and so is a scored sample without a
+prediction, unless ``allow_missing`` (``--allow-missing``) scores the covered ones only, reported
+as ``n_samples`` of ``n_protocol``. Each violation is a `PredictionError` naming the column, why the
+file is not parquet, or the first offending tokens and their count.
 
 ``vad`` (the protocol behind the VAD / SparseDrive / DiffusionDrive tables), ported to its integer
 arithmetic: obstacles are the *current* keyframe's boxes with lidar points > 0, centre strictly
@@ -37,14 +45,18 @@ that could miss obstacles); float64 throughout (VAD runs the GT through float32)
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from riskprep.errors import InputError, PredictionError
 from riskprep.geometry import box_corners_xy
 from riskprep.sources.base import CATEGORIES
 from riskprep.store import RiskCache
@@ -72,10 +84,6 @@ UNIAD_CLASSES = frozenset({
 """UniAD's occupancy vehicle classes (car, truck, construction_vehicle, bus, trailer, motorcycle, bicycle)."""
 
 
-class PredictionError(ValueError):
-    """Predictions do not match the cache (missing or unknown tokens, wrong shape, non-finite values)."""
-
-
 @dataclass(frozen=True)
 class EvalSet:
     """GT of the samples to score, from a cache.
@@ -94,13 +102,17 @@ class EvalSet:
     box_mask: np.ndarray
     names: np.ndarray
 
+    def subset(self, rows: np.ndarray) -> EvalSet:
+        """The samples at positions ``rows``."""
+        return EvalSet(*(getattr(self, f)[rows] for f in self.__dataclass_fields__))
+
 
 def load_eval_set(cache: RiskCache, split: str | None = "val") -> EvalSet:
     """Every sample of ``split`` (all splits if None) with its GT."""
     fields = ("ego_fut", "ego_fut_mask", "fut_boxes", "fut_boxes_mask", "fut_boxes_class")
     rows = cache.select(split=split)
     if len(rows) == 0:
-        raise ValueError(f"{cache.url}: no samples in split {split!r}")
+        raise InputError(f"{cache.url}: no samples in split {split!r}")
     data = cache.read_rows(rows, fields)
     cat = data["fut_boxes_class"]
     names = np.asarray(CATEGORIES + ("",), dtype=object)[cat]  # code -1 (empty slot) -> ""
@@ -114,19 +126,129 @@ def load_eval_set(cache: RiskCache, split: str | None = "val") -> EvalSet:
     )
 
 
-def read_predictions(path: str | Path) -> dict[str, np.ndarray]:
-    """``sample_token -> (6, 2) float64`` from a predictions parquet file (see the module docstring)."""
-    table = pq.read_table(path)
-    missing = {"sample_token", "traj"} - set(table.column_names)
+SHOWN = 5
+"""How many offending tokens an error message lists."""
+MAX_ABS = 1e5
+"""The largest coordinate (m) a waypoint may have; beyond, the rasters' integer cells and L2 overflow."""
+
+
+def _listing(items: Sequence[str]) -> str:
+    """``a, b, c, d, e and 7 more``: the first `SHOWN` of ``items``."""
+    more = f" and {len(items) - SHOWN} more" if len(items) > SHOWN else ""
+    return ", ".join(items[:SHOWN]) + more
+
+
+def _read_table(path: str | Path) -> pa.Table:
+    """The parquet table at ``path``; never interprets anything but parquet."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(2, os.strerror(2), str(path))
+    if not path.is_file():
+        raise PredictionError(f"{path}: not a file (a predictions file is one parquet file)")
+    if path.stat().st_size == 0:
+        raise PredictionError(f"{path}: empty file (0 bytes), not a parquet file")
+    try:
+        table = pq.read_table(path)
+        table.validate(full=True)  # e.g. invalid UTF-8 in a string column
+    except (pa.ArrowException, OSError) as exc:
+        raise PredictionError(f"{path}: not a readable parquet file ({exc})") from None
+    return table
+
+
+def _is_numeric_list(t: pa.DataType) -> bool:
+    lists = (pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
+             or pa.types.is_list_view(t) or pa.types.is_large_list_view(t))
+    return lists and (pa.types.is_integer(t.value_type) or pa.types.is_floating(t.value_type))
+
+
+def _is_string(t: pa.DataType) -> bool:
+    if pa.types.is_dictionary(t):
+        t = t.value_type
+    return pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t)
+
+
+def _table_predictions(table: pa.Table, source: str) -> dict[str, np.ndarray]:
+    """``sample_token -> (6, 2)`` from a predictions table, or a `PredictionError` naming the
+    offending tokens (the first `SHOWN`) of the first violated rule."""
+    missing = [c for c in ("sample_token", "traj") if c not in table.column_names]
     if missing:
-        raise PredictionError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
-    out = {}
-    for token, traj in zip(table.column("sample_token").to_pylist(), table.column("traj").to_pylist()):
-        arr = np.asarray(traj, dtype=np.float64)
-        if arr.shape != (2 * STEPS,) or not np.isfinite(arr).all():
-            raise PredictionError(f"{path}: sample {token}: traj must be 12 finite numbers, got {arr.shape}")
-        out[token] = arr.reshape(STEPS, 2)
-    return out
+        raise PredictionError(f"{source}: missing column(s) {', '.join(missing)} "
+                              f"(has {', '.join(table.column_names) or 'no columns'})")
+    twice = [c for c in ("sample_token", "traj") if table.column_names.count(c) > 1]
+    if twice:
+        raise PredictionError(f"{source}: column(s) {', '.join(twice)} appear more than once")
+    tok_type, traj_type = table.schema.field("sample_token").type, table.schema.field("traj").type
+    if not _is_string(tok_type):
+        raise PredictionError(f"{source}: column sample_token is {tok_type}, not string")
+    if not _is_numeric_list(traj_type):
+        raise PredictionError(f"{source}: column traj is {traj_type}, not a flat list of 12 numbers "
+                              "(x1, y1, ..., x6, y6)")
+    if table.num_rows == 0:
+        raise PredictionError(f"{source}: no rows")
+    tok = table.column("sample_token").cast(pa.string()).combine_chunks()
+    if tok.null_count:
+        rows = np.flatnonzero(tok.is_null().to_numpy(zero_copy_only=False))
+        raise PredictionError(f"{source}: {len(rows)} null sample_token(s), rows {_listing([str(r) for r in rows])}")
+    tokens = np.asarray(tok.to_pylist(), dtype=object)
+    uniq, first, counts = np.unique(tokens, return_index=True, return_counts=True)
+    dup = np.argsort(first[counts > 1])
+    if len(dup):
+        items = [f"{t} ({c} rows)" for t, c in zip(uniq[counts > 1][dup], counts[counts > 1][dup])]
+        raise PredictionError(f"{source}: {len(items)} duplicated sample_token(s): {_listing(items)}")
+    traj = table.column("traj").cast(pa.list_(pa.float64()), safe=False).combine_chunks()
+    lengths = pc.list_value_length(traj).fill_null(-1).to_numpy(zero_copy_only=False)
+    values = traj.flatten()
+    parents = pc.list_parent_indices(traj).to_numpy(zero_copy_only=False)
+    flat = values.to_numpy(zero_copy_only=False)
+    checks = (  # (what, offending rows, detail of a row) in the order reported
+        ("traj is null", traj.is_null().to_numpy(zero_copy_only=False), None),
+        (f"traj is not {2 * STEPS} numbers", lengths != 2 * STEPS, lambda r: f"{lengths[r]}"),
+        ("traj holds null values", np.isin(np.arange(len(tokens)), parents[values.is_null().to_numpy(
+            zero_copy_only=False)]), None),
+        ("traj holds NaN or inf", np.isin(np.arange(len(tokens)), parents[~np.isfinite(flat)]), None),
+        (f"traj holds a value beyond +-{MAX_ABS:g} m", np.isin(np.arange(len(tokens)), parents[np.abs(flat) > MAX_ABS]),
+         None),
+    )
+    for what, bad, detail in checks:
+        rows = np.flatnonzero(bad)
+        if len(rows):
+            items = [f"{tokens[r]} ({detail(r)})" if detail else tokens[r] for r in rows]
+            raise PredictionError(f"{source}: {len(rows)} sample(s) where {what}: {_listing(items)}")
+    return dict(zip(tokens.tolist(), flat.reshape(len(tokens), STEPS, 2)))
+
+
+def read_predictions(path: str | Path) -> dict[str, np.ndarray]:
+    """``sample_token -> (6, 2)`` float64 from a predictions parquet file (see the module docstring).
+
+    Raises:
+        PredictionError: not a parquet file, a missing or mistyped column, or a row that breaks a
+            rule (null, duplicated token, not 12 finite numbers), naming the first offending tokens.
+        FileNotFoundError: ``path`` does not exist.
+    """
+    return _table_predictions(_read_table(path), str(path))
+
+
+def _dict_predictions(predictions: dict[str, Any]) -> dict[str, np.ndarray]:
+    """A ``token -> (6, 2) or (12,)`` dict checked by the rules of a predictions file."""
+    bad_keys = [repr(k) for k in predictions if not isinstance(k, str)]
+    if bad_keys:
+        raise PredictionError(f"predictions: {len(bad_keys)} key(s) not a string sample token: {_listing(bad_keys)}")
+    rows, bad = [], []
+    for token, traj in predictions.items():
+        try:
+            arr = np.asarray(traj, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.shape not in ((STEPS, 2), (2 * STEPS,)):
+            bad.append(f"{token} ({'not numbers' if arr is None else arr.shape})")
+        else:
+            rows.append(arr.reshape(-1))
+    if bad:
+        raise PredictionError(f"predictions: {len(bad)} sample(s) where traj is not ({STEPS}, 2) numbers: "
+                              f"{_listing(bad)}")
+    table = pa.table({"sample_token": pa.array(list(predictions), pa.string()),
+                      "traj": pa.array(rows, pa.list_(pa.float64()))})
+    return _table_predictions(table, "predictions")
 
 
 def write_predictions(path: str | Path, predictions: dict[str, np.ndarray]) -> Path:
@@ -139,16 +261,39 @@ def write_predictions(path: str | Path, predictions: dict[str, np.ndarray]) -> P
     return Path(path)
 
 
-def _align(es: EvalSet, predictions: dict[str, np.ndarray]) -> np.ndarray:
-    have = set(predictions)
-    missing = [t for t in es.tokens if t not in have]
-    if missing:
-        raise PredictionError(f"no prediction for {len(missing)} of {len(es.tokens)} samples, e.g. {missing[0]}")
-    unknown = have - set(es.tokens)
+def scored_rows(es: EvalSet, protocol: str) -> np.ndarray:
+    """(n,) int64 positions of the samples of ``es`` that ``protocol`` scores: those with a
+    complete future (``vad``, ``sparsedrive``) or all (``uniad``)."""
+    if protocol not in PROTOCOLS:
+        raise InputError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    return np.arange(len(es.tokens)) if protocol == "uniad" else np.flatnonzero(es.mask.all(axis=1))
+
+
+def _align(es: EvalSet, predictions: dict[str, np.ndarray], protocol: str, allow_missing: bool = False,
+           where: str = "the evaluated split", source: str = "predictions") -> tuple[np.ndarray, np.ndarray, int]:
+    """The positions in ``es`` to score, their (n, 6, 2) predictions, and how many predictions of
+    ``es`` samples the protocol does not score (ignored).
+
+    Raises:
+        PredictionError: a token outside ``es``; a scored sample without a prediction (unless
+            ``allow_missing``, then only when none has one).
+    """
+    known = set(es.tokens.tolist())
+    unknown = sorted(t for t in predictions if t not in known)
     if unknown:
-        raise PredictionError(f"{len(unknown)} predictions for samples not in the evaluation set, "
-                              f"e.g. {sorted(unknown)[0]}")
-    return np.stack([np.asarray(predictions[t], dtype=np.float64) for t in es.tokens])
+        raise PredictionError(f"{source}: {len(unknown)} prediction(s) for samples not in {where}: {_listing(unknown)}")
+    rows = scored_rows(es, protocol)
+    covered = np.array([es.tokens[r] in predictions for r in rows], dtype=bool)
+    what = f"the {len(rows)} samples of {where} that protocol {protocol} scores"
+    if not allow_missing and not covered.all():
+        missing = es.tokens[rows[~covered]].tolist()
+        raise PredictionError(f"{source}: no prediction for {len(missing)} of {what}: {_listing(missing)} "
+                              "(--allow-missing / allow_missing=True scores the covered ones only)")
+    if len(rows) and not covered.any():
+        raise PredictionError(f"{source}: no prediction for any of {what}, e.g. {_listing(es.tokens[rows].tolist())}")
+    keep = rows[covered]
+    pred = np.stack([predictions[t] for t in es.tokens[keep]]) if len(keep) else np.zeros((0, STEPS, 2))
+    return keep, pred, len(predictions) - len(keep)
 
 
 # --------------------------------------------------------------------------------- raster helpers
@@ -278,17 +423,13 @@ def sample_scores(es: EvalSet, pred: np.ndarray, protocol: str) -> tuple[np.ndar
         means over the steps up to each horizon (``vad``, ``sparsedrive``) or the values at it
         (``uniad``).
     """
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    keep = scored_rows(es, protocol)
     if protocol == "uniad":
-        keep = np.arange(len(es.tokens))
         l2, col = _per_step(es, pred, protocol)
         l2 = np.where(es.mask, l2, 0.0)
         steps = [k - 1 for k in HORIZONS.values()]
         return keep, l2[:, steps], col[:, steps].astype(np.float64)
-    keep = np.flatnonzero(es.mask.all(axis=1))
-    sub = EvalSet(*(getattr(es, f)[keep] for f in EvalSet.__dataclass_fields__))
-    l2, col = _per_step(sub, pred[keep], protocol)
+    l2, col = _per_step(es.subset(keep), pred[keep], protocol)
     return keep, _prefix_means(l2), _prefix_means(col.astype(np.float64))
 
 
@@ -311,19 +452,32 @@ PROTOCOLS = {
 
 
 def evaluate_predictions(cache_path: str, predictions: dict[str, np.ndarray] | str | Path, protocol: str,
-                         split: str | None = "val") -> dict[str, Any]:
-    """Score a predictions dict or parquet file against a cache's ``split`` under ``protocol``."""
-    cache = RiskCache(cache_path)
-    es = load_eval_set(cache, split)
-    if not isinstance(predictions, dict):
-        predictions = read_predictions(predictions)
-    return score(es, _align(es, predictions), protocol)
+                         split: str | None = "val", allow_missing: bool = False) -> dict[str, Any]:
+    """Score a predictions dict or parquet file against a cache's ``split`` (None: all) under ``protocol``.
+
+    Returns `score`'s dict plus ``n_protocol`` (samples the protocol scores in the split; equal to
+    ``n_samples`` unless ``allow_missing``) and ``n_ignored`` (predictions for samples of the split
+    that the protocol does not score). See the module docstring for the rules; a violation raises
+    `PredictionError`.
+    """
+    if protocol not in PROTOCOLS:
+        raise InputError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    source = "predictions" if isinstance(predictions, dict) else str(predictions)
+    predictions = _dict_predictions(predictions) if isinstance(predictions, dict) else read_predictions(predictions)
+    es = load_eval_set(RiskCache(cache_path), split)
+    where = "the cache" if split is None else f"split {split!r}"
+    keep, pred, ignored = _align(es, predictions, protocol, allow_missing, where, source)
+    result = score(es.subset(keep), pred, protocol)
+    return {**result, "n_protocol": len(scored_rows(es, protocol)), "n_ignored": ignored}
 
 
 def format_result(r: dict[str, Any]) -> str:
     """A Table-I style text block."""
     h = ["1s", "2s", "3s", "avg"]
+    n, total = r["n_samples"], r.get("n_protocol", r["n_samples"])
+    notes = ([f"{total - n} without a prediction not scored (--allow-missing)"] if n < total else []) + (
+        [f"{r['n_ignored']} predictions for samples the protocol does not score ignored"] if r.get("n_ignored") else [])
     return (f"protocol {r['protocol']}: {PROTOCOLS[r['protocol']]}\n"
-            f"n = {r['n_samples']} ({r['denominator']})\n"
+            f"n = {n} of {total} ({r['denominator']})" + "".join(f"; {x}" for x in notes) + "\n"
             f"L2 (m)  " + "  ".join(f"{k} {r['L2'][k]:.3f}" for k in h) + "\n"
             "CR (%)  " + "  ".join(f"{k} {r['CR'][k]:.3f}" for k in h))

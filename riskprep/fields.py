@@ -303,11 +303,9 @@ def rasterize_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec) ->
     (M, H, W) uint8 of one sample, channel orders ``spec.channels.risk`` / ``spec.channels.map``.
 
     Raises:
-        KeyError: naming the token if the sample is not in the logs.
+        UnknownSampleError (a KeyError): naming the token if the sample is not in the logs.
     """
-    if sample_token not in logs.sample_row:
-        raise KeyError(f"sample {sample_token} not in canonical logs {logs.root}")
-    return _rasterizer(logs, spec).sample(logs.sample_row[sample_token])
+    return _rasterizer(logs, spec).sample(logs.row_of(sample_token))
 
 
 @lru_cache(maxsize=4)

@@ -37,6 +37,9 @@ def inspect_cache(path: str) -> dict[str, Any]:
         "name": m["name"],
         "hash12": m["hash12"],
         "schema_version": m["schema_version"],
+        "content_version": cache.content_version,
+        "extractor_version": cache.extractor_version,
+        "stale": cache.stale,
         "samples": n,
         "shards": m["counts"]["shards"],
         "shard_size": cache.spec.store.shard_size,
@@ -55,7 +58,9 @@ def inspect_cache(path: str) -> dict[str, Any]:
 def format_report(r: dict[str, Any]) -> str:
     """Human-readable form of `inspect_cache`."""
     lines = [
-        f"{r['cache']}  ({r['name']}-{r['hash12']}, schema {r['schema_version']})",
+        f"{r['cache']}  ({r['name']}-{r['hash12']}, schema {r['schema_version']}, content version "
+        f"{r['content_version']}, extractor version {r['extractor_version']}"
+        f"{'; STALE: this riskprep builds other bytes, rebuild it' if r['stale'] else ''})",
         f"samples {r['samples']} in {r['shards']} shards of {r['shard_size']}; "
         f"{r['bytes_per_sample'] / 1024:.1f} KiB per sample stored",
         f"source {r['source']['dataroot']} {r['source']['version']} (devkit {r['source']['devkit_version']}); "

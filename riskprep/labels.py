@@ -196,9 +196,8 @@ def label_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec, codebo
     """Labels and targets of one sample (names of DESIGN section 6), usable without any store.
 
     Raises:
-        KeyError: naming the token if the sample is not in the logs.
+        UnknownSampleError (a KeyError): naming the token if the sample is not in the logs.
     """
-    if sample_token not in logs.sample_row:
-        raise KeyError(f"sample {sample_token} not in canonical logs {logs.root}")
+    row = logs.row_of(sample_token)
     labeller = Labeller(logs, spec, codebook)
-    return labeller.label(labeller.rasterizer.context(logs.sample_row[sample_token]))
+    return labeller.label(labeller.rasterizer.context(row))

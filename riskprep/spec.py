@@ -1,15 +1,22 @@
 """Cache specification: every setting that changes the content of a risk cache.
 
 A spec is a tree of frozen dataclasses loaded from a TOML file (`load_spec`). One spec file is
-one cache: the cache directory is named ``<name>-<hash12>`` where ``hash12`` is the first 12 hex
-digits of the sha256 of the canonical JSON of the resolved spec plus the schema version
-(`spec_hash`). A changed parameter therefore gives a new cache, never a silently reused one.
+one cache: the cache directory is named ``<name>-<hash12>`` where ``hash12``
+(`riskprep.versions.cache_key`) digests the sha256 of the canonical JSON of the resolved spec plus
+the schema version (`spec_hash`) together with the content and extractor versions. A changed
+parameter or a content-changing code change therefore gives a new cache, never a silently reused
+one.
 
 Loading is strict: an unknown key or a missing key is an error naming the key and the file.
 A spec may start from another with ``inherit = "other.toml"`` (a path relative to the file);
 its tables then override the inherited values key by key, and the merged result must be
 complete. The dataclass defaults below are the paper defaults and equal
 ``cache_specs/nuscenes_drf.toml`` (a test checks this).
+
+Validation is strict too: every float must be finite (TOML allows ``nan`` and ``inf``) and every
+field with a documented range declares it (``_field(ge=..., gt=..., le=..., lt=...)``, checked for
+all fields by `_check_ranges`); the ``validate`` methods add the cross-field rules. Each error is a
+`SpecError` naming the file and the dotted key.
 
 Units: metres, seconds, radians, metres per second. Frames and the raster convention are those
 of DESIGN.md section 3 (planning frame = current LIDAR_TOP frame, x right, y forward).
@@ -20,14 +27,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import operator
+import re
 import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SCHEMA_VERSION = 1
-"""Version of the on-disk cache layout and array contract; part of every spec hash."""
+from riskprep.errors import SpecError
+from riskprep.versions import SCHEMA_VERSION, cache_key
 
 RISK_CHANNELS = (
     "static_map",
@@ -56,9 +66,16 @@ MAP_LAYERS = (
 POLYGON_LAYERS = MAP_LAYERS[:6]
 LINE_LAYERS = MAP_LAYERS[6:]
 
+_BOUNDS = (("ge", ">=", operator.ge), ("gt", ">", operator.gt), ("le", "<=", operator.le), ("lt", "<", operator.lt))
+"""The bounds a `_field` may declare: keyword, symbol in messages, test that must hold."""
 
-class SpecError(ValueError):
-    """A spec file is malformed: unknown or missing key, wrong type, or an invalid value."""
+
+def _field(default: Any = dataclasses.MISSING, *, why: str = "", **bounds: float) -> Any:
+    """A dataclass field with a documented range, e.g. ``_field(0.5, gt=0)``; for a tuple field the
+    bounds apply to each item. `_check_ranges` checks them; ``why`` is added to the message.
+    Metadata only: defaults, equality and hashes are those of a plain field."""
+    assert set(bounds) <= {name for name, _, _ in _BOUNDS}, bounds
+    return dataclasses.field(default=default, metadata={"bounds": bounds, "why": why})
 
 
 @dataclass(frozen=True)
@@ -74,7 +91,7 @@ class GridSpec:
             plan at 13 m/s reaches 39 m.
     """
 
-    resolution: float = 0.5
+    resolution: float = _field(0.5, gt=0)
     x_min: float = -32.0
     x_max: float = 32.0
     y_min: float = -24.0
@@ -91,11 +108,9 @@ class GridSpec:
         return int(round((self.y_max - self.y_min) / self.resolution))
 
     def validate(self, where: str) -> None:
-        if self.resolution <= 0:
-            raise SpecError(f"{where}: grid.resolution must be > 0, got {self.resolution}")
         for lo, hi, axis in ((self.x_min, self.x_max, "x"), (self.y_min, self.y_max, "y")):
             extent = (hi - lo) / self.resolution
-            if hi <= lo or abs(extent - round(extent)) > 1e-9:
+            if not (math.isfinite(extent) and extent >= 0.5 and abs(extent - round(extent)) <= 1e-9):
                 raise SpecError(
                     f"{where}: grid.{axis}_max - grid.{axis}_min must be a positive multiple "
                     f"of grid.resolution, got [{lo}, {hi}) at {self.resolution}"
@@ -114,15 +129,9 @@ class TimeSpec:
             (1/2/3 s) to step counts. Default 0.5.
     """
 
-    history: int = 4
-    future: int = 6
-    keyframe_interval: float = 0.5
-
-    def validate(self, where: str) -> None:
-        if self.history < 2:
-            raise SpecError(f"{where}: time.history must be >= 2 (velocity needs two frames)")
-        if self.future < 2:
-            raise SpecError(f"{where}: time.future must be >= 2 (the tail summary uses T-1, T)")
+    history: int = _field(4, ge=2, why="velocity needs two frames")
+    future: int = _field(6, ge=2, why="the tail summary uses T-1, T")
+    keyframe_interval: float = _field(0.5, gt=0)
 
 
 @dataclass(frozen=True)
@@ -144,9 +153,9 @@ class ChannelSpec:
     risk_future: tuple[str, ...] = ("occupancy", "motion_vehicle", "motion_vru")
 
     def validate(self, where: str) -> None:
-        _check_subsequence(self.risk, RISK_CHANNELS, f"{where}: channels.risk")
-        _check_subsequence(self.map, MAP_LAYERS, f"{where}: channels.map")
-        _check_subsequence(self.risk_future, self.risk, f"{where}: channels.risk_future")
+        _check_subsequence(self.risk, RISK_CHANNELS, f"{where}: channels.risk", "RISK_CHANNELS")
+        _check_subsequence(self.map, MAP_LAYERS, f"{where}: channels.map", "MAP_LAYERS")
+        _check_subsequence(self.risk_future, self.risk, f"{where}: channels.risk_future", "channels.risk")
 
 
 @dataclass(frozen=True)
@@ -162,8 +171,8 @@ class MapSpec:
             Default 4.0 (>= the largest static truncation radius).
     """
 
-    line_half_width: float = 0.5
-    query_margin: float = 4.0
+    line_half_width: float = _field(0.5, gt=0)
+    query_margin: float = _field(4.0, ge=0)
 
 
 @dataclass(frozen=True)
@@ -179,9 +188,9 @@ class ProximitySpec:
         truncation: cut-off radius in metres.
     """
 
-    amplitude: float
-    sigma: float
-    truncation: float
+    amplitude: float = _field(ge=0)
+    sigma: float = _field(gt=0)
+    truncation: float = _field(gt=0)
 
 
 @dataclass(frozen=True)
@@ -203,8 +212,8 @@ class StaticSpec:
         ped_crossing: potential of pedestrian crossings. Default (0.5, 1.0 m, 3.0 m).
     """
 
-    nondrivable: float = 1.0
-    static_object: float = 1.0
+    nondrivable: float = _field(1.0, ge=0)
+    static_object: float = _field(1.0, ge=0)
     road_edge: ProximitySpec = ProximitySpec(1.0, 0.75, 3.0)
     road_divider: ProximitySpec = ProximitySpec(0.8, 0.5, 2.0)
     lane_divider: ProximitySpec = ProximitySpec(0.3, 0.4, 1.5)
@@ -228,12 +237,12 @@ class KernelClassSpec:
         offroad_weight: drivable-area weighting outside the drivable area, in [0, 1].
     """
 
-    amplitude: float
-    length_factor: float
-    width_factor: float
-    speed_gain: float
-    lateral_margin: float
-    offroad_weight: float
+    amplitude: float = _field(ge=0)
+    length_factor: float = _field(ge=0)
+    width_factor: float = _field(ge=0)
+    speed_gain: float = _field(ge=0)
+    lateral_margin: float = _field(ge=0)
+    offroad_weight: float = _field(ge=0, le=1)
 
 
 @dataclass(frozen=True)
@@ -257,10 +266,10 @@ class MotionSpec:
         cyclist: constants of bicycles. Pedestrians and cyclists form the VRU channel.
     """
 
-    eps: float = 1e-3
-    truncation: float = 3.0
-    directional_gain: float = 0.6
-    directional_speed: float = 3.0
+    eps: float = _field(1e-3, gt=0)
+    truncation: float = _field(3.0, gt=0)
+    directional_gain: float = _field(0.6, ge=0, lt=1)
+    directional_speed: float = _field(3.0, gt=0)
     vehicle: KernelClassSpec = KernelClassSpec(1.0, 0.5, 0.5, 0.4, 0.5, 0.3)
     pedestrian: KernelClassSpec = KernelClassSpec(0.8, 0.5, 0.5, 0.6, 0.6, 1.0)
     cyclist: KernelClassSpec = KernelClassSpec(0.9, 0.5, 0.5, 0.5, 0.5, 1.0)
@@ -294,17 +303,17 @@ class PairSpec:
         cyclist: class weight A of cyclists.
     """
 
-    horizon: float
-    max_distance: float
-    max_clearance: float
-    clearance_scale: float
-    time_scale: float
-    sigma: float
-    truncation: float
-    speed_scale: float
-    vehicle: float
-    pedestrian: float
-    cyclist: float
+    horizon: float = _field(ge=0)
+    max_distance: float = _field(ge=0)
+    max_clearance: float = _field(ge=0)
+    clearance_scale: float = _field(gt=0)
+    time_scale: float = _field(gt=0)
+    sigma: float = _field(gt=0)
+    truncation: float = _field(gt=0)
+    speed_scale: float = _field(gt=0)
+    vehicle: float = _field(ge=0)
+    pedestrian: float = _field(ge=0)
+    cyclist: float = _field(ge=0)
 
 
 @dataclass(frozen=True)
@@ -319,11 +328,11 @@ class AggregateSpec:
         ttc: weight of the ego-actor potential. Default 1.0.
     """
 
-    static_map: float = 1.0
-    occupancy: float = 1.0
-    motion: float = 1.0
-    interaction: float = 1.0
-    ttc: float = 1.0
+    static_map: float = _field(1.0, ge=0)
+    occupancy: float = _field(1.0, ge=0)
+    motion: float = _field(1.0, ge=0)
+    interaction: float = _field(1.0, ge=0)
+    ttc: float = _field(1.0, ge=0)
 
 
 @dataclass(frozen=True)
@@ -349,12 +358,17 @@ class NormalizeSpec:
         occupancy_max: divisor of the occupancy channel (number of groups). Default 3.0.
     """
 
-    percentile_low: float = 5.0
-    percentile_high: float = 95.0
-    log_scale: float = 1.0
-    degenerate: float = 1e-6
+    percentile_low: float = _field(5.0, ge=0, le=100)
+    percentile_high: float = _field(95.0, ge=0, le=100)
+    log_scale: float = _field(1.0, gt=0)
+    degenerate: float = _field(1e-6, ge=0)
     support_only: bool = True
-    occupancy_max: float = 3.0
+    occupancy_max: float = _field(3.0, gt=0)
+
+    def validate(self, where: str) -> None:
+        if self.percentile_low >= self.percentile_high:
+            raise SpecError(f"{where}: normalize.percentile_low must be < normalize.percentile_high, got "
+                            f"{self.percentile_low} >= {self.percentile_high}")
 
 
 @dataclass(frozen=True)
@@ -369,8 +383,8 @@ class EgoSpec:
             open-loop nuScenes; the history then comes from pose differences only.
     """
 
-    length: float = 4.084
-    width: float = 1.85
+    length: float = _field(4.084, gt=0)
+    width: float = _field(1.85, gt=0)
     lidar_offset: float = 0.5
     use_can: bool = False
 
@@ -389,16 +403,17 @@ class CodebookSpec:
     """
 
     speed_bins: tuple[float, ...] = (0.0, 2.0, 5.0, 8.0, 11.0, 14.0)
-    prototypes: int = 10
-    seed: int = 0
-    min_group: int = 30
+    prototypes: int = _field(10, ge=1)
+    seed: int = _field(0, ge=0, le=2**32 - 1, why="a k-means random_state")
+    min_group: int = _field(30, ge=1)
 
     def validate(self, where: str) -> None:
         edges = self.speed_bins
         if len(edges) < 1 or any(b <= a for a, b in zip(edges, edges[1:])) or edges[0] != 0.0:
             raise SpecError(f"{where}: codebook.speed_bins must start at 0 and ascend, got {edges}")
-        if self.prototypes < 1 or self.min_group < self.prototypes:
-            raise SpecError(f"{where}: codebook needs 1 <= prototypes <= min_group")
+        if self.min_group < self.prototypes:
+            raise SpecError(f"{where}: codebook.min_group must be >= codebook.prototypes, got "
+                            f"{self.min_group} < {self.prototypes}")
 
 
 @dataclass(frozen=True)
@@ -413,8 +428,8 @@ class CandidateSpec:
             stop.
     """
 
-    count: int = 12
-    slow_factors: tuple[float, ...] = (0.5, 0.0)
+    count: int = _field(12, ge=1)
+    slow_factors: tuple[float, ...] = _field((0.5, 0.0), ge=0, le=1)
 
 
 @dataclass(frozen=True)
@@ -432,10 +447,10 @@ class ActorSpec:
             the VAD raster spans +-50 m).
     """
 
-    max_actors: int = 48
-    radius: float = 60.0
-    max_boxes: int = 160
-    box_radius: float = 60.0
+    max_actors: int = _field(48, ge=1)
+    radius: float = _field(60.0, gt=0)
+    max_boxes: int = _field(160, ge=1)
+    box_radius: float = _field(60.0, gt=0)
 
 
 @dataclass(frozen=True)
@@ -444,11 +459,11 @@ class StoreSpec:
 
     Attributes:
         shard_size: samples per zarr shard (and per build work unit). Default 64.
-        zstd_level: zstd compression level. Default 3.
+        zstd_level: zstd compression level, 1 (fastest) .. 22 (smallest). Default 3.
     """
 
-    shard_size: int = 64
-    zstd_level: int = 3
+    shard_size: int = _field(64, ge=1)
+    zstd_level: int = _field(3, ge=1, le=22)
 
 
 @dataclass(frozen=True)
@@ -479,12 +494,15 @@ class CacheSpec:
     store: StoreSpec = StoreSpec()
 
     def validate(self, where: str = "<spec>") -> None:
-        """Check cross-field constraints; raise `SpecError` naming ``where``."""
-        if not self.name or any(c in self.name for c in "/\\ "):
-            raise SpecError(f"{where}: name must be a non-empty string without slashes or spaces")
+        """Check every field's range (`_check_ranges`), then the cross-field constraints; raise
+        `SpecError` naming ``where`` and the dotted key."""
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.name):
+            raise SpecError(f"{where}: name must be letters, digits, '.', '_' or '-' (a directory name), "
+                            f"got {self.name!r}")
+        _check_ranges(self, where, "")
         self.grid.validate(where)
-        self.time.validate(where)
         self.channels.validate(where)
+        self.normalize.validate(where)
         self.codebook.validate(where)
         expected = self.codebook.prototypes + len(self.candidates.slow_factors)
         if self.candidates.count != expected:
@@ -492,10 +510,6 @@ class CacheSpec:
                 f"{where}: candidates.count = {self.candidates.count} but codebook.prototypes + "
                 f"len(candidates.slow_factors) = {expected}"
             )
-        if self.store.shard_size < 1:
-            raise SpecError(f"{where}: store.shard_size must be >= 1")
-        if self.actors.max_actors < 1 or self.actors.max_boxes < 1:
-            raise SpecError(f"{where}: actors.max_actors and actors.max_boxes must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved spec as plain JSON-compatible data (tuples become lists)."""
@@ -503,8 +517,9 @@ class CacheSpec:
 
     @property
     def hash12(self) -> str:
-        """First 12 hex digits of `spec_hash`."""
-        return spec_hash(self)[:12]
+        """The cache key: `riskprep.versions.cache_key` of `spec_hash` and the current content
+        and extractor versions."""
+        return cache_key(spec_hash(self))
 
     @property
     def cache_dirname(self) -> str:
@@ -596,14 +611,14 @@ def _convert(tp: Any, value: Any, where: str, key: str) -> Any:
         if not isinstance(value, list):
             raise SpecError(f"{where}: key '{key}' must be an array")
         return tuple(_convert(item_tp, v, where, f"{key}[{i}]") for i, v in enumerate(value))
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SpecError(f"{where}: key '{key}' must be a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SpecError(f"{where}: key '{key}' must be an integer, got {value!r}")
-        return value
+    if tp in (float, int):
+        kind, accepted = ("a number", (int, float)) if tp is float else ("an integer", int)
+        if isinstance(value, bool) or not isinstance(value, accepted):
+            raise SpecError(f"{where}: key '{key}' must be {kind}, got {value!r}")
+        bits = 63 if tp is int else 53  # TOML integers are 64-bit (tomllib reads any); floats are exact to 2**53
+        if isinstance(value, int) and not -2**bits <= value < 2**bits:
+            raise SpecError(f"{where}: key '{key}' must be {kind} within +-2**{bits}, got {value}")
+        return tp(value)
     if tp is bool:
         if not isinstance(value, bool):
             raise SpecError(f"{where}: key '{key}' must be true or false, got {value!r}")
@@ -615,10 +630,33 @@ def _convert(tp: Any, value: Any, where: str, key: str) -> Any:
     raise TypeError(f"unsupported spec field type {tp!r} for {key}")
 
 
-def _check_subsequence(items: tuple[str, ...], allowed: tuple[str, ...], what: str) -> None:
+def _check_ranges(obj: Any, where: str, prefix: str) -> None:
+    """Raise `SpecError` for the first non-finite float or out-of-range value (`_field` bounds) of
+    the dataclass tree ``obj``, naming the dotted key."""
+    for f in dataclasses.fields(obj):
+        value, key = getattr(obj, f.name), prefix + f.name
+        if dataclasses.is_dataclass(value):
+            _check_ranges(value, where, key + ".")
+            continue
+        items = enumerate(value) if isinstance(value, tuple) else [(None, value)]
+        for i, v in items:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            at = key if i is None else f"{key}[{i}]"
+            if not math.isfinite(v):
+                raise SpecError(f"{where}: {at} must be finite, got {v}")
+            for name, op, holds in _BOUNDS:
+                bound = f.metadata.get("bounds", {}).get(name)
+                if bound is not None and not holds(v, bound):
+                    why = f" ({f.metadata['why']})" if f.metadata.get("why") else ""
+                    raise SpecError(f"{where}: {at} must be {op} {bound}{why}, got {v}")
+
+
+def _check_subsequence(items: tuple[str, ...], allowed: tuple[str, ...], what: str, allowed_name: str) -> None:
     unknown = [c for c in items if c not in allowed]
     if unknown:
-        raise SpecError(f"{what}: unknown channel '{unknown[0]}' (allowed: {', '.join(allowed)})")
+        raise SpecError(f"{what}: unknown channel '{unknown[0]}' (allowed, from {allowed_name}: "
+                        f"{', '.join(allowed) or 'none'})")
     order = [allowed.index(c) for c in items]
     if order != sorted(set(order)):
         raise SpecError(f"{what}: channels must be unique and in the order {', '.join(allowed)}")

@@ -3,10 +3,12 @@
 ::
 
     <root>/<spec.name>-<hash12>/
-      manifest.json      written last, atomically; see `write_manifest`
+      manifest.json      written last, atomically; it records the sha256 of every other file and
+                         its own (``manifest_sha256``, of its canonical JSON without that key)
       index.parquet      one row per sample (INDEX_SCHEMA)
       arrays.zarr/       zarr v3 group: one array per name of riskprep.schema.sample_arrays, sample
-                         axis first, one chunk = one sample, one shard = store.shard_size samples, zstd
+                         axis first, one chunk = one sample, one shard = store.shard_size samples,
+                         zstd with its content checksum
       codebook.json      the codebook the candidates came from
       units/<k>.json     build records of finished shards (resume); kept for inspection
 
@@ -14,11 +16,17 @@ The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...). Rea
 only numpy, pyarrow, zarr (for its store metadata) and numcodecs; no devkit, numba or torch.
 
 Shard files do not go through zarr's array API: a shard file is the concatenation of its chunks
-(bytes codec + zstd) followed by the shard index (offset, nbytes as little-endian uint64 per chunk,
+(bytes codec + zstd with the frame's content checksum) followed by the shard index (offset, nbytes as little-endian uint64 per chunk,
 then a crc32c), zarr v3's ``sharding_indexed`` layout. `encode_shard` writes exactly that (zarr
 creates the metadata and reads the files like its own; a test checks it), and `ShardReader`
 reads and caches a shard's index once and then fetches and decodes single chunks: both are several
 times faster than zarr's per-call machinery (``zarr.Array.__setitem__`` / ``__getitem__``).
+
+Integrity: every read is checked. A shard's index carries a crc32c and each chunk a zstd content
+checksum (xxhash64), so a truncated file or any flipped byte makes the read raise `CacheError`
+naming the file, never return other numbers (without the chunk checksum, 98% of single-bit flips
+in a zstd frame decode silently to different values). Opening a cache checks the manifest's own
+digest and the sha256 of the index; `RiskCache.verify` rechecks every file.
 """
 
 from __future__ import annotations
@@ -28,6 +36,8 @@ import json
 import os
 import posixpath
 import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -38,8 +48,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from numcodecs import Zstd
 
+from riskprep.errors import CacheError
 from riskprep.schema import ArraySpec, sample_arrays
-from riskprep.spec import SCHEMA_VERSION, CacheSpec, spec_from_dict, spec_hash
+from riskprep.spec import CacheSpec, canonical_json, spec_from_dict, spec_hash
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION, cache_key
 
 ARRAYS = "arrays.zarr"
 MANIFEST = "manifest.json"
@@ -66,10 +78,6 @@ INDEX_SCHEMA = pa.schema(
         ("n_boxes_dropped", pa.int32()),
     ]
 )
-
-
-class CacheError(RuntimeError):
-    """A cache is missing, unfinished, from another schema or spec, locked, or corrupted."""
 
 
 def cache_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
@@ -117,20 +125,20 @@ def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
                                  f"{existing.dtype}, expected {shape} {a.dtype}; remove the cache folder")
             continue
         group.create_array(name, shape=shape, chunks=(1, *a.shape), shards=(s, *a.shape), dtype=a.dtype,
-                           compressors=ZstdCodec(level=spec.store.zstd_level), fill_value=0)
+                           compressors=ZstdCodec(level=spec.store.zstd_level, checksum=True), fill_value=0)
 
 
 def encode_shard(values: np.ndarray, shard_size: int, level: int) -> bytes:
     """One shard file in zarr v3's ``sharding_indexed`` layout for our codec chain.
 
     ``values`` (n <= shard_size samples) become n chunks, each its little-endian bytes compressed by
-    zstd (no checksum), concatenated, followed by the index: ``(offset, nbytes)`` as little-endian
+    zstd with the frame's content checksum, concatenated, followed by the index: ``(offset, nbytes)`` as little-endian
     uint64 per chunk of the shard (``EMPTY`` for chunks past the end of the array) and the crc32c of
     the index. Exactly what zarr writes for these arrays, and what zarr (and `ShardReader`) reads.
     """
     import google_crc32c
 
-    codec = Zstd(level=level, checksum=False)
+    codec = Zstd(level=level, checksum=True)
     little = values.astype(values.dtype.newbyteorder("<"), copy=False)
     parts, index, offset = [], np.full((shard_size, 2), EMPTY, dtype="<u8"), 0
     for k in range(len(values)):
@@ -150,11 +158,23 @@ def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, 
     for name, buf in buffers.items():
         rel = shard_file(name, buf.ndim, shard)
         data = encode_shard(buf, spec.store.shard_size, spec.store.zstd_level)
-        fs.makedirs(posixpath.dirname(join(root, rel)), exist_ok=True)
-        with fs.open(join(root, rel), "wb") as f:
-            f.write(data)
+        with writing(f"{cache_url}: shard {shard} file {rel}"):
+            fs.makedirs(posixpath.dirname(join(root, rel)), exist_ok=True)
+            with fs.open(join(root, rel), "wb") as f:
+                f.write(data)
         digests[rel] = hashlib.sha256(data).hexdigest()
     return digests
+
+
+@contextmanager
+def writing(what: str) -> Iterator[None]:
+    """Turn an OS error of a write (disk full, read-only or missing folder, permission) into a
+    `CacheError` naming ``what`` and the reason."""
+    try:
+        yield
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise CacheError(f"{what}: could not write{where}: {exc.strerror or exc}") from exc
 
 
 def sha256_of(fs: fsspec.AbstractFileSystem, path: str) -> str:
@@ -300,12 +320,27 @@ class ShardReader:
         return out
 
 
-def write_text_atomic(fs: fsspec.AbstractFileSystem, path: str, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
+def write_bytes_atomic(fs: fsspec.AbstractFileSystem, path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file, flushed to disk, and a rename: a reader
+    (or a process killed meanwhile) sees the old file or the new one, never a torn one."""
+    from fsspec.implementations.local import LocalFileSystem
+
     tmp = path + ".tmp"
-    with fs.open(tmp, "w") as f:
-        f.write(text)
+    if isinstance(fs, LocalFileSystem):
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        return
+    with fs.open(tmp, "wb") as f:
+        f.write(data)
     fs.mv(tmp, path)
+
+
+def write_text_atomic(fs: fsspec.AbstractFileSystem, path: str, text: str) -> None:
+    """`write_bytes_atomic` of UTF-8 text."""
+    write_bytes_atomic(fs, path, text.encode())
 
 
 def write_json_atomic(fs: fsspec.AbstractFileSystem, path: str, data: Any) -> None:
@@ -376,11 +411,40 @@ def _alive(pid: int) -> bool:
     return True
 
 
+MANIFEST_DIGEST = "manifest_sha256"
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of a manifest without its own digest."""
+    return hashlib.sha256(canonical_json({k: v for k, v in manifest.items() if k != MANIFEST_DIGEST}).encode()).hexdigest()
+
+
+def read_manifest(fs: fsspec.AbstractFileSystem, path: str) -> dict[str, Any]:
+    """A cache's manifest, checked: valid JSON, this schema version, its own digest.
+
+    Raises:
+        CacheError: naming the file when it is torn, edited, or of another schema version.
+    """
+    try:
+        manifest = json.loads(fs.cat_file(path))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CacheError(f"{path}: not valid JSON (torn or edited): {exc}") from None
+    if not isinstance(manifest, dict):
+        raise CacheError(f"{path}: not a cache manifest (a JSON object)")
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise CacheError(f"{path}: schema version {manifest.get('schema_version')} != {SCHEMA_VERSION} of this "
+                         "riskprep; rebuild the cache (riskprep build with its spec)")
+    if manifest.get(MANIFEST_DIGEST) != manifest_digest(manifest):
+        raise CacheError(f"{path}: edited or corrupted (its {MANIFEST_DIGEST} does not match its content)")
+    return manifest
+
+
 class RiskCache:
     """A finished risk cache opened for reading (no torch).
 
-    Opening validates the manifest: schema version, the spec hash recomputed from the stored spec,
-    and the presence of the index and arrays. ``cache[i]`` returns a dict of numpy arrays of sample
+    Opening validates the manifest (`read_manifest`; the spec hash recomputed from the stored spec;
+    hash12 from the spec hash and the content versions) and the sha256 of the index. A cache of
+    another content version opens (`stale` says so): its arrays keep their meaning. ``cache[i]`` returns a dict of numpy arrays of sample
     i in storage dtypes (quantized fields stay uint8; `riskprep.schema.ArraySpec.scale` says how to
     dequantize).
 
@@ -396,13 +460,12 @@ class RiskCache:
         if not self.fs.exists(manifest_path):
             hint = " (a build is unfinished or running)" if self.fs.exists(join(self.root, ARRAYS)) else ""
             raise CacheError(f"{self.url}: no {MANIFEST}{hint}")
-        self.manifest = json.loads(self.fs.cat_file(manifest_path))
-        if self.manifest.get("schema_version") != SCHEMA_VERSION:
-            raise CacheError(f"{manifest_path}: schema version {self.manifest.get('schema_version')} != "
-                             f"{SCHEMA_VERSION} of this riskprep; rebuild the cache")
+        self.manifest = read_manifest(self.fs, manifest_path)
         self.spec = spec_from_dict(self.manifest["spec"], where=manifest_path)
         if spec_hash(self.spec) != self.manifest.get("spec_hash"):
             raise CacheError(f"{manifest_path}: stored spec does not match its hash (edited or corrupted)")
+        if cache_key(self.manifest["spec_hash"], self.content_version, self.extractor_version) != self.manifest["hash12"]:
+            raise CacheError(f"{manifest_path}: hash12 does not match the spec and versions it records (edited)")
         arrays = cache_arrays(self.spec)
         unknown = [f for f in (fields or ()) if f not in arrays]
         if unknown:
@@ -411,9 +474,26 @@ class RiskCache:
         index_path = join(self.root, INDEX)
         if not self.fs.exists(index_path):
             raise CacheError(f"{index_path}: missing")
-        with self.fs.open(index_path, "rb") as f:
-            self.index = pq.read_table(f)
+        raw = self.fs.cat_file(index_path)
+        if hashlib.sha256(raw).hexdigest() != self.manifest["files"][INDEX]:
+            raise CacheError(f"{index_path}: corrupted or truncated (sha256 differs from the manifest)")
+        self.index = pq.read_table(pa.BufferReader(raw))
         self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
+
+    @property
+    def content_version(self) -> int:
+        """`riskprep.versions.CONTENT_VERSION` of the code that built the cache."""
+        return int(self.manifest["content_version"])
+
+    @property
+    def extractor_version(self) -> int:
+        """`riskprep.versions.EXTRACTOR_VERSION` of the logs the cache was built from."""
+        return int(self.manifest["extractor_version"])
+
+    @property
+    def stale(self) -> bool:
+        """True when this riskprep would build other bytes (another content or extractor version)."""
+        return (self.content_version, self.extractor_version) != (CONTENT_VERSION, EXTRACTOR_VERSION)
 
     def __len__(self) -> int:
         return self.index.num_rows
@@ -477,11 +557,14 @@ class RiskCache:
         return np.flatnonzero(keep).astype(np.int64)
 
     def verify(self) -> None:
-        """Recheck the sha256 of every shard file against the manifest.
+        """Recheck the sha256 of every file (index, codebook, zarr metadata, shards) against the manifest.
 
         Raises:
-            CacheError: naming the first shard file that is missing or differs.
+            CacheError: naming the first file that is missing or differs.
         """
+        bad = first_bad_file(self.fs, self.root, self.manifest["files"])
+        if bad is not None:
+            raise CacheError(f"{self.url}: file {bad[0]} is {bad[1]}")
         for shard in sorted(self.manifest["shards"], key=int):
             bad = first_bad_file(self.fs, self.root, self.manifest["shards"][shard]["files"])
             if bad is not None:

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from riskprep.errors import InputError
 from riskprep.spec import CacheSpec
 from riskworld_model.config import SIZES, RiskWorldConfig
 from riskworld_model.model import RiskWorld, parameter_counts, synthetic_inputs
@@ -97,7 +98,7 @@ def bench_model(
     """
     unknown = [p for p in precisions if p not in ("fp32", "bf16")]
     if unknown:
-        raise ValueError(f"unknown precision {unknown[0]!r} (fp32, bf16)")
+        raise InputError(f"unknown precision {unknown[0]!r} (fp32, bf16)")
     for name in SIZES:
         counts = parameter_counts(RiskWorld(RiskWorldConfig.from_spec(spec, name)))
         for module, n in counts.items():

@@ -9,10 +9,12 @@ A checkpoint (``torch.save`` of a dict) holds:
 * ``stage``, ``step``: where training stands (``step`` = optimizer steps done in that stage);
   ``done``: steps done per stage;
 * ``train``: the training settings (`riskworld_model.train.TrainConfig` as a dict);
-* ``cache``: the manifest hash and codebook hash of the cache it trained on.
+* ``cache``: `cache_identity` of the cache it trained on (hash12, codebook hash, content and
+  extractor versions).
 
 Nothing else: ``torch.load(path, weights_only=True)`` refuses arbitrary objects, so loading a
-checkpoint never runs pickled code.
+checkpoint never runs pickled code. Any file that is not such a checkpoint (truncated, another
+format, a pickle renamed ``.pt``, a state dict of another model) raises `CheckpointError` naming it.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from typing import Any
 
 import torch
 
+from riskprep.errors import CheckpointError, RiskprepError
+from riskprep.store import RiskCache
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.model import RiskWorld
 
@@ -41,10 +45,12 @@ def _plain(value: Any) -> Any:
 
 def config_from_dict(data: dict[str, Any]) -> RiskWorldConfig:
     """Rebuild a `RiskWorldConfig` from `config_to_dict` output (lists become tuples)."""
+    if not isinstance(data, dict):
+        raise CheckpointError("checkpoint config is not a dict")
     names = {f.name for f in dataclasses.fields(RiskWorldConfig)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"checkpoint config has unknown field '{unknown[0]}'")
+        raise CheckpointError(f"checkpoint config has unknown field '{unknown[0]}'")
     return RiskWorldConfig(**{k: _tuples(v) for k, v in data.items()})
 
 
@@ -64,17 +70,63 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     return path
 
 
+REQUIRED = ("model", "config", "cache")
+
+
 def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, Any]:
-    """The checkpoint dict, loaded with ``weights_only=True``."""
+    """The checkpoint dict, loaded with ``weights_only=True``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: naming the file when torch cannot load it as a weights-only checkpoint
+            (truncated, not a torch file, pickled objects) or it lacks the `REQUIRED` keys.
+    """
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
-    return torch.load(path, map_location=device, weights_only=True)
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # every failure of this call is about the file's content
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a readable RiskWorld checkpoint (truncated, another format, or "
+                              f"pickled objects, which are never loaded): {reason}") from None
+    missing = [k for k in REQUIRED if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: not a RiskWorld checkpoint (no '{missing[0]}' entry)")
+    return ckpt
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[RiskWorld, dict[str, Any]]:
-    """The model of a checkpoint (in eval mode, on ``device``) and the checkpoint dict."""
+    """The model of a checkpoint (in eval mode, on ``device``) and the checkpoint dict.
+
+    Raises:
+        CheckpointError: naming the file when its config is invalid or its weights do not fit it.
+    """
     ckpt = read_checkpoint(path, device)
-    model = RiskWorld(config_from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
+    model = RiskWorld(checkpoint_config(path, ckpt))
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        first = str(exc).strip().splitlines()
+        raise CheckpointError(f"{path}: the weights do not fit the model config stored with them "
+                              f"({first[1].strip() if len(first) > 1 else first[0] if first else exc})") from None
     return model.to(device).eval(), ckpt
+
+
+def checkpoint_config(path: str | os.PathLike, ckpt: dict[str, Any]) -> RiskWorldConfig:
+    """The `RiskWorldConfig` stored in a checkpoint dict.
+
+    Raises:
+        CheckpointError: naming the file when the stored config is not a valid config.
+    """
+    try:
+        return config_from_dict(ckpt["config"])
+    except (RiskprepError, TypeError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: invalid model config ({exc})") from None
+
+
+def cache_identity(cache: RiskCache) -> dict[str, Any]:
+    """What a checkpoint records of the cache it trained on, and what evaluation compares."""
+    m = cache.manifest
+    return {"manifest_hash12": m["hash12"], "codebook": m["codebook"]["hash"],
+            "content_version": cache.content_version, "extractor_version": cache.extractor_version}

@@ -28,6 +28,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from riskprep.errors import InputError
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Footprint, Grid
 
@@ -164,33 +165,33 @@ class RiskWorldConfig:
         """Check cross-field constraints; raise ValueError naming the field."""
         stride = self.token_stride
         if self.grid_height % stride or self.grid_width % stride:
-            raise ValueError(f"grid {self.grid_height}x{self.grid_width} is not divisible by the token stride {stride}")
+            raise InputError(f"grid {self.grid_height}x{self.grid_width} is not divisible by the token stride {stride}")
         if self.feature_stride < 1 or self.feature_stride & (self.feature_stride - 1) or self.feature_stride > stride:
-            raise ValueError(f"feature_stride must be a power of two <= token stride {stride}, got {self.feature_stride}")
+            raise InputError(f"feature_stride must be a power of two <= token stride {stride}, got {self.feature_stride}")
         for name, width in (("encoder_widths[-1]", self.token_width), ("candidate_width", self.candidate_width)):
             if width % self.attention_heads:
-                raise ValueError(f"{name} ({width}) must be divisible by attention_heads ({self.attention_heads})")
+                raise InputError(f"{name} ({width}) must be divisible by attention_heads ({self.attention_heads})")
         if self.visual not in VISUAL_MODES:
-            raise ValueError(f"visual must be one of {VISUAL_MODES}, got {self.visual!r}")
+            raise InputError(f"visual must be one of {VISUAL_MODES}, got {self.visual!r}")
         if self.visual == "precomputed" and (self.visual_extent is None or self.visual_shape is None or self.visual_channels < 1):
-            raise ValueError("visual='precomputed' needs visual_channels, visual_extent and visual_shape")
+            raise InputError("visual='precomputed' needs visual_channels, visual_extent and visual_shape")
         if not 0.0 < self.fusion_gain < 1.0:
-            raise ValueError(f"fusion_gain g must lie in (0, 1), got {self.fusion_gain}")
+            raise InputError(f"fusion_gain g must lie in (0, 1), got {self.fusion_gain}")
         if not 0.0 < self.occupancy_eps < 0.5:
-            raise ValueError(f"occupancy_eps must lie in (0, 0.5), got {self.occupancy_eps}")
+            raise InputError(f"occupancy_eps must lie in (0, 0.5), got {self.occupancy_eps}")
         if self.bridge_scale < 0 or self.flow_scale <= 0 or self.correction_scale <= 0:
-            raise ValueError("bridge_scale must be >= 0, flow_scale and correction_scale > 0")
+            raise InputError("bridge_scale must be >= 0, flow_scale and correction_scale > 0")
         if max(self.prefix_steps) > self.future or min(self.prefix_steps) < 1:
-            raise ValueError(
+            raise InputError(
                 f"prefix_horizons {self.prefix_horizons} do not fit {self.future} steps of {self.keyframe_interval} s"
             )
         n = len(self.prefix_horizons)
         if len(self.risk_thresholds) != n + 1 or len(self.risk_prefix_weights) != n or len(self.error_prefix_weights) != n:
-            raise ValueError("risk_thresholds needs one value per prefix plus the tail; the prefix weights one per prefix")
+            raise InputError("risk_thresholds needs one value per prefix plus the tail; the prefix weights one per prefix")
         if self.query_patch % 2 == 0:
-            raise ValueError(f"query_patch must be odd, got {self.query_patch}")
+            raise InputError(f"query_patch must be odd, got {self.query_patch}")
         if (self.query_patch // 2) * self.query_spacing < self.footprint.half_diagonal:
-            raise ValueError("the query patch does not cover the ego footprint; raise query_patch or query_spacing")
+            raise InputError("the query patch does not cover the ego footprint; raise query_patch or query_spacing")
 
     @classmethod
     def from_spec(cls, spec: CacheSpec, size: str = "tiny", **overrides: Any) -> "RiskWorldConfig":
@@ -203,32 +204,20 @@ class RiskWorldConfig:
                 `riskworld_model.visual.PrecomputedBEV.config_overrides`).
         """
         if size not in SIZES:
-            raise ValueError(f"unknown size {size!r} (known: {', '.join(SIZES)})")
-        risk = spec.channels.risk
-        geometry = dict(
-            grid_height=spec.grid.height,
-            grid_width=spec.grid.width,
-            x_min=spec.grid.x_min,
-            x_max=spec.grid.x_max,
-            y_min=spec.grid.y_min,
-            y_max=spec.grid.y_max,
-            history=spec.time.history,
-            future=spec.time.future,
-            keyframe_interval=spec.time.keyframe_interval,
-            candidates=spec.candidates.count,
-            risk_channels=len(risk),
-            future_risk_channels=len(spec.channels.risk_future),
-            map_channels=len(spec.channels.map),
-            occupancy_channel=risk.index("occupancy") if "occupancy" in risk else None,
-            ego_length=spec.ego.length,
-            ego_width=spec.ego.width,
-            ego_lidar_offset=spec.ego.lidar_offset,
-        )
-        return cls(**{**SIZES[size], **geometry, **overrides})
+            raise InputError(f"unknown size {size!r} (known: {', '.join(SIZES)})")
+        return cls(**{**SIZES[size], **spec_geometry(spec), **overrides})
 
     def replace(self, **changes: Any) -> "RiskWorldConfig":
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    def mismatch(self, spec: CacheSpec) -> str | None:
+        """The first data-geometry field on which this config and a cache spec disagree, as
+        ``"field: config X, cache Y"``; None when a model of this config reads that cache."""
+        for name, value in spec_geometry(spec).items():
+            if getattr(self, name) != value:
+                return f"{name}: model {getattr(self, name)}, cache {value}"
+        return None
 
     @property
     def token_stride(self) -> int:
@@ -314,3 +303,27 @@ SIZES: dict[str, dict[str, Any]] = {
     ),
 }
 """Named module widths (nanoGPT style). `RiskWorldConfig.from_spec` adds the data geometry."""
+
+
+def spec_geometry(spec: CacheSpec) -> dict[str, Any]:
+    """The `RiskWorldConfig` fields that a cache spec fixes (grid, time, channels, candidates, ego)."""
+    risk = spec.channels.risk
+    return dict(
+        grid_height=spec.grid.height,
+        grid_width=spec.grid.width,
+        x_min=spec.grid.x_min,
+        x_max=spec.grid.x_max,
+        y_min=spec.grid.y_min,
+        y_max=spec.grid.y_max,
+        history=spec.time.history,
+        future=spec.time.future,
+        keyframe_interval=spec.time.keyframe_interval,
+        candidates=spec.candidates.count,
+        risk_channels=len(risk),
+        future_risk_channels=len(spec.channels.risk_future),
+        map_channels=len(spec.channels.map),
+        occupancy_channel=risk.index("occupancy") if "occupancy" in risk else None,
+        ego_length=spec.ego.length,
+        ego_width=spec.ego.width,
+        ego_lidar_offset=spec.ego.lidar_offset,
+    )

@@ -22,13 +22,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
+from riskprep.errors import InputError
 from riskprep.store import RiskCache
 
 
 def _rows(cache: RiskCache, split: str | None, scenes: list[str] | None, full_future: bool | None) -> np.ndarray:
     rows = cache.select(split=split, scenes=scenes, full_future=full_future)
     if len(rows) == 0:
-        raise ValueError(f"{cache.url}: no samples with split={split} scenes={scenes} full_future={full_future}")
+        raise InputError(f"{cache.url}: no samples with split={split} scenes={scenes} full_future={full_future}")
     return rows
 
 

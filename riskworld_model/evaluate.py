@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,10 +54,12 @@ import torch
 from sklearn.metrics import average_precision_score
 from torch import Tensor
 
+from riskprep.errors import CheckpointError, InputError
 from riskprep.evaluate import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
 from riskprep.store import RiskCache
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.bench import _timed, device_name, time_candidate_counts
-from riskworld_model.checkpoint import load_model
+from riskworld_model.checkpoint import cache_identity, load_model
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.intervention import at_candidate
 from riskworld_model.losses import collision_label_mask, to_world
@@ -183,7 +186,7 @@ def permute_history(inputs: dict[str, Tensor], order: Tensor) -> dict[str, Tenso
 def derangements(n: int, frames: int, seed: int) -> np.ndarray:
     """(n, frames) int64: one seeded permutation of 0..frames-1 per sample with no frame in place."""
     if frames < 2:
-        raise ValueError(f"shuffling the history needs >= 2 earlier frames, got {frames}")
+        raise InputError(f"shuffling the history needs >= 2 earlier frames, got {frames}")
     rng = np.random.default_rng(seed)
     out = np.empty((n, frames), dtype=np.int64)
     for i in range(n):
@@ -198,7 +201,7 @@ def _loader(dataset: RiskCacheDataset, batch: int) -> torch.utils.data.DataLoade
     return torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=False, collate_fn=collate)
 
 
-class ShuffleError(ValueError):
+class ShuffleError(InputError):
     """A split cannot be shuffled across scenes (one scene holds more than half of its samples)."""
 
 
@@ -501,10 +504,10 @@ def _feature_row(passes: _Passes, risk_features: str) -> dict[str, Any]:
 
 def _check(req: EvalRequest) -> None:
     if req.variant not in VARIANTS or req.risk_features not in RISK_FEATURES or req.protocol not in PROTOCOLS:
-        raise ValueError(f"variant must be one of {VARIANTS}, risk_features one of {RISK_FEATURES}, "
+        raise InputError(f"variant must be one of {VARIANTS}, risk_features one of {RISK_FEATURES}, "
                          f"protocol one of {tuple(PROTOCOLS)}")
     if req.batch < 1:
-        raise ValueError(f"batch must be >= 1, got {req.batch}")
+        raise InputError(f"batch must be >= 1, got {req.batch}")
 
 
 def _command(req: EvalRequest) -> str:
@@ -522,12 +525,27 @@ def _command(req: EvalRequest) -> str:
     return " ".join(parts)
 
 
+def cache_warnings(cache: RiskCache, ckpt: dict[str, Any]) -> list[str]:
+    """Why the numbers may not mean what they seem: a cache other than the one the checkpoint
+    trained on, or one this riskprep would build differently (another content version)."""
+    out = []
+    trained, now = ckpt.get("cache", {}), cache_identity(cache)
+    if trained != now:
+        diff = ", ".join(f"{k} {trained.get(k)} -> {v}" for k, v in now.items() if trained.get(k) != v)
+        out.append(f"{cache.url} is not the cache the checkpoint trained on ({diff})")
+    if cache.stale:
+        out.append(f"{cache.url} was built by content version {cache.content_version}, extractor version "
+                   f"{cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, {EXTRACTOR_VERSION}")
+    return out
+
+
 def _identity(req: EvalRequest, cache: RiskCache, ckpt: dict[str, Any], n: int) -> dict[str, Any]:
     return {
         "command": _command(req),
         "seed": req.seed,
         "cache": {"path": cache.url, "name": cache.manifest["name"], "hash12": cache.manifest["hash12"],
-                  "codebook_hash": cache.manifest["codebook"]["hash"], "split": req.split, "n_split_samples": n},
+                  "codebook_hash": cache.manifest["codebook"]["hash"], "content_version": cache.content_version,
+                  "split": req.split, "n_split_samples": n},
         "checkpoint": {"path": req.ckpt, "stage": ckpt.get("stage"), "step": ckpt.get("step"),
                        "done": dict(ckpt.get("done", {})), "trained_on": dict(ckpt.get("cache", {}))},
     }
@@ -562,16 +580,22 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     _check(req)
     model, ckpt = load_model(req.ckpt, req.device)
     if model.config.visual != "none":
-        raise ValueError(f"{req.ckpt}: visual={model.config.visual!r} needs a visual store; evaluate supports "
+        raise InputError(f"{req.ckpt}: visual={model.config.visual!r} needs a visual store; evaluate supports "
                          "risk-only checkpoints")
     cache = RiskCache(req.cache)
+    mismatch = model.config.mismatch(cache.spec)
+    if mismatch is not None:
+        raise CheckpointError(f"{req.ckpt}: the model does not read {req.cache} ({mismatch})")
+    warnings = cache_warnings(cache, ckpt)
+    for line in warnings:
+        print(f"riskworld eval: warning: {line}", file=sys.stderr)
     es = load_eval_set(cache, req.split)
     dataset = RiskCacheDataset(req.cache, EVAL_FIELDS, split=req.split)
     passes = _Passes(model, dataset, es, req, cache.columns["scene"][dataset.rows])
     main = passes.run(req.variant, req.risk_features)
     if not np.array_equal(cache.columns["token"][main.rows], es.tokens):
         raise RuntimeError(f"{req.cache}: dataset and evaluation set disagree on the sample order")
-    report: dict[str, Any] = _identity(req, cache, ckpt, len(dataset))
+    report: dict[str, Any] = {**_identity(req, cache, ckpt, len(dataset)), "warnings": warnings}
     report["protocol"] = req.protocol
     dev = torch.device(req.device)
     report["main"] = {**passes.row(req.variant, req.risk_features), "params": parameter_counts(model)["total"],
@@ -691,7 +715,8 @@ def _identity_lines(report: dict[str, Any]) -> list[str]:
             f"({c['n_split_samples']} samples)",
             f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
             f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
-            f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})"]
+            f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
+            *(f"WARNING: {w}" for w in report.get("warnings", []))]
 
 
 def format_report(report: dict[str, Any]) -> str:

@@ -21,7 +21,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,12 +34,21 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
+from riskprep.errors import CheckpointError, InputError
 from riskprep.store import RiskCache
-from riskworld_model.checkpoint import config_from_dict, config_to_dict, read_checkpoint, save_checkpoint
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
+from riskworld_model.checkpoint import (
+    cache_identity,
+    checkpoint_config,
+    config_to_dict,
+    read_checkpoint,
+    save_checkpoint,
+)
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.model import RiskWorld
 from riskworld_model.stages import INPUTS, STAGES, Stage, stage_table
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -114,7 +125,7 @@ def holdout_scenes(scenes: np.ndarray, every: int) -> np.ndarray:
     """(N,) bool: the rows of every ``every``-th scene, counted in order of first appearance from the
     first; all False when ``every`` is 0."""
     if every < 0:
-        raise ValueError(f"holdout_every must be >= 0, got {every}")
+        raise InputError(f"holdout_every must be >= 0, got {every}")
     if every == 0:
         return np.zeros(len(scenes), dtype=bool)
     names, first, inverse = np.unique(scenes, return_index=True, return_inverse=True)
@@ -147,17 +158,27 @@ def _distributed() -> tuple[int, int, int]:
 
 def _model_config(cfg: TrainConfig, cache: RiskCache, ckpt: dict[str, Any] | None) -> RiskWorldConfig:
     if ckpt is not None:
-        return config_from_dict(ckpt["config"])
+        return checkpoint_config(Path(cfg.out) / "checkpoint.pt", ckpt)
     return RiskWorldConfig.from_spec(cache.spec, cfg.size)
+
+
+def _check(cfg: TrainConfig) -> None:
+    """Refuse settings no run can use, naming the option."""
+    if cfg.stage != "all" and cfg.stage not in STAGES:
+        raise InputError(f"stage must be one of {', '.join(STAGES)} or all, got {cfg.stage!r}")
+    for name, minimum in (("steps", 1), ("batch", 1), ("ckpt_every", 1), ("workers", 0), ("holdout_every", 0)):
+        if getattr(cfg, name) < minimum:
+            raise InputError(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(cfg, name)}")
+    if not (math.isfinite(cfg.lr) and cfg.lr > 0) or not (math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0):
+        raise InputError(f"--lr must be a finite number > 0 and weight decay >= 0, got {cfg.lr}, {cfg.weight_decay}")
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run the stages of ``cfg``; returns a summary (first and last loss per stage, model path)."""
-    if cfg.stage != "all" and cfg.stage not in STAGES:
-        raise ValueError(f"stage must be one of {', '.join(STAGES)} or all, got {cfg.stage!r}")
+    _check(cfg)
     rank, world, local_rank = _distributed()
     if cfg.batch % world:
-        raise ValueError(f"batch {cfg.batch} does not divide over {world} ranks")
+        raise InputError(f"batch {cfg.batch} does not divide over {world} ranks")
     device = torch.device(f"cuda:{local_rank}" if cfg.device == "cuda" and world > 1 else cfg.device)
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
@@ -165,9 +186,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.resume and ckpt is None and rank == 0:
         print(f"riskworld train: no checkpoint in {out}, starting a new run")
     cache = RiskCache(cfg.cache)
-    identity = {"manifest_hash12": cache.manifest["hash12"], "codebook": cache.manifest["codebook"]["hash"]}
+    identity = cache_identity(cache)
+    if cache.stale and rank == 0:
+        print(f"riskworld train: warning: {cfg.cache} was built by content version {cache.content_version}, "
+              f"extractor version {cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, "
+              f"{EXTRACTOR_VERSION} (rebuild it for the current features)", file=sys.stderr)
     if ckpt is not None and ckpt["cache"] != identity:
-        raise ValueError(f"{ckpt_path} was trained on cache {ckpt['cache']}, not {identity} ({cfg.cache}); "
+        raise CheckpointError(f"{ckpt_path} was trained on cache {ckpt['cache']}, not {identity} ({cfg.cache}); "
                          f"use another --out")
     torch.manual_seed(cfg.seed)
     model = RiskWorld(_model_config(cfg, cache, ckpt))
@@ -196,7 +221,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         held = holdout_scenes(cache.columns["scene"][dataset.rows], cfg.holdout_every)
         pool = np.flatnonzero(held == stage.heldout) if cfg.holdout_every else np.arange(len(dataset))
         if len(pool) == 0:
-            raise ValueError(f"stage {name}: holdout_every={cfg.holdout_every} leaves it no train sample")
+            raise InputError(f"stage {name}: holdout_every={cfg.holdout_every} leaves it no train sample")
         weights = event_weights(cache, dataset.rows[pool]) if stage.balanced else None
         sampler = StepBatches(pool, cfg.batch, cfg.seed, list(table).index(name), start, cfg.steps, rank,
                               world, weights)

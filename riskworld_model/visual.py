@@ -23,7 +23,9 @@ import numpy as np
 import torch
 import zarr
 
+from riskprep.errors import InputError, UnknownSampleError
 from riskworld_model.grid import Grid
+
 
 class PrecomputedBEV:
     """Read-only access to a precomputed BEV feature store (see the module docstring).
@@ -46,9 +48,9 @@ class PrecomputedBEV:
             x0, x1, y0, y1 = (float(v) for v in attrs["extent"])
             c, h, w = (int(v) for v in attrs["shape"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{self.path}: attributes need extent [x_min, x_max, y_min, y_max] and shape [C, H, W]") from exc
+            raise InputError(f"{self.path}: attributes need extent [x_min, x_max, y_min, y_max] and shape [C, H, W]") from exc
         if x1 <= x0 or y1 <= y0 or min(c, h, w) < 1:
-            raise ValueError(f"{self.path}: invalid extent {attrs['extent']} or shape {attrs['shape']}")
+            raise InputError(f"{self.path}: invalid extent {attrs['extent']} or shape {attrs['shape']}")
         self.extent = (x0, x1, y0, y1)
         self.shape = (c, h, w)
 
@@ -68,10 +70,10 @@ class PrecomputedBEV:
     def __getitem__(self, token: str) -> np.ndarray:
         """The features (C_v, H_v, W_v) float32 of one sample token."""
         if token not in self.root:
-            raise KeyError(f"{self.path}: no BEV features for sample token {token!r}")
+            raise UnknownSampleError(f"{self.path}: no BEV features for sample token {token!r}")
         array = np.asarray(self.root[token][...], dtype=np.float32)
         if array.shape != self.shape:
-            raise ValueError(f"{self.path}/{token}: shape {array.shape}, the store declares {self.shape}")
+            raise InputError(f"{self.path}/{token}: shape {array.shape}, the store declares {self.shape}")
         return array
 
     def load(self, tokens: Sequence[str]) -> torch.Tensor:
@@ -92,7 +94,7 @@ def write_precomputed(
     """
     shapes = {np.shape(a) for a in features.values()}
     if len(shapes) != 1 or len(next(iter(shapes))) != 3:
-        raise ValueError(f"all features must share one (C, H, W) shape, got {sorted(shapes)}")
+        raise InputError(f"all features must share one (C, H, W) shape, got {sorted(shapes)}")
     (shape,) = shapes
     root = zarr.open_group(str(path), mode="w", zarr_format=3)
     root.attrs.update({"extent": [float(v) for v in extent], "shape": list(shape)})

@@ -98,3 +98,37 @@ def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     summary = build_cache(BuildRequest(spec_path=SPECS / "mini.toml", dataroot=None, version="toy", out=str(out),
                                        logs=toy_logs_dir, workers=1, progress=False))
     return summary.cache
+
+
+SHARD4 = "inherit = \"{base}\"\nname = \"tiny4\"\n[store]\nshard_size = 4\n"
+
+
+def build_request(spec, logs, out, **kw):
+    """A quiet `BuildRequest` of canonical logs (no dataroot)."""
+    from riskprep.build import BuildRequest
+
+    return BuildRequest(spec_path=spec, dataroot=None, version="toy", out=str(out), logs=logs, progress=False, **kw)
+
+
+def shard_digests(cache_dir: str) -> dict[str, str]:
+    """Relative shard path -> sha256, from a finished cache's manifest."""
+    import json
+
+    m = json.loads((Path(cache_dir) / "manifest.json").read_text())
+    return {rel: d for s in m["shards"].values() for rel, d in s["files"].items()}
+
+
+@pytest.fixture(scope="session")
+def spec4(tmp_path_factory) -> Path:
+    """The mini spec with 4-sample shards: the 84 toy samples make 21 units."""
+    path = tmp_path_factory.mktemp("spec") / "tiny4.toml"
+    path.write_text(SHARD4.format(base=SPECS / "mini.toml"))
+    return path
+
+
+@pytest.fixture(scope="session")
+def built(spec4, toy_logs_dir, tmp_path_factory):
+    """A clean build of the toy logs at `spec4` (2 workers): the reference bytes of fault tests."""
+    from riskprep.build import build_cache
+
+    return build_cache(build_request(spec4, toy_logs_dir, tmp_path_factory.mktemp("cache_a"), workers=2))

@@ -151,14 +151,14 @@ def test_predictions_file_round_trip_and_errors(tmp_path):
     import pyarrow.parquet as pq
 
     pq.write_table(pa.table({"sample_token": ["a"], "traj": [[1.0] * 11]}), tmp_path / "bad.parquet")
-    with pytest.raises(PredictionError, match="sample a: traj must be 12 finite numbers"):
+    with pytest.raises(PredictionError, match=r"1 sample\(s\) where traj is not 12 numbers: a \(11\)"):
         read_predictions(tmp_path / "bad.parquet")
 
 
 def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     from riskprep.cli import main
-    from riskprep.store import RiskCache
     from riskprep.evaluate import load_eval_set
+    from riskprep.store import RiskCache
 
     out = tmp_path / "out"
     assert main(["build", "--spec", "cache_specs/mini.toml", "--dataroot", str(real_mini), "--version", "v1.0-mini",
@@ -170,14 +170,17 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     assert main(["eval-plan", "--cache", str(cache), "--pred", str(tmp_path / "gt.parquet"), "--protocol", "vad",
                  "--split", "train", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result) == {"protocol", "n_samples", "L2", "CR"}
-    assert result["protocol"] == "vad" and result["n_samples"] == 275
+    assert set(result) == {"protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR"}
+    assert result["protocol"] == "vad" and result["n_samples"] == result["n_protocol"] == 275
+    assert result["n_ignored"] == 323 - 275  # samples without a complete future: VAD does not score them
     assert result["L2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0} and result["CR"]["avg"] == 0.0
     write_predictions(tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0])))  # 1 m to the right
     assert main(["eval-plan", "--cache", str(cache), "--pred", str(tmp_path / "right.parquet"), "--protocol", "vad",
                  "--split", "train", "--json"]) == 0
     right = json.loads(capsys.readouterr().out)
     assert right["L2"] == pytest.approx({"1s": 1.0, "2s": 1.0, "3s": 1.0, "avg": 1.0})
-    write_predictions(tmp_path / "short.parquet", dict(zip(es.tokens[:-1], es.gt[:-1])))
-    with pytest.raises(PredictionError, match="no prediction for 1 of 323 samples"):
+    full = es.mask.all(axis=1)
+    short = {t: g for t, g in zip(es.tokens, es.gt) if t != es.tokens[full][-1]}
+    write_predictions(tmp_path / "short.parquet", short)
+    with pytest.raises(PredictionError, match=f"no prediction for 1 of the 275 samples .*: {es.tokens[full][-1]} "):
         evaluate_predictions(str(cache), tmp_path / "short.parquet", "vad", split="train")

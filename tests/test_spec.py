@@ -16,7 +16,9 @@ from riskprep.spec import (
     SpecError,
     load_spec,
     spec_from_dict,
+    spec_hash,
 )
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, cache_key
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "cache_specs" / "nuscenes_drf.toml"
@@ -44,12 +46,19 @@ def test_round_trip_through_plain_data():
     assert again == spec and again.hash12 == spec.hash12
 
 
-def test_hash_is_sha256_of_canonical_json():
+def test_hash_is_sha256_of_canonical_json_and_the_content_versions():
     spec = CacheSpec()
     payload = json.dumps({"schema_version": SCHEMA_VERSION, "spec": spec.to_dict()}, sort_keys=True,
                          separators=(",", ":"))
-    assert spec.hash12 == hashlib.sha256(payload.encode()).hexdigest()[:12]
+    digest = hashlib.sha256(payload.encode()).hexdigest()
+    assert spec_hash(spec) == digest
+    key = json.dumps({"content_version": CONTENT_VERSION, "extractor_version": EXTRACTOR_VERSION, "spec_hash": digest},
+                     sort_keys=True, separators=(",", ":"))
+    assert spec.hash12 == hashlib.sha256(key.encode()).hexdigest()[:12]
     assert spec.cache_dirname == f"nuscenes_drf-{spec.hash12}"
+    # a content-changing code change (a bumped version) gives another cache folder
+    assert len({cache_key(digest), cache_key(digest, CONTENT_VERSION + 1), cache_key(digest, CONTENT_VERSION,
+                                                                                  EXTRACTOR_VERSION + 1)}) == 3
 
 
 def test_hash_stable_across_processes():

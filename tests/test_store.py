@@ -13,41 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT, SPECS
+from conftest import build_request as _request
+from conftest import shard_digests as _digests
 
 from riskprep import RiskCache
-from riskprep.build import BuildRequest, build_cache, compute_sample
+from riskprep.build import build_cache, compute_sample
 from riskprep.codebook import load_codebook
 from riskprep.labels import Labeller
 from riskprep.spec import load_spec
-from riskprep.store import LOCK, CacheError
-
-from conftest import ROOT, SPECS
-
-SHARD4 = "inherit = \"{base}\"\nname = \"tiny4\"\n[store]\nshard_size = 4\n"
-
-
-@pytest.fixture(scope="module")
-def spec4(tmp_path_factory) -> Path:
-    """The mini spec with 4-sample shards: the 84 toy samples make 21 units."""
-    path = tmp_path_factory.mktemp("spec") / "tiny4.toml"
-    path.write_text(SHARD4.format(base=SPECS / "mini.toml"))
-    return path
-
-
-def _request(spec, logs, out, **kw) -> BuildRequest:
-    return BuildRequest(spec_path=spec, dataroot=None, version="toy", out=str(out), logs=logs, progress=False, **kw)
-
-
-@pytest.fixture(scope="module")
-def built(spec4, toy_logs_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("cache_a")
-    summary = build_cache(_request(spec4, toy_logs_dir, out, workers=2))
-    return summary
-
-
-def _digests(cache_dir: str) -> dict[str, str]:
-    m = json.loads((Path(cache_dir) / "manifest.json").read_text())
-    return {rel: d for s in m["shards"].values() for rel, d in s["files"].items()}
+from riskprep.store import LOCK, MANIFEST_DIGEST, CacheError, manifest_digest
 
 
 def test_round_trip_equals_direct_computation(built, toy, spec4):
@@ -198,11 +173,15 @@ def test_manifest_from_another_schema_or_spec_is_refused(built, tmp_path):
     shutil.copytree(built.cache, copy)
     path = copy / "manifest.json"
     m = json.loads(path.read_text())
-    path.write_text(json.dumps({**m, "schema_version": m["schema_version"] + 1}))
-    with pytest.raises(CacheError, match="schema version 2 != 1"):
+    v = m["schema_version"]
+    path.write_text(json.dumps({**m, "schema_version": v + 1}))
+    with pytest.raises(CacheError, match=f"schema version {v + 1} != {v}"):
         RiskCache(copy)
     m["spec"]["motion"]["eps"] = 0.5
     path.write_text(json.dumps(m))
+    with pytest.raises(CacheError, match="manifest.json: edited or corrupted"):
+        RiskCache(copy)
+    path.write_text(json.dumps({**m, MANIFEST_DIGEST: manifest_digest(m)}))  # an edit that re-signs
     with pytest.raises(CacheError, match="stored spec does not match its hash"):
         RiskCache(copy)
 

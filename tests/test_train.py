@@ -13,16 +13,16 @@ import sys
 import numpy as np
 import pytest
 import torch
+from conftest import ROOT
 
 from riskprep.store import RiskCache
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.checkpoint import load_model, read_checkpoint
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.model import RiskWorld
 from riskworld_model.stages import INPUTS, PRI_BCE_EVOLUTION, STAGES, stage_table
 from riskworld_model.train import StepBatches, TrainConfig, holdout_scenes, train
-
-from conftest import ROOT
 
 
 def _fixed_batch(cache, stage, n=8):
@@ -144,6 +144,9 @@ def test_resume_continues_the_same_run(toy_cache, tmp_path):
     assert [l["step"] for l in lines] == [1, 2, 3, 4] and all(l["stage"] == "scorer" for l in lines)
     model, meta = load_model(tmp_path / "whole" / "model.pt")
     assert meta["done"] == {"scorer": 4} and not model.training
+    cache = RiskCache(toy_cache)  # the checkpoint names the cache it trained on, content version included
+    assert meta["cache"] == {"manifest_hash12": cache.manifest["hash12"], "codebook": cache.manifest["codebook"]["hash"],
+                             "content_version": CONTENT_VERSION, "extractor_version": EXTRACTOR_VERSION}
     again = train(TrainConfig(out=str(tmp_path / "split"), steps=4, resume=True, **common))
     assert again["stages"] == {}  # nothing left to do
 

@@ -21,15 +21,16 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Iterator, Protocol
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from riskprep.errors import LogsError, UnknownSampleError
 from riskprep.geometry import quat_to_matrix
-
-LOGS_SCHEMA_VERSION = 1
+from riskprep.versions import EXTRACTOR_VERSION, LOGS_SCHEMA_VERSION
 
 GROUPS = ("vehicle", "pedestrian", "cyclist", "static")
 """Actor groups, in the order of their integer codes (0..3)."""
@@ -138,9 +139,8 @@ MAP_SCHEMA = pa.schema(
 
 TABLES = {"scenes": SCENES_SCHEMA, "samples": SAMPLES_SCHEMA, "boxes": BOXES_SCHEMA}
 
-
-class LogsError(RuntimeError):
-    """Canonical logs are missing, from another schema version, or inconsistent."""
+QUAT_TOL = 1e-6
+"""Largest accepted ``| |q| - 1 |`` of a stored quaternion (nuScenes stores them to ~1e-16)."""
 
 
 @dataclass(frozen=True)
@@ -205,20 +205,29 @@ def write_logs(
     """Write tables (column dicts), per-location map tables and ``logs.json`` into ``out``.
 
     ``logs.json`` is written last, so a folder without it is an unfinished extraction.
+
+    Raises:
+        LogsError: naming the folder when a write fails (disk full, read-only, not a folder).
     """
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "maps").mkdir(exist_ok=True)
-    stale = out / "logs.json"
-    if stale.exists():
-        stale.unlink()
-    for name, schema in TABLES.items():
-        pq.write_table(pa.Table.from_pydict(tables[name], schema=schema), out / f"{name}.parquet")
-    for location, columns in sorted(maps.items()):
-        table = pa.Table.from_pydict(columns, schema=MAP_SCHEMA)
-        pq.write_table(table, out / "maps" / f"{location}.parquet")
-    tmp = out / "logs.json.tmp"
-    tmp.write_text(json.dumps({"schema_version": LOGS_SCHEMA_VERSION, **meta}, indent=2) + "\n")
-    tmp.replace(out / "logs.json")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "maps").mkdir(exist_ok=True)
+        stale = out / "logs.json"
+        if stale.exists():
+            stale.unlink()
+        for name, schema in TABLES.items():
+            pq.write_table(pa.Table.from_pydict(tables[name], schema=schema), out / f"{name}.parquet")
+        for location, columns in sorted(maps.items()):
+            table = pa.Table.from_pydict(columns, schema=MAP_SCHEMA)
+            pq.write_table(table, out / "maps" / f"{location}.parquet")
+        tmp = out / "logs.json.tmp"
+        tmp.write_text(json.dumps({"schema_version": LOGS_SCHEMA_VERSION, "extractor_version": EXTRACTOR_VERSION,
+                                   **meta}, indent=2) + "\n")
+        tmp.replace(out / "logs.json")
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise LogsError(f"{out}: could not write the canonical logs{where}: {exc.strerror or exc}; "
+                        "the folder holds no finished logs") from exc
 
 
 def _vec(table: pa.Table, name: str, width: int) -> np.ndarray:
@@ -232,8 +241,62 @@ def _str(table: pa.Table, name: str) -> np.ndarray:
     return np.asarray(table.column(name).to_pylist(), dtype=object)
 
 
+def _codes(values: pa.ChunkedArray, keys: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """(n,) int64 position in ``keys`` of each of ``values`` (the first if repeated), -1 if absent."""
+    if isinstance(keys, pa.ChunkedArray):
+        keys = keys.combine_chunks()
+    found = pc.index_in(values, value_set=keys)
+    return found.fill_null(-1).to_numpy().astype(np.int64)
+
+
+def _check_schema(path: Path, table: pa.Table, schema: pa.Schema) -> None:
+    """Raise `LogsError` naming the first column of ``table`` that is missing, extra, mistyped or has nulls."""
+    names = table.schema.names
+    for want in schema:
+        if want.name not in names:
+            raise LogsError(f"{path}: column '{want.name}' is missing (see riskprep.sources.base.TABLES)")
+        got = table.schema.field(want.name).type
+        if got != want.type:
+            raise LogsError(f"{path}: column '{want.name}' has type {got}, expected {want.type}")
+        if table.column(want.name).null_count:
+            rows = np.flatnonzero(table.column(want.name).is_null().to_numpy(zero_copy_only=False))
+            _raise(path, table, rows, f"null value in column '{want.name}'")
+    extra = [n for n in names if n not in schema.names]
+    if extra or names != schema.names:
+        raise LogsError(f"{path}: columns {names} differ from {schema.names} (extra: {extra})")
+
+
+def _raise(path: Path, table: pa.Table, rows: np.ndarray, what: str) -> None:
+    """Raise `LogsError`: the file, what is wrong, the count and the first 5 offending tokens."""
+    tokens = table.column("token").take(pa.array(rows[:5])).to_pylist()
+    first = ", ".join(t if t is not None else f"row {r}" for t, r in zip(tokens, rows))
+    more = ", ..." if len(rows) > 5 else ""
+    raise LogsError(f"{path}: {what} ({len(rows)} row(s), token(s) {first}{more}); extract the logs again")
+
+
+def _bad_quat(q: np.ndarray) -> np.ndarray:
+    return ~(np.abs(np.sqrt(np.einsum("ij,ij->i", q, q)) - 1.0) <= QUAT_TOL)  # NaN counts as bad
+
+
+def is_unit_quaternion(q: Any) -> bool:
+    """Whether 4 numbers are a finite quaternion of norm 1 within `QUAT_TOL` (what the logs accept)."""
+    q = np.asarray(q, dtype=np.float64)
+    return q.shape == (4,) and not _bad_quat(q[None])[0]
+
+
+def _repeated(tokens: pa.ChunkedArray) -> np.ndarray:
+    """(n,) bool, True where the token occurred in an earlier row."""
+    if len(pc.unique(tokens)) == len(tokens):  # the common case, twice as fast as the row codes
+        return np.zeros(len(tokens), dtype=bool)
+    return _codes(tokens, tokens) != np.arange(len(tokens))
+
+
 class CanonicalLogs:
     """Canonical logs opened for reading, with numpy views.
+
+    Opening checks the tables (`_check_schema`, `_validate`): a missing or mistyped column, a
+    duplicated token, a dangling reference, a non-finite or non-unit pose, unordered keyframes or
+    broken links raise `LogsError` naming the file and the first offending tokens.
 
     Attributes:
         root: the logs folder.
@@ -266,14 +329,23 @@ class CanonicalLogs:
                 f"{meta_path}: logs schema version {self.meta.get('schema_version')} "
                 f"!= {LOGS_SCHEMA_VERSION}; extract again"
             )
+        if self.meta.get("extractor_version") != EXTRACTOR_VERSION:
+            raise LogsError(
+                f"{meta_path}: written by extractor version {self.meta.get('extractor_version')}, this riskprep "
+                f"writes version {EXTRACTOR_VERSION}; extract again: riskprep extract --dataroot "
+                f"{self.meta.get('dataroot', 'DATAROOT')} --version {self.meta.get('version', 'VERSION')} --out {root} "
+                f"(or remove {root} and rerun the build)"
+            )
         tables = {}
         for name, schema in TABLES.items():
             path = root / f"{name}.parquet"
             if not path.exists():
                 raise LogsError(f"{path}: missing canonical table")
-            table = pq.read_table(path)
-            if not table.schema.equals(schema):
-                raise LogsError(f"{path}: schema differs from riskprep.sources.base.{name.upper()}")
+            try:
+                table = pq.read_table(path)
+            except pa.ArrowException as exc:  # truncated, not parquet, or unreadable (a null fixed-size list)
+                raise LogsError(f"{path}: not a readable parquet table ({exc}); extract the logs again") from exc
+            _check_schema(path, table, schema)
             tables[name] = table
         self.scenes: pa.Table = tables["scenes"]
         self.samples: pa.Table = tables["samples"]
@@ -281,43 +353,83 @@ class CanonicalLogs:
         self._maps: dict[str, pa.Table] = {}
         self._index_samples()
         self._index_boxes()
+        self._validate()
+        self.box_axis = quat_to_matrix(self.box_q)[..., 0] if len(self.box_q) else np.zeros((0, 3))
 
     def _index_samples(self) -> None:
         s = self.samples
         self.sample_tokens = _str(s, "token")
-        self.sample_row = {t: i for i, t in enumerate(self.sample_tokens)}
-        scene_tokens = _str(self.scenes, "token")
-        scene_row = {t: i for i, t in enumerate(scene_tokens)}
-        self.sample_scene = np.array([scene_row[t] for t in _str(s, "scene_token")], dtype=np.int32)
+        self.sample_row = dict(zip(self.sample_tokens, range(len(self.sample_tokens))))
+        self.sample_scene = _codes(s.column("scene_token"), self.scenes.column("token")).astype(np.int32)
         self.sample_index = s.column("index").to_numpy().astype(np.int32)
         self.timestamps = s.column("timestamp").to_numpy().astype(np.int64)
         self.ego_t = _vec(s, "ego_translation", 3)
         self.ego_q = _vec(s, "ego_rotation", 4)
         self.lidar_t = _vec(s, "lidar_translation", 3)
         self.lidar_q = _vec(s, "lidar_rotation", 4)
-        self.prev_row = np.array([self.sample_row.get(t, -1) for t in _str(s, "prev")], np.int64)
-        self.next_row = np.array([self.sample_row.get(t, -1) for t in _str(s, "next")], np.int64)
+        self.prev_row = _codes(s.column("prev"), s.column("token"))
+        self.next_row = _codes(s.column("next"), s.column("token"))
 
     def _index_boxes(self) -> None:
         b = self.boxes
         n = len(self.sample_tokens)
-        rows = np.array([self.sample_row[t] for t in _str(b, "sample_token")], dtype=np.int64)
-        if len(rows) and np.any(np.diff(rows) < 0):
-            raise LogsError(f"{self.root / 'boxes.parquet'}: boxes are not in sample order")
+        self._box_row = rows = _codes(b.column("sample_token"), self.samples.column("token"))
         self.box_start = np.searchsorted(rows, np.arange(n), side="left").astype(np.int64)
         self.box_end = np.searchsorted(rows, np.arange(n), side="right").astype(np.int64)
         codes = b.column("instance_token").combine_chunks().dictionary_encode()
         self.box_instance = codes.indices.to_numpy(zero_copy_only=False).astype(np.int64)
-        group_code = {g: i for i, g in enumerate(GROUPS)}
-        self.box_group = np.array([group_code[g] for g in _str(b, "group")], dtype=np.int8)
-        category_code = {c: i for i, c in enumerate(CATEGORIES)}
-        self.box_category = np.array([category_code[c] for c in _str(b, "category")], dtype=np.int16)
+        self.box_group = _codes(b.column("group"), pa.array(GROUPS)).astype(np.int8)
+        self.box_category = _codes(b.column("category"), pa.array(CATEGORIES)).astype(np.int16)
         self.box_xyz = _vec(b, "translation", 3)
         self.box_wlh = _vec(b, "size", 3)
         self.box_q = _vec(b, "rotation", 4)
-        self.box_axis = quat_to_matrix(self.box_q)[..., 0] if len(self.box_q) else np.zeros((0, 3))
         self.box_vel = _vec(b, "velocity", 3)
         self.box_lidar_pts = b.column("num_lidar_pts").to_numpy().astype(np.int32)
+
+    def _validate(self) -> None:
+        """Raise `LogsError` for the first failed consistency check of `_problems`."""
+        for name, bad, what in self._problems():
+            if bad.any():  # a flat test first: numpy reduces the short row axis slowly
+                rows = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
+                _raise(self.root / f"{name}.parquet", getattr(self, name), rows, what)
+
+    def _problems(self) -> Iterator[tuple[str, np.ndarray, str]]:
+        """Yield ``(table, bad mask (rows or rows x components), what)`` lazily, each check
+        assuming the ones before it passed.
+
+        NaN velocities are legal (unknown); NaN box translations or sizes are not (the extractor
+        skips those annotations).
+        """
+        yield "scenes", _repeated(self.scenes.column("token")), "duplicated token"
+        yield "samples", _repeated(self.samples.column("token")), "duplicated token"
+        yield "samples", self.sample_scene < 0, "scene_token not in scenes.parquet"
+        for col, v in (("ego_translation", self.ego_t), ("ego_rotation", self.ego_q),
+                       ("lidar_translation", self.lidar_t), ("lidar_rotation", self.lidar_q)):
+            yield "samples", ~np.isfinite(v), f"non-finite {col}"
+        for col, q in (("ego_rotation", self.ego_q), ("lidar_rotation", self.lidar_q)):
+            yield "samples", _bad_quat(q), f"{col} not a unit quaternion"
+        scene, rows = self.sample_scene, np.arange(len(self.sample_scene))
+        same = scene[1:] == scene[:-1]  # row i + 1 continues the scene of row i
+        yield "samples", np.r_[False, scene[1:] < scene[:-1]], "samples not in scene order (scenes.parquet order)"
+        yield "samples", np.r_[False, same & (np.diff(self.timestamps) <= 0)], "timestamp not after the previous one"
+        start = np.maximum.accumulate(np.where(np.r_[True, ~same][: len(rows)], rows, 0))  # first row of the scene
+        yield "samples", self.sample_index != rows - start, "index not the position in its scene (0..n-1)"
+        for col, link, want in (("prev", self.prev_row, np.where(start < rows, rows - 1, -1)),
+                                ("next", self.next_row, np.where(np.r_[same, False][: len(rows)], rows + 1, -1))):
+            named = pc.not_equal(self.samples.column(col), "").to_numpy(zero_copy_only=False)
+            yield "samples", (link != want) | ((want < 0) & named), f"{col} not the adjacent keyframe of its scene"
+        yield "boxes", _repeated(self.boxes.column("token")), "duplicated token"
+        yield "boxes", self._box_row < 0, "sample_token not in samples.parquet"
+        yield "boxes", np.r_[False, np.diff(self._box_row) < 0], "boxes not in sample order"
+        yield "boxes", self.box_group < 0, f"group not one of {', '.join(GROUPS)}"
+        yield "boxes", self.box_category < 0, "category not in riskprep.sources.base.CATEGORY_GROUPS"
+        group_of = np.array([GROUPS.index(CATEGORY_GROUPS[c]) for c in CATEGORIES], dtype=np.int8)
+        yield "boxes", group_of[self.box_category] != self.box_group, "group not the one of its category"
+        for col, v in (("translation", self.box_xyz), ("size", self.box_wlh), ("rotation", self.box_q)):
+            yield "boxes", ~np.isfinite(v), f"non-finite {col}"
+        yield "boxes", ~(self.box_wlh > 0), "size not positive"
+        yield "boxes", _bad_quat(self.box_q), "rotation not a unit quaternion"
+        yield "boxes", np.isinf(self.box_vel), "infinite velocity (NaN is unknown, inf is not)"
 
     @property
     def locations(self) -> list[str]:
@@ -332,6 +444,16 @@ class CanonicalLogs:
                 raise LogsError(f"{path}: no map geometry for location '{location}'")
             self._maps[location] = pq.read_table(path)
         return self._maps[location]
+
+    def row_of(self, sample_token: str) -> int:
+        """Table row of a sample token.
+
+        Raises:
+            UnknownSampleError: naming the token if the logs do not hold it.
+        """
+        if sample_token not in self.sample_row:
+            raise UnknownSampleError(f"sample {sample_token} not in canonical logs {self.root}")
+        return self.sample_row[sample_token]
 
     def sample_location(self, row: int) -> str:
         """Location of the sample at table row ``row``."""

@@ -15,8 +15,10 @@ scene whose sample chain is broken      scene skipped (``broken_sample_chain``: 
                                         different from nbr_samples)
 sample without LIDAR_TOP / ego pose /   scene skipped (``no_lidar_pose``), naming the sample
 calibration, or with a non-finite pose
+or a non-unit quaternion
 zero/negative/NaN box size              annotation skipped (``bad_size``)
-NaN/inf translation or rotation         annotation skipped (``bad_pose``)
+NaN/inf translation, or a rotation      annotation skipped (``bad_pose``)
+that is not a unit quaternion
 unknown category                        annotation skipped (``unknown_category``)
 annotation prev/next that does not      annotation kept, velocity NaN (``broken_annotation_chain``)
 resolve
@@ -35,7 +37,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from riskprep.sources.base import CATEGORY_GROUPS, ExtractSummary, Skip, write_logs
+from riskprep.errors import DatarootError
+from riskprep.sources.base import CATEGORY_GROUPS, ExtractSummary, Skip, is_unit_quaternion, write_logs
 from riskprep.spec import LINE_LAYERS, POLYGON_LAYERS
 
 REQUIRED_TABLES = (
@@ -63,10 +66,6 @@ SPLIT_NAMES = {
     "test": {"test": "test"},
 }
 """devkit split (``create_splits_scenes``) -> canonical split, by version suffix."""
-
-
-class DatarootError(RuntimeError):
-    """The dataroot cannot be read; the message names the file or record at fault."""
 
 
 def check_dataroot(dataroot: Path, version: str) -> None:
@@ -305,9 +304,10 @@ def _sample_poses(
         ok = pose is not None and cal is not None
         if ok:
             values = [*pose["translation"], *pose["rotation"], *cal["translation"], *cal["rotation"]]
-            ok = len(values) == 14 and _finite(values)
+            ok = (len(values) == 14 and _finite(values) and is_unit_quaternion(pose["rotation"])
+                  and is_unit_quaternion(cal["rotation"]))
         if not ok:
-            what = "LIDAR_TOP sample_data" if sd is None else "a finite ego pose and calibration"
+            what = "LIDAR_TOP sample_data" if sd is None else "a finite ego pose and calibration with unit quaternions"
             skips.append(Skip("scene", scene["name"], "no_lidar_pose", f"sample {sample['token']} has no {what}"))
             return None
         poses.append(
@@ -329,7 +329,7 @@ def _box_row(nusc: Any, token: str, visibility_level: dict[str, int], skips: lis
     if len(size) != 3 or not _finite(size) or min(size) <= 0:
         skips.append(Skip("annotation", token, "bad_size", f"size {size}"))
         return None
-    if len(trans) != 3 or len(rot) != 4 or not _finite([*trans, *rot]) or not any(rot):
+    if len(trans) != 3 or not _finite(trans) or not is_unit_quaternion(rot):
         skips.append(Skip("annotation", token, "bad_pose", f"translation {trans} rotation {rot}"))
         return None
     group = CATEGORY_GROUPS.get(category)

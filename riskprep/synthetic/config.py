@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from riskprep.errors import InputError
+
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 """The four nuScenes map names; nuscenes-devkit accepts no other."""
 
@@ -57,21 +59,21 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         if self.version not in VERSIONS:
-            raise ValueError(f"version must be one of {VERSIONS}, got {self.version!r}")
+            raise InputError(f"version must be one of {VERSIONS}, got {self.version!r}")
         if self.location not in LOCATIONS:
-            raise ValueError(f"location must be one of {LOCATIONS}, got {self.location!r}")
+            raise InputError(f"location must be one of {LOCATIONS}, got {self.location!r}")
         limit = 10 if self.version == "v1.0-mini" else 850
         if not 1 <= self.scenes <= limit:
-            raise ValueError(f"scenes must be in 1..{limit} for {self.version}, got {self.scenes}")
+            raise InputError(f"scenes must be in 1..{limit} for {self.version}, got {self.scenes}")
         if len(self.blocks) != 2 or min(self.blocks) < 2:
-            raise ValueError(f"blocks must be (columns, rows) with both >= 2, got {self.blocks}")
+            raise InputError(f"blocks must be (columns, rows) with both >= 2, got {self.blocks}")
         if not 0.0 <= self.density <= 3.0:
-            raise ValueError(f"density must be in [0, 3], got {self.density}")
+            raise InputError(f"density must be in [0, 3], got {self.density}")
         if not 0.0 <= self.val_fraction <= 1.0:
-            raise ValueError(f"val_fraction must be in [0, 1], got {self.val_fraction}")
+            raise InputError(f"val_fraction must be in [0, 1], got {self.val_fraction}")
         if not 100.0 <= self.block_m <= 400.0:
-            raise ValueError(f"block_m must be in [100, 400] m, got {self.block_m}")
+            raise InputError(f"block_m must be in [100, 400] m, got {self.block_m}")
         if not 120.0 <= self.arm_m <= 400.0:
-            raise ValueError(f"arm_m must be in [120, 400] m, got {self.arm_m}")
+            raise InputError(f"arm_m must be in [120, 400] m, got {self.arm_m}")
         if not 20.0 <= self.annotation_range_m <= 150.0:
-            raise ValueError(f"annotation_range_m must be in [20, 150] m, got {self.annotation_range_m}")
+            raise InputError(f"annotation_range_m must be in [20, 150] m, got {self.annotation_range_m}")

@@ -16,6 +16,8 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
+from riskprep.errors import InputError
+
 from .annotate import SceneAnnotations
 from .config import KEYFRAME_DT, KEYFRAME_JITTER_US, KEYFRAMES, SynthConfig
 from .scenario import SceneTracks
@@ -63,7 +65,7 @@ def split_scene_names(config: SynthConfig) -> list[tuple[str, str]]:
         n_val = min(max(n_val, 1), n - 1)
     n_val = min(max(n_val, n - len(train)), len(val))
     if n - n_val > len(train):
-        raise ValueError(f"{n} scenes do not fit the {config.version} split lists")
+        raise InputError(f"{n} scenes do not fit the {config.version} split lists")
     val_idx = {int((j + 0.5) * n / n_val) for j in range(n_val)} if n_val else set()
     out, it_t, it_v = [], iter(train), iter(val)
     for i in range(n):

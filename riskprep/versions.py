@@ -1,0 +1,50 @@
+"""The versions that say what a cache or a logs folder holds, and the cache key built from them.
+
+Four integers, each bumped by hand in the change that needs it:
+
+* `SCHEMA_VERSION`: the on-disk cache layout and array contract (names, shapes, dtypes, codecs).
+  A reader refuses a cache of another schema version.
+* `CONTENT_VERSION`: the bytes a build writes for given logs and spec: the rasterizer
+  (`riskprep.fields`, `riskprep.raster`), the labels and targets, the codebook fit, the
+  quantization. Bump it in any change that alters one stored byte of a cache.
+* `LOGS_SCHEMA_VERSION`: the canonical logs layout (`riskprep.sources.base`).
+* `EXTRACTOR_VERSION`: the rows the nuScenes extractor writes for a given dataroot
+  (`riskprep.sources.nuscenes`). Bump it in any change that alters the logs' content.
+
+Why explicit versions and not a digest of the source files: a digest changes with every comment,
+rename or refactor and would force hour-long rebuilds of unchanged caches, and it cannot tell a
+reader what changed. A missed bump is caught instead by the golden test
+(``tests/test_content_version.py``): it records the sha256 of every array of a toy cache and of
+every table of the real mini logs, per version, and fails when the bytes change while the version
+stays.
+
+The cache key ``hash12`` (`cache_key`) covers the spec, `SCHEMA_VERSION`, `CONTENT_VERSION` and
+`EXTRACTOR_VERSION`: a build after a content change goes to a new folder instead of resuming into
+the old bytes, and the old cache stays readable (its manifest records the versions it was built
+with; `riskprep.store.RiskCache.stale` says whether they are the current ones).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+SCHEMA_VERSION = 2
+"""Cache layout; 2: per-chunk zstd content checksums, a self-checking manifest."""
+
+CONTENT_VERSION = 1
+"""Bytes a build writes for given logs and spec."""
+
+LOGS_SCHEMA_VERSION = 1
+"""Canonical logs layout."""
+
+EXTRACTOR_VERSION = 1
+"""Rows the nuScenes extractor writes for a given dataroot."""
+
+
+def cache_key(spec_hash: str, content_version: int = CONTENT_VERSION,
+              extractor_version: int = EXTRACTOR_VERSION) -> str:
+    """``hash12``: the first 12 hex digits of the sha256 of the spec hash and the content versions."""
+    payload = json.dumps({"spec_hash": spec_hash, "content_version": content_version,
+                          "extractor_version": extractor_version}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(payload.encode()).hexdigest()[:12]
