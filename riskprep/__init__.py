@@ -3,7 +3,35 @@
 Nothing in this package imports torch. Reading a finished cache needs only numpy, pyarrow and zarr.
 """
 
+import hashlib
+import os
+from pathlib import Path
+
 __version__ = "0.1.0"
+
+NUMBA_KEY_PREFIX = "riskprep-"
+
+
+def _key_numba_cache() -> None:
+    """Point ``NUMBA_CACHE_DIR`` (when set) at a subfolder named by a digest of riskprep's sources.
+
+    numba's on-disk cache checks only the file that defines a kernel, so after an edit to a helper
+    that a kernel inlines from another file (``riskprep/raster/grid.py``, say) it would load the old
+    machine code and build other bytes without a word. Keyed by the sources, an edited checkout
+    compiles afresh once. Runs on import, before any module imports numba; child processes inherit
+    the keyed folder.
+    """
+    base = os.environ.get("NUMBA_CACHE_DIR")
+    if not base or Path(base).name.startswith(NUMBA_KEY_PREFIX):
+        return
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    os.environ["NUMBA_CACHE_DIR"] = str(Path(base) / f"{NUMBA_KEY_PREFIX}{digest.hexdigest()[:12]}")
+
+
+_key_numba_cache()
 
 
 def __getattr__(name: str):

@@ -152,3 +152,30 @@ def _record() -> None:
 
 if __name__ == "__main__":
     _record()
+
+
+def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
+    """numba checks only a kernel's own file: an edit to an inlined helper must not reuse old code."""
+    import os
+    import subprocess
+
+    copy = tmp_path / "src"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "riskprep", copy / "riskprep",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    code = ("import os, subprocess, sys, riskprep; print(os.environ['NUMBA_CACHE_DIR']); "
+            "print(subprocess.run([sys.executable, '-c', 'import os, riskprep; print(os.environ[\"NUMBA_CACHE_DIR\"])'], "
+            "capture_output=True, text=True).stdout.strip())")
+
+    def keyed() -> str:
+        env = {**os.environ, "PYTHONPATH": str(copy), "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+        parent, child = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                       check=True, cwd=tmp_path).stdout.split()
+        assert child == parent  # a worker process uses the folder of its parent
+        assert Path(parent).parent == tmp_path / "numba" and Path(parent).name.startswith("riskprep-")
+        return parent
+
+    before = keyed()
+    assert keyed() == before
+    grid = copy / "riskprep" / "raster" / "grid.py"
+    grid.write_text(grid.read_text() + "\n# an edit to a helper that kernels in other files inline\n")
+    assert keyed() != before

@@ -148,12 +148,12 @@ def test_unwritable_numba_cache_dir_is_one_line(spec4, tmp_path):
     a_file = tmp_path / "a_file"
     a_file.write_text("not a folder")
     proc = _cli(RISKPREP, "spec", str(spec4), env={"NUMBA_CACHE_DIR": str(a_file / "numba")})
-    _one_error_line(proc, f"NUMBA_CACHE_DIR={a_file / 'numba'} is not a writable folder")
+    _one_error_line(proc, f"NUMBA_CACHE_DIR={a_file / 'numba'}/riskprep-", "is not a writable folder")
     ro = tmp_path / "ro"
     with _tmpfs(ro, "1m", "ro") as mounted:
         if mounted:
             proc = _cli(RISKPREP, "spec", str(spec4), env={"NUMBA_CACHE_DIR": str(ro)})
-            _one_error_line(proc, f"NUMBA_CACHE_DIR={ro} is not a writable folder", "Read-only")
+            _one_error_line(proc, f"NUMBA_CACHE_DIR={ro}/riskprep-", "is not a writable folder", "Read-only")
 
 
 # ------------------------------------------------------------------------------------- signals

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
-from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y
+from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y, valid_box
 
 
 @njit(cache=True)
@@ -31,10 +31,13 @@ def fill_boxes(
         length, width: (N,) metres; length runs along the heading.
         yaw: (N,) heading in radians, CCW from +x.
         value: (N,) value painted by each box.
-    A centre is inside when ``|u| <= length/2`` and ``|v| <= width/2`` in the box frame.
+    A centre is inside when ``|u| <= length/2`` and ``|v| <= width/2`` in the box frame. Boxes
+    that fail `valid_box` or have a non-finite value are skipped.
     """
     h, w = out.shape
     for n in range(cx.shape[0]):
+        if not (valid_box(cx[n], cy[n], yaw[n], length[n], width[n]) and math.isfinite(value[n])):
+            continue
         c, s = math.cos(yaw[n]), math.sin(yaw[n])
         hl, hw = 0.5 * length[n], 0.5 * width[n]
         ex = abs(hl * c) + abs(hw * s)

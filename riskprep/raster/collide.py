@@ -7,6 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
+from riskprep.raster.grid import valid_box
+
 
 @njit(cache=True, inline="always")
 def _separated(nx: float, ny: float, dx: float, dy: float, ca: float, sa: float, hla: float, hwa: float,
@@ -45,7 +47,8 @@ def footprint_collisions(xy: np.ndarray, yaw: np.ndarray, length: float, width: 
         boxes: (N, T, 5) object boxes ``(x, y, yaw, length, width)`` at each step.
         box_mask: (N, T) nonzero where the object exists at that step.
     Returns:
-        (K, T) uint8, 1 where the footprint at step t intersects some box at step t.
+        (K, T) uint8, 1 where the footprint at step t intersects some box at step t. Boxes that fail
+        `valid_box` and waypoints with a non-finite x, y or yaw collide with nothing.
     """
     k_n, t_n = yaw.shape
     out = np.zeros((k_n, t_n), dtype=np.uint8)
@@ -53,10 +56,12 @@ def footprint_collisions(xy: np.ndarray, yaw: np.ndarray, length: float, width: 
         for t in range(t_n):
             cx = xy[k, t, 0] + offset * math.cos(yaw[k, t])
             cy = xy[k, t, 1] + offset * math.sin(yaw[k, t])
+            if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(yaw[k, t])):
+                continue
             for n in range(boxes.shape[0]):
-                if box_mask[n, t] and rectangles_intersect(cx, cy, yaw[k, t], length, width, boxes[n, t, 0],
-                                                           boxes[n, t, 1], boxes[n, t, 2], boxes[n, t, 3],
-                                                           boxes[n, t, 4]):
+                bx, by, byaw, bl, bw = boxes[n, t, 0], boxes[n, t, 1], boxes[n, t, 2], boxes[n, t, 3], boxes[n, t, 4]
+                if (box_mask[n, t] and valid_box(bx, by, byaw, bl, bw)
+                        and rectangles_intersect(cx, cy, yaw[k, t], length, width, bx, by, byaw, bl, bw)):
                     out[k, t] = 1
                     break
     return out

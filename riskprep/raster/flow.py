@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
-from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y
+from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y, valid_box
 
 
 @njit(cache=True, inline="always")
@@ -31,7 +31,8 @@ def transport_targets(
     """Paint transport targets of the boxes of one keyframe.
 
     Each box n (rows of ``boxes``: x, y, yaw, length, width, metres/radians) is matched to the
-    same instance at the other keyframe (``other[n]``, NaN row where the instance is absent). For
+    same instance at the other keyframe (``other[n]``, NaN row where the instance is absent; a row
+    with any non-finite x, y or yaw counts as absent). Boxes that fail `valid_box` are skipped. For
     every cell centre x inside box n, the rigid motion maps x to ``x' = c' + R(yaw') R(yaw)^T (x - c)``.
 
     backward=True (boxes at t, other at t-1): ``flow[:, i, j] = x - x'`` (metres, the displacement
@@ -45,9 +46,11 @@ def transport_targets(
     """
     h, w = events.shape
     for n in range(boxes.shape[0]):
+        if not valid_box(boxes[n, 0], boxes[n, 1], boxes[n, 2], boxes[n, 3], boxes[n, 4]):
+            continue
         cx, cy, yaw, hl, hw = boxes[n, 0], boxes[n, 1], boxes[n, 2], 0.5 * boxes[n, 3], 0.5 * boxes[n, 4]
         c, s = math.cos(yaw), math.sin(yaw)
-        present = not math.isnan(other[n, 0])
+        present = math.isfinite(other[n, 0]) and math.isfinite(other[n, 1]) and math.isfinite(other[n, 2])
         oc, os_ = (math.cos(other[n, 2]), math.sin(other[n, 2])) if present else (1.0, 0.0)
         ex, ey = abs(hl * c) + abs(hw * s), abs(hl * s) + abs(hw * c)
         r0, r1 = cell_span(row_of_y(cy + ey, y_max, res), row_of_y(cy - ey, y_max, res), h)

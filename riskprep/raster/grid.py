@@ -6,7 +6,8 @@ Row 0 is the far-forward edge; cell (i, j) has its centre at ``x = x_min + (j + 
 
 Kernels receive the grid as the tuple ``(x_min, y_max, res, H, W)`` (`RasterGrid.params`) and
 convert with `col_of_x` / `row_of_y` (continuous cell coordinates: the centre of cell j is
-``j + 0.5``) and `cell_x` / `cell_y` (metric centre of a cell).
+``j + 0.5``) and `cell_x` / `cell_y` (metric centre of a cell). Kernels skip input they cannot
+rasterize (a non-finite coordinate or value, a size <= 0: see `valid_box`) instead of painting it.
 """
 
 from __future__ import annotations
@@ -45,11 +46,28 @@ def cell_y(i: int, y_max: float, res: float) -> float:
 
 
 @njit(cache=True, inline="always")
+def clip_cells(c: float, n: int) -> float:
+    """Continuous cell coordinate c clipped to [-1, n + 1] (NaN to -1) before it becomes an index.
+
+    Compiled ``int()`` of a NaN or of a float beyond the int64 range is undefined (LLVM poison,
+    which ``min``/``max`` do not tame: it wrote out of bounds); of a clipped float it is exact.
+    """
+    return min(c, n + 1.0) if c > -1.0 else -1.0
+
+
+@njit(cache=True, inline="always")
 def cell_span(lo: float, hi: float, n: int) -> tuple[int, int]:
     """Cells [a, b) whose centres (k + 0.5) may lie in the continuous interval [lo, hi], clipped to [0, n)."""
-    a = max(int(math.floor(lo - 0.5)), 0)
-    b = min(int(math.ceil(hi - 0.5)) + 1, n)
+    a = max(int(math.floor(clip_cells(lo - 0.5, n))), 0)
+    b = min(int(math.ceil(clip_cells(hi - 0.5, n))) + 1, n)
     return a, b
+
+
+@njit(cache=True, inline="always")
+def valid_box(x: float, y: float, yaw: float, length: float, width: float) -> bool:
+    """Whether a box has a finite pose and finite sizes > 0; the kernels skip every other box."""
+    return (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)
+            and 0.0 < length < math.inf and 0.0 < width < math.inf)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,12 @@ def point_segment_distance(px: float, py: float, ax: float, ay: float, bx: float
     return math.sqrt(ex * ex + ey * ey)
 
 
+@njit(cache=True, inline="always")
+def _finite_segment(ax: float, ay: float, bx: float, by: float) -> bool:
+    """Whether both endpoints are finite; the kernels skip every other segment."""
+    return math.isfinite(ax) and math.isfinite(ay) and math.isfinite(bx) and math.isfinite(by)
+
+
 @njit(cache=True)
 def polyline_distance(
     dist: np.ndarray,
@@ -47,6 +53,7 @@ def polyline_distance(
         xy: (P, 2) float64 vertices in metres; ring_start: (R + 1,) int64 offsets of polylines.
         closed: also join each polyline's last vertex to its first (polygon outlines).
         radius: truncation radius in metres.
+    Segments with a non-finite endpoint are skipped (the rest of their polyline is kept).
     """
     h, w = dist.shape
     for r in range(ring_start.shape[0] - 1):
@@ -55,6 +62,8 @@ def polyline_distance(
         for p in range(a, last):
             q = p + 1 if p + 1 < b else a
             ax, ay, bx, by = xy[p, 0], xy[p, 1], xy[q, 0], xy[q, 1]
+            if not _finite_segment(ax, ay, bx, by):
+                continue
             r0, r1 = cell_span(row_of_y(max(ay, by) + radius, y_max, res), row_of_y(min(ay, by) - radius, y_max, res), h)
             c0, c1 = cell_span(col_of_x(min(ax, bx) - radius, x_min, res), col_of_x(max(ax, bx) + radius, x_min, res), w)
             for i in range(r0, r1):
@@ -83,12 +92,15 @@ def accumulate_tubes(
         seg: (N, 4) float64 segments ``(ax, ay, bx, by)`` in metres.
         peak: (N,) peak value of each tube.
         sigma: tube width in metres; truncation: cut-off in units of sigma.
+    Segments with a non-finite endpoint or peak are skipped.
     """
     h, w = out.shape
     radius = truncation * sigma
     inv = 1.0 / (2.0 * sigma * sigma)
     for n in range(seg.shape[0]):
         ax, ay, bx, by = seg[n, 0], seg[n, 1], seg[n, 2], seg[n, 3]
+        if not (_finite_segment(ax, ay, bx, by) and math.isfinite(peak[n])):
+            continue
         r0, r1 = cell_span(row_of_y(max(ay, by) + radius, y_max, res), row_of_y(min(ay, by) - radius, y_max, res), h)
         c0, c1 = cell_span(col_of_x(min(ax, bx) - radius, x_min, res), col_of_x(max(ax, bx) + radius, x_min, res), w)
         for i in range(r0, r1):

@@ -7,7 +7,13 @@ import math
 import numpy as np
 from numba import njit
 
-from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y
+from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y, valid_box
+
+
+@njit(cache=True, inline="always")
+def _usable_extent(a: float) -> bool:
+    """Whether the extent a > 0 has a square that neither underflows to 0 nor overflows (1/a^2 is used)."""
+    return a > 0.0 and 0.0 < a * a < math.inf
 
 
 @njit(cache=True)
@@ -40,13 +46,18 @@ def accumulate_motion(
         drivable: (H, W) drivable-area mask (nonzero = drivable).
         truncation: phi = 0 where ``u^2/s_x^2 + v^2/s_y^2 > truncation^2``.
         eps: epsilon_ker in m^2.
-    u is the offset along the heading, v across it (left positive).
+    u is the offset along the heading, v across it (left positive). Actors with a non-finite
+    centre, heading, amplitude, direction or offroad weight, or an extent that is not
+    `_usable_extent` (<= 0, NaN, or outside about [1e-154, 1e154] m) are skipped.
     """
     h, w = out.shape
     t2 = truncation * truncation
     for n in range(cx.shape[0]):
-        c, s = math.cos(yaw[n]), math.sin(yaw[n])
         ax, ay = sx[n], sy[n]
+        if not (valid_box(cx[n], cy[n], yaw[n], ax, ay) and _usable_extent(ax) and _usable_extent(ay)
+                and math.isfinite(amplitude[n]) and math.isfinite(direction[n]) and math.isfinite(offroad[n])):
+            continue
+        c, s = math.cos(yaw[n]), math.sin(yaw[n])
         ex = truncation * math.sqrt((ax * c) ** 2 + (ay * s) ** 2)
         ey = truncation * math.sqrt((ax * s) ** 2 + (ay * c) ** 2)
         r0, r1 = cell_span(row_of_y(cy[n] + ey, y_max, res), row_of_y(cy[n] - ey, y_max, res), h)

@@ -7,6 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
+from riskprep.errors import InputError
+
 
 @njit(cache=True)
 def _kth(a: np.ndarray, k: int) -> float:
@@ -37,13 +39,23 @@ BUCKETS = 1024
 """Buckets of the order-statistic search (a tuning constant of the algorithm, not of the field)."""
 
 
+@njit(cache=True, inline="always")
+def _bucket(x: float, lo: float, hi: float) -> int:
+    """``floor((x - lo) / (hi - lo) * (BUCKETS - 1))`` for finite lo <= x <= hi, lo < hi: in [0, BUCKETS)
+    and non-decreasing in x for any magnitudes (the values are halved where ``hi - lo`` overflows)."""
+    span = hi - lo
+    if span == math.inf:
+        return int((0.5 * x - 0.5 * lo) / (0.5 * hi - 0.5 * lo) * (BUCKETS - 1))
+    return int((x - lo) / span * (BUCKETS - 1))
+
+
 @njit(cache=True)
 def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
-    """Exact order statistics ``a[ks]`` of the sorted values of 1-D ``a`` (ks ascending, 0-based).
+    """Exact order statistics ``a[ks]`` of the sorted finite values of 1-D ``a`` (ks ascending, 0-based).
 
-    One pass buckets the values by ``floor((v - min) * scale)``, a non-decreasing function of v, so
-    the k-th smallest value lies in the bucket where the cumulative count passes k; a quickselect
-    among that bucket's few values finishes the job.
+    One pass buckets the values by `_bucket`, a non-decreasing function of v, so the k-th smallest
+    value lies in the bucket where the cumulative count passes k; a quickselect among that
+    bucket's few values finishes the job. Any monotone bucketing gives the same exact result.
     """
     n = a.shape[0]
     lo, hi = a[0], a[0]
@@ -54,11 +66,10 @@ def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
     if hi == lo:
         out[:] = lo
         return out
-    scale = (BUCKETS - 1) / (hi - lo)
     bucket = np.empty(n, dtype=np.int32)
     count = np.zeros(BUCKETS + 1, dtype=np.int64)
     for i in range(n):
-        b = int((a[i] - lo) * scale)
+        b = _bucket(a[i], lo, hi)
         bucket[i] = b
         count[b + 1] += 1
     for b in range(BUCKETS):
@@ -104,7 +115,14 @@ def _linear_percentiles(values: np.ndarray, zeros: int, q_low: float, q_high: fl
 
 @njit(cache=True)
 def percentile(values: np.ndarray, q: float) -> float:
-    """numpy's default (linear) percentile ``q`` in [0, 100] of a 1-D float64 array."""
+    """numpy's default (linear) percentile ``q`` in [0, 100] of a 1-D float64 array.
+
+    Raises ValueError for q outside [0, 100] and for an empty or non-finite array.
+    """
+    if not 0.0 <= q <= 100.0:
+        raise ValueError("percentile: q must be in [0, 100]")
+    if values.shape[0] == 0 or not np.all(np.isfinite(values)):
+        raise ValueError("percentile: values must be a non-empty finite array")
     return _linear_percentiles(values, 0, q, q)[0]
 
 
@@ -120,8 +138,13 @@ def normalize_field(
         log_scale: scale of the log compression.
         degenerate: a percentile range ``<= degenerate`` falls back to ``g / max(g)``.
     Returns:
-        (H, W) float32 in [0, 1]; an all-zero field stays zero.
+        (H, W) float32 in [0, 1]; an all-zero field stays zero. Non-finite cells count as 0.
+    Raises:
+        InputError: unless ``0 <= q_low <= q_high <= 100`` and ``log_scale > 0``.
     """
+    if not (0.0 <= q_low <= q_high <= 100.0 and log_scale > 0.0):
+        raise InputError(f"normalization needs 0 <= q_low <= q_high <= 100 and log_scale > 0, "
+                         f"got q_low={q_low}, q_high={q_high}, log_scale={log_scale}")
     with np.errstate(invalid="ignore", divide="ignore"):  # negative cells: see _scale_log
         g = np.log1p(np.ravel(field) * (1.0 / log_scale))  # numpy's vectorized log1p
     return _scale_log(g, q_low, q_high, degenerate, support_only).reshape(np.shape(field))
@@ -131,7 +154,8 @@ def normalize_field(
 def _scale_log(g: np.ndarray, q_low: float, q_high: float, degenerate: float, support_only: bool) -> np.ndarray:
     """Percentile scaling of a log-compressed field g (1-D) to float32 [0, 1].
 
-    Cells with g <= 0 or NaN (a raw value <= 0) count as 0, which is ``max(field, 0)``. Only the
+    Cells with g <= 0 or NaN (a raw value <= 0) count as 0, which is ``max(field, 0)``, and so do
+    cells with g = +inf (a non-finite raw value, or one that overflows ``field / log_scale``). Only the
     support is searched: percentiles over all cells follow from those of the support and the number
     of zeros (the smallest values).
     """
@@ -141,7 +165,7 @@ def _scale_log(g: np.ndarray, q_low: float, q_high: float, degenerate: float, su
     gmax = 0.0
     for i in range(n):
         x = g[i]
-        if x > 0.0:
+        if 0.0 < x < math.inf:
             support[m] = x
             m += 1
             if x > gmax:

@@ -43,7 +43,8 @@ def closest_approach(
 
     Returns:
         seg: (M, 4) ``(ax, ay, bx, by)`` extrapolated positions at t*.
-        peak: (M,) ``sqrt(w_a w_b) exp(-c^2/(2 cs^2)) exp(-t*/ts) (1 - exp(-|dv|/ss))``.
+        peak: (M,) ``sqrt(w_a w_b) exp(-c^2/(2 cs^2)) exp(-t*/ts) (1 - exp(-|dv|/ss))``; pairs
+            whose peak is not finite and > 0 (a NaN or infinite input) are dropped.
     """
     na, nb = pa.shape[0], pb.shape[0]
     seg = np.empty((na * nb, 4), dtype=np.float64)
@@ -65,7 +66,7 @@ def closest_approach(
                 continue
             weight = math.sqrt(wa[a] * wb[b]) * math.exp(-clearance * clearance / (2.0 * clearance_scale**2))
             weight *= math.exp(-t / time_scale) * (1.0 - math.exp(-math.sqrt(ww) / speed_scale))
-            if weight <= 0.0:
+            if not 0.0 < weight < math.inf:  # NaN too
                 continue
             seg[m, 0] = pa[a, 0] + va[a, 0] * t
             seg[m, 1] = pa[a, 1] + va[a, 1] * t

@@ -7,7 +7,16 @@ import math
 import numpy as np
 from numba import njit
 
-from riskprep.raster.grid import cell_y, col_of_x
+from riskprep.raster.grid import cell_span, cell_y, clip_cells, col_of_x, row_of_y
+
+
+@njit(cache=True)
+def _finite(xy: np.ndarray, a: int, b: int) -> bool:
+    """Whether vertices ``xy[a:b]`` are all finite."""
+    for p in range(a, b):
+        if not (math.isfinite(xy[p, 0]) and math.isfinite(xy[p, 1])):
+            return False
+    return True
 
 
 @njit(cache=True)
@@ -32,7 +41,8 @@ def fill_polygons(
             ring of a polygon is its exterior, the others its holes.
     Each polygon is filled by the even-odd rule over all of its rings, with the half-open
     crossing rule ``min(y0, y1) <= y < max(y0, y1)`` at row centres and columns whose centre x
-    satisfies ``x_a <= x < x_b`` between crossing pairs. Polygons are combined by union.
+    satisfies ``x_a <= x < x_b`` between crossing pairs. Polygons are combined by union. A polygon
+    with a non-finite vertex (in any of its rings) is skipped.
     """
     h, w = out.shape
     band_hi = y_max - 0.5 * res  # centre of row 0
@@ -41,7 +51,7 @@ def fill_polygons(
     for g in range(n_poly):
         r_first, r_last = poly_start[g], poly_start[g + 1]
         v0, v1 = ring_start[r_first], ring_start[r_last]
-        if v1 - v0 < 3:
+        if v1 - v0 < 3 or not _finite(xy, v0, v1):
             continue
         # Edges that cross some row centre of the grid: only they can change the parity there.
         edges = np.empty((v1 - v0, 4), dtype=np.float64)
@@ -63,8 +73,7 @@ def fill_polygons(
         for e in range(n_edges):
             ylo = min(ylo, edges[e, 1], edges[e, 3])
             yhi = max(yhi, edges[e, 1], edges[e, 3])
-        i0 = max(int(math.floor((y_max - yhi) / res - 0.5)), 0)
-        i1 = min(int(math.ceil((y_max - ylo) / res - 0.5)) + 1, h)
+        i0, i1 = cell_span(row_of_y(yhi, y_max, res), row_of_y(ylo, y_max, res), h)
         xs = np.empty(n_edges, dtype=np.float64)
         for i in range(i0, i1):
             yc = cell_y(i, y_max, res)
@@ -78,7 +87,7 @@ def fill_polygons(
                 continue
             cross = np.sort(xs[:n])
             for k in range(0, n - 1, 2):
-                j0 = max(int(math.ceil(col_of_x(cross[k], x_min, res) - 0.5)), 0)
-                j1 = min(int(math.ceil(col_of_x(cross[k + 1], x_min, res) - 0.5)), w)
+                j0 = max(int(math.ceil(clip_cells(col_of_x(cross[k], x_min, res) - 0.5, w))), 0)
+                j1 = min(int(math.ceil(clip_cells(col_of_x(cross[k + 1], x_min, res) - 0.5, w))), w)
                 for j in range(j0, j1):
                     out[i, j] = value
