@@ -5,7 +5,9 @@ network inputs (what inference reads, ~0.6 MB raw per sample) and all 21 stored 
 per sample): samples/s over one pass and the time to the first batch (DataLoader start included),
 the median of ``--repeats`` passes.
 Targets: >= 1,000 samples/s, first batch < 2 s. Builds a cache with `bench_build.py` settings
-unless ``--cache`` is given.
+unless ``--cache`` is given. A last line times the integrity check of every read: reading every
+sample against checking the crc32c of the same chunks alone, in the same run; ``ratio`` = read
+time / (read time - crc time), what the check costs (target: at most 5%).
 """
 
 from __future__ import annotations
@@ -41,6 +43,35 @@ def _time_loader(dataset, workers: int, batch: int) -> dict:
             "samples_per_s_after_first": round((n - len(b)) / max(total - first, 1e-9), 1)}
 
 
+def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
+    """Reading every sample (all arrays, batches of 16, one process) against checking the crc32c of
+    the same compressed chunks alone; the best of ``repeats`` passes each."""
+    from riskprep.store import EMPTY, RiskCache, crc32c
+    from riskworld_model.data import RiskCacheDataset
+
+    cache = RiskCache(cache_url)
+    chunks = []
+    for name in cache.arrays:
+        for shard in range(-(-len(cache) // cache.spec.store.shard_size)):
+            data = Path(cache.reader.path(name, shard)).read_bytes()
+            chunks += [memoryview(data)[int(o):int(o + n) - 4] for o, n in cache.reader.shard_index(name, shard)
+                       if o != EMPTY]
+    read, crc = [], []
+    for _ in range(repeats):
+        ds = RiskCacheDataset(cache_url)
+        t0 = time.perf_counter()
+        for i in range(0, len(ds), 16):
+            ds.__getitems__(list(range(i, min(i + 16, len(ds)))))
+        read.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for c in chunks:
+            crc32c(c)
+        crc.append(time.perf_counter() - t0)
+    return {"bench": "read_checksum", "samples": len(cache), "chunks": len(chunks), "read_s": round(min(read), 4),
+            "crc_s": round(min(crc), 4), "ratio": round(min(read) / (min(read) - min(crc)), 4),
+            "target_ratio": 1.05}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cache", help="an existing cache (default: build one)")
@@ -63,6 +94,7 @@ def main() -> None:
                 print(json.dumps({"bench": f"loader_{name}", "fields": fields_name, "workers": args.workers,
                                   "batch": args.batch, **best, "target_samples_per_s": 1000,
                                   "target_first_batch_s": 2.0}))
+        print(json.dumps(_checksum_cost(cache)))
 
 
 if __name__ == "__main__":

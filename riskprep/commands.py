@@ -54,7 +54,8 @@ def run(prog: str, description: str, commands: dict[str, Command], argv: list[st
         return 1
     except KeyboardInterrupt as exc:
         name = "terminated" if isinstance(exc, Terminated) else "interrupted"
-        print(f"{prog} {args.command}: {name}; finished work is kept and a rerun resumes it", file=sys.stderr)
+        print(f"{prog} {args.command}: {name}; stopped cleanly (a rerun of riskprep build, or riskworld train "
+              "--resume, continues from the finished work)", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -8,7 +8,7 @@
       index.parquet      one row per sample (INDEX_SCHEMA)
       arrays.zarr/       zarr v3 group: one array per name of riskprep.schema.sample_arrays, sample
                          axis first, one chunk = one sample, one shard = store.shard_size samples,
-                         zstd with its content checksum
+                         zstd, then a crc32c per chunk
       codebook.json      the codebook the candidates came from
       units/<k>.json     build records of finished shards (resume); kept for inspection
 
@@ -16,16 +16,16 @@ The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...). Rea
 only numpy, pyarrow, zarr (for its store metadata) and numcodecs; no devkit, numba or torch.
 
 Shard files do not go through zarr's array API: a shard file is the concatenation of its chunks
-(bytes codec + zstd with the frame's content checksum) followed by the shard index (offset, nbytes as little-endian uint64 per chunk,
+(bytes codec + zstd + crc32c) followed by the shard index (offset, nbytes as little-endian uint64 per chunk,
 then a crc32c), zarr v3's ``sharding_indexed`` layout. `encode_shard` writes exactly that (zarr
 creates the metadata and reads the files like its own; a test checks it), and `ShardReader`
 reads and caches a shard's index once and then fetches and decodes single chunks: both are several
 times faster than zarr's per-call machinery (``zarr.Array.__setitem__`` / ``__getitem__``).
 
-Integrity: every read is checked. A shard's index carries a crc32c and each chunk a zstd content
-checksum (xxhash64), so a truncated file or any flipped byte makes the read raise `CacheError`
-naming the file, never return other numbers (without the chunk checksum, 98% of single-bit flips
-in a zstd frame decode silently to different values). Opening a cache checks the manifest's own
+Integrity: every read is checked. A shard's index carries a crc32c and so does each chunk (of its
+compressed bytes, zarr's ``crc32c`` codec), so a truncated file or any flipped byte makes the read
+raise `CacheError` naming the file, never return other numbers (without the chunk checksum, 98% of
+single-bit flips in a zstd frame decode silently to different values). Opening a cache checks the manifest's own
 digest and the sha256 of the index; `RiskCache.verify` rechecks every file.
 """
 
@@ -112,7 +112,7 @@ def shard_file(name: str, ndim: int, shard: int) -> str:
 def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
     """Create (or re-open and check) the zarr group with one empty sharded array per name."""
     import zarr
-    from zarr.codecs import ZstdCodec
+    from zarr.codecs import Crc32cCodec, ZstdCodec
 
     group = zarr.open_group(store=zarr_store(join(cache_url, ARRAYS)), mode="a", zarr_format=3)
     s = spec.store.shard_size
@@ -125,29 +125,36 @@ def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
                                  f"{existing.dtype}, expected {shape} {a.dtype}; remove the cache folder")
             continue
         group.create_array(name, shape=shape, chunks=(1, *a.shape), shards=(s, *a.shape), dtype=a.dtype,
-                           compressors=ZstdCodec(level=spec.store.zstd_level, checksum=True), fill_value=0)
+                           compressors=(ZstdCodec(level=spec.store.zstd_level), Crc32cCodec()), fill_value=0)
 
 
 def encode_shard(values: np.ndarray, shard_size: int, level: int) -> bytes:
     """One shard file in zarr v3's ``sharding_indexed`` layout for our codec chain.
 
     ``values`` (n <= shard_size samples) become n chunks, each its little-endian bytes compressed by
-    zstd with the frame's content checksum, concatenated, followed by the index: ``(offset, nbytes)`` as little-endian
+    zstd (no frame checksum) followed by the little-endian crc32c of the compressed bytes (zarr's
+    ``crc32c`` codec), concatenated, followed by the index: ``(offset, nbytes)`` as little-endian
     uint64 per chunk of the shard (``EMPTY`` for chunks past the end of the array) and the crc32c of
     the index. Exactly what zarr writes for these arrays, and what zarr (and `ShardReader`) reads.
     """
-    import google_crc32c
-
-    codec = Zstd(level=level, checksum=True)
+    codec = Zstd(level=level, checksum=False)
     little = values.astype(values.dtype.newbyteorder("<"), copy=False)
     parts, index, offset = [], np.full((shard_size, 2), EMPTY, dtype="<u8"), 0
     for k in range(len(values)):
         blob = codec.encode(np.ascontiguousarray(little[k]))
+        blob += crc32c(blob)
         parts.append(blob)
         index[k] = (offset, len(blob))
         offset += len(blob)
     raw_index = index.tobytes()
-    return b"".join(parts) + raw_index + np.uint32(google_crc32c.value(raw_index)).astype("<u4").tobytes()
+    return b"".join(parts) + raw_index + crc32c(raw_index)
+
+
+def crc32c(data: bytes | memoryview) -> bytes:
+    """The crc32c of ``data`` as 4 little-endian bytes (zarr's ``crc32c`` codec and shard index)."""
+    import google_crc32c
+
+    return np.uint32(google_crc32c.value(data)).astype("<u4").tobytes()
 
 
 def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> dict[str, str]:
@@ -252,11 +259,9 @@ class ShardReader:
 
     def _parse_index(self, name: str, shard: int, raw: bytes, size: int) -> np.ndarray:
         """The checked (S, 2) index from the last ``16 S + 4`` bytes ``raw`` of a ``size``-byte shard file."""
-        import google_crc32c
-
         n = self.shard_size
         path = self.path(name, shard)
-        if len(raw) != 16 * n + 4 or np.uint32(google_crc32c.value(raw[:-4])).tobytes() != raw[-4:]:
+        if len(raw) != 16 * n + 4 or crc32c(raw[:-4]) != raw[-4:]:
             raise CacheError(f"{path}: shard {shard} of '{name}' is truncated or corrupted (index checksum)")
         index = np.frombuffer(raw[:-4], dtype="<u8").reshape(n, 2)
         used = index[:, 0] != EMPTY
@@ -266,6 +271,10 @@ class ShardReader:
 
     def _decode(self, name: str, shard: int, raw: bytes, out: np.ndarray | None = None) -> np.ndarray:
         a = self.arrays[name]
+        raw = memoryview(raw)
+        if len(raw) < 4 or crc32c(raw[:-4]) != raw[-4:]:
+            raise CacheError(f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted (chunk checksum)")
+        raw = raw[:-4]
         try:
             if out is not None:  # decode in place (``out`` is C-contiguous, little-endian)
                 self._codec.decode(raw, out=out.reshape(-1).view(np.uint8))

@@ -29,8 +29,9 @@ from __future__ import annotations
 import hashlib
 import json
 
-SCHEMA_VERSION = 2
-"""Cache layout; 2: per-chunk zstd content checksums, a self-checking manifest."""
+SCHEMA_VERSION = 3
+"""Cache layout; 3: a crc32c per chunk, a self-checking manifest (2, zstd frame checksums, was a
+development state)."""
 
 CONTENT_VERSION = 1
 """Bytes a build writes for given logs and spec."""

@@ -178,7 +178,7 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(built, 
         proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == status, err[-2000:]
-    assert "Traceback" not in err and "rerun resumes" in err
+    assert "Traceback" not in err and f"riskprep build: {'terminated' if status == 143 else 'interrupted'}; stopped cleanly" in err
     _, alive = psutil.wait_procs(workers, timeout=10)
     assert not alive, f"workers still running: {alive}"
     assert not (tmp_path / name / LOCK).exists()
