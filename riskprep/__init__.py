@@ -3,7 +3,6 @@
 Nothing in this package imports torch. Reading a finished cache needs only numpy, pyarrow and zarr.
 """
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -24,11 +23,9 @@ def _key_numba_cache() -> None:
     base = os.environ.get("NUMBA_CACHE_DIR")
     if not base or Path(base).name.startswith(NUMBA_KEY_PREFIX):
         return
-    root = Path(__file__).resolve().parent
-    digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
-    os.environ["NUMBA_CACHE_DIR"] = str(Path(base) / f"{NUMBA_KEY_PREFIX}{digest.hexdigest()[:12]}")
+    from riskprep.versions import sources_digest
+
+    os.environ["NUMBA_CACHE_DIR"] = str(Path(base) / f"{NUMBA_KEY_PREFIX}{sources_digest()}")
 
 
 _key_numba_cache()

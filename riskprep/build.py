@@ -23,8 +23,10 @@ canonical-log order (scene by scene, in time order), so that shards rarely mix s
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,13 +63,14 @@ from riskprep.store import (
     join,
     manifest_digest,
     sha256_of,
+    shard_files,
     write_bytes_atomic,
     write_json_atomic,
     write_shard,
     write_text_atomic,
     writing,
 )
-from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION
+from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION, sources_digest
 
 
 @dataclass(frozen=True)
@@ -201,11 +204,10 @@ def _labeller(unit: Unit) -> Labeller:
     return _LABELLERS[key]
 
 
-def run_unit(unit: Unit) -> dict[str, Any]:
-    """Compute, write, verify and record one shard; returns its unit record."""
+def compute_unit(unit: Unit) -> tuple[dict[str, np.ndarray], dict[str, list[Any]]]:
+    """Every stored array of one shard's samples (name -> (n, *shape)) and their index fields."""
     labeller = _labeller(unit)
-    spec = labeller.spec
-    arrays = cache_arrays(spec)
+    arrays = cache_arrays(labeller.spec)
     buffers = {name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()}
     meta: dict[str, list[Any]] = {}
     for i, row in enumerate(unit.rows):
@@ -214,13 +216,20 @@ def run_unit(unit: Unit) -> dict[str, Any]:
             buffers[name][i] = value
         for k, v in info.items():
             meta.setdefault(k, []).append(v)
+    return buffers, meta
+
+
+def run_unit(unit: Unit) -> dict[str, Any]:
+    """Compute, write, verify and record one shard; returns its unit record."""
+    buffers, meta = compute_unit(unit)
+    spec = spec_from_dict(unit.spec)
     fs, root = filesystem(unit.cache_url)
     written = write_shard(unit.cache_url, spec, unit.shard, buffers)
     for rel, digest in written.items():  # verify: the files hold exactly the bytes encoded
         if sha256_of(fs, join(root, rel)) != digest:
             raise CacheError(f"{unit.cache_url}: shard {unit.shard} file {rel} does not read back as written")
     record = {"shard": unit.shard, "rows": [unit.start, unit.start + len(unit.rows)], "files": written, "meta": meta,
-              **VERSIONS}
+              "sources": sources_digest(), **VERSIONS}
     with writing(f"{unit.cache_url}: shard {unit.shard} unit record"):
         write_json_atomic(fs, join(root, UNITS, f"{unit.shard}.json"), record)
     return record
@@ -228,6 +237,40 @@ def run_unit(unit: Unit) -> dict[str, Any]:
 
 VERSIONS = {"content_version": CONTENT_VERSION, "extractor_version": EXTRACTOR_VERSION}
 """The versions a unit record and a manifest carry (`riskprep.versions`)."""
+
+
+SOURCES = join(UNITS, "sources.json")
+"""The source digests known to build the recorded units' bytes (`check_sources`)."""
+
+
+def check_sources(fs, root: str, units: list[Unit], done: dict[int, dict[str, Any]], spec: CacheSpec) -> str | None:
+    """After an edit of riskprep's sources, rebuild the first finished unit and the one with the most
+    actors in memory and compare their bytes with the recorded ones, so that a content change without a bump of
+    `CONTENT_VERSION` never resumes into the old bytes. Returns what was checked, None if nothing.
+
+    Raises:
+        CacheError: naming the shard and the arrays whose bytes the edited code changes.
+    """
+    current, path = sources_digest(), join(root, SOURCES)
+    known = set(json.loads(fs.cat_file(path))) if fs.exists(path) else set()
+    known |= {r.get("sources") for r in done.values()}
+    if not done or current in known:
+        return None
+    busiest = max(sorted(done), key=lambda k: sum(done[k]["meta"]["n_actors"]))  # the most actors: the most fields
+    checked = sorted({min(done), busiest})
+    for k in checked:
+        files = shard_files(spec, k, compute_unit(units[k])[0])
+        changed = [rel.split("/")[1] for rel, data in files.items()
+                   if hashlib.sha256(data).hexdigest() != done[k]["files"].get(rel)]
+        if changed:
+            raise CacheError(f"{root}: riskprep's sources changed since this cache was built (sources {current}, "
+                             f"built by {', '.join(sorted(str(s) for s in known))}) and now build other bytes for "
+                             f"shard {k} ({', '.join(changed)}): bump CONTENT_VERSION in riskprep/versions.py "
+                             f"(the build then goes to a new folder), or remove {root} and rebuild")
+    with writing(f"{root}: {SOURCES}"):
+        write_json_atomic(fs, path, sorted(s for s in known | {current} if s))
+    return f"sources changed since this cache was built: shards {', '.join(map(str, checked))} rebuilt in memory " \
+           "give the recorded bytes; resuming"
 
 
 def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
@@ -278,6 +321,11 @@ def _ensure_logs(req: BuildRequest) -> Path:
         if meta.get("dataroot") != want or meta.get("version") != req.version:
             raise CacheError(f"{logs_dir}: logs come from {meta.get('dataroot')} {meta.get('version')}, "
                              f"not {want} {req.version}; pass another --logs folder")
+        if meta.get("extractor_sources") != sources_digest("sources"):
+            print(f"riskprep build: warning: {logs_dir} was extracted by other extractor sources "
+                  f"({meta.get('extractor_sources')}, now {sources_digest('sources')}); if the edit changes what the "
+                  f"extractor writes, bump EXTRACTOR_VERSION in riskprep/versions.py, or extract again: riskprep "
+                  f"extract --dataroot {req.dataroot} --version {req.version} --out {logs_dir}", file=sys.stderr)
     return logs_dir
 
 
@@ -357,15 +405,19 @@ def build_cache(req: BuildRequest) -> BuildSummary:
         rows = np.concatenate([by_split[s] for s in req.splits]).astype(np.int64)
         if len(rows) == 0:
             raise CacheError(f"{logs_dir}: no samples in splits {', '.join(req.splits)}")
-        with writing(f"{cache_url}: manifest, codebook and array metadata"):
-            if fs.exists(join(root, MANIFEST)):
-                fs.rm(join(root, MANIFEST))  # the cache is being (re)built: not readable until the end
+        with writing(f"{cache_url}: codebook and array metadata"):
             codebook = _codebook(req, fs, root, logs, spec)
             create_arrays(cache_url, spec, len(rows))
         s = spec.store.shard_size
         units = [Unit(k, k * s, tuple(int(r) for r in rows[k * s:(k + 1) * s]), cache_url, str(logs_dir),
                       spec.to_dict(), dumps_codebook(codebook)) for k in range((len(rows) + s - 1) // s)]
         done = {u.shard: rec for u in units if (rec := _finished(fs, root, u)) is not None}
+        checked = check_sources(fs, root, units, done, spec)
+        if checked and req.progress:
+            print(checked)
+        with writing(f"{cache_url}: manifest"):
+            if fs.exists(join(root, MANIFEST)):
+                fs.rm(join(root, MANIFEST))  # the cache is being (re)built: not readable until the end
         todo = [u for u in units if u.shard not in done]
         t_units = time.perf_counter()
         with tqdm(total=len(rows), initial=sum(len(u.rows) for u in units if u.shard in done), unit="sample",
@@ -408,6 +460,7 @@ def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split
     manifest = {
         "schema_version": SCHEMA_VERSION,
         **VERSIONS,
+        "sources_digest": sources_digest(),
         "riskprep_version": riskprep.__version__,
         "zarr_version": zarr.__version__,
         "numpy_version": np.__version__,

@@ -162,15 +162,19 @@ def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, 
     the bytes written. The arrays' zarr metadata must exist (`create_arrays`)."""
     fs, root = filesystem(cache_url)
     digests = {}
-    for name, buf in buffers.items():
-        rel = shard_file(name, buf.ndim, shard)
-        data = encode_shard(buf, spec.store.shard_size, spec.store.zstd_level)
+    for rel, data in shard_files(spec, shard, buffers).items():
         with writing(f"{cache_url}: shard {shard} file {rel}"):
             fs.makedirs(posixpath.dirname(join(root, rel)), exist_ok=True)
             with fs.open(join(root, rel), "wb") as f:
                 f.write(data)
         digests[rel] = hashlib.sha256(data).hexdigest()
     return digests
+
+
+def shard_files(spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> dict[str, bytes]:
+    """The shard file of every array: relative path -> bytes (`encode_shard`)."""
+    return {shard_file(name, buf.ndim, shard): encode_shard(buf, spec.store.shard_size, spec.store.zstd_level)
+            for name, buf in buffers.items()}
 
 
 @contextmanager

@@ -18,6 +18,11 @@ reader what changed. A missed bump is caught instead by the golden test
 every table of the real mini logs, per version, and fails when the bytes change while the version
 stays.
 
+Which code built a cache is recorded too (`sources_digest`, in every unit record and the manifest):
+a resume after any edit of the sources first rebuilds two finished units in memory (the first, the busiest) and refuses
+when their bytes differ, so a forgotten bump is caught at build time as well, not only by the
+golden test.
+
 The cache key ``hash12`` (`cache_key`) covers the spec, `SCHEMA_VERSION`, `CONTENT_VERSION` and
 `EXTRACTOR_VERSION`: a build after a content change goes to a new folder instead of resuming into
 the old bytes, and the old cache stays readable (its manifest records the versions it was built
@@ -26,8 +31,10 @@ with; `riskprep.store.RiskCache.stale` says whether they are the current ones).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+from pathlib import Path
 
 SCHEMA_VERSION = 3
 """Cache layout; 3: a crc32c per chunk, a self-checking manifest (2, zstd frame checksums, was a
@@ -49,3 +56,15 @@ def cache_key(spec_hash: str, content_version: int = CONTENT_VERSION,
     payload = json.dumps({"spec_hash": spec_hash, "content_version": content_version,
                           "extractor_version": extractor_version}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+@functools.cache
+def sources_digest(folder: str = "") -> str:
+    """First 12 hex digits of the sha256 of riskprep's Python sources (those under ``folder``, e.g.
+    ``"sources"``, when given): which code built a unit or extracted logs. Not part of any key: a
+    resume after a change of it rebuilds a sample of units to check the bytes (`riskprep.build`)."""
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted((root / folder).rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:12]

@@ -29,7 +29,7 @@ from riskprep.store import MANIFEST_DIGEST, manifest_digest
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, cache_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from conftest import build_request  # noqa: E402
+from conftest import build_request, shard_digests  # noqa: E402
 
 GOLDEN = Path(__file__).resolve().parent / "golden" / "content.json"
 RECORD = "NUMBA_CACHE_DIR=.cache/numba .venv/bin/python tests/test_content_version.py"
@@ -86,6 +86,35 @@ def test_a_resume_over_units_of_another_content_version_refuses(built, spec4, to
     message = str(err.value)
     assert f"shard 7 was built by content version {CONTENT_VERSION - 1}" in message
     assert f"this riskprep is {CONTENT_VERSION}" in message and "rerun riskprep build" in message
+
+
+def test_a_resume_after_a_source_edit_checks_two_units_and_refuses_other_bytes(built, spec4, toy_logs_dir, tmp_path,
+                                                                               monkeypatch):
+    """An edit without a CONTENT_VERSION bump: the same bytes resume, other bytes are refused."""
+    import riskprep.build as build
+
+    name = Path(built.cache).name
+    shutil.copytree(built.cache, tmp_path / name)
+    original = json.loads((tmp_path / name / "units" / "0.json").read_text())["sources"]
+    monkeypatch.setattr(build, "sources_digest", lambda folder="": "refactor0000")  # an edit that keeps the bytes
+    resumed = build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
+    assert resumed.skipped == 21 and shard_digests(resumed.cache) == shard_digests(built.cache)
+    assert json.loads((tmp_path / name / "units" / "sources.json").read_text()) == sorted([original, "refactor0000"])
+    assert RiskCache(resumed.cache).manifest["sources_digest"] == "refactor0000"
+    compute = build.compute_sample
+
+    def edited(labeller, row):  # an edit of the occupancy raster, without a bump
+        arrays, meta = compute(labeller, row)
+        return {**arrays, "occ": 1 - arrays["occ"]}, meta
+
+    monkeypatch.setattr(build, "sources_digest", lambda folder="": "fieldsedit00")
+    monkeypatch.setattr(build, "compute_sample", edited)
+    with pytest.raises(CacheError) as err:
+        build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
+    message = str(err.value)
+    assert "sources changed since this cache was built (sources fieldsedit00" in message
+    assert "other bytes for shard 0 (occ)" in message and "bump CONTENT_VERSION in riskprep/versions.py" in message
+    assert shard_digests(str(tmp_path / name)) == shard_digests(built.cache)  # nothing overwritten
 
 
 def test_logs_of_another_extractor_version_are_refused_with_the_command(toy_logs_dir, tmp_path):

@@ -40,6 +40,7 @@ from tqdm import tqdm
 from riskprep.errors import DatarootError
 from riskprep.sources.base import CATEGORY_GROUPS, ExtractSummary, Skip, is_unit_quaternion, write_logs
 from riskprep.spec import LINE_LAYERS, POLYGON_LAYERS
+from riskprep.versions import sources_digest
 
 REQUIRED_TABLES = (
     "attribute",
@@ -188,6 +189,7 @@ class NuScenesSource:
             "dataroot": str(self.dataroot.resolve()),
             "version": self.version,
             "devkit_version": _devkit_version(nuscenes),
+            "extractor_sources": sources_digest("sources"),
             "counts": counts,
             "skip_counts": summary.skip_counts(),
             "skips": [s.__dict__ for s in skips],
