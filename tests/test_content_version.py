@@ -208,3 +208,21 @@ def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
     grid = copy / "riskprep" / "raster" / "grid.py"
     grid.write_text(grid.read_text() + "\n# an edit to a helper that kernels in other files inline\n")
     assert keyed() != before
+
+
+def test_logs_from_other_extractor_sources_warn_with_the_extract_command(spec4, toy_logs_dir, tmp_path, capsys):
+    from riskprep.build import BuildRequest, _ensure_logs
+    from riskprep.versions import sources_digest
+
+    copy = tmp_path / "logs"
+    shutil.copytree(toy_logs_dir, copy)
+    dataroot = tmp_path / "dataroot"
+    meta = json.loads((copy / "logs.json").read_text())
+    req = BuildRequest(spec_path=spec4, dataroot=dataroot, version="toy", out=str(tmp_path), logs=copy, progress=False)
+    for sources, warned in ((sources_digest("sources"), False), ("0ld50urce5", True)):
+        (copy / "logs.json").write_text(json.dumps({**meta, "dataroot": str(dataroot.resolve()), "version": "toy",
+                                                    "extractor_sources": sources}))
+        assert _ensure_logs(req) == copy
+        err = capsys.readouterr().err
+        assert ("was extracted by other extractor sources (0ld50urce5" in err) == warned, err
+        assert (f"riskprep extract --dataroot {dataroot} --version toy --out {copy}" in err) == warned
