@@ -563,11 +563,13 @@ def _read_resolved(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
     resolved = path.resolve()
     if resolved in seen:
         raise SpecError(f"{path}: inherit cycle through {' -> '.join(map(str, seen))}")
-    with open(path, "rb") as f:
-        try:
+    try:
+        with open(path, "rb") as f:
             data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as exc:
-            raise SpecError(f"{path}: not valid TOML: {exc}") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SpecError(f"{path}: not valid TOML: {exc}") from None
+    except IsADirectoryError:
+        raise SpecError(f"{path}: a folder, not a spec file") from None
     base = data.pop("inherit", None)
     if base is None:
         return data

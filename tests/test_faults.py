@@ -50,8 +50,10 @@ def _one_error_line(proc: subprocess.CompletedProcess, *needles: str) -> str:
 
 
 def _mount_tmpfs(path: Path, size: str, *options: str) -> bool:
-    """Mount a tmpfs of ``size`` at ``path``; False where this user may not mount."""
+    """Mount a tmpfs of ``size`` at ``path``; False where this user may not mount (or has no mount)."""
     path.mkdir(parents=True, exist_ok=True)
+    if shutil.which("mount") is None:
+        return False
     opts = ",".join((f"size={size}", *options))
     return subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True).returncode == 0
 
@@ -126,12 +128,17 @@ def test_disk_full_names_the_shard_records_nothing_partial_and_a_rerun_resumes(b
 def test_read_only_or_unusable_output_root_is_one_line(spec4, toy_logs_dir, tmp_path):
     ro = tmp_path / "ro"
     with _tmpfs(ro, "1m", "ro") as mounted:
-        if not mounted:
-            ro.mkdir(exist_ok=True)
+        if mounted:
+            reason = "Read-only file system"
+        elif os.geteuid() != 0:
             ro.chmod(0o555)
+            reason = "Permission denied"
+        else:  # root without mount rights: permissions do not stop root, a regular file in the path does
+            ro.rmdir()
+            ro.write_text("not a folder")
+            reason = "Not a directory"
         proc = _cli(RISKPREP, "build", "--spec", str(spec4), "--logs", str(toy_logs_dir), "--out", str(ro / "out"),
                     "--no-progress")
-        reason = "Read-only file system" if mounted else "Permission denied"
         _one_error_line(proc, f"output root {ro / 'out'}", reason)
         with pytest.raises(LogsError, match=f"{ro / 'logs'}: could not write the canonical logs .*{reason}"):
             write_toy_logs(ro / "logs", default_scenes())  # what `riskprep extract` writes, through write_logs

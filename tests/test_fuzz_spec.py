@@ -158,3 +158,12 @@ def test_plain_data_is_checked_like_a_file():
     data = _mutate(RESOLVED, "motion.pedestrian.amplitude", -0.8)
     with pytest.raises(SpecError, match=r"^manifest\.json: motion\.pedestrian\.amplitude must be >= 0"):
         spec_from_dict(data, "manifest.json")
+
+
+def test_a_folder_or_binary_garbage_as_spec_is_a_spec_error(tmp_path):
+    with pytest.raises(SpecError, match=f"{tmp_path}: a folder, not a spec file"):
+        load_spec(tmp_path)
+    garbage = tmp_path / "garbage.toml"
+    garbage.write_bytes(bytes(range(256)))
+    with pytest.raises(SpecError, match="garbage.toml: not valid TOML"):
+        load_spec(garbage)
