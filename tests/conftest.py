@@ -8,13 +8,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL_MINI = Path(os.environ.get("RISKWORLD_REAL_MINI", ROOT.parent / "shared" / "data" / "nuscenes_mini_real"))
+REAL_MINI = Path(os.environ.get("RISKWORLD_REAL_MINI", ROOT / "tests" / "data" / "nuscenes_mini_real"))
+"""Real nuScenes v1.0-mini scenes (its README says what is exact); ``RISKWORLD_REAL_MINI`` overrides."""
 SPECS = ROOT / "cache_specs"
 
 
 @pytest.fixture(scope="session")
 def real_mini() -> Path:
-    """The real v1.0-mini dataroot (mini_train scenes); present here and in CI."""
+    """The real v1.0-mini dataroot (mini_train scenes), in the repository."""
     assert (REAL_MINI / "v1.0-mini" / "scene.json").exists(), f"real mini dataroot missing at {REAL_MINI}"
     return REAL_MINI
 
