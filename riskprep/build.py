@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -380,11 +381,18 @@ def _run(units: list[Unit], req: BuildRequest, progress: tqdm) -> list[dict[str,
     if req.backend != "loky":
         raise InputError(f"backend must be loky or dask, got {req.backend!r}")
     records = []
-    parallel = Parallel(n_jobs=req.workers, backend="loky", return_as="generator_unordered")
-    for record in parallel(delayed(run_unit)(u) for u in units):
-        records.append(record)
-        progress.update(record["rows"][1] - record["rows"][0])
+    with parallel_config(backend="loky", initializer=_ignore_sigint):
+        parallel = Parallel(n_jobs=req.workers, return_as="generator_unordered")
+        for record in parallel(delayed(run_unit)(u) for u in units):
+            records.append(record)
+            progress.update(record["rows"][1] - record["rows"][0])
     return records
+
+
+def _ignore_sigint() -> None:
+    """Loky worker initializer: Ctrl-C (SIGINT to the whole process group) is the main process's to
+    handle (it stops the workers), so that no worker prints a KeyboardInterrupt traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def build_cache(req: BuildRequest) -> BuildSummary:
