@@ -1,4 +1,4 @@
-"""DRF channel composition and normalization N (paper sec. III-B, DESIGN section 5).
+"""DRF channel composition and normalization N (paper sec. III-B, the README's DRF channels section).
 
 Per history frame tau, in the *current* sample's planning frame:
 

@@ -1,4 +1,4 @@
-"""Planning labels and world-model targets of one sample (DESIGN section 6), planning frame.
+"""Planning labels and world-model targets of one sample (`riskprep.schema`), planning frame.
 
 - ``ego_hist`` (T_h, 6): lidar-origin x, y, cos/sin of the vehicle heading, vx, vy from pose
   differences (past only). History frames before the scene start are extrapolated backward at the
@@ -143,7 +143,7 @@ class Labeller:
         self.rasterizer = rasterizer or FieldRasterizer(logs, spec)
 
     def label(self, ctx: SampleContext) -> dict[str, np.ndarray]:
-        """Every label and target of DESIGN section 6 for the sample of ``ctx``."""
+        """Every label and target of `riskprep.schema` for the sample of ``ctx``."""
         logs, spec, row, frame = self.logs, self.spec, ctx.row, ctx.frame
         t_n = spec.time.future
         fut = ego_future(logs, row, frame, t_n)
@@ -193,7 +193,7 @@ class Labeller:
 
 
 def label_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec, codebook: Codebook) -> dict[str, np.ndarray]:
-    """Labels and targets of one sample (names of DESIGN section 6), usable without any store.
+    """Labels and targets of one sample (names of `riskprep.schema`), usable without any store.
 
     Raises:
         UnknownSampleError (a KeyError): naming the token if the sample is not in the logs.

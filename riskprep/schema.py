@@ -1,4 +1,4 @@
-"""The per-sample array contract of a risk cache (DESIGN sections 6 and 7).
+"""The per-sample array contract of a risk cache (the README's risk-cache section).
 
 `sample_arrays(spec)` lists every array a cache stores for one sample: its shape (without the
 sample axis), its stored dtype and how to dequantize it. The rasterizer and the labeller produce

@@ -19,7 +19,7 @@ all fields by `_check_ranges`); the ``validate`` methods add the cross-field rul
 `SpecError` naming the file and the dotted key.
 
 Units: metres, seconds, radians, metres per second. Frames and the raster convention are those
-of DESIGN.md section 3 (planning frame = current LIDAR_TOP frame, x right, y forward).
+of the README's Frames section (planning frame = current LIDAR_TOP frame, x right, y forward).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ RISK_CHANNELS = (
     "ttc",
     "aggregate",
 )
-"""Every DRF channel the rasterizer can produce, in canonical order (DESIGN section 5)."""
+"""Every DRF channel the rasterizer can produce, in canonical order (the README's DRF channels section)."""
 
 MAP_LAYERS = (
     "drivable_area",

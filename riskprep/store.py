@@ -1,4 +1,4 @@
-"""The risk cache on disk (DESIGN section 7): zarr v3 shards, parquet index, manifest.
+"""The risk cache on disk (the README's risk-cache section): zarr v3 shards, parquet index, manifest.
 
 ::
 

@@ -1,4 +1,4 @@
-"""World-model targets on the risk grid (paper sec. III-C, DESIGN section 6).
+"""World-model targets on the risk grid (paper sec. III-C, `riskprep.schema`).
 
 For a sample at keyframe t = 0 and its future keyframes t = 1..T, in its planning frame, over the
 dynamic actors (vehicles, pedestrians, cyclists):

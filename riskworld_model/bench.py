@@ -31,7 +31,7 @@ from riskworld_model.config import SIZES, RiskWorldConfig
 from riskworld_model.model import RiskWorld, parameter_counts, synthetic_inputs
 
 K_SCALING_TARGET = 1.05
-"""Largest acceptable latency ratio K = 24 / K = 1 (DESIGN section 9)."""
+"""Largest acceptable latency ratio K = 24 / K = 1 (the README's Benchmarks section)."""
 
 
 def device_name(device: torch.device) -> str:

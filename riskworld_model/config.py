@@ -12,7 +12,7 @@
   their values; the defaults are starting points, to be tuned (if at all) on a held-out part of the
   train split, never on val. ``make repro`` uses them untuned (`riskworld_model.repro`).
 
-Grids (all in the planning frame, x right, y forward, metres; DESIGN section 3):
+Grids (all in the planning frame, x right, y forward, metres; the README's Frames section):
 
 * the **risk grid** ``H x W`` of ``risk_hist``, ``map_layers`` and the targets;
 * the **token grid** of RiskExpert, the risk extent at stride ``token_stride = 2**(len(encoder_widths)-1)``;

@@ -1,7 +1,7 @@
 """PNG figures of an evaluation (paper Fig. 2), drawn with matplotlib (Agg) in the planning frame.
 
-Every panel shows the planning frame of its sample (x right, y forward, forward up; DESIGN
-section 3) with the ego footprint at the lidar origin:
+Every panel shows the planning frame of its sample (x right, y forward, forward up; the README's
+Frames section) with the ego footprint at the lidar origin:
 
 * ``risk_<token>.png``: the current-frame DRF channels and map layers of one sample
   (`riskprep.render.render_channels`);

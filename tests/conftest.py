@@ -111,6 +111,12 @@ def build_request(spec, logs, out, **kw):
     return BuildRequest(spec_path=spec, dataroot=None, version="toy", out=str(out), logs=logs, progress=False, **kw)
 
 
+def hostile_pickle(marker: Path) -> bytes:
+    """Protocol-0 pickle bytes, written by hand (no pickle module), that would run
+    ``touch marker`` through os.system if anything ever unpickled them."""
+    return b"cos\nsystem\n(S'touch " + str(marker).encode() + b"'\ntR."
+
+
 def shard_digests(cache_dir: str) -> dict[str, str]:
     """Relative shard path -> sha256, from a finished cache's manifest."""
     import json

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from conftest import ROOT, build_request, shard_digests
+from conftest import ROOT, build_request, hostile_pickle, shard_digests
 from toylogs import default_scenes, write_toy_logs
 
 from riskprep import RiskCache
@@ -333,8 +333,8 @@ def test_broken_checkpoints_are_named_and_nothing_is_executed(tiny_ckpt, toy_cac
     with pytest.raises(CheckpointError, match="truncated.pt: not a readable RiskWorld checkpoint"):
         load_model(truncated)
     marker = tmp_path / "pwned"
-    hostile = tmp_path / "hostile.pt"  # a protocol-0 pickle that would call os.system when unpickled
-    hostile.write_bytes(b"cos\nsystem\n(S'touch " + str(marker).encode() + b"'\ntR.")
+    hostile = tmp_path / "hostile.pt"
+    hostile.write_bytes(hostile_pickle(marker))
     with pytest.raises(CheckpointError, match="hostile.pt: not a readable RiskWorld checkpoint"):
         load_model(hostile)
     proc = _cli(RISKWORLD, "eval", "--cache", toy_cache, "--ckpt", str(hostile), "--no-ablations")

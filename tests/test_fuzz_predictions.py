@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import pickle
 import re
 
 import numpy as np
@@ -18,6 +17,8 @@ from hypothesis import strategies as st
 from riskprep.errors import PredictionError
 from riskprep.evaluate import evaluate_predictions, load_eval_set, sample_scores, score, write_predictions
 from riskprep.store import RiskCache
+
+from conftest import hostile_pickle
 
 PROTOCOLS = ("vad", "sparsedrive", "uniad")
 GHOSTS = [f"ghost-s{k:03d}" for k in range(20)]  # tokens of no cache at all
@@ -198,13 +199,8 @@ def test_damaged_bytes_give_a_prediction_error_or_a_result(world, data):
 
 def test_files_that_are_not_parquet(world):
     marker = world["dir"] / "unpickled"
-
-    class Trap:
-        def __reduce__(self):
-            return open, (str(marker), "w")  # loading this pickle would create the marker file
-
     cases = {"empty.parquet": b"", "random.parquet": np.random.default_rng(1).bytes(4096),
-             "pickle.parquet": pickle.dumps(Trap()), "text.parquet": b"sample_token,traj\na,1\n"}
+             "pickle.parquet": hostile_pickle(marker), "text.parquet": b"sample_token,traj\na,1\n"}
     for name, raw in cases.items():
         (world["dir"] / name).write_bytes(raw)
         with pytest.raises(PredictionError, match="empty file" if not raw else "not a readable parquet file"):
