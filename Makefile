@@ -40,10 +40,10 @@ CACHE = $(OUT)/$$($(VENV)/bin/riskprep spec $(SPEC) --dirname)
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test demo synth extract cache train eval bench repro clean
+.PHONY: help install lint test test-fast demo synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | test | synth | extract | cache | train | eval | bench | repro | install | clean   (see README.md)"
+	@echo "make demo | test | test-fast | lint | synth | extract | cache | train | eval | bench | repro | install | clean   (see README.md)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -53,6 +53,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 install: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check .
 
 test: $(STAMP)
 	$(PY) -m pytest -q

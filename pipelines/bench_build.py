@@ -19,7 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--scenes", type=int, default=16)
     p.add_argument("--density", type=float, default=1.0)
     p.add_argument("--blocks", default="3x3")
@@ -41,22 +43,56 @@ def main() -> None:
         ext = NuScenesSource(root, "v1.0-trainval").extract(logs, progress=False)
         extract_s = time.perf_counter() - t0
         n = ext.counts["samples"]
-        print(json.dumps({"bench": "extract", "samples": n, "seconds": round(extract_s, 2),
-                          "samples_per_s": round(n / extract_s, 1)}))
+        print(
+            json.dumps(
+                {
+                    "bench": "extract",
+                    "samples": n,
+                    "seconds": round(extract_s, 2),
+                    "samples_per_s": round(n / extract_s, 1),
+                }
+            )
+        )
         t0 = time.perf_counter()
-        summary = build_cache(BuildRequest(spec_path=args.spec, dataroot=root, version="v1.0-trainval",
-                                           out=str(work / "caches"), logs=logs, workers=args.workers, progress=False))
+        summary = build_cache(
+            BuildRequest(
+                spec_path=args.spec,
+                dataroot=root,
+                version="v1.0-trainval",
+                out=str(work / "caches"),
+                logs=logs,
+                workers=args.workers,
+                progress=False,
+            )
+        )
         build_s = time.perf_counter() - t0
         built = summary.samples * summary.built / summary.shards
-        print(json.dumps({"bench": "build", "samples": summary.samples, "workers": args.workers,
-                          "seconds": round(build_s, 2), "samples_per_s": round(summary.samples / build_s, 1),
-                          "work_units_seconds": round(summary.unit_seconds, 2),
-                          "work_units_samples_per_s": round(built / summary.unit_seconds, 1),
-                          "target_samples_per_s": 100, "cache": summary.cache if args.keep else None}))
+        print(
+            json.dumps(
+                {
+                    "bench": "build",
+                    "samples": summary.samples,
+                    "workers": args.workers,
+                    "seconds": round(build_s, 2),
+                    "samples_per_s": round(summary.samples / build_s, 1),
+                    "work_units_seconds": round(summary.unit_seconds, 2),
+                    "work_units_samples_per_s": round(built / summary.unit_seconds, 1),
+                    "target_samples_per_s": 100,
+                    "cache": summary.cache if args.keep else None,
+                }
+            )
+        )
         report = inspect_cache(summary.cache)
-        print(json.dumps({"bench": "cache_size", "bytes_per_sample": report["bytes_per_sample"],
-                          "target_bytes_per_sample": 150_000,
-                          "per_array": {k: v["bytes_per_sample"] for k, v in report["arrays"].items()}}))
+        print(
+            json.dumps(
+                {
+                    "bench": "cache_size",
+                    "bytes_per_sample": report["bytes_per_sample"],
+                    "target_bytes_per_sample": 150_000,
+                    "per_array": {k: v["bytes_per_sample"] for k, v in report["arrays"].items()},
+                }
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -37,7 +37,9 @@ print(json.dumps({"wall_s": time.perf_counter() - t0, "counts": s.counts, "peak_
 
 
 def _child(code: str, *args: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code, *args], check=True, capture_output=True, text=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -55,19 +57,46 @@ def main() -> None:
         work = args.workdir or Path(tmp)
         root, version = work / "synth", "v1.0-trainval"
         t0 = time.perf_counter()
-        summary = write_dataroot(root, SynthConfig(scenes=args.scenes, density=args.density, blocks=blocks))
+        summary = write_dataroot(
+            root, SynthConfig(scenes=args.scenes, density=args.density, blocks=blocks)
+        )
         synth_s = time.perf_counter() - t0
-        print(json.dumps({"bench": "synth", "scenes": args.scenes, "density": args.density, "blocks": args.blocks,
-                          "seconds": round(synth_s, 3), "summary": summary}))
+        print(
+            json.dumps(
+                {
+                    "bench": "synth",
+                    "scenes": args.scenes,
+                    "density": args.density,
+                    "blocks": args.blocks,
+                    "seconds": round(synth_s, 3),
+                    "summary": summary,
+                }
+            )
+        )
         load = _child(DEVKIT_LOAD, str(root), version)
-        print(json.dumps({"bench": "devkit_table_load", **{k: round(v, 3) if isinstance(v, float) else v
-                                                             for k, v in load.items()}}))
+        print(
+            json.dumps(
+                {
+                    "bench": "devkit_table_load",
+                    **{k: round(v, 3) if isinstance(v, float) else v for k, v in load.items()},
+                }
+            )
+        )
         ext = _child(EXTRACT, str(root), version, str(work / "logs"))
         samples = ext["counts"]["samples"]
-        print(json.dumps({"bench": "extract", "seconds": round(ext["wall_s"], 3), "samples": samples,
-                          "boxes": ext["counts"]["boxes"], "samples_per_s": round(samples / ext["wall_s"], 1),
-                          "peak_rss_mb": round(ext["peak_rss_mb"], 1),
-                          "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2)}))
+        print(
+            json.dumps(
+                {
+                    "bench": "extract",
+                    "seconds": round(ext["wall_s"], 3),
+                    "samples": samples,
+                    "boxes": ext["counts"]["boxes"],
+                    "samples_per_s": round(samples / ext["wall_s"], 1),
+                    "peak_rss_mb": round(ext["peak_rss_mb"], 1),
+                    "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2),
+                }
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -31,7 +31,9 @@ def _time(labeller, rows, contexts) -> float:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--scenes", type=int, default=6)
     p.add_argument("--density", type=float, default=1.0)
     p.add_argument("--samples", type=int, default=120)
@@ -57,13 +59,27 @@ def main() -> None:
         fr = FieldRasterizer(logs, spec)
         contexts = {r: fr.context(r) for r in rows}
         without = replace(spec, channels=replace(spec.channels, risk_future=()))
-        t_plain = _time(Labeller(logs, without, codebook, FieldRasterizer(logs, without)), rows, contexts)
+        t_plain = _time(
+            Labeller(logs, without, codebook, FieldRasterizer(logs, without)), rows, contexts
+        )
         t_full = _time(Labeller(logs, spec, codebook, fr), rows, contexts)
-        base = {"samples": len(rows), "target_ms": 3.0, "grid": [spec.grid.height, spec.grid.width],
-                "candidates": spec.candidates.count}
+        base = {
+            "samples": len(rows),
+            "target_ms": 3.0,
+            "grid": [spec.grid.height, spec.grid.width],
+            "candidates": spec.candidates.count,
+        }
         print(json.dumps({"bench": "labels", "ms_per_sample": round(t_plain * 1e3, 3), **base}))
-        print(json.dumps({"bench": "labels_with_risk_fut", "ms_per_sample": round(t_full * 1e3, 3),
-                          "risk_future_channels": list(spec.channels.risk_future), **base}))
+        print(
+            json.dumps(
+                {
+                    "bench": "labels_with_risk_fut",
+                    "ms_per_sample": round(t_full * 1e3, 3),
+                    "risk_future_channels": list(spec.channels.risk_future),
+                    **base,
+                }
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -31,16 +31,21 @@ def _time_loader(dataset, workers: int, batch: int) -> dict:
     from riskworld_model.data import collate
 
     t0 = time.perf_counter()
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch, num_workers=workers, collate_fn=collate,
-                                         persistent_workers=False)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch, num_workers=workers, collate_fn=collate, persistent_workers=False
+    )
     first, n = None, 0
     for b in loader:
         if first is None:
             first = time.perf_counter() - t0
         n += len(b)
     total = time.perf_counter() - t0
-    return {"samples": n, "first_batch_s": round(first, 3), "samples_per_s": round(n / total, 1),
-            "samples_per_s_after_first": round((n - len(b)) / max(total - first, 1e-9), 1)}
+    return {
+        "samples": n,
+        "first_batch_s": round(first, 3),
+        "samples_per_s": round(n / total, 1),
+        "samples_per_s_after_first": round((n - len(b)) / max(total - first, 1e-9), 1),
+    }
 
 
 def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
@@ -54,8 +59,11 @@ def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
     for name in cache.arrays:
         for shard in range(-(-len(cache) // cache.spec.store.shard_size)):
             data = Path(cache.reader.path(name, shard)).read_bytes()
-            chunks += [memoryview(data)[int(o):int(o + n) - 4] for o, n in cache.reader.shard_index(name, shard)
-                       if o != EMPTY]
+            chunks += [
+                memoryview(data)[int(o) : int(o + n) - 4]
+                for o, n in cache.reader.shard_index(name, shard)
+                if o != EMPTY
+            ]
     read, crc = [], []
     for _ in range(repeats):
         ds = RiskCacheDataset(cache_url)
@@ -67,33 +75,65 @@ def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
         for c in chunks:
             crc32c(c)
         crc.append(time.perf_counter() - t0)
-    return {"bench": "read_checksum", "samples": len(cache), "chunks": len(chunks), "read_s": round(min(read), 4),
-            "crc_s": round(min(crc), 4), "ratio": round(min(read) / (min(read) - min(crc)), 4),
-            "target_ratio": 1.05}
+    return {
+        "bench": "read_checksum",
+        "samples": len(cache),
+        "chunks": len(chunks),
+        "read_s": round(min(read), 4),
+        "crc_s": round(min(crc), 4),
+        "ratio": round(min(read) / (min(read) - min(crc)), 4),
+        "target_ratio": 1.05,
+    }
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--cache", help="an existing cache (default: build one)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--batch", type=int, default=16)
-    p.add_argument("--repeats", type=int, default=3, help="passes per setting; the median is reported")
+    p.add_argument(
+        "--repeats", type=int, default=3, help="passes per setting; the median is reported"
+    )
     args = p.parse_args()
     from riskworld_model.data import RiskCacheDataset, StreamingRiskDataset
 
     with tempfile.TemporaryDirectory() as tmp:
         cache = args.cache
         if cache is None:
-            out = subprocess.run([sys.executable, str(ROOT / "pipelines" / "bench_build.py"), "--keep", tmp],
-                                 check=True, capture_output=True, text=True)
+            out = subprocess.run(
+                [sys.executable, str(ROOT / "pipelines" / "bench_build.py"), "--keep", tmp],
+                check=True,
+                capture_output=True,
+                text=True,
+            )
             cache = next(json.loads(l) for l in out.stdout.splitlines() if '"build"' in l)["cache"]
         for fields_name, fields in (("network_inputs", INPUTS), ("all_arrays", None)):
-            for name, kind in (("map_style", RiskCacheDataset), ("streaming", StreamingRiskDataset)):
-                runs = [_time_loader(kind(cache, fields=fields), args.workers, args.batch) for _ in range(args.repeats)]
-                best = sorted(runs, key=lambda r: r["samples_per_s"])[len(runs) // 2]  # the median pass
-                print(json.dumps({"bench": f"loader_{name}", "fields": fields_name, "workers": args.workers,
-                                  "batch": args.batch, **best, "target_samples_per_s": 1000,
-                                  "target_first_batch_s": 2.0}))
+            for name, kind in (
+                ("map_style", RiskCacheDataset),
+                ("streaming", StreamingRiskDataset),
+            ):
+                runs = [
+                    _time_loader(kind(cache, fields=fields), args.workers, args.batch)
+                    for _ in range(args.repeats)
+                ]
+                best = sorted(runs, key=lambda r: r["samples_per_s"])[
+                    len(runs) // 2
+                ]  # the median pass
+                print(
+                    json.dumps(
+                        {
+                            "bench": f"loader_{name}",
+                            "fields": fields_name,
+                            "workers": args.workers,
+                            "batch": args.batch,
+                            **best,
+                            "target_samples_per_s": 1000,
+                            "target_first_batch_s": 2.0,
+                        }
+                    )
+                )
         print(json.dumps(_checksum_cost(cache)))
 
 

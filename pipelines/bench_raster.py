@@ -46,10 +46,20 @@ print(t1 - t0, t2 - t1, t3 - t2)
 
 def _first_call(logs: Path, spec: Path, cache: str) -> dict:
     env = {**os.environ, "NUMBA_CACHE_DIR": cache}
-    out = subprocess.run([sys.executable, "-c", FIRST_CALL, str(logs), str(spec)], env=env, check=True,
-                         capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", FIRST_CALL, str(logs), str(spec)],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     imp, index, first = (float(v) for v in out.stdout.split())
-    return {"import_s": round(imp, 3), "map_index_s": round(index, 3), "first_sample_s": round(first, 3)}
+    return {
+        "import_s": round(imp, 3),
+        "map_index_s": round(index, 3),
+        "first_sample_s": round(first, 3),
+    }
 
 
 def _median_of(repeats: int, fn) -> float:
@@ -72,7 +82,9 @@ def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
     nmap.get_map_mask(patch, angle, layers, canvas_size=(grid.height, grid.width))
 
     corners = box_corners_xy(actors.xy, actors.length, actors.width, actors.yaw)
-    px = np.stack([(corners[..., 0] - grid.x_min) / grid.res, (grid.y_max - corners[..., 1]) / grid.res], -1)
+    px = np.stack(
+        [(corners[..., 0] - grid.x_min) / grid.res, (grid.y_max - corners[..., 1]) / grid.res], -1
+    )
     for g in (0, 1, 2):
         mask = np.zeros((grid.height, grid.width), np.uint8)
         polys = [np.round(p).astype(np.int32) for p, k in zip(px, actors.group) if k == g]
@@ -81,7 +93,9 @@ def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--scenes", type=int, default=6)
     p.add_argument("--density", type=float, default=1.0)
     p.add_argument("--blocks", default="6x4")
@@ -92,7 +106,7 @@ def main() -> None:
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    from riskprep.fields import FieldRasterizer, MapContext, EgoPose, frame_channels
+    from riskprep.fields import EgoPose, FieldRasterizer, MapContext, frame_channels
     from riskprep.sources import open_logs
     from riskprep.sources.nuscenes import NuScenesSource
     from riskprep.spec import MAP_LAYERS, load_spec
@@ -109,39 +123,76 @@ def main() -> None:
         fr = FieldRasterizer(logs, spec)
         rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int)
         fr.sample(int(rows[0]))  # JIT warm-up and map index
-        n_actors = np.mean([len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows])
+        n_actors = np.mean(
+            [len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows]
+        )
         map_vertices = len(fr.map_index(logs.sample_location(0)).packed.xy)
 
         per_sample = _median_of(args.repeats, lambda: [fr.sample(int(r)) for r in rows]) / len(rows)
-        print(json.dumps({"bench": "raster_sample", "ms_per_sample": round(per_sample * 1e3, 3),
-                          "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
-                          "history": spec.time.history, "channels": len(spec.channels.risk),
-                          "grid": [spec.grid.height, spec.grid.width], "actors_per_frame": round(float(n_actors), 1),
-                          "map_vertices": map_vertices, "target_ms_per_frame": 2.0}))
+        print(
+            json.dumps(
+                {
+                    "bench": "raster_sample",
+                    "ms_per_sample": round(per_sample * 1e3, 3),
+                    "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
+                    "history": spec.time.history,
+                    "channels": len(spec.channels.risk),
+                    "grid": [spec.grid.height, spec.grid.width],
+                    "actors_per_frame": round(float(n_actors), 1),
+                    "map_vertices": map_vertices,
+                    "target_ms_per_frame": 2.0,
+                }
+            )
+        )
 
         contexts = []
         for r in rows:
             frame = planning_frame(logs, int(r))
             ego = ego_states(logs, np.array([r]), frame)
-            contexts.append((int(r), frame, actor_states(logs, int(r), frame),
-                             EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])))
+            contexts.append(
+                (
+                    int(r),
+                    frame,
+                    actor_states(logs, int(r), frame),
+                    EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0]),
+                )
+            )
+
         def one_frame() -> None:
             for r, frame, actors, pose in contexts:
                 ctx = MapContext.build(fr.map_raster(r, frame), spec)
                 frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
 
         ours = _median_of(args.repeats, one_frame) / len(contexts)
-        print(json.dumps({"bench": "raster_frame", "ms_per_frame": round(ours * 1e3, 3), "target_ms": 2.0,
-                          "what": "map layers + every channel of one frame, nothing shared"}))
+        print(
+            json.dumps(
+                {
+                    "bench": "raster_frame",
+                    "ms_per_frame": round(ours * 1e3, 3),
+                    "target_ms": 2.0,
+                    "what": "map layers + every channel of one frame, nothing shared",
+                }
+            )
+        )
 
         nmap = NuScenesMap(dataroot=str(root), map_name=logs.sample_location(0))
         devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
         _devkit_frame(nmap, contexts[0][1], fr.grid, contexts[0][2], devkit_layers)
-        devkit = _median_of(args.repeats, lambda: [_devkit_frame(nmap, f, fr.grid, a, devkit_layers)
-                                                     for _, f, a, _ in contexts]) / len(contexts)
-        print(json.dumps({"bench": "devkit_frame", "ms_per_frame": round(devkit * 1e3, 3),
-                          "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
-                          "speedup": round(devkit / ours, 1), "target_speedup": 20}))
+        devkit = _median_of(
+            args.repeats,
+            lambda: [_devkit_frame(nmap, f, fr.grid, a, devkit_layers) for _, f, a, _ in contexts],
+        ) / len(contexts)
+        print(
+            json.dumps(
+                {
+                    "bench": "devkit_frame",
+                    "ms_per_frame": round(devkit * 1e3, 3),
+                    "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
+                    "speedup": round(devkit / ours, 1),
+                    "target_speedup": 20,
+                }
+            )
+        )
 
         with tempfile.TemporaryDirectory() as cache:
             cold = _first_call(logs_dir, args.spec, cache)

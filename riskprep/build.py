@@ -117,16 +117,22 @@ class BuildSummary:
     seconds: float
     bytes: int
     per_split: dict[str, int] = field(default_factory=dict)
-    unit_seconds: float = 0.0  # the parallel stage alone (work units), without start-up and the final writes
+    unit_seconds: float = (
+        0.0  # the parallel stage alone (work units), without start-up and the final writes
+    )
 
     def format(self) -> str:
-        built_samples = self.samples * self.built / max(self.shards, 1)  # shards are equal but the last
+        built_samples = (
+            self.samples * self.built / max(self.shards, 1)
+        )  # shards are equal but the last
         rate = built_samples / max(self.unit_seconds, 1e-9) if self.built else 0.0
-        return (f"cache: {self.cache}\n"
-                f"samples: {self.samples} ({', '.join(f'{k}={v}' for k, v in self.per_split.items())}), "
-                f"shards: {self.shards} (built {self.built}, already done {self.skipped})\n"
-                f"time: {self.seconds:.1f} s ({rate:.1f} samples/s in the work units), size: {self.bytes / 2**20:.1f} MiB "
-                f"({self.bytes / max(self.samples, 1) / 1024:.1f} KiB per sample)")
+        return (
+            f"cache: {self.cache}\n"
+            f"samples: {self.samples} ({', '.join(f'{k}={v}' for k, v in self.per_split.items())}), "
+            f"shards: {self.shards} (built {self.built}, already done {self.skipped})\n"
+            f"time: {self.seconds:.1f} s ({rate:.1f} samples/s in the work units), size: {self.bytes / 2**20:.1f} MiB "
+            f"({self.bytes / max(self.samples, 1) / 1024:.1f} KiB per sample)"
+        )
 
 
 # ------------------------------------------------------------------------------------- one sample
@@ -156,7 +162,10 @@ def compute_sample(labeller: Labeller, row: int) -> tuple[dict[str, np.ndarray],
     """Every stored array of the sample at logs row ``row`` (storage dtypes) and its index fields."""
     ctx = labeller.rasterizer.context(row)
     values = {**labeller.rasterizer.sample(row, ctx), **labeller.label(ctx)}
-    arrays = {name: quantize(values[name], a.dtype, a.scale) for name, a in cache_arrays(labeller.spec).items()}
+    arrays = {
+        name: quantize(values[name], a.dtype, a.scale)
+        for name, a in cache_arrays(labeller.spec).items()
+    }
     logs = labeller.logs
     speed = float(np.hypot(*values["ego_hist"][-1, 4:6]))
     meta = {
@@ -209,7 +218,9 @@ def compute_unit(unit: Unit) -> tuple[dict[str, np.ndarray], dict[str, list[Any]
     """Every stored array of one shard's samples (name -> (n, *shape)) and their index fields."""
     labeller = _labeller(unit)
     arrays = cache_arrays(labeller.spec)
-    buffers = {name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()}
+    buffers = {
+        name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()
+    }
     meta: dict[str, list[Any]] = {}
     for i, row in enumerate(unit.rows):
         values, info = compute_sample(labeller, row)
@@ -228,9 +239,17 @@ def run_unit(unit: Unit) -> dict[str, Any]:
     written = write_shard(unit.cache_url, spec, unit.shard, buffers)
     for rel, digest in written.items():  # verify: the files hold exactly the bytes encoded
         if sha256_of(fs, join(root, rel)) != digest:
-            raise CacheError(f"{unit.cache_url}: shard {unit.shard} file {rel} does not read back as written")
-    record = {"shard": unit.shard, "rows": [unit.start, unit.start + len(unit.rows)], "files": written, "meta": meta,
-              "sources": sources_digest(), **VERSIONS}
+            raise CacheError(
+                f"{unit.cache_url}: shard {unit.shard} file {rel} does not read back as written"
+            )
+    record = {
+        "shard": unit.shard,
+        "rows": [unit.start, unit.start + len(unit.rows)],
+        "files": written,
+        "meta": meta,
+        "sources": sources_digest(),
+        **VERSIONS,
+    }
     with writing(f"{unit.cache_url}: shard {unit.shard} unit record"):
         write_json_atomic(fs, join(root, UNITS, f"{unit.shard}.json"), record)
     return record
@@ -244,7 +263,9 @@ SOURCES = join(UNITS, "sources.json")
 """The source digests known to build the recorded units' bytes (`check_sources`)."""
 
 
-def check_sources(fs, root: str, units: list[Unit], done: dict[int, dict[str, Any]], spec: CacheSpec) -> str | None:
+def check_sources(
+    fs, root: str, units: list[Unit], done: dict[int, dict[str, Any]], spec: CacheSpec
+) -> str | None:
     """After an edit of riskprep's sources, rebuild the first finished unit and the one with the most
     actors in memory and compare their bytes with the recorded ones, so that a content change without a bump of
     `CONTENT_VERSION` never resumes into the old bytes. Returns what was checked, None if nothing.
@@ -257,21 +278,30 @@ def check_sources(fs, root: str, units: list[Unit], done: dict[int, dict[str, An
     known |= {r.get("sources") for r in done.values()}
     if not done or current in known:
         return None
-    busiest = max(sorted(done), key=lambda k: sum(done[k]["meta"]["n_actors"]))  # the most actors: the most fields
+    busiest = max(
+        sorted(done), key=lambda k: sum(done[k]["meta"]["n_actors"])
+    )  # the most actors: the most fields
     checked = sorted({min(done), busiest})
     for k in checked:
         files = shard_files(spec, k, compute_unit(units[k])[0])
-        changed = [rel.split("/")[1] for rel, data in files.items()
-                   if hashlib.sha256(data).hexdigest() != done[k]["files"].get(rel)]
+        changed = [
+            rel.split("/")[1]
+            for rel, data in files.items()
+            if hashlib.sha256(data).hexdigest() != done[k]["files"].get(rel)
+        ]
         if changed:
-            raise CacheError(f"{root}: riskprep's sources changed since this cache was built (sources {current}, "
-                             f"built by {', '.join(sorted(str(s) for s in known))}) and now build other bytes for "
-                             f"shard {k} ({', '.join(changed)}): bump CONTENT_VERSION in riskprep/versions.py "
-                             f"(the build then goes to a new folder), or remove {root} and rebuild")
+            raise CacheError(
+                f"{root}: riskprep's sources changed since this cache was built (sources {current}, "
+                f"built by {', '.join(sorted(str(s) for s in known))}) and now build other bytes for "
+                f"shard {k} ({', '.join(changed)}): bump CONTENT_VERSION in riskprep/versions.py "
+                f"(the build then goes to a new folder), or remove {root} and rebuild"
+            )
     with writing(f"{root}: {SOURCES}"):
         write_json_atomic(fs, path, sorted(s for s in known | {current} if s))
-    return f"sources changed since this cache was built: shards {', '.join(map(str, checked))} rebuilt in memory " \
-           "give the recorded bytes; resuming"
+    return (
+        f"sources changed since this cache was built: shards {', '.join(map(str, checked))} rebuilt in memory "
+        "give the recorded bytes; resuming"
+    )
 
 
 def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
@@ -285,9 +315,11 @@ def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
         return None  # unreadable: the unit is simply redone
     built = {k: record.get(k) for k in VERSIONS}
     if built != VERSIONS:
-        raise CacheError(f"{path}: shard {unit.shard} was built by content version {built['content_version']}, "
-                         f"extractor version {built['extractor_version']}; this riskprep is {VERSIONS['content_version']}, "
-                         f"{VERSIONS['extractor_version']}; rebuild: remove {root} and rerun riskprep build")
+        raise CacheError(
+            f"{path}: shard {unit.shard} was built by content version {built['content_version']}, "
+            f"extractor version {built['extractor_version']}; this riskprep is {VERSIONS['content_version']}, "
+            f"{VERSIONS['extractor_version']}; rebuild: remove {root} and rerun riskprep build"
+        )
     if record.get("rows") != [unit.start, unit.start + len(unit.rows)]:
         return None
     return None if first_bad_file(fs, root, record["files"]) else record
@@ -300,10 +332,14 @@ def _logs_dir(req: BuildRequest) -> Path:
     if req.logs is not None:
         return Path(req.logs)
     if "://" in req.out and not req.out.startswith("file://"):
-        raise CacheError(f"output root {req.out} is remote: give a local --logs folder for the canonical logs")
+        raise CacheError(
+            f"output root {req.out} is remote: give a local --logs folder for the canonical logs"
+        )
     if req.dataroot is None:
         raise CacheError("give a dataroot or an existing canonical logs folder")
-    return Path(req.out.removeprefix("file://")) / "logs" / f"{Path(req.dataroot).name}-{req.version}"
+    return (
+        Path(req.out.removeprefix("file://")) / "logs" / f"{Path(req.dataroot).name}-{req.version}"
+    )
 
 
 def _ensure_logs(req: BuildRequest) -> Path:
@@ -320,13 +356,18 @@ def _ensure_logs(req: BuildRequest) -> Path:
         meta = json.loads((logs_dir / "logs.json").read_text())
         want = str(Path(req.dataroot).resolve())
         if meta.get("dataroot") != want or meta.get("version") != req.version:
-            raise CacheError(f"{logs_dir}: logs come from {meta.get('dataroot')} {meta.get('version')}, "
-                             f"not {want} {req.version}; pass another --logs folder")
+            raise CacheError(
+                f"{logs_dir}: logs come from {meta.get('dataroot')} {meta.get('version')}, "
+                f"not {want} {req.version}; pass another --logs folder"
+            )
         if meta.get("extractor_sources") != sources_digest("sources"):
-            print(f"riskprep build: warning: {logs_dir} was extracted by other extractor sources "
-                  f"({meta.get('extractor_sources')}, now {sources_digest('sources')}); if the edit changes what the "
-                  f"extractor writes, bump EXTRACTOR_VERSION in riskprep/versions.py, or extract again: riskprep "
-                  f"extract --dataroot {req.dataroot} --version {req.version} --out {logs_dir}", file=sys.stderr)
+            print(
+                f"riskprep build: warning: {logs_dir} was extracted by other extractor sources "
+                f"({meta.get('extractor_sources')}, now {sources_digest('sources')}); if the edit changes what the "
+                f"extractor writes, bump EXTRACTOR_VERSION in riskprep/versions.py, or extract again: riskprep "
+                f"extract --dataroot {req.dataroot} --version {req.version} --out {logs_dir}",
+                file=sys.stderr,
+            )
     return logs_dir
 
 
@@ -337,7 +378,9 @@ def _codebook(req: BuildRequest, fs, root: str, logs, spec: CacheSpec) -> Codebo
     if fs.exists(path):
         existing = loads_codebook(fs.cat_file(path).decode(), path)
         if given is not None and existing.hash != given.hash:
-            raise CacheError(f"{path}: the cache was started with codebook {existing.hash[:12]}, not {given.hash[:12]}")
+            raise CacheError(
+                f"{path}: the cache was started with codebook {existing.hash[:12]}, not {given.hash[:12]}"
+            )
         return existing
     codebook = given or fit_codebook(logs, spec)
     write_text_atomic(fs, path, dumps_codebook(codebook))  # a killed build leaves no torn codebook
@@ -351,8 +394,13 @@ def _selected_rows(logs, splits: tuple[str, ...]) -> dict[str, np.ndarray]:
 
 def _git_rev() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                             cwd=Path(riskprep.__file__).resolve().parent)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(riskprep.__file__).resolve().parent,
+        )
         return out.stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -366,8 +414,13 @@ def _run(units: list[Unit], req: BuildRequest, progress: tqdm) -> list[dict[str,
     if req.backend == "dask":
         from dask.distributed import Client, LocalCluster
 
-        cluster = None if req.scheduler else LocalCluster(n_workers=req.workers, threads_per_worker=1,
-                                                         processes=True, dashboard_address=None)
+        cluster = (
+            None
+            if req.scheduler
+            else LocalCluster(
+                n_workers=req.workers, threads_per_worker=1, processes=True, dashboard_address=None
+            )
+        )
         client = Client(req.scheduler or cluster)
         try:
             with parallel_config(backend="dask"):
@@ -417,19 +470,36 @@ def build_cache(req: BuildRequest) -> BuildSummary:
             codebook = _codebook(req, fs, root, logs, spec)
             create_arrays(cache_url, spec, len(rows))
         s = spec.store.shard_size
-        units = [Unit(k, k * s, tuple(int(r) for r in rows[k * s:(k + 1) * s]), cache_url, str(logs_dir),
-                      spec.to_dict(), dumps_codebook(codebook)) for k in range((len(rows) + s - 1) // s)]
+        units = [
+            Unit(
+                k,
+                k * s,
+                tuple(int(r) for r in rows[k * s : (k + 1) * s]),
+                cache_url,
+                str(logs_dir),
+                spec.to_dict(),
+                dumps_codebook(codebook),
+            )
+            for k in range((len(rows) + s - 1) // s)
+        ]
         done = {u.shard: rec for u in units if (rec := _finished(fs, root, u)) is not None}
         checked = check_sources(fs, root, units, done, spec)
         if checked and req.progress:
             print(checked)
         with writing(f"{cache_url}: manifest"):
             if fs.exists(join(root, MANIFEST)):
-                fs.rm(join(root, MANIFEST))  # the cache is being (re)built: not readable until the end
+                fs.rm(
+                    join(root, MANIFEST)
+                )  # the cache is being (re)built: not readable until the end
         todo = [u for u in units if u.shard not in done]
         t_units = time.perf_counter()
-        with tqdm(total=len(rows), initial=sum(len(u.rows) for u in units if u.shard in done), unit="sample",
-                  desc=f"build {spec.cache_dirname}", disable=not req.progress) as bar:
+        with tqdm(
+            total=len(rows),
+            initial=sum(len(u.rows) for u in units if u.shard in done),
+            unit="sample",
+            desc=f"build {spec.cache_dirname}",
+            disable=not req.progress,
+        ) as bar:
             for record in _run(todo, req, bar):
                 done[record["shard"]] = record
         t_units = time.perf_counter() - t_units
@@ -437,12 +507,22 @@ def build_cache(req: BuildRequest) -> BuildSummary:
         with writing(f"{cache_url}: index and manifest"):
             _write_index(fs, root, records)
             total_bytes = sum(fs.size(join(root, rel)) for r in records for rel in r["files"])
-            _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes)
+            _write_manifest(
+                fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes
+            )
     finally:
         lock.release()
-    return BuildSummary(cache=cache_url, samples=len(rows), shards=len(units), built=len(todo),
-                        skipped=len(units) - len(todo), seconds=time.perf_counter() - t0, bytes=total_bytes,
-                        per_split={k: int(len(v)) for k, v in by_split.items()}, unit_seconds=t_units)
+    return BuildSummary(
+        cache=cache_url,
+        samples=len(rows),
+        shards=len(units),
+        built=len(todo),
+        skipped=len(units) - len(todo),
+        seconds=time.perf_counter() - t0,
+        bytes=total_bytes,
+        per_split={k: int(len(v)) for k, v in by_split.items()},
+        unit_seconds=t_units,
+    )
 
 
 def _write_index(fs, root: str, records: list[dict[str, Any]]) -> None:
@@ -459,7 +539,9 @@ def _write_index(fs, root: str, records: list[dict[str, Any]]) -> None:
     write_bytes_atomic(fs, join(root, INDEX), sink.getvalue().to_pybytes())
 
 
-def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes) -> None:
+def _write_manifest(
+    fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes
+) -> None:
     import zarr
 
     arrays = cache_arrays(spec)
@@ -477,19 +559,36 @@ def _write_manifest(fs, root, req, spec, logs, codebook, records, rows, by_split
         "hash12": spec.hash12,
         "spec_hash": spec_hash(spec),
         "spec": spec.to_dict(),
-        "source": {"dataroot": logs.meta.get("dataroot"), "version": logs.meta.get("version"),
-                   "devkit_version": logs.meta.get("devkit_version"), "logs_counts": logs.meta.get("counts")},
+        "source": {
+            "dataroot": logs.meta.get("dataroot"),
+            "version": logs.meta.get("version"),
+            "devkit_version": logs.meta.get("devkit_version"),
+            "logs_counts": logs.meta.get("counts"),
+        },
         "codebook": {"hash": codebook.hash, "file": CODEBOOK, "n_train": codebook.n_train},
-        "channels": {"risk": list(spec.channels.risk), "map": list(spec.channels.map),
-                     "risk_future": list(spec.channels.risk_future)},
-        "arrays": {k: {"shape": list(a.shape), "dtype": a.dtype, "scale": a.scale, "doc": a.doc} for k, a in arrays.items()},
+        "channels": {
+            "risk": list(spec.channels.risk),
+            "map": list(spec.channels.map),
+            "risk_future": list(spec.channels.risk_future),
+        },
+        "arrays": {
+            k: {"shape": list(a.shape), "dtype": a.dtype, "scale": a.scale, "doc": a.doc}
+            for k, a in arrays.items()
+        },
         "splits": list(req.splits),
-        "counts": {"samples": int(len(rows)), "shards": len(records), "full_future": int(full),
-                   "per_split": {k: int(len(v)) for k, v in by_split.items()}, "bytes": int(total_bytes),
-                   "boxes_dropped": int(sum(sum(r["meta"]["n_boxes_dropped"]) for r in records))},
+        "counts": {
+            "samples": int(len(rows)),
+            "shards": len(records),
+            "full_future": int(full),
+            "per_split": {k: int(len(v)) for k, v in by_split.items()},
+            "bytes": int(total_bytes),
+            "boxes_dropped": int(sum(sum(r["meta"]["n_boxes_dropped"]) for r in records)),
+        },
         "skip_counts": logs.meta.get("skip_counts", {}),
         "skips": logs.meta.get("skips", []),
         "shards": {str(r["shard"]): {"rows": r["rows"], "files": r["files"]} for r in records},
         "files": {rel: sha256_of(fs, join(root, rel)) for rel in (INDEX, CODEBOOK, *metadata)},
     }
-    write_json_atomic(fs, join(root, MANIFEST), {**manifest, MANIFEST_DIGEST: manifest_digest(manifest)})
+    write_json_atomic(
+        fs, join(root, MANIFEST), {**manifest, MANIFEST_DIGEST: manifest_digest(manifest)}
+    )

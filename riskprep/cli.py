@@ -23,19 +23,35 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="dataroot folder to write")
     p.add_argument("--scenes", type=int, default=8, help="number of 20 s scenes (default 8)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--density", type=float, default=0.5,
-                   help="actor density; 1.0 is nuScenes-like, ~40 actors within 50 m (default 0.5)")
-    p.add_argument("--version", default="v1.0-trainval",
-                   help="version folder name; v1.0-trainval or v1.0-mini (default v1.0-trainval)")
-    p.add_argument("--blocks", type=_blocks, default=(2, 2),
-                   help="intersection grid COLSxROWS (default 2x2; 6x4 is the large benchmark map)")
+    p.add_argument(
+        "--density",
+        type=float,
+        default=0.5,
+        help="actor density; 1.0 is nuScenes-like, ~40 actors within 50 m (default 0.5)",
+    )
+    p.add_argument(
+        "--version",
+        default="v1.0-trainval",
+        help="version folder name; v1.0-trainval or v1.0-mini (default v1.0-trainval)",
+    )
+    p.add_argument(
+        "--blocks",
+        type=_blocks,
+        default=(2, 2),
+        help="intersection grid COLSxROWS (default 2x2; 6x4 is the large benchmark map)",
+    )
 
 
 def _run_synth(args: argparse.Namespace) -> int:
     from riskprep.synthetic import SynthConfig, write_dataroot
 
-    config = SynthConfig(scenes=args.scenes, seed=args.seed, density=args.density,
-                         version=args.version, blocks=args.blocks)
+    config = SynthConfig(
+        scenes=args.scenes,
+        seed=args.seed,
+        density=args.density,
+        version=args.version,
+        blocks=args.blocks,
+    )
     summary = write_dataroot(args.out, config, progress=True)
     print(json.dumps(summary, indent=2))
     print(f"dataroot: {args.out}  version: {args.version}")
@@ -44,7 +60,9 @@ def _run_synth(args: argparse.Namespace) -> int:
 
 def _add_spec(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, help="cache spec TOML")
-    p.add_argument("--dirname", action="store_true", help="print only the cache directory name <name>-<hash12>")
+    p.add_argument(
+        "--dirname", action="store_true", help="print only the cache directory name <name>-<hash12>"
+    )
 
 
 def _run_spec(args: argparse.Namespace) -> int:
@@ -54,8 +72,16 @@ def _run_spec(args: argparse.Namespace) -> int:
     if args.dirname:
         print(spec.cache_dirname)
     else:
-        print(json.dumps({"cache_dirname": spec.cache_dirname, "spec_hash": spec_hash(spec), "spec": spec.to_dict()},
-                         indent=1))
+        print(
+            json.dumps(
+                {
+                    "cache_dirname": spec.cache_dirname,
+                    "spec_hash": spec_hash(spec),
+                    "spec": spec.to_dict(),
+                },
+                indent=1,
+            )
+        )
     return 0
 
 
@@ -69,7 +95,9 @@ def _add_extract(p: argparse.ArgumentParser) -> None:
 def _run_extract(args: argparse.Namespace) -> int:
     from riskprep.sources.nuscenes import NuScenesSource
 
-    summary = NuScenesSource(args.dataroot, args.version).extract(args.out, progress=not args.no_progress)
+    summary = NuScenesSource(args.dataroot, args.version).extract(
+        args.out, progress=not args.no_progress
+    )
     print(summary.format())
     print(f"logs: {args.out}")
     return 0
@@ -80,7 +108,12 @@ def _add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--index", type=int, default=0, help="cache row to draw (with CACHE)")
     p.add_argument("--logs", type=Path, help="canonical logs folder (rasterize a sample directly)")
     p.add_argument("--sample", help="sample token or row of samples.parquet (with --logs)")
-    p.add_argument("--spec", type=Path, default=Path("cache_specs/nuscenes_drf.toml"), help="cache spec (with --logs)")
+    p.add_argument(
+        "--spec",
+        type=Path,
+        default=Path("cache_specs/nuscenes_drf.toml"),
+        help="cache spec (with --logs)",
+    )
     p.add_argument("--out", required=True, type=Path, help="PNG file to write")
 
 
@@ -94,7 +127,11 @@ def _run_render(args: argparse.Namespace) -> int:
         if not 0 <= args.index < len(cache):
             raise InputError(f"--index {args.index}: {args.cache} holds rows 0..{len(cache) - 1}")
         sample = cache[args.index]
-        risk, layers, spec = sample["risk_hist"][-1] * cache.arrays["risk_hist"].scale, sample["map_layers"], cache.spec
+        risk, layers, spec = (
+            sample["risk_hist"][-1] * cache.arrays["risk_hist"].scale,
+            sample["map_layers"],
+            cache.spec,
+        )
         c = cache.columns
         title = f"{c['token'][args.index]}  {c['scene'][args.index]} #{c['index_in_scene'][args.index]}  (row {args.index})"
     elif args.logs and args.sample:
@@ -104,7 +141,9 @@ def _run_render(args: argparse.Namespace) -> int:
 
         logs, spec = open_logs(args.logs), load_spec(args.spec)
         if args.sample.isdigit() and int(args.sample) >= len(logs.sample_tokens):
-            raise InputError(f"--sample {args.sample}: the logs hold {len(logs.sample_tokens)} samples")
+            raise InputError(
+                f"--sample {args.sample}: the logs hold {len(logs.sample_tokens)} samples"
+            )
         token = logs.sample_tokens[int(args.sample)] if args.sample.isdigit() else args.sample
         arrays = rasterize_sample(logs, token, spec)
         risk, layers = arrays["risk_hist"][-1], arrays["map_layers"]
@@ -118,26 +157,55 @@ def _run_render(args: argparse.Namespace) -> int:
 
 def _add_build(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spec", required=True, type=Path, help="cache spec TOML")
-    p.add_argument("--dataroot", type=Path, help="nuScenes dataroot (optional when --logs holds finished logs)")
-    p.add_argument("--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
+    p.add_argument(
+        "--dataroot", type=Path, help="nuScenes dataroot (optional when --logs holds finished logs)"
+    )
+    p.add_argument(
+        "--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)"
+    )
     p.add_argument("--out", required=True, help="output root: local path or fsspec URL")
-    p.add_argument("--logs", type=Path, help="canonical logs folder (default OUT/logs/<dataroot>-<version>; "
-                                               "extracted there first if missing)")
+    p.add_argument(
+        "--logs",
+        type=Path,
+        help="canonical logs folder (default OUT/logs/<dataroot>-<version>; "
+        "extracted there first if missing)",
+    )
     p.add_argument("--workers", type=int, default=2, help="parallel work units (default 2)")
-    p.add_argument("--backend", choices=("loky", "dask"), default="loky", help="joblib backend (default loky)")
-    p.add_argument("--scheduler", help="Dask scheduler address (default: a LocalCluster of --workers)")
-    p.add_argument("--splits", default="train,val", help="comma-separated splits, in row order (default train,val)")
-    p.add_argument("--codebook", type=Path, help="use this codebook JSON instead of fitting one on train")
+    p.add_argument(
+        "--backend", choices=("loky", "dask"), default="loky", help="joblib backend (default loky)"
+    )
+    p.add_argument(
+        "--scheduler", help="Dask scheduler address (default: a LocalCluster of --workers)"
+    )
+    p.add_argument(
+        "--splits",
+        default="train,val",
+        help="comma-separated splits, in row order (default train,val)",
+    )
+    p.add_argument(
+        "--codebook", type=Path, help="use this codebook JSON instead of fitting one on train"
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
 def _run_build(args: argparse.Namespace) -> int:
     from riskprep.build import BuildRequest, build_cache
 
-    summary = build_cache(BuildRequest(
-        spec_path=args.spec, dataroot=args.dataroot, version=args.version, out=args.out, logs=args.logs,
-        workers=args.workers, backend=args.backend, scheduler=args.scheduler,
-        splits=tuple(s for s in args.splits.split(",") if s), codebook=args.codebook, progress=not args.no_progress))
+    summary = build_cache(
+        BuildRequest(
+            spec_path=args.spec,
+            dataroot=args.dataroot,
+            version=args.version,
+            out=args.out,
+            logs=args.logs,
+            workers=args.workers,
+            backend=args.backend,
+            scheduler=args.scheduler,
+            splits=tuple(s for s in args.splits.split(",") if s),
+            codebook=args.codebook,
+            progress=not args.no_progress,
+        )
+    )
     print(summary.format())
     return 0
 
@@ -161,9 +229,16 @@ def _run_inspect(args: argparse.Namespace) -> int:
 
 
 def _add_codebook(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--logs", required=True, type=Path, help="canonical logs folder (its train split is used)")
+    p.add_argument(
+        "--logs", required=True, type=Path, help="canonical logs folder (its train split is used)"
+    )
     p.add_argument("--spec", required=True, type=Path, help="cache spec")
-    p.add_argument("--out", required=True, type=Path, help="codebook JSON to write (a PNG is written beside it)")
+    p.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="codebook JSON to write (a PNG is written beside it)",
+    )
 
 
 def _run_codebook(args: argparse.Namespace) -> int:
@@ -173,8 +248,10 @@ def _run_codebook(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.spec)
     codebook = fit_codebook(open_logs(args.logs), spec)
-    print(f"codebook {codebook.hash[:12]}: {codebook.n_train} train futures, "
-          f"{codebook.prototypes.shape[0]} speed bins x 3 commands x {codebook.prototypes.shape[2]} prototypes")
+    print(
+        f"codebook {codebook.hash[:12]}: {codebook.n_train} train futures, "
+        f"{codebook.prototypes.shape[0]} speed bins x 3 commands x {codebook.prototypes.shape[2]} prototypes"
+    )
     print(save_codebook(codebook, args.out))
     print(render_codebook(codebook, spec, args.out.with_suffix(".png")))
     return 0
@@ -184,39 +261,91 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
     from riskprep.evaluate import PROTOCOLS
 
     p.add_argument("--cache", required=True, help="risk cache folder holding the GT")
-    p.add_argument("--pred", required=True, type=Path,
-                   help="predictions parquet: sample_token (string), traj (12 float64: x1, y1, ..., x6, y6)")
-    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="vad", help="metric protocol (default vad)")
-    p.add_argument("--split", default="val", help="split to score (default val; 'all' for every sample)")
-    p.add_argument("--allow-missing", action="store_true",
-                   help="score only the samples that have a prediction (default: every sample the protocol "
-                        "scores must have one); reports how many of them were scored")
-    p.add_argument("--json", action="store_true",
-                   help="print one JSON object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR)")
+    p.add_argument(
+        "--pred",
+        required=True,
+        type=Path,
+        help="predictions parquet: sample_token (string), traj (12 float64: x1, y1, ..., x6, y6)",
+    )
+    p.add_argument(
+        "--protocol", choices=sorted(PROTOCOLS), default="vad", help="metric protocol (default vad)"
+    )
+    p.add_argument(
+        "--split", default="val", help="split to score (default val; 'all' for every sample)"
+    )
+    p.add_argument(
+        "--allow-missing",
+        action="store_true",
+        help="score only the samples that have a prediction (default: every sample the protocol "
+        "scores must have one); reports how many of them were scored",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR)",
+    )
 
 
 def _run_eval_plan(args: argparse.Namespace) -> int:
     from riskprep.evaluate import evaluate_predictions, format_result
 
-    result = evaluate_predictions(args.cache, args.pred, args.protocol, None if args.split == "all" else args.split,
-                                  allow_missing=args.allow_missing)
+    result = evaluate_predictions(
+        args.cache,
+        args.pred,
+        args.protocol,
+        None if args.split == "all" else args.split,
+        allow_missing=args.allow_missing,
+    )
     if args.json:
-        print_json_line({k: result[k] for k in ("protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR")})
+        print_json_line(
+            {k: result[k] for k in ("protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR")}
+        )
     else:
         print(format_result(result))
     return 0
 
 
 COMMANDS: dict[str, Command] = {
-    "synth": ("write the synthetic nuScenes-format town (the embedded default dataset)", _add_synth, _run_synth),
-    "spec": ("print a resolved cache spec, its hash and its cache directory name", _add_spec, _run_spec),
-    "extract": ("nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)", _add_extract, _run_extract),
-    "build": ("build (or resume) a risk cache: extract, codebook, shards, index, manifest", _add_build, _run_build),
-    "inspect": ("counts, channels, dtypes, sizes and statistics of a risk cache", _add_inspect, _run_inspect),
-    "render": ("PNG of a sample's DRF channels and map layers (from a cache or from logs)", _add_render, _run_render),
-    "codebook": ("fit the trajectory codebook on the train split of canonical logs", _add_codebook, _run_codebook),
-    "eval-plan": ("score any planner's trajectories against a cache (VAD, SparseDrive, UniAD protocols)",
-                  _add_eval_plan, _run_eval_plan),
+    "synth": (
+        "write the synthetic nuScenes-format town (the embedded default dataset)",
+        _add_synth,
+        _run_synth,
+    ),
+    "spec": (
+        "print a resolved cache spec, its hash and its cache directory name",
+        _add_spec,
+        _run_spec,
+    ),
+    "extract": (
+        "nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)",
+        _add_extract,
+        _run_extract,
+    ),
+    "build": (
+        "build (or resume) a risk cache: extract, codebook, shards, index, manifest",
+        _add_build,
+        _run_build,
+    ),
+    "inspect": (
+        "counts, channels, dtypes, sizes and statistics of a risk cache",
+        _add_inspect,
+        _run_inspect,
+    ),
+    "render": (
+        "PNG of a sample's DRF channels and map layers (from a cache or from logs)",
+        _add_render,
+        _run_render,
+    ),
+    "codebook": (
+        "fit the trajectory codebook on the train split of canonical logs",
+        _add_codebook,
+        _run_codebook,
+    ),
+    "eval-plan": (
+        "score any planner's trajectories against a cache (VAD, SparseDrive, UniAD protocols)",
+        _add_eval_plan,
+        _run_eval_plan,
+    ),
 }
 
 

@@ -99,7 +99,11 @@ def train_futures(logs: CanonicalLogs, spec: CacheSpec) -> TrainFutures:
         bins.append(speed_bin(edges, speed))
         cmds.append(command_of(fut.xy, fut.mask))
     shape = (len(res), steps, 2)
-    return TrainFutures(np.asarray(res, dtype=np.float64).reshape(shape), np.asarray(bins, int), np.asarray(cmds, int))
+    return TrainFutures(
+        np.asarray(res, dtype=np.float64).reshape(shape),
+        np.asarray(bins, int),
+        np.asarray(cmds, int),
+    )
 
 
 def _merge_bins(counts: list[int], min_group: int) -> list[list[int]]:
@@ -115,8 +119,8 @@ def _merge_bins(counts: list[int], min_group: int) -> list[list[int]]:
         else:
             j = i - 1 if size[i - 1] <= size[i + 1] else i + 1
         lo, hi = min(i, j), max(i, j)
-        groups[lo:hi + 1] = [groups[lo] + groups[hi]]
-        size[lo:hi + 1] = [size[lo] + size[hi]]
+        groups[lo : hi + 1] = [groups[lo] + groups[hi]]
+        size[lo : hi + 1] = [size[lo] + size[hi]]
     return groups
 
 
@@ -131,7 +135,9 @@ def _kmeans(x: np.ndarray, k: int, seed: int) -> np.ndarray:
     # One thread: the OpenMP reductions of a multi-threaded fit need not add up in the same order
     # twice, and the codebook (hence every candidate) must be byte-identical from build to build.
     with warnings.catch_warnings(), threadpool_limits(1):
-        warnings.simplefilter("ignore", ConvergenceWarning)  # fewer distinct futures than k: repeats are fine
+        warnings.simplefilter(
+            "ignore", ConvergenceWarning
+        )  # fewer distinct futures than k: repeats are fine
         km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(x)
     sizes = np.bincount(km.labels_, minlength=k)
     order = np.lexsort((np.arange(k), -sizes))
@@ -171,8 +177,14 @@ def fit_codebook(logs: CanonicalLogs, spec: CacheSpec) -> Codebook:
                 protos[b, command] = centres
                 counts[b, command] = int(sel.sum())
                 pooled[b][command] = label
-    return _finish(tuple(cb.speed_bins), protos, counts, tuple(tuple(r) for r in pooled),
-                   spec.time.keyframe_interval, len(data.residuals))
+    return _finish(
+        tuple(cb.speed_bins),
+        protos,
+        counts,
+        tuple(tuple(r) for r in pooled),
+        spec.time.keyframe_interval,
+        len(data.residuals),
+    )
 
 
 def _content(speed_bins, prototypes, counts, pooled, keyframe_interval, n_train) -> dict[str, Any]:
@@ -190,14 +202,27 @@ def _content(speed_bins, prototypes, counts, pooled, keyframe_interval, n_train)
 def _finish(speed_bins, prototypes, counts, pooled, keyframe_interval, n_train) -> Codebook:
     content = _content(speed_bins, prototypes, counts, pooled, keyframe_interval, n_train)
     digest = hashlib.sha256(canonical_json(content).encode()).hexdigest()
-    return Codebook(tuple(speed_bins), np.asarray(prototypes, dtype=np.float64), np.asarray(counts),
-                    tuple(tuple(r) for r in pooled), float(keyframe_interval), int(n_train), digest)
+    return Codebook(
+        tuple(speed_bins),
+        np.asarray(prototypes, dtype=np.float64),
+        np.asarray(counts),
+        tuple(tuple(r) for r in pooled),
+        float(keyframe_interval),
+        int(n_train),
+        digest,
+    )
 
 
 def dumps_codebook(codebook: Codebook) -> str:
     """The codebook as JSON text (its content plus its hash)."""
-    content = _content(codebook.speed_bins, codebook.prototypes, codebook.counts, codebook.pooled,
-                       codebook.keyframe_interval, codebook.n_train)
+    content = _content(
+        codebook.speed_bins,
+        codebook.prototypes,
+        codebook.counts,
+        codebook.pooled,
+        codebook.keyframe_interval,
+        codebook.n_train,
+    )
     return json.dumps({**content, "hash": codebook.hash}) + "\n"
 
 
@@ -207,8 +232,14 @@ def loads_codebook(text: str, where: str = "<codebook>") -> Codebook:
     if data.get("schema") != CODEBOOK_SCHEMA:
         raise CodebookError(f"{where}: codebook schema {data.get('schema')} != {CODEBOOK_SCHEMA}")
     stored = data.pop("hash", None)
-    cb = _finish(data["speed_bins"], data["prototypes"], data["counts"], data["pooled"],
-                 data["keyframe_interval"], data["n_train"])
+    cb = _finish(
+        data["speed_bins"],
+        data["prototypes"],
+        data["counts"],
+        data["pooled"],
+        data["keyframe_interval"],
+        data["n_train"],
+    )
     if cb.hash != stored:
         raise CodebookError(f"{where}: content does not match its hash (corrupted or edited)")
     return cb
@@ -240,7 +271,11 @@ def render_codebook(codebook: Codebook, spec: CacheSpec, path: str | Path) -> Pa
     fig, axes = plt.subplots(len(COMMANDS), n_bins, figsize=(2.4 * n_bins, 7.5), squeeze=False)
     steps, dt = codebook.prototypes.shape[-2], codebook.keyframe_interval
     for b in range(n_bins):
-        speed = codebook.speed_bins[b] if b + 1 == n_bins else 0.5 * (codebook.speed_bins[b] + codebook.speed_bins[b + 1])
+        speed = (
+            codebook.speed_bins[b]
+            if b + 1 == n_bins
+            else 0.5 * (codebook.speed_bins[b] + codebook.speed_bins[b + 1])
+        )
         ref = reference_path(speed, np.pi / 2, steps, dt)
         for c in range(len(COMMANDS)):
             ax = axes[c, b]
@@ -251,7 +286,10 @@ def render_codebook(codebook: Codebook, spec: CacheSpec, path: str | Path) -> Pa
             ax.set_title(f"{COMMANDS[c]}, v~{speed:.1f} m/s\nn={codebook.counts[b, c]}", fontsize=7)
             ax.set_aspect("equal", adjustable="datalim")
             ax.tick_params(labelsize=6)
-    fig.suptitle(f"codebook {codebook.hash[:12]} ({codebook.n_train} train futures); dotted: reference", fontsize=9)
+    fig.suptitle(
+        f"codebook {codebook.hash[:12]} ({codebook.n_train} train futures); dotted: reference",
+        fontsize=9,
+    )
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=90)

@@ -17,12 +17,17 @@ Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argpar
 """(help text, function adding the arguments, function running it and returning the exit status)."""
 
 
-def build_parser(prog: str, description: str, commands: dict[str, Command]) -> argparse.ArgumentParser:
+def build_parser(
+    prog: str, description: str, commands: dict[str, Command]
+) -> argparse.ArgumentParser:
     """An argparse parser with one subcommand per entry of ``commands``."""
     parser = argparse.ArgumentParser(prog=prog, description=description)
-    parser.add_argument("--traceback", action="store_true",
-                        help="on an expected error (bad input, a missing or corrupted file) show the traceback, "
-                             "not only the one-line message")
+    parser.add_argument(
+        "--traceback",
+        action="store_true",
+        help="on an expected error (bad input, a missing or corrupted file) show the traceback, "
+        "not only the one-line message",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_text, add, run) in commands.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -54,8 +59,11 @@ def run(prog: str, description: str, commands: dict[str, Command], argv: list[st
         return 1
     except KeyboardInterrupt as exc:
         name = "terminated" if isinstance(exc, Terminated) else "interrupted"
-        print(f"{prog} {args.command}: {name}; stopped cleanly (a rerun of riskprep build, or riskworld train "
-              "--resume, continues from the finished work)", file=sys.stderr)
+        print(
+            f"{prog} {args.command}: {name}; stopped cleanly (a rerun of riskprep build, or riskworld train "
+            "--resume, continues from the finished work)",
+            file=sys.stderr,
+        )
         return 143 if isinstance(exc, Terminated) else 130
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -94,8 +102,10 @@ def check_numba_cache_dir() -> None:
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as exc:
-        raise RiskprepError(f"NUMBA_CACHE_DIR={folder} is not a writable folder ({exc.strerror or exc}); "
-                            "point it at one, e.g. NUMBA_CACHE_DIR=$PWD/.cache/numba") from None
+        raise RiskprepError(
+            f"NUMBA_CACHE_DIR={folder} is not a writable folder ({exc.strerror or exc}); "
+            "point it at one, e.g. NUMBA_CACHE_DIR=$PWD/.cache/numba"
+        ) from None
 
 
 def print_json_line(obj: object) -> None:

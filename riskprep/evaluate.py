@@ -69,18 +69,37 @@ GRID = 200  # cells per side, 0.5 m, [-50, 50)
 RES = 0.5
 FIRST_BIN = -49.75  # centre of the first cell (VAD's bx)
 
-VAD_CLASSES = frozenset({
-    "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
-    "human.pedestrian.police_officer", "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car",
-    "vehicle.construction", "vehicle.motorcycle", "vehicle.trailer", "vehicle.truck",
-})
+VAD_CLASSES = frozenset(
+    {
+        "human.pedestrian.adult",
+        "human.pedestrian.child",
+        "human.pedestrian.construction_worker",
+        "human.pedestrian.police_officer",
+        "vehicle.bicycle",
+        "vehicle.bus.bendy",
+        "vehicle.bus.rigid",
+        "vehicle.car",
+        "vehicle.construction",
+        "vehicle.motorcycle",
+        "vehicle.trailer",
+        "vehicle.truck",
+    }
+)
 """VAD's human {2..8} and vehicle {14..23} indices of the lidarseg table, minus what mmdet3d's
 NameMapping drops before (ambulance, police car, personal mobility, stroller, wheelchair)."""
 
-UNIAD_CLASSES = frozenset({
-    "vehicle.car", "vehicle.truck", "vehicle.construction", "vehicle.bus.bendy", "vehicle.bus.rigid",
-    "vehicle.trailer", "vehicle.motorcycle", "vehicle.bicycle",
-})
+UNIAD_CLASSES = frozenset(
+    {
+        "vehicle.car",
+        "vehicle.truck",
+        "vehicle.construction",
+        "vehicle.bus.bendy",
+        "vehicle.bus.rigid",
+        "vehicle.trailer",
+        "vehicle.motorcycle",
+        "vehicle.bicycle",
+    }
+)
 """UniAD's occupancy vehicle classes (car, truck, construction_vehicle, bus, trailer, motorcycle, bicycle)."""
 
 
@@ -156,8 +175,13 @@ def _read_table(path: str | Path) -> pa.Table:
 
 
 def _is_numeric_list(t: pa.DataType) -> bool:
-    lists = (pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
-             or pa.types.is_list_view(t) or pa.types.is_large_list_view(t))
+    lists = (
+        pa.types.is_list(t)
+        or pa.types.is_large_list(t)
+        or pa.types.is_fixed_size_list(t)
+        or pa.types.is_list_view(t)
+        or pa.types.is_large_list_view(t)
+    )
     return lists and (pa.types.is_integer(t.value_type) or pa.types.is_floating(t.value_type))
 
 
@@ -172,8 +196,10 @@ def _table_predictions(table: pa.Table, source: str) -> dict[str, np.ndarray]:
     offending tokens (the first `SHOWN`) of the first violated rule."""
     missing = [c for c in ("sample_token", "traj") if c not in table.column_names]
     if missing:
-        raise PredictionError(f"{source}: missing column(s) {', '.join(missing)} "
-                              f"(has {', '.join(table.column_names) or 'no columns'})")
+        raise PredictionError(
+            f"{source}: missing column(s) {', '.join(missing)} "
+            f"(has {', '.join(table.column_names) or 'no columns'})"
+        )
     twice = [c for c in ("sample_token", "traj") if table.column_names.count(c) > 1]
     if twice:
         raise PredictionError(f"{source}: column(s) {', '.join(twice)} appear more than once")
@@ -181,20 +207,26 @@ def _table_predictions(table: pa.Table, source: str) -> dict[str, np.ndarray]:
     if not _is_string(tok_type):
         raise PredictionError(f"{source}: column sample_token is {tok_type}, not string")
     if not _is_numeric_list(traj_type):
-        raise PredictionError(f"{source}: column traj is {traj_type}, not a flat list of 12 numbers "
-                              "(x1, y1, ..., x6, y6)")
+        raise PredictionError(
+            f"{source}: column traj is {traj_type}, not a flat list of 12 numbers "
+            "(x1, y1, ..., x6, y6)"
+        )
     if table.num_rows == 0:
         raise PredictionError(f"{source}: no rows")
     tok = table.column("sample_token").cast(pa.string()).combine_chunks()
     if tok.null_count:
         rows = np.flatnonzero(tok.is_null().to_numpy(zero_copy_only=False))
-        raise PredictionError(f"{source}: {len(rows)} null sample_token(s), rows {_listing([str(r) for r in rows])}")
+        raise PredictionError(
+            f"{source}: {len(rows)} null sample_token(s), rows {_listing([str(r) for r in rows])}"
+        )
     tokens = np.asarray(tok.to_pylist(), dtype=object)
     uniq, first, counts = np.unique(tokens, return_index=True, return_counts=True)
     dup = np.argsort(first[counts > 1])
     if len(dup):
         items = [f"{t} ({c} rows)" for t, c in zip(uniq[counts > 1][dup], counts[counts > 1][dup])]
-        raise PredictionError(f"{source}: {len(items)} duplicated sample_token(s): {_listing(items)}")
+        raise PredictionError(
+            f"{source}: {len(items)} duplicated sample_token(s): {_listing(items)}"
+        )
     traj = table.column("traj").cast(pa.list_(pa.float64()), safe=False).combine_chunks()
     lengths = pc.list_value_length(traj).fill_null(-1).to_numpy(zero_copy_only=False)
     values = traj.flatten()
@@ -203,17 +235,31 @@ def _table_predictions(table: pa.Table, source: str) -> dict[str, np.ndarray]:
     checks = (  # (what, offending rows, detail of a row) in the order reported
         ("traj is null", traj.is_null().to_numpy(zero_copy_only=False), None),
         (f"traj is not {2 * STEPS} numbers", lengths != 2 * STEPS, lambda r: f"{lengths[r]}"),
-        ("traj holds null values", np.isin(np.arange(len(tokens)), parents[values.is_null().to_numpy(
-            zero_copy_only=False)]), None),
-        ("traj holds NaN or inf", np.isin(np.arange(len(tokens)), parents[~np.isfinite(flat)]), None),
-        (f"traj holds a value beyond +-{MAX_ABS:g} m", np.isin(np.arange(len(tokens)), parents[np.abs(flat) > MAX_ABS]),
-         None),
+        (
+            "traj holds null values",
+            np.isin(
+                np.arange(len(tokens)), parents[values.is_null().to_numpy(zero_copy_only=False)]
+            ),
+            None,
+        ),
+        (
+            "traj holds NaN or inf",
+            np.isin(np.arange(len(tokens)), parents[~np.isfinite(flat)]),
+            None,
+        ),
+        (
+            f"traj holds a value beyond +-{MAX_ABS:g} m",
+            np.isin(np.arange(len(tokens)), parents[np.abs(flat) > MAX_ABS]),
+            None,
+        ),
     )
     for what, bad, detail in checks:
         rows = np.flatnonzero(bad)
         if len(rows):
             items = [f"{tokens[r]} ({detail(r)})" if detail else tokens[r] for r in rows]
-            raise PredictionError(f"{source}: {len(rows)} sample(s) where {what}: {_listing(items)}")
+            raise PredictionError(
+                f"{source}: {len(rows)} sample(s) where {what}: {_listing(items)}"
+            )
     return dict(zip(tokens.tolist(), flat.reshape(len(tokens), STEPS, 2)))
 
 
@@ -232,7 +278,9 @@ def _dict_predictions(predictions: dict[str, Any]) -> dict[str, np.ndarray]:
     """A ``token -> (6, 2) or (12,)`` dict checked by the rules of a predictions file."""
     bad_keys = [repr(k) for k in predictions if not isinstance(k, str)]
     if bad_keys:
-        raise PredictionError(f"predictions: {len(bad_keys)} key(s) not a string sample token: {_listing(bad_keys)}")
+        raise PredictionError(
+            f"predictions: {len(bad_keys)} key(s) not a string sample token: {_listing(bad_keys)}"
+        )
     rows, bad = [], []
     for token, traj in predictions.items():
         try:
@@ -244,19 +292,31 @@ def _dict_predictions(predictions: dict[str, Any]) -> dict[str, np.ndarray]:
         else:
             rows.append(arr.reshape(-1))
     if bad:
-        raise PredictionError(f"predictions: {len(bad)} sample(s) where traj is not ({STEPS}, 2) numbers: "
-                              f"{_listing(bad)}")
-    table = pa.table({"sample_token": pa.array(list(predictions), pa.string()),
-                      "traj": pa.array(rows, pa.list_(pa.float64()))})
+        raise PredictionError(
+            f"predictions: {len(bad)} sample(s) where traj is not ({STEPS}, 2) numbers: "
+            f"{_listing(bad)}"
+        )
+    table = pa.table(
+        {
+            "sample_token": pa.array(list(predictions), pa.string()),
+            "traj": pa.array(rows, pa.list_(pa.float64())),
+        }
+    )
     return _table_predictions(table, "predictions")
 
 
 def write_predictions(path: str | Path, predictions: dict[str, np.ndarray]) -> Path:
     """Write ``sample_token -> (6, 2)`` trajectories as a predictions parquet file."""
     tokens = sorted(predictions)
-    table = pa.table({"sample_token": pa.array(tokens, pa.string()),
-                      "traj": pa.array([np.asarray(predictions[t], np.float64).reshape(-1).tolist() for t in tokens],
-                                       pa.list_(pa.float64()))})
+    table = pa.table(
+        {
+            "sample_token": pa.array(tokens, pa.string()),
+            "traj": pa.array(
+                [np.asarray(predictions[t], np.float64).reshape(-1).tolist() for t in tokens],
+                pa.list_(pa.float64()),
+            ),
+        }
+    )
     pq.write_table(table, path)
     return Path(path)
 
@@ -269,8 +329,14 @@ def scored_rows(es: EvalSet, protocol: str) -> np.ndarray:
     return np.arange(len(es.tokens)) if protocol == "uniad" else np.flatnonzero(es.mask.all(axis=1))
 
 
-def _align(es: EvalSet, predictions: dict[str, np.ndarray], protocol: str, allow_missing: bool = False,
-           where: str = "the evaluated split", source: str = "predictions") -> tuple[np.ndarray, np.ndarray, int]:
+def _align(
+    es: EvalSet,
+    predictions: dict[str, np.ndarray],
+    protocol: str,
+    allow_missing: bool = False,
+    where: str = "the evaluated split",
+    source: str = "predictions",
+) -> tuple[np.ndarray, np.ndarray, int]:
     """The positions in ``es`` to score, their (n, 6, 2) predictions, and how many predictions of
     ``es`` samples the protocol does not score (ignored).
 
@@ -281,18 +347,28 @@ def _align(es: EvalSet, predictions: dict[str, np.ndarray], protocol: str, allow
     known = set(es.tokens.tolist())
     unknown = sorted(t for t in predictions if t not in known)
     if unknown:
-        raise PredictionError(f"{source}: {len(unknown)} prediction(s) for samples not in {where}: {_listing(unknown)}")
+        raise PredictionError(
+            f"{source}: {len(unknown)} prediction(s) for samples not in {where}: {_listing(unknown)}"
+        )
     rows = scored_rows(es, protocol)
     covered = np.array([es.tokens[r] in predictions for r in rows], dtype=bool)
     what = f"the {len(rows)} samples of {where} that protocol {protocol} scores"
     if not allow_missing and not covered.all():
         missing = es.tokens[rows[~covered]].tolist()
-        raise PredictionError(f"{source}: no prediction for {len(missing)} of {what}: {_listing(missing)} "
-                              "(--allow-missing / allow_missing=True scores the covered ones only)")
+        raise PredictionError(
+            f"{source}: no prediction for {len(missing)} of {what}: {_listing(missing)} "
+            "(--allow-missing / allow_missing=True scores the covered ones only)"
+        )
     if len(rows) and not covered.any():
-        raise PredictionError(f"{source}: no prediction for any of {what}, e.g. {_listing(es.tokens[rows].tolist())}")
+        raise PredictionError(
+            f"{source}: no prediction for any of {what}, e.g. {_listing(es.tokens[rows].tolist())}"
+        )
     keep = rows[covered]
-    pred = np.stack([predictions[t] for t in es.tokens[keep]]) if len(keep) else np.zeros((0, STEPS, 2))
+    pred = (
+        np.stack([predictions[t] for t in es.tokens[keep]])
+        if len(keep)
+        else np.zeros((0, STEPS, 2))
+    )
     return keep, pred, len(predictions) - len(keep)
 
 
@@ -306,7 +382,10 @@ def footprint_cells() -> tuple[np.ndarray, np.ndarray]:
     ``(m - (-49.75)) / 0.5`` spans forward [96.42, 104.58] and lateral [97.65, 101.35]; the integer
     points inside (what ``skimage.draw.polygon`` returns for it) are forward 97..104, lateral 98..101.
     """
-    fwd = ((-EGO_LENGTH / 2 + EGO_OFFSET - FIRST_BIN) / RES, (EGO_LENGTH / 2 + EGO_OFFSET - FIRST_BIN) / RES)
+    fwd = (
+        (-EGO_LENGTH / 2 + EGO_OFFSET - FIRST_BIN) / RES,
+        (EGO_LENGTH / 2 + EGO_OFFSET - FIRST_BIN) / RES,
+    )
     lat = ((-EGO_WIDTH / 2 - FIRST_BIN) / RES, (EGO_WIDTH / 2 - FIRST_BIN) / RES)
     r = np.arange(math.ceil(fwd[0]), math.floor(fwd[1]) + 1)
     c = np.arange(math.ceil(lat[0]), math.floor(lat[1]) + 1)
@@ -316,7 +395,9 @@ def footprint_cells() -> tuple[np.ndarray, np.ndarray]:
 
 def _corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
     """(4, 2) corners of one box (`riskprep.geometry.box_corners_xy`)."""
-    return box_corners_xy(np.array([[x, y]]), np.array([length]), np.array([width]), np.array([yaw]))[0]
+    return box_corners_xy(
+        np.array([[x, y]]), np.array([length]), np.array([width]), np.array([yaw])
+    )[0]
 
 
 def _fill(raster: np.ndarray, corners: np.ndarray, flip_y: bool) -> None:
@@ -343,12 +424,21 @@ def _raster_hits(raster: np.ndarray, xy: np.ndarray, vad: bool) -> np.ndarray:
 def _vad_obstacles(es: EvalSet, i: int) -> np.ndarray:
     raster = np.zeros((STEPS, GRID, GRID), dtype=np.uint8)
     b, m = es.boxes[i], es.box_mask[i]
-    keep = (m[:, 0] & (b[:, 0, 5] > 0) & (np.abs(b[:, 0, 0]) < 15) & (np.abs(b[:, 0, 1]) < 30)
-            & np.isin(es.names[i], list(VAD_CLASSES)))
+    keep = (
+        m[:, 0]
+        & (b[:, 0, 5] > 0)
+        & (np.abs(b[:, 0, 0]) < 15)
+        & (np.abs(b[:, 0, 1]) < 30)
+        & np.isin(es.names[i], list(VAD_CLASSES))
+    )
     for k in np.flatnonzero(keep):
         for t in range(1, STEPS + 1):
             if m[k, t]:
-                _fill(raster[t - 1], _corners(b[k, t, 0], b[k, t, 1], b[k, t, 2], b[k, 0, 3], b[k, 0, 4]), flip_y=True)
+                _fill(
+                    raster[t - 1],
+                    _corners(b[k, t, 0], b[k, t, 1], b[k, t, 2], b[k, 0, 3], b[k, 0, 4]),
+                    flip_y=True,
+                )
     return raster
 
 
@@ -358,7 +448,9 @@ def _uniad_obstacles(es: EvalSet, i: int) -> np.ndarray:
     vehicles = np.isin(es.names[i], list(UNIAD_CLASSES))
     for t in range(1, STEPS + 1):
         if not es.mask[i, t - 1]:
-            raster[t - 1] = 1  # UniAD fills missing future frames with 255: the GT always "collides"
+            raster[t - 1] = (
+                1  # UniAD fills missing future frames with 255: the GT always "collides"
+            )
             continue
         for k in np.flatnonzero(vehicles & m[:, t]):
             _fill(raster[t - 1], _corners(*b[k, t, :5]), flip_y=False)
@@ -399,7 +491,10 @@ def _per_step(es: EvalSet, pred: np.ndarray, protocol: str) -> tuple[np.ndarray,
             p, g = _polygon_hits(es, i, pred[i]), _polygon_hits(es, i, es.gt[i])
         else:
             raster = _vad_obstacles(es, i) if protocol == "vad" else _uniad_obstacles(es, i)
-            p, g = _raster_hits(raster, pred[i], protocol == "vad"), _raster_hits(raster, es.gt[i], protocol == "vad")
+            p, g = (
+                _raster_hits(raster, pred[i], protocol == "vad"),
+                _raster_hits(raster, es.gt[i], protocol == "vad"),
+            )
         col[i] = p & ~g
     return l2, col
 
@@ -413,7 +508,9 @@ def _prefix_means(x: np.ndarray) -> np.ndarray:
     return np.stack([x[:, :k].mean(axis=1) for k in HORIZONS.values()], axis=1)
 
 
-def sample_scores(es: EvalSet, pred: np.ndarray, protocol: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_scores(
+    es: EvalSet, pred: np.ndarray, protocol: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-sample metrics of ``pred`` (N, 6, 2) under ``protocol``, whose means over the samples are
     `score` (paired comparisons and bootstraps over samples start from these).
 
@@ -439,9 +536,18 @@ def score(es: EvalSet, pred: np.ndarray, protocol: str) -> dict[str, Any]:
     n = len(keep)
     L2 = {h: float(l2[:, i].mean()) if n else float("nan") for i, h in enumerate(HORIZONS)}
     CR = {h: float(100.0 * col[:, i].mean()) if n else float("nan") for i, h in enumerate(HORIZONS)}
-    denominator = ("all samples (GT-masked), values at steps 2/4/6" if protocol == "uniad"
-                   else "samples with a complete 6-keyframe future, means over steps up to each horizon")
-    return {"protocol": protocol, "n_samples": n, "denominator": denominator, "L2": _summary(L2), "CR": _summary(CR)}
+    denominator = (
+        "all samples (GT-masked), values at steps 2/4/6"
+        if protocol == "uniad"
+        else "samples with a complete 6-keyframe future, means over steps up to each horizon"
+    )
+    return {
+        "protocol": protocol,
+        "n_samples": n,
+        "denominator": denominator,
+        "L2": _summary(L2),
+        "CR": _summary(CR),
+    }
 
 
 PROTOCOLS = {
@@ -451,8 +557,13 @@ PROTOCOLS = {
 }
 
 
-def evaluate_predictions(cache_path: str, predictions: dict[str, np.ndarray] | str | Path, protocol: str,
-                         split: str | None = "val", allow_missing: bool = False) -> dict[str, Any]:
+def evaluate_predictions(
+    cache_path: str,
+    predictions: dict[str, np.ndarray] | str | Path,
+    protocol: str,
+    split: str | None = "val",
+    allow_missing: bool = False,
+) -> dict[str, Any]:
     """Score a predictions dict or parquet file against a cache's ``split`` (None: all) under ``protocol``.
 
     Returns `score`'s dict plus ``n_protocol`` (samples the protocol scores in the split; equal to
@@ -463,7 +574,11 @@ def evaluate_predictions(cache_path: str, predictions: dict[str, np.ndarray] | s
     if protocol not in PROTOCOLS:
         raise InputError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     source = "predictions" if isinstance(predictions, dict) else str(predictions)
-    predictions = _dict_predictions(predictions) if isinstance(predictions, dict) else read_predictions(predictions)
+    predictions = (
+        _dict_predictions(predictions)
+        if isinstance(predictions, dict)
+        else read_predictions(predictions)
+    )
     es = load_eval_set(RiskCache(cache_path), split)
     where = "the cache" if split is None else f"split {split!r}"
     keep, pred, ignored = _align(es, predictions, protocol, allow_missing, where, source)
@@ -475,9 +590,16 @@ def format_result(r: dict[str, Any]) -> str:
     """A Table-I style text block."""
     h = ["1s", "2s", "3s", "avg"]
     n, total = r["n_samples"], r.get("n_protocol", r["n_samples"])
-    notes = ([f"{total - n} without a prediction not scored (--allow-missing)"] if n < total else []) + (
-        [f"{r['n_ignored']} predictions for samples the protocol does not score ignored"] if r.get("n_ignored") else [])
-    return (f"protocol {r['protocol']}: {PROTOCOLS[r['protocol']]}\n"
-            f"n = {n} of {total} ({r['denominator']})" + "".join(f"; {x}" for x in notes) + "\n"
-            f"L2 (m)  " + "  ".join(f"{k} {r['L2'][k]:.3f}" for k in h) + "\n"
-            "CR (%)  " + "  ".join(f"{k} {r['CR'][k]:.3f}" for k in h))
+    notes = (
+        [f"{total - n} without a prediction not scored (--allow-missing)"] if n < total else []
+    ) + (
+        [f"{r['n_ignored']} predictions for samples the protocol does not score ignored"]
+        if r.get("n_ignored")
+        else []
+    )
+    return (
+        f"protocol {r['protocol']}: {PROTOCOLS[r['protocol']]}\n"
+        f"n = {n} of {total} ({r['denominator']})" + "".join(f"; {x}" for x in notes) + "\n"
+        "L2 (m)  " + "  ".join(f"{k} {r['L2'][k]:.3f}" for k in h) + "\n"
+        "CR (%)  " + "  ".join(f"{k} {r['CR'][k]:.3f}" for k in h)
+    )

@@ -42,7 +42,9 @@ from riskprep.sources.base import GROUPS, CanonicalLogs
 from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, PairSpec
 from riskprep.states import ActorStates, EgoStates, actor_states, ego_states, planning_frame
 
-VEHICLE, PEDESTRIAN, CYCLIST, STATIC = (GROUPS.index(g) for g in ("vehicle", "pedestrian", "cyclist", "static"))
+VEHICLE, PEDESTRIAN, CYCLIST, STATIC = (
+    GROUPS.index(g) for g in ("vehicle", "pedestrian", "cyclist", "static")
+)
 DYNAMIC = (VEHICLE, PEDESTRIAN, CYCLIST)
 
 
@@ -84,14 +86,26 @@ def static_map_raw(maps: MapRaster, spec: CacheSpec) -> np.ndarray:
     return out
 
 
-def static_raw(static_map: np.ndarray, actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
+def static_raw(
+    static_map: np.ndarray, actors: ActorStates, grid: RasterGrid, spec: CacheSpec
+) -> np.ndarray:
     """Raw static-map risk of one frame (H, W): the map part plus static-object footprints."""
     static = actors.select(actors.group == STATIC)
     if not len(static.rows) or spec.static.static_object <= 0:
         return static_map
     mask = np.zeros((grid.height, grid.width))
-    fill_boxes(mask, static.xy[:, 0], static.xy[:, 1], static.length, static.width, static.yaw,
-               np.ones(len(static.rows)), grid.x_min, grid.y_max, grid.res)
+    fill_boxes(
+        mask,
+        static.xy[:, 0],
+        static.xy[:, 1],
+        static.length,
+        static.width,
+        static.yaw,
+        np.ones(len(static.rows)),
+        grid.x_min,
+        grid.y_max,
+        grid.res,
+    )
     return static_map + spec.static.static_object * mask
 
 
@@ -102,26 +116,52 @@ def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
         a = actors.select(actors.group == g)
         if len(a.rows):
             mask = np.zeros_like(out)
-            fill_boxes(mask, a.xy[:, 0], a.xy[:, 1], a.length, a.width, a.yaw, np.ones(len(a.rows)),
-                       grid.x_min, grid.y_max, grid.res)
+            fill_boxes(
+                mask,
+                a.xy[:, 0],
+                a.xy[:, 1],
+                a.length,
+                a.width,
+                a.yaw,
+                np.ones(len(a.rows)),
+                grid.x_min,
+                grid.y_max,
+                grid.res,
+            )
             out += mask
     return out
 
 
-KERNEL_COLUMNS = ("amplitude", "length_factor", "width_factor", "speed_gain", "lateral_margin", "offroad_weight")
+KERNEL_COLUMNS = (
+    "amplitude",
+    "length_factor",
+    "width_factor",
+    "speed_gain",
+    "lateral_margin",
+    "offroad_weight",
+)
 
 
 @lru_cache(maxsize=8)
 def _kernel_table(motion: MotionSpec) -> np.ndarray:
     """(len(GROUPS), 6) per-group kernel constants (`KERNEL_COLUMNS`); the static row is unused."""
     table = np.zeros((len(GROUPS), len(KERNEL_COLUMNS)))
-    for code, cls in ((VEHICLE, motion.vehicle), (PEDESTRIAN, motion.pedestrian), (CYCLIST, motion.cyclist)):
+    for code, cls in (
+        (VEHICLE, motion.vehicle),
+        (PEDESTRIAN, motion.pedestrian),
+        (CYCLIST, motion.cyclist),
+    ):
         table[code] = [getattr(cls, c) for c in KERNEL_COLUMNS]
     return table
 
 
-def motion_raw(actors: ActorStates, groups: tuple[int, ...], drivable: np.ndarray, grid: RasterGrid,
-               spec: CacheSpec) -> np.ndarray:
+def motion_raw(
+    actors: ActorStates,
+    groups: tuple[int, ...],
+    drivable: np.ndarray,
+    grid: RasterGrid,
+    spec: CacheSpec,
+) -> np.ndarray:
     """Sum of motion kernels ``eq:drf_motion_kernel`` over actors of ``groups`` (H, W) float64."""
     out = np.zeros((grid.height, grid.width))
     a = actors.select(in_groups(actors.group, groups))
@@ -134,13 +174,32 @@ def motion_raw(actors: ActorStates, groups: tuple[int, ...], drivable: np.ndarra
     speed = np.abs(v_long)
     sx = lf * a.length + gain * speed
     sy = wf * a.width + margin
-    direction = ms.directional_gain * (1.0 - np.exp(-speed / ms.directional_speed)) * np.sign(v_long)
-    accumulate_motion(out, a.xy[:, 0].copy(), a.xy[:, 1].copy(), a.yaw, sx, sy, amp.copy(), direction,
-                      offroad.copy(), drivable, ms.truncation, ms.eps, grid.x_min, grid.y_max, grid.res)
+    direction = (
+        ms.directional_gain * (1.0 - np.exp(-speed / ms.directional_speed)) * np.sign(v_long)
+    )
+    accumulate_motion(
+        out,
+        a.xy[:, 0].copy(),
+        a.xy[:, 1].copy(),
+        a.yaw,
+        sx,
+        sy,
+        amp.copy(),
+        direction,
+        offroad.copy(),
+        drivable,
+        ms.truncation,
+        ms.eps,
+        grid.x_min,
+        grid.y_max,
+        grid.res,
+    )
     return out
 
 
-def _pair_field(seg_peak: tuple[np.ndarray, np.ndarray], ps: PairSpec, grid: RasterGrid) -> np.ndarray:
+def _pair_field(
+    seg_peak: tuple[np.ndarray, np.ndarray], ps: PairSpec, grid: RasterGrid
+) -> np.ndarray:
     out = np.zeros((grid.height, grid.width))
     seg, peak = seg_peak
     if len(peak):
@@ -158,8 +217,23 @@ def interaction_raw(actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> n
     a = actors.select(in_groups(actors.group, DYNAMIC))
     p, v = a.xy, _clean_velocity(a.velocity)
     r, w = 0.5 * a.width, _class_values(_pair_weights(ps), a.group)
-    pairs = closest_approach(p, v, r, w, p, v, r, w, True, ps.horizon, ps.max_distance, ps.max_clearance,
-                             ps.clearance_scale, ps.time_scale, ps.speed_scale)
+    pairs = closest_approach(
+        p,
+        v,
+        r,
+        w,
+        p,
+        v,
+        r,
+        w,
+        True,
+        ps.horizon,
+        ps.max_distance,
+        ps.max_clearance,
+        ps.clearance_scale,
+        ps.time_scale,
+        ps.speed_scale,
+    )
     return _pair_field(pairs, ps, grid)
 
 
@@ -171,8 +245,23 @@ def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec
     pe, ve = centre[None, :], _clean_velocity(ego.velocity)[None, :]
     re, we = np.array([0.5 * spec.ego.width]), np.ones(1)
     r, w = 0.5 * a.width, _class_values(_pair_weights(ps), a.group)
-    pairs = closest_approach(pe, ve, re, we, a.xy, _clean_velocity(a.velocity), r, w, False, ps.horizon,
-                             ps.max_distance, ps.max_clearance, ps.clearance_scale, ps.time_scale, ps.speed_scale)
+    pairs = closest_approach(
+        pe,
+        ve,
+        re,
+        we,
+        a.xy,
+        _clean_velocity(a.velocity),
+        r,
+        w,
+        False,
+        ps.horizon,
+        ps.max_distance,
+        ps.max_clearance,
+        ps.clearance_scale,
+        ps.time_scale,
+        ps.speed_scale,
+    )
     return _pair_field(pairs, ps, grid)
 
 
@@ -184,17 +273,26 @@ class MapContext:
     static_map: np.ndarray
 
     @classmethod
-    def build(cls, raster: MapRaster, spec: CacheSpec) -> "MapContext":
+    def build(cls, raster: MapRaster, spec: CacheSpec) -> MapContext:
         return cls(raster, static_map_raw(raster, spec))
 
 
-def frame_channels(ctx: MapContext, actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec,
-                   channels: tuple[str, ...]) -> np.ndarray:
+def frame_channels(
+    ctx: MapContext,
+    actors: ActorStates,
+    ego: EgoPose,
+    grid: RasterGrid,
+    spec: CacheSpec,
+    channels: tuple[str, ...],
+) -> np.ndarray:
     """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32."""
     drivable = ctx.raster.layer("drivable_area")
     raw: dict[str, np.ndarray] = {}
-    needed = set(channels) | ({"static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc"}
-                              if "aggregate" in channels else set())
+    needed = set(channels) | (
+        {"static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc"}
+        if "aggregate" in channels
+        else set()
+    )
     if "static_map" in needed:
         raw["static_map"] = static_raw(ctx.static_map, actors, grid, spec)
     if "occupancy" in needed:
@@ -209,17 +307,27 @@ def frame_channels(ctx: MapContext, actors: ActorStates, ego: EgoPose, grid: Ras
         raw["ttc"] = ttc_raw(actors, ego, grid, spec)
     if "aggregate" in needed:
         ag = spec.aggregate
-        raw["aggregate"] = (ag.static_map * raw["static_map"] + ag.occupancy * raw["occupancy"]
-                            + ag.motion * (raw["motion_vehicle"] + raw["motion_vru"])
-                            + ag.interaction * raw["interaction"] + ag.ttc * raw["ttc"])
+        raw["aggregate"] = (
+            ag.static_map * raw["static_map"]
+            + ag.occupancy * raw["occupancy"]
+            + ag.motion * (raw["motion_vehicle"] + raw["motion_vru"])
+            + ag.interaction * raw["interaction"]
+            + ag.ttc * raw["ttc"]
+        )
     nm = spec.normalize
     out = np.empty((len(channels), grid.height, grid.width), dtype=np.float32)
     for k, name in enumerate(channels):
         if name == "occupancy":
             out[k] = raw[name] / nm.occupancy_max
         else:
-            out[k] = normalize_field(raw[name], nm.percentile_low, nm.percentile_high, nm.log_scale, nm.degenerate,
-                                      nm.support_only)
+            out[k] = normalize_field(
+                raw[name],
+                nm.percentile_low,
+                nm.percentile_high,
+                nm.log_scale,
+                nm.degenerate,
+                nm.support_only,
+            )
     return out
 
 
@@ -250,22 +358,30 @@ class FieldRasterizer:
         return self._maps[location]
 
     def map_raster(self, row: int, frame: Frame) -> MapRaster:
-        return rasterize_map(self.map_index(self.logs.sample_location(row)), frame, self.grid, self.spec)
+        return rasterize_map(
+            self.map_index(self.logs.sample_location(row)), frame, self.grid, self.spec
+        )
 
-    def frames(self, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...], ctx: "SampleContext") -> np.ndarray:
+    def frames(
+        self, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...], ctx: SampleContext
+    ) -> np.ndarray:
         """Channels for keyframes ``rows`` in the planning frame of ``ctx``: (len(rows), C, H, W) float32."""
-        out = np.empty((len(rows), len(channels), self.grid.height, self.grid.width), dtype=np.float32)
+        out = np.empty(
+            (len(rows), len(channels), self.grid.height, self.grid.width), dtype=np.float32
+        )
         for k, r in enumerate(rows):
             pose = EgoPose(ego.xy[k], float(ego.yaw[k]), ego.velocity[k])
-            out[k] = frame_channels(ctx.maps, ctx.actors(self.logs, int(r)), pose, self.grid, self.spec, channels)
+            out[k] = frame_channels(
+                ctx.maps, ctx.actors(self.logs, int(r)), pose, self.grid, self.spec, channels
+            )
         return out
 
-    def context(self, row: int) -> "SampleContext":
+    def context(self, row: int) -> SampleContext:
         """The planning frame and map context of the sample at ``row``."""
         frame = planning_frame(self.logs, row)
         return SampleContext(row, frame, MapContext.build(self.map_raster(row, frame), self.spec))
 
-    def sample(self, row: int, ctx: "SampleContext | None" = None) -> dict[str, np.ndarray]:
+    def sample(self, row: int, ctx: SampleContext | None = None) -> dict[str, np.ndarray]:
         """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of one sample."""
         ctx = ctx or self.context(row)
         rows = history_rows(self.logs, row, self.spec.time.history)
@@ -298,7 +414,9 @@ class SampleContext:
         return self._actors[row]
 
 
-def rasterize_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec) -> dict[str, np.ndarray]:
+def rasterize_sample(
+    logs: CanonicalLogs, sample_token: str, spec: CacheSpec
+) -> dict[str, np.ndarray]:
     """``risk_hist`` (T_h, C, H, W) float32 in [0, 1] (oldest frame first) and ``map_layers``
     (M, H, W) uint8 of one sample, channel orders ``spec.channels.risk`` / ``spec.channels.map``.
 

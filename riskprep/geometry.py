@@ -81,13 +81,15 @@ class Frame:
         r = self.rotation
         return np.arctan2(axes @ r[1], axes @ r[0])
 
-    def inverse(self) -> "Frame":
+    def inverse(self) -> Frame:
         """The transform from this frame back to global."""
         rt = self.rotation.T
         return Frame(rt, -rt @ self.translation)
 
 
-def sensor_frame(ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray, cal_q: np.ndarray) -> Frame:
+def sensor_frame(
+    ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray, cal_q: np.ndarray
+) -> Frame:
     """Global -> sensor frame from an ego pose (ego -> global) and a calibration (sensor -> ego).
 
     ``p_sensor = R_cal^T (R_ego^T (p - t_ego) - t_cal)``.
@@ -102,10 +104,14 @@ def sensor_frame(ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray, cal_q:
 def lidar_origin_global(ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray) -> np.ndarray:
     """Global position (..., 3) of the lidar origin: ``t_ego + R_ego @ t_cal`` (broadcasts over rows)."""
     r = quat_to_matrix(ego_q)
-    return np.asarray(ego_t, np.float64) + np.einsum("...ij,...j->...i", r, np.asarray(cal_t, np.float64))
+    return np.asarray(ego_t, np.float64) + np.einsum(
+        "...ij,...j->...i", r, np.asarray(cal_t, np.float64)
+    )
 
 
-def box_corners_xy(center: np.ndarray, length: np.ndarray, width: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+def box_corners_xy(
+    center: np.ndarray, length: np.ndarray, width: np.ndarray, yaw: np.ndarray
+) -> np.ndarray:
     """Corners of oriented rectangles: (N, 2), (N,), (N,), (N,) -> (N, 4, 2).
 
     Length runs along the heading. Corner order: front-left, front-right, rear-right, rear-left
@@ -116,7 +122,12 @@ def box_corners_xy(center: np.ndarray, length: np.ndarray, width: np.ndarray, ya
     hw = 0.5 * np.asarray(width, np.float64).reshape(-1)
     c, s = np.cos(yaw).reshape(-1), np.sin(yaw).reshape(-1)
     local = np.stack(
-        [np.stack([hl, hw], -1), np.stack([hl, -hw], -1), np.stack([-hl, -hw], -1), np.stack([-hl, hw], -1)],
+        [
+            np.stack([hl, hw], -1),
+            np.stack([hl, -hw], -1),
+            np.stack([-hl, -hw], -1),
+            np.stack([-hl, hw], -1),
+        ],
         axis=1,
     )  # (N, 4, 2) in the box frame (u forward, v left)
     x = local[..., 0] * c[:, None] - local[..., 1] * s[:, None]

@@ -44,8 +44,15 @@ def inspect_cache(path: str) -> dict[str, Any]:
         "shards": m["counts"]["shards"],
         "shard_size": cache.spec.store.shard_size,
         "channels": m["channels"],
-        "arrays": {k: {"shape": v["shape"], "dtype": v["dtype"], "scale": v["scale"],
-                       "bytes_per_sample": round(per_array.get(k, 0) / max(n, 1), 1)} for k, v in m["arrays"].items()},
+        "arrays": {
+            k: {
+                "shape": v["shape"],
+                "dtype": v["dtype"],
+                "scale": v["scale"],
+                "bytes_per_sample": round(per_array.get(k, 0) / max(n, 1), 1),
+            }
+            for k, v in m["arrays"].items()
+        },
         "bytes_per_sample": round(sum(per_array.values()) / max(n, 1), 1),
         "splits": splits,
         "codebook": m["codebook"],
@@ -71,12 +78,18 @@ def format_report(r: dict[str, Any]) -> str:
         f"{'array':16s} {'shape':22s} {'dtype':8s} {'KiB/sample':>10s}",
     ]
     for name, a in r["arrays"].items():
-        lines.append(f"{name:16s} {str(tuple(a['shape'])):22s} {a['dtype']:8s} {a['bytes_per_sample'] / 1024:10.2f}")
+        lines.append(
+            f"{name:16s} {str(tuple(a['shape'])):22s} {a['dtype']:8s} {a['bytes_per_sample'] / 1024:10.2f}"
+        )
     for split, s in r["splits"].items():
         cmd = ", ".join(f"{k} {v}" for k, v in s["commands"].items())
-        lines.append(f"split {split}: {s['samples']} samples ({s['full_future']} with a full future) in "
-                     f"{s['scenes']} scenes; commands: {cmd}; mean ego speed {s['ego_speed_mean']:.1f} m/s, "
-                     f"mean actors {s['actors_mean']:.1f}")
+        lines.append(
+            f"split {split}: {s['samples']} samples ({s['full_future']} with a full future) in "
+            f"{s['scenes']} scenes; commands: {cmd}; mean ego speed {s['ego_speed_mean']:.1f} m/s, "
+            f"mean actors {s['actors_mean']:.1f}"
+        )
     skips = ", ".join(f"{k}={v}" for k, v in r["skip_counts"].items()) or "none"
-    lines.append(f"skipped in extraction: {skips}; object boxes beyond actors.max_boxes: {r['boxes_dropped']}")
+    lines.append(
+        f"skipped in extraction: {skips}; object boxes beyond actors.max_boxes: {r['boxes_dropped']}"
+    )
     return "\n".join(lines)

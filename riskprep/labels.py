@@ -65,7 +65,9 @@ from riskprep.trajectory import command_of, path_headings, prefix_errors, refere
 def ego_history(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) -> np.ndarray:
     """(T_h, 6) float32 ego history, oldest first (see the module docstring)."""
     rows = history_rows(logs, row, spec.time.history)
-    first = int(np.sum(rows == rows[0])) - 1  # index of the earliest real keyframe (padding repeats it)
+    first = (
+        int(np.sum(rows == rows[0])) - 1
+    )  # index of the earliest real keyframe (padding repeats it)
     states = ego_states(logs, rows, frame)
     known = np.flatnonzero(np.isfinite(states.velocity[:, 0]))
     v_ref = states.velocity[known[0]] if len(known) else np.zeros(2)  # earliest known velocity
@@ -77,7 +79,9 @@ def ego_history(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) ->
     return np.column_stack([xy, np.cos(yaw), np.sin(yaw), vel]).astype(np.float32)
 
 
-def candidate_set(speed: float, heading: float, command: int, codebook: Codebook, spec: CacheSpec) -> np.ndarray:
+def candidate_set(
+    speed: float, heading: float, command: int, codebook: Codebook, spec: CacheSpec
+) -> np.ndarray:
     """(K, T, 3) float64 candidates (x, y, heading); order in the module docstring."""
     steps, dt = spec.time.future, spec.time.keyframe_interval
     ref = reference_path(speed, heading, steps, dt)
@@ -87,7 +91,9 @@ def candidate_set(speed: float, heading: float, command: int, codebook: Codebook
     return np.concatenate([xy, path_headings(xy, heading)[..., None]], axis=-1)
 
 
-def _actor_features(logs: CanonicalLogs, ctx: SampleContext, spec: CacheSpec) -> tuple[np.ndarray, np.ndarray]:
+def _actor_features(
+    logs: CanonicalLogs, ctx: SampleContext, spec: CacheSpec
+) -> tuple[np.ndarray, np.ndarray]:
     a_max, th = spec.actors.max_actors, spec.time.history
     feats = np.zeros((a_max, th, len(ACTOR_FEATURES)), dtype=np.float32)
     mask = np.zeros((a_max, th), dtype=np.uint8)
@@ -96,7 +102,9 @@ def _actor_features(logs: CanonicalLogs, ctx: SampleContext, spec: CacheSpec) ->
     keep = in_groups(now.group, DYNAMIC) & (dist <= spec.actors.radius)
     chosen = now.instance[keep][np.lexsort((now.instance[keep], dist[keep]))[:a_max]]
     rows = history_rows(logs, ctx.row, th)
-    onehot = np.zeros((len(ACTOR_FEATURES) - 8, 4), dtype=np.float32)  # group code -> one-hot columns
+    onehot = np.zeros(
+        (len(ACTOR_FEATURES) - 8, 4), dtype=np.float32
+    )  # group code -> one-hot columns
     onehot[0, VEHICLE], onehot[1, PEDESTRIAN], onehot[2, CYCLIST] = 1.0, 1.0, 1.0
     for k, r in enumerate(rows):
         if k + 1 < th and r == rows[k + 1]:
@@ -107,8 +115,16 @@ def _actor_features(logs: CanonicalLogs, ctx: SampleContext, spec: CacheSpec) ->
             continue
         s, sel = slot[found], found
         vel = np.where(np.isfinite(st.velocity[sel]), st.velocity[sel], 0.0)
-        feats[s, k, :8] = np.column_stack([st.xy[sel], np.cos(st.yaw[sel]), np.sin(st.yaw[sel]), vel,
-                                           st.length[sel], st.width[sel]])
+        feats[s, k, :8] = np.column_stack(
+            [
+                st.xy[sel],
+                np.cos(st.yaw[sel]),
+                np.sin(st.yaw[sel]),
+                vel,
+                st.length[sel],
+                st.width[sel],
+            ]
+        )
         feats[s, k, 8:] = onehot[:, st.group[sel]].T
         mask[s, k] = 1
     return feats, mask
@@ -137,8 +153,13 @@ def _object_boxes(logs: CanonicalLogs, rows: np.ndarray, ctx: SampleContext):
 class Labeller:
     """Labels and targets of samples of one canonical-logs folder for one spec and codebook."""
 
-    def __init__(self, logs: CanonicalLogs, spec: CacheSpec, codebook: Codebook,
-                 rasterizer: FieldRasterizer | None = None) -> None:
+    def __init__(
+        self,
+        logs: CanonicalLogs,
+        spec: CacheSpec,
+        codebook: Codebook,
+        rasterizer: FieldRasterizer | None = None,
+    ) -> None:
         self.logs, self.spec, self.codebook = logs, spec, codebook
         self.rasterizer = rasterizer or FieldRasterizer(logs, spec)
 
@@ -153,9 +174,15 @@ class Labeller:
         rows = np.r_[row, future_rows(logs, row, t_n)]
         boxes, box_mask, category, pts = _object_boxes(logs, rows, ctx)
         e = spec.ego
-        coll = footprint_collisions(np.ascontiguousarray(cands[..., :2]), np.ascontiguousarray(cands[..., 2]),
-                                    e.length, e.width, e.lidar_offset, np.ascontiguousarray(boxes[:, 1:]),
-                                    np.ascontiguousarray(box_mask[:, 1:]))
+        coll = footprint_collisions(
+            np.ascontiguousarray(cands[..., :2]),
+            np.ascontiguousarray(cands[..., 2]),
+            e.length,
+            e.width,
+            e.lidar_offset,
+            np.ascontiguousarray(boxes[:, 1:]),
+            np.ascontiguousarray(box_mask[:, 1:]),
+        )
         horizons = tuple(int(round(s / spec.time.keyframe_interval)) for s in (1.0, 2.0, 3.0))
         actors, actors_mask = _actor_features(logs, ctx, spec)
         out = {
@@ -166,7 +193,9 @@ class Labeller:
             "candidates": cands.astype(np.float32),
             "cand_coll": coll * fut.mask[None, :],
             "cand_coll_mask": np.repeat(fut.mask[None, :], len(cands), axis=0),
-            "cand_err": prefix_errors(cands[..., :2], fut.xy, fut.mask, horizons).astype(np.float32),
+            "cand_err": prefix_errors(cands[..., :2], fut.xy, fut.mask, horizons).astype(
+                np.float32
+            ),
             "actors": actors,
             "actors_mask": actors_mask,
             **self._fut_boxes(boxes, box_mask, category, pts),
@@ -188,11 +217,17 @@ class Labeller:
         out_mask[: len(keep)] = mask[keep]
         cls = np.full(nb, -1, dtype=np.int16)
         cls[: len(keep)] = category[keep]
-        return {"fut_boxes": out, "fut_boxes_mask": out_mask, "fut_boxes_class": cls,
-                "n_boxes_dropped": np.int32(len(near) - len(keep))}
+        return {
+            "fut_boxes": out,
+            "fut_boxes_mask": out_mask,
+            "fut_boxes_class": cls,
+            "n_boxes_dropped": np.int32(len(near) - len(keep)),
+        }
 
 
-def label_sample(logs: CanonicalLogs, sample_token: str, spec: CacheSpec, codebook: Codebook) -> dict[str, np.ndarray]:
+def label_sample(
+    logs: CanonicalLogs, sample_token: str, spec: CacheSpec, codebook: Codebook
+) -> dict[str, np.ndarray]:
     """Labels and targets of one sample (names of `riskprep.schema`), usable without any store.
 
     Raises:

@@ -40,7 +40,7 @@ class PackedGeometry:
     ring_start: np.ndarray
     poly_start: np.ndarray
 
-    def take(self, ids: np.ndarray) -> "PackedGeometry":
+    def take(self, ids: np.ndarray) -> PackedGeometry:
         """The geometries ``ids`` (int array), repacked."""
         ids = np.sort(np.asarray(ids, dtype=np.int64))
         r0, r1 = self.poly_start[ids], self.poly_start[ids + 1]
@@ -51,9 +51,11 @@ class PackedGeometry:
         poly_start = np.concatenate([[0], np.cumsum(r1 - r0)]).astype(np.int64)
         return PackedGeometry(self.xy[verts], ring_start, poly_start)
 
-    def transformed(self, frame: Frame) -> "PackedGeometry":
+    def transformed(self, frame: Frame) -> PackedGeometry:
         """Ground geometry (z = 0) in ``frame``'s (x, y)."""
-        return PackedGeometry(np.ascontiguousarray(frame.points_xy(self.xy)), self.ring_start, self.poly_start)
+        return PackedGeometry(
+            np.ascontiguousarray(frame.points_xy(self.xy)), self.ring_start, self.poly_start
+        )
 
 
 def _ranges(start: np.ndarray, stop: np.ndarray) -> np.ndarray:
@@ -111,7 +113,7 @@ def _chunks(ring: list[float]) -> list[list[np.ndarray]]:
     """A polyline as consecutive pieces of at most `LINE_CHUNK` segments (shared end vertices)."""
     pts = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
     starts = range(0, max(len(pts) - 1, 1), LINE_CHUNK)
-    return [[pts[a:a + LINE_CHUNK + 1]] for a in starts]
+    return [[pts[a : a + LINE_CHUNK + 1]] for a in starts]
 
 
 class MapIndex:
@@ -186,8 +188,12 @@ def distance_radius(spec: CacheSpec, layer: str) -> float:
 def grid_bounds(grid: RasterGrid, frame: Frame, margin: float) -> tuple[float, float, float, float]:
     """Global axis-aligned bounds of the grid (plus ``margin`` metres) seen from ``frame``."""
     corners = np.array(
-        [[grid.x_min - margin, grid.y_min - margin], [grid.x_max + margin, grid.y_min - margin],
-         [grid.x_max + margin, grid.y_max + margin], [grid.x_min - margin, grid.y_max + margin]]
+        [
+            [grid.x_min - margin, grid.y_min - margin],
+            [grid.x_max + margin, grid.y_min - margin],
+            [grid.x_max + margin, grid.y_max + margin],
+            [grid.x_min - margin, grid.y_max + margin],
+        ]
     )
     inv = frame.inverse()
     pts = np.column_stack([corners, np.zeros(4)]) @ inv.rotation.T + inv.translation
@@ -203,14 +209,24 @@ def rasterize_map(index: MapIndex, frame: Frame, grid: RasterGrid, spec: CacheSp
     layers = np.zeros((len(MAP_LAYERS), h, w), dtype=np.uint8)
     distance: dict[str, np.ndarray] = {}
     for k, layer in enumerate(MAP_LAYERS):
-        polys = geom.poly_start[offsets[k]:offsets[k + 1] + 1]  # absolute ring offsets of this layer
+        polys = geom.poly_start[
+            offsets[k] : offsets[k + 1] + 1
+        ]  # absolute ring offsets of this layer
         if layer in POLYGON_LAYERS:
             fill_polygons(layers[k], geom.xy, geom.ring_start, polys, 1, x_min, y_max, res)
         if layer in LINE_LAYERS or layer in DISTANCE_LAYERS:
             dist = np.full((h, w), np.inf)
-            rings = geom.ring_start[polys[0]:polys[-1] + 1]
-            polyline_distance(dist, geom.xy, rings, layer == "ped_crossing", distance_radius(spec, layer),
-                              x_min, y_max, res)
+            rings = geom.ring_start[polys[0] : polys[-1] + 1]
+            polyline_distance(
+                dist,
+                geom.xy,
+                rings,
+                layer == "ped_crossing",
+                distance_radius(spec, layer),
+                x_min,
+                y_max,
+                res,
+            )
             if layer in LINE_LAYERS:
                 layers[k] = dist < spec.map.line_half_width
             if layer in DISTANCE_LAYERS:
@@ -234,4 +250,9 @@ def devkit_patch(frame: Frame, grid: RasterGrid) -> tuple[tuple[float, float, fl
     centre = inv @ (local - frame.translation[:2])
     ex = inv @ np.array([1.0, 0.0])
     angle = float(np.degrees(np.arctan2(ex[1], ex[0])))
-    return (float(centre[0]), float(centre[1]), grid.y_max - grid.y_min, grid.x_max - grid.x_min), angle
+    return (
+        float(centre[0]),
+        float(centre[1]),
+        grid.y_max - grid.y_min,
+        grid.x_max - grid.x_min,
+    ), angle

@@ -28,11 +28,18 @@ def draw_ego(ax, spec: CacheSpec, color: str = "cyan") -> None:
     """The ego footprint at the lidar origin (heading +y), as a rectangle outline."""
     e = spec.ego
     x0, y0 = -e.width / 2, e.lidar_offset - e.length / 2
-    ax.plot([x0, x0 + e.width, x0 + e.width, x0, x0], [y0, y0, y0 + e.length, y0 + e.length, y0], color=color, lw=1.2)
+    ax.plot(
+        [x0, x0 + e.width, x0 + e.width, x0, x0],
+        [y0, y0, y0 + e.length, y0 + e.length, y0],
+        color=color,
+        lw=1.2,
+    )
     ax.plot([0], [0], marker="+", color=color, ms=6)
 
 
-def render_channels(risk: np.ndarray, layers: np.ndarray, spec: CacheSpec, out: str | Path, title: str = "") -> Path:
+def render_channels(
+    risk: np.ndarray, layers: np.ndarray, spec: CacheSpec, out: str | Path, title: str = ""
+) -> Path:
     """Write a labelled grid: every DRF channel of the current frame, then every map layer.
 
     Args:
@@ -46,7 +53,15 @@ def render_channels(risk: np.ndarray, layers: np.ndarray, spec: CacheSpec, out: 
     plt, fig, axes = axes_grid(len(images), cols=4, size=3.2)
     mappable = None
     for ax, name, img in zip(axes, names, images):
-        mappable = ax.imshow(img, extent=extent, origin="upper", vmin=0.0, vmax=1.0, cmap="magma", interpolation="nearest")
+        mappable = ax.imshow(
+            img,
+            extent=extent,
+            origin="upper",
+            vmin=0.0,
+            vmax=1.0,
+            cmap="magma",
+            interpolation="nearest",
+        )
         draw_ego(ax, spec)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("x right (m)", fontsize=7)

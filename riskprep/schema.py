@@ -13,7 +13,19 @@ from dataclasses import dataclass
 
 from riskprep.spec import CacheSpec
 
-ACTOR_FEATURES = ("x", "y", "cos", "sin", "vx", "vy", "length", "width", "is_vehicle", "is_pedestrian", "is_cyclist")
+ACTOR_FEATURES = (
+    "x",
+    "y",
+    "cos",
+    "sin",
+    "vx",
+    "vy",
+    "length",
+    "width",
+    "is_vehicle",
+    "is_pedestrian",
+    "is_cyclist",
+)
 """Feature order of ``actors`` (planning frame; velocities in m/s, 0 where unknown)."""
 
 EGO_FEATURES = ("x", "y", "cos", "sin", "vx", "vy")
@@ -55,25 +67,86 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
     k, a, nb = spec.candidates.count, spec.actors.max_actors, spec.actors.max_boxes
     q = QUANTIZED["risk_hist"]
     return {
-        "risk_hist": ArraySpec((th, c, h, w), "uint8", q, "DRF channels per history frame, oldest first, N-normalized to [0, 1]"),
+        "risk_hist": ArraySpec(
+            (th, c, h, w),
+            "uint8",
+            q,
+            "DRF channels per history frame, oldest first, N-normalized to [0, 1]",
+        ),
         "map_layers": ArraySpec((m, h, w), "uint8", None, "binary map layers, current frame"),
-        "ego_hist": ArraySpec((th, 6), "float32", None, "ego lidar-origin history: x, y, cos, sin, vx, vy (m, m/s)"),
-        "ego_fut": ArraySpec((t, 3), "float64", None, "GT lidar-origin future x, y (m), yaw (rad); repeats the last valid step past the scene end"),
+        "ego_hist": ArraySpec(
+            (th, 6), "float32", None, "ego lidar-origin history: x, y, cos, sin, vx, vy (m, m/s)"
+        ),
+        "ego_fut": ArraySpec(
+            (t, 3),
+            "float64",
+            None,
+            "GT lidar-origin future x, y (m), yaw (rad); repeats the last valid step past the scene end",
+        ),
         "ego_fut_mask": ArraySpec((t,), "uint8", None, "1 where the future keyframe exists"),
-        "command": ArraySpec((), "uint8", None, "0 right, 1 left, 2 straight (VAD rule on the GT future)"),
-        "candidates": ArraySpec((k, t, 3), "float32", None, "candidate x, y (m), heading (rad); candidate order in riskprep.labels"),
-        "cand_coll": ArraySpec((k, t), "uint8", None, "1 if the candidate ego footprint overlaps a GT actor box at step t"),
-        "cand_coll_mask": ArraySpec((k, t), "uint8", None, "1 where the collision label is defined (future keyframe exists)"),
-        "cand_err": ArraySpec((k, 3), "float32", None, "mean L2 to the GT future over steps up to 1/2/3 s (m)"),
-        "actors": ArraySpec((a, th, len(ACTOR_FEATURES)), "float32", None, "nearest actors' histories, features ACTOR_FEATURES"),
-        "actors_mask": ArraySpec((a, th), "uint8", None, "1 where the actor is annotated at that history frame"),
-        "fut_boxes": ArraySpec((nb, t + 1, len(BOX_FEATURES)), "float32", None, "boxes of every annotated object at t = 0..T, features BOX_FEATURES"),
-        "fut_boxes_mask": ArraySpec((nb, t + 1), "uint8", None, "1 where the object is annotated at that keyframe"),
-        "fut_boxes_class": ArraySpec((nb,), "int16", None, "category code (riskprep.sources.base.CATEGORIES), -1 for empty slots"),
+        "command": ArraySpec(
+            (), "uint8", None, "0 right, 1 left, 2 straight (VAD rule on the GT future)"
+        ),
+        "candidates": ArraySpec(
+            (k, t, 3),
+            "float32",
+            None,
+            "candidate x, y (m), heading (rad); candidate order in riskprep.labels",
+        ),
+        "cand_coll": ArraySpec(
+            (k, t),
+            "uint8",
+            None,
+            "1 if the candidate ego footprint overlaps a GT actor box at step t",
+        ),
+        "cand_coll_mask": ArraySpec(
+            (k, t), "uint8", None, "1 where the collision label is defined (future keyframe exists)"
+        ),
+        "cand_err": ArraySpec(
+            (k, 3), "float32", None, "mean L2 to the GT future over steps up to 1/2/3 s (m)"
+        ),
+        "actors": ArraySpec(
+            (a, th, len(ACTOR_FEATURES)),
+            "float32",
+            None,
+            "nearest actors' histories, features ACTOR_FEATURES",
+        ),
+        "actors_mask": ArraySpec(
+            (a, th), "uint8", None, "1 where the actor is annotated at that history frame"
+        ),
+        "fut_boxes": ArraySpec(
+            (nb, t + 1, len(BOX_FEATURES)),
+            "float32",
+            None,
+            "boxes of every annotated object at t = 0..T, features BOX_FEATURES",
+        ),
+        "fut_boxes_mask": ArraySpec(
+            (nb, t + 1), "uint8", None, "1 where the object is annotated at that keyframe"
+        ),
+        "fut_boxes_class": ArraySpec(
+            (nb,),
+            "int16",
+            None,
+            "category code (riskprep.sources.base.CATEGORIES), -1 for empty slots",
+        ),
         "occ": ArraySpec((t + 1, h, w), "uint8", None, "any-actor occupancy at t = 0..T"),
-        "flow": ArraySpec((t, 2, h, w), "float16", None, "backward displacement (dx, dy) in metres of cells occupied at t by an instance present at t-1"),
+        "flow": ArraySpec(
+            (t, 2, h, w),
+            "float16",
+            None,
+            "backward displacement (dx, dy) in metres of cells occupied at t by an instance present at t-1",
+        ),
         "flow_mask": ArraySpec((t, h, w), "uint8", None, "1 where flow is defined"),
-        "source": ArraySpec((t, h, w), "uint8", None, "cells occupied at t not explained by transport from t-1"),
-        "sink": ArraySpec((t, h, w), "uint8", None, "cells occupied at t-1 whose occupant disappears or leaves"),
-        "risk_fut": ArraySpec((t, cf, h, w), "uint8", QUANTIZED["risk_fut"], "future DRF channels (channels.risk_future) at t = 1..T"),
+        "source": ArraySpec(
+            (t, h, w), "uint8", None, "cells occupied at t not explained by transport from t-1"
+        ),
+        "sink": ArraySpec(
+            (t, h, w), "uint8", None, "cells occupied at t-1 whose occupant disappears or leaves"
+        ),
+        "risk_fut": ArraySpec(
+            (t, cf, h, w),
+            "uint8",
+            QUANTIZED["risk_fut"],
+            "future DRF channels (channels.risk_future) at t = 1..T",
+        ),
     }

@@ -66,7 +66,12 @@ MAP_LAYERS = (
 POLYGON_LAYERS = MAP_LAYERS[:6]
 LINE_LAYERS = MAP_LAYERS[6:]
 
-_BOUNDS = (("ge", ">=", operator.ge), ("gt", ">", operator.gt), ("le", "<=", operator.le), ("lt", "<", operator.lt))
+_BOUNDS = (
+    ("ge", ">=", operator.ge),
+    ("gt", ">", operator.gt),
+    ("le", "<=", operator.le),
+    ("lt", "<", operator.lt),
+)
 """The bounds a `_field` may declare: keyword, symbol in messages, test that must hold."""
 
 
@@ -110,7 +115,9 @@ class GridSpec:
     def validate(self, where: str) -> None:
         for lo, hi, axis in ((self.x_min, self.x_max, "x"), (self.y_min, self.y_max, "y")):
             extent = (hi - lo) / self.resolution
-            if not (math.isfinite(extent) and extent >= 0.5 and abs(extent - round(extent)) <= 1e-9):
+            if not (
+                math.isfinite(extent) and extent >= 0.5 and abs(extent - round(extent)) <= 1e-9
+            ):
                 raise SpecError(
                     f"{where}: grid.{axis}_max - grid.{axis}_min must be a positive multiple "
                     f"of grid.resolution, got [{lo}, {hi}) at {self.resolution}"
@@ -155,7 +162,9 @@ class ChannelSpec:
     def validate(self, where: str) -> None:
         _check_subsequence(self.risk, RISK_CHANNELS, f"{where}: channels.risk", "RISK_CHANNELS")
         _check_subsequence(self.map, MAP_LAYERS, f"{where}: channels.map", "MAP_LAYERS")
-        _check_subsequence(self.risk_future, self.risk, f"{where}: channels.risk_future", "channels.risk")
+        _check_subsequence(
+            self.risk_future, self.risk, f"{where}: channels.risk_future", "channels.risk"
+        )
 
 
 @dataclass(frozen=True)
@@ -367,8 +376,10 @@ class NormalizeSpec:
 
     def validate(self, where: str) -> None:
         if self.percentile_low >= self.percentile_high:
-            raise SpecError(f"{where}: normalize.percentile_low must be < normalize.percentile_high, got "
-                            f"{self.percentile_low} >= {self.percentile_high}")
+            raise SpecError(
+                f"{where}: normalize.percentile_low must be < normalize.percentile_high, got "
+                f"{self.percentile_low} >= {self.percentile_high}"
+            )
 
 
 @dataclass(frozen=True)
@@ -412,8 +423,10 @@ class CodebookSpec:
         if len(edges) < 1 or any(b <= a for a, b in zip(edges, edges[1:])) or edges[0] != 0.0:
             raise SpecError(f"{where}: codebook.speed_bins must start at 0 and ascend, got {edges}")
         if self.min_group < self.prototypes:
-            raise SpecError(f"{where}: codebook.min_group must be >= codebook.prototypes, got "
-                            f"{self.min_group} < {self.prototypes}")
+            raise SpecError(
+                f"{where}: codebook.min_group must be >= codebook.prototypes, got "
+                f"{self.min_group} < {self.prototypes}"
+            )
 
 
 @dataclass(frozen=True)
@@ -497,8 +510,10 @@ class CacheSpec:
         """Check every field's range (`_check_ranges`), then the cross-field constraints; raise
         `SpecError` naming ``where`` and the dotted key."""
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.name):
-            raise SpecError(f"{where}: name must be letters, digits, '.', '_' or '-' (a directory name), "
-                            f"got {self.name!r}")
+            raise SpecError(
+                f"{where}: name must be letters, digits, '.', '_' or '-' (a directory name), "
+                f"got {self.name!r}"
+            )
         _check_ranges(self, where, "")
         self.grid.validate(where)
         self.channels.validate(where)
@@ -617,8 +632,10 @@ def _convert(tp: Any, value: Any, where: str, key: str) -> Any:
         kind, accepted = ("a number", (int, float)) if tp is float else ("an integer", int)
         if isinstance(value, bool) or not isinstance(value, accepted):
             raise SpecError(f"{where}: key '{key}' must be {kind}, got {value!r}")
-        bits = 63 if tp is int else 53  # TOML integers are 64-bit (tomllib reads any); floats are exact to 2**53
-        if isinstance(value, int) and not -2**bits <= value < 2**bits:
+        bits = (
+            63 if tp is int else 53
+        )  # TOML integers are 64-bit (tomllib reads any); floats are exact to 2**53
+        if isinstance(value, int) and not -(2**bits) <= value < 2**bits:
             raise SpecError(f"{where}: key '{key}' must be {kind} within +-2**{bits}, got {value}")
         return tp(value)
     if tp is bool:
@@ -654,11 +671,15 @@ def _check_ranges(obj: Any, where: str, prefix: str) -> None:
                     raise SpecError(f"{where}: {at} must be {op} {bound}{why}, got {v}")
 
 
-def _check_subsequence(items: tuple[str, ...], allowed: tuple[str, ...], what: str, allowed_name: str) -> None:
+def _check_subsequence(
+    items: tuple[str, ...], allowed: tuple[str, ...], what: str, allowed_name: str
+) -> None:
     unknown = [c for c in items if c not in allowed]
     if unknown:
-        raise SpecError(f"{what}: unknown channel '{unknown[0]}' (allowed, from {allowed_name}: "
-                        f"{', '.join(allowed) or 'none'})")
+        raise SpecError(
+            f"{what}: unknown channel '{unknown[0]}' (allowed, from {allowed_name}: "
+            f"{', '.join(allowed) or 'none'})"
+        )
     order = [allowed.index(c) for c in items]
     if order != sorted(set(order)):
         raise SpecError(f"{what}: channels must be unique and in the order {', '.join(allowed)}")

@@ -45,7 +45,7 @@ class ActorStates:
     velocity: np.ndarray
     lidar_pts: np.ndarray
 
-    def select(self, mask: np.ndarray) -> "ActorStates":
+    def select(self, mask: np.ndarray) -> ActorStates:
         return ActorStates(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
 
 
@@ -121,7 +121,9 @@ def ego_states(logs: CanonicalLogs, rows: np.ndarray, frame: Frame) -> EgoStates
     rows = np.asarray(rows, dtype=np.int64)
 
     def origin(r: np.ndarray) -> np.ndarray:
-        return frame.points(lidar_origin_global(logs.ego_t[r], logs.ego_q[r], logs.lidar_t[r]))[:, :2]
+        return frame.points(lidar_origin_global(logs.ego_t[r], logs.ego_q[r], logs.lidar_t[r]))[
+            :, :2
+        ]
 
     xy = origin(rows)
     yaw = frame.yaws(logs.ego_q[rows])  # the vehicle's forward (+x) axis

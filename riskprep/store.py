@@ -121,11 +121,20 @@ def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
         if name in group:
             existing = group[name]
             if existing.shape != shape or str(existing.dtype) != a.dtype:
-                raise CacheError(f"{cache_url}: array '{name}' exists with shape {existing.shape} "
-                                 f"{existing.dtype}, expected {shape} {a.dtype}; remove the cache folder")
+                raise CacheError(
+                    f"{cache_url}: array '{name}' exists with shape {existing.shape} "
+                    f"{existing.dtype}, expected {shape} {a.dtype}; remove the cache folder"
+                )
             continue
-        group.create_array(name, shape=shape, chunks=(1, *a.shape), shards=(s, *a.shape), dtype=a.dtype,
-                           compressors=(ZstdCodec(level=spec.store.zstd_level), Crc32cCodec()), fill_value=0)
+        group.create_array(
+            name,
+            shape=shape,
+            chunks=(1, *a.shape),
+            shards=(s, *a.shape),
+            dtype=a.dtype,
+            compressors=(ZstdCodec(level=spec.store.zstd_level), Crc32cCodec()),
+            fill_value=0,
+        )
 
 
 def encode_shard(values: np.ndarray, shard_size: int, level: int) -> bytes:
@@ -157,7 +166,9 @@ def crc32c(data: bytes | memoryview) -> bytes:
     return np.uint32(google_crc32c.value(data)).astype("<u4").tobytes()
 
 
-def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> dict[str, str]:
+def write_shard(
+    cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]
+) -> dict[str, str]:
     """Write one whole shard of every array (one file each); returns relative path -> sha256 of
     the bytes written. The arrays' zarr metadata must exist (`create_arrays`)."""
     fs, root = filesystem(cache_url)
@@ -173,8 +184,12 @@ def write_shard(cache_url: str, spec: CacheSpec, shard: int, buffers: dict[str, 
 
 def shard_files(spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> dict[str, bytes]:
     """The shard file of every array: relative path -> bytes (`encode_shard`)."""
-    return {shard_file(name, buf.ndim, shard): encode_shard(buf, spec.store.shard_size, spec.store.zstd_level)
-            for name, buf in buffers.items()}
+    return {
+        shard_file(name, buf.ndim, shard): encode_shard(
+            buf, spec.store.shard_size, spec.store.zstd_level
+        )
+        for name, buf in buffers.items()
+    }
 
 
 @contextmanager
@@ -192,7 +207,9 @@ def sha256_of(fs: fsspec.AbstractFileSystem, path: str) -> str:
     return hashlib.sha256(fs.cat_file(path)).hexdigest()
 
 
-def first_bad_file(fs: fsspec.AbstractFileSystem, root: str, files: dict[str, str]) -> tuple[str, str] | None:
+def first_bad_file(
+    fs: fsspec.AbstractFileSystem, root: str, files: dict[str, str]
+) -> tuple[str, str] | None:
     """The first of ``files`` (relative path -> sha256, in sorted order) that is missing or differs,
     with ``"missing"`` or ``"corrupted (sha256 differs)"``; None when all match."""
     for rel, digest in sorted(files.items()):
@@ -266,18 +283,26 @@ class ShardReader:
         n = self.shard_size
         path = self.path(name, shard)
         if len(raw) != 16 * n + 4 or crc32c(raw[:-4]) != raw[-4:]:
-            raise CacheError(f"{path}: shard {shard} of '{name}' is truncated or corrupted (index checksum)")
+            raise CacheError(
+                f"{path}: shard {shard} of '{name}' is truncated or corrupted (index checksum)"
+            )
         index = np.frombuffer(raw[:-4], dtype="<u8").reshape(n, 2)
         used = index[:, 0] != EMPTY
         if np.any(index[used, 0] + index[used, 1] > size - (16 * n + 4)):
-            raise CacheError(f"{path}: shard {shard} of '{name}' is truncated (chunks beyond the data)")
+            raise CacheError(
+                f"{path}: shard {shard} of '{name}' is truncated (chunks beyond the data)"
+            )
         return index
 
-    def _decode(self, name: str, shard: int, raw: bytes, out: np.ndarray | None = None) -> np.ndarray:
+    def _decode(
+        self, name: str, shard: int, raw: bytes, out: np.ndarray | None = None
+    ) -> np.ndarray:
         a = self.arrays[name]
         raw = memoryview(raw)
         if len(raw) < 4 or crc32c(raw[:-4]) != raw[-4:]:
-            raise CacheError(f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted (chunk checksum)")
+            raise CacheError(
+                f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted (chunk checksum)"
+            )
         raw = raw[:-4]
         try:
             if out is not None:  # decode in place (``out`` is C-contiguous, little-endian)
@@ -286,7 +311,9 @@ class ShardReader:
             data = self._codec.decode(raw)
             return np.frombuffer(data, dtype=np.dtype(a.dtype).newbyteorder("<")).reshape(a.shape)
         except (RuntimeError, ValueError) as exc:
-            raise CacheError(f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted ({exc})") from None
+            raise CacheError(
+                f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted ({exc})"
+            ) from None
 
     def _bytes(self, path: str, start: int, stop: int) -> bytes:
         """Bytes [start, stop) of a file: ``os.pread`` on a cached descriptor for local files."""
@@ -310,7 +337,9 @@ class ShardReader:
                 return np.zeros(a.shape, dtype=a.dtype)
             out[...] = 0
             return out
-        return self._decode(name, shard, self._bytes(self.path(name, shard), int(offset), int(offset + nbytes)), out)
+        return self._decode(
+            name, shard, self._bytes(self.path(name, shard), int(offset), int(offset + nbytes)), out
+        )
 
     def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
         """The first ``count`` samples of a shard, from one read of the whole file: (count, *shape)."""
@@ -322,14 +351,16 @@ class ShardReader:
             raise CacheError(f"{path}: shard {shard} of '{name}' is missing") from None
         key = (name, shard)
         if key not in self._index:  # the index is in the bytes just read
-            self._index[key] = self._parse_index(name, shard, data[-(16 * self.shard_size + 4):], len(data))
+            self._index[key] = self._parse_index(
+                name, shard, data[-(16 * self.shard_size + 4) :], len(data)
+            )
         index = self._index[key]
         a = self.arrays[name]
         out = np.zeros((count, *a.shape), dtype=a.dtype)
         for k in range(count):
             offset, nbytes = index[k]
             if offset != EMPTY:
-                out[k] = self._decode(name, shard, data[int(offset):int(offset + nbytes)])
+                out[k] = self._decode(name, shard, data[int(offset) : int(offset + nbytes)])
         return out
 
 
@@ -380,12 +411,18 @@ class BuildLock:
                 return
             except FileExistsError:
                 holder = self._holder()
-                if holder and holder.get("host") == me["host"] and not _alive(int(holder.get("pid", -1))):
+                if (
+                    holder
+                    and holder.get("host") == me["host"]
+                    and not _alive(int(holder.get("pid", -1)))
+                ):
                     self.fs.rm(self.path)  # stale: its builder died
                     continue
-                raise CacheError(f"{self.path}: another build of this cache is running "
-                                 f"(host {holder.get('host') if holder else '?'}, pid {holder.get('pid') if holder else '?'}); "
-                                 f"wait for it or remove the lock file if it is stale") from None
+                raise CacheError(
+                    f"{self.path}: another build of this cache is running "
+                    f"(host {holder.get('host') if holder else '?'}, pid {holder.get('pid') if holder else '?'}); "
+                    f"wait for it or remove the lock file if it is stale"
+                ) from None
         raise CacheError(f"{self.path}: could not take the build lock")
 
     def _create(self, text: str) -> None:
@@ -429,7 +466,9 @@ MANIFEST_DIGEST = "manifest_sha256"
 
 def manifest_digest(manifest: dict[str, Any]) -> str:
     """sha256 of the canonical JSON of a manifest without its own digest."""
-    return hashlib.sha256(canonical_json({k: v for k, v in manifest.items() if k != MANIFEST_DIGEST}).encode()).hexdigest()
+    return hashlib.sha256(
+        canonical_json({k: v for k, v in manifest.items() if k != MANIFEST_DIGEST}).encode()
+    ).hexdigest()
 
 
 def read_manifest(fs: fsspec.AbstractFileSystem, path: str) -> dict[str, Any]:
@@ -445,10 +484,14 @@ def read_manifest(fs: fsspec.AbstractFileSystem, path: str) -> dict[str, Any]:
     if not isinstance(manifest, dict):
         raise CacheError(f"{path}: not a cache manifest (a JSON object)")
     if manifest.get("schema_version") != SCHEMA_VERSION:
-        raise CacheError(f"{path}: schema version {manifest.get('schema_version')} != {SCHEMA_VERSION} of this "
-                         "riskprep; rebuild the cache (riskprep build with its spec)")
+        raise CacheError(
+            f"{path}: schema version {manifest.get('schema_version')} != {SCHEMA_VERSION} of this "
+            "riskprep; rebuild the cache (riskprep build with its spec)"
+        )
     if manifest.get(MANIFEST_DIGEST) != manifest_digest(manifest):
-        raise CacheError(f"{path}: edited or corrupted (its {MANIFEST_DIGEST} does not match its content)")
+        raise CacheError(
+            f"{path}: edited or corrupted (its {MANIFEST_DIGEST} does not match its content)"
+        )
     return manifest
 
 
@@ -471,14 +514,25 @@ class RiskCache:
         self.fs, self.root = filesystem(self.url)
         manifest_path = join(self.root, MANIFEST)
         if not self.fs.exists(manifest_path):
-            hint = " (a build is unfinished or running)" if self.fs.exists(join(self.root, ARRAYS)) else ""
+            hint = (
+                " (a build is unfinished or running)"
+                if self.fs.exists(join(self.root, ARRAYS))
+                else ""
+            )
             raise CacheError(f"{self.url}: no {MANIFEST}{hint}")
         self.manifest = read_manifest(self.fs, manifest_path)
         self.spec = spec_from_dict(self.manifest["spec"], where=manifest_path)
         if spec_hash(self.spec) != self.manifest.get("spec_hash"):
-            raise CacheError(f"{manifest_path}: stored spec does not match its hash (edited or corrupted)")
-        if cache_key(self.manifest["spec_hash"], self.content_version, self.extractor_version) != self.manifest["hash12"]:
-            raise CacheError(f"{manifest_path}: hash12 does not match the spec and versions it records (edited)")
+            raise CacheError(
+                f"{manifest_path}: stored spec does not match its hash (edited or corrupted)"
+            )
+        if (
+            cache_key(self.manifest["spec_hash"], self.content_version, self.extractor_version)
+            != self.manifest["hash12"]
+        ):
+            raise CacheError(
+                f"{manifest_path}: hash12 does not match the spec and versions it records (edited)"
+            )
         arrays = cache_arrays(self.spec)
         unknown = [f for f in (fields or ()) if f not in arrays]
         if unknown:
@@ -489,7 +543,9 @@ class RiskCache:
             raise CacheError(f"{index_path}: missing")
         raw = self.fs.cat_file(index_path)
         if hashlib.sha256(raw).hexdigest() != self.manifest["files"][INDEX]:
-            raise CacheError(f"{index_path}: corrupted or truncated (sha256 differs from the manifest)")
+            raise CacheError(
+                f"{index_path}: corrupted or truncated (sha256 differs from the manifest)"
+            )
         self.index = pq.read_table(pa.BufferReader(raw))
         self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
 
@@ -506,7 +562,10 @@ class RiskCache:
     @property
     def stale(self) -> bool:
         """True when this riskprep would build other bytes (another content or extractor version)."""
-        return (self.content_version, self.extractor_version) != (CONTENT_VERSION, EXTRACTOR_VERSION)
+        return (self.content_version, self.extractor_version) != (
+            CONTENT_VERSION,
+            EXTRACTOR_VERSION,
+        )
 
     def __len__(self) -> int:
         return self.index.num_rows
@@ -523,28 +582,39 @@ class RiskCache:
             if not 0 <= row < len(self):
                 raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
             for name in out:
-                self.reader.read(name, int(row), out[name][i:i + 1])  # a view, also for 0-d samples
+                self.reader.read(
+                    name, int(row), out[name][i : i + 1]
+                )  # a view, also for 0-d samples
 
     @cached_property
     def columns(self) -> dict[str, np.ndarray]:
         """The index as numpy columns."""
-        return {name: self.index.column(name).to_numpy(zero_copy_only=False) for name in self.index.column_names}
+        return {
+            name: self.index.column(name).to_numpy(zero_copy_only=False)
+            for name in self.index.column_names
+        }
 
     def shard_rows(self, shard: int) -> range:
         s = self.spec.store.shard_size
         return range(shard * s, min((shard + 1) * s, len(self)))
 
-    def read_shard(self, shard: int, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    def read_shard(
+        self, shard: int, fields: tuple[str, ...] | None = None
+    ) -> dict[str, np.ndarray]:
         """The selected arrays (or ``fields`` among them) of a whole shard, one file read each:
         name -> (n, *shape)."""
         names = tuple(self.arrays) if fields is None else fields
         unknown = [f for f in names if f not in self.arrays]
         if unknown:
-            raise KeyError(f"{self.url}: arrays {unknown} are not among the opened ones {sorted(self.arrays)}")
+            raise KeyError(
+                f"{self.url}: arrays {unknown} are not among the opened ones {sorted(self.arrays)}"
+            )
         n = len(self.shard_rows(shard))
         return {name: self.reader.read_shard(name, shard, n) for name in names}
 
-    def read_rows(self, rows: np.ndarray, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    def read_rows(
+        self, rows: np.ndarray, fields: tuple[str, ...] | None = None
+    ) -> dict[str, np.ndarray]:
         """The selected arrays (or ``fields``) of ``rows`` (ascending), shard by shard with one
         file read per shard and array: name -> (len(rows), *shape)."""
         rows = np.asarray(rows, dtype=np.int64)
@@ -556,8 +626,12 @@ class RiskCache:
                 parts.setdefault(name, []).append(value[keep])
         return {name: np.concatenate(v) for name, v in parts.items()}
 
-    def select(self, split: str | None = None, scenes: list[str] | None = None,
-               full_future: bool | None = None) -> np.ndarray:
+    def select(
+        self,
+        split: str | None = None,
+        scenes: list[str] | None = None,
+        full_future: bool | None = None,
+    ) -> np.ndarray:
         """Rows (int64, ascending) matching every given filter."""
         c = self.columns
         keep = np.ones(len(self), dtype=bool)

@@ -67,21 +67,58 @@ def world_targets(
         dyn = everything.select(in_groups(everything.group, DYNAMIC))
         states.append(dyn)
         mask = np.zeros((h, w))
-        fill_boxes(mask, dyn.xy[:, 0], dyn.xy[:, 1], dyn.length, dyn.width, dyn.yaw, np.ones(len(dyn.rows)),
-                   grid.x_min, grid.y_max, grid.res)
+        fill_boxes(
+            mask,
+            dyn.xy[:, 0],
+            dyn.xy[:, 1],
+            dyn.length,
+            dyn.width,
+            dyn.yaw,
+            np.ones(len(dyn.rows)),
+            grid.x_min,
+            grid.y_max,
+            grid.res,
+        )
         occ[t] = mask > 0
         if t >= 1:
             pose = EgoPose(ego.xy[t - 1], float(ego.yaw[t - 1]), _ego_velocity(ego, t - 1, spec))
-            risk_fut[t - 1] = frame_channels(ctx.maps, everything, pose, grid, spec, spec.channels.risk_future)
+            risk_fut[t - 1] = frame_channels(
+                ctx.maps, everything, pose, grid, spec, spec.channels.risk_future
+            )
     for t in range(1, t_n + 1):
         now, before = states[t], states[t - 1]
         if now is None or before is None:
             continue
-        transport_targets(flow[t - 1], flow_mask[t - 1], source[t - 1], _box_rows(now), _matched(now, before), True,
-                          grid.x_min, grid.y_max, grid.res)
-        transport_targets(flow[t - 1], flow_mask[t - 1], sink[t - 1], _box_rows(before), _matched(before, now), False,
-                          grid.x_min, grid.y_max, grid.res)
-    return {"occ": occ, "flow": flow, "flow_mask": flow_mask, "source": source, "sink": sink, "risk_fut": risk_fut}
+        transport_targets(
+            flow[t - 1],
+            flow_mask[t - 1],
+            source[t - 1],
+            _box_rows(now),
+            _matched(now, before),
+            True,
+            grid.x_min,
+            grid.y_max,
+            grid.res,
+        )
+        transport_targets(
+            flow[t - 1],
+            flow_mask[t - 1],
+            sink[t - 1],
+            _box_rows(before),
+            _matched(before, now),
+            False,
+            grid.x_min,
+            grid.y_max,
+            grid.res,
+        )
+    return {
+        "occ": occ,
+        "flow": flow,
+        "flow_mask": flow_mask,
+        "source": source,
+        "sink": sink,
+        "risk_fut": risk_fut,
+    }
 
 
 def _ego_velocity(ego: EgoFuture, k: int, spec: CacheSpec) -> np.ndarray:

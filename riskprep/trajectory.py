@@ -33,7 +33,9 @@ def _central_steps(xy: np.ndarray) -> np.ndarray:
     the origin (waypoint 0); backward at the last step."""
     xy = np.asarray(xy, dtype=np.float64)
     pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)  # (..., T+1, 2)
-    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)  # waypoint t+1 (the last repeats)
+    nxt = np.concatenate(
+        [pts[..., 2:, :], pts[..., -1:, :]], axis=-2
+    )  # waypoint t+1 (the last repeats)
     return nxt - pts[..., :-1, :]
 
 
@@ -59,7 +61,9 @@ def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.n
     return out
 
 
-def prefix_errors(pred_xy: np.ndarray, gt_xy: np.ndarray, mask: np.ndarray, horizons: tuple[int, ...]) -> np.ndarray:
+def prefix_errors(
+    pred_xy: np.ndarray, gt_xy: np.ndarray, mask: np.ndarray, horizons: tuple[int, ...]
+) -> np.ndarray:
     """Mean L2 (m) over the valid steps up to each horizon (in steps): (..., T, 2) -> (..., len(horizons)).
 
     A horizon without a valid step gives 0 (the mask of the GT future tells such samples apart).

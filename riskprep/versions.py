@@ -50,11 +50,21 @@ EXTRACTOR_VERSION = 1
 """Rows the nuScenes extractor writes for a given dataroot."""
 
 
-def cache_key(spec_hash: str, content_version: int = CONTENT_VERSION,
-              extractor_version: int = EXTRACTOR_VERSION) -> str:
+def cache_key(
+    spec_hash: str,
+    content_version: int = CONTENT_VERSION,
+    extractor_version: int = EXTRACTOR_VERSION,
+) -> str:
     """``hash12``: the first 12 hex digits of the sha256 of the spec hash and the content versions."""
-    payload = json.dumps({"spec_hash": spec_hash, "content_version": content_version,
-                          "extractor_version": extractor_version}, sort_keys=True, separators=(",", ":"))
+    payload = json.dumps(
+        {
+            "spec_hash": spec_hash,
+            "content_version": content_version,
+            "extractor_version": extractor_version,
+        },
+        sort_keys=True,
+        separators=(",", ":"),
+    )
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 

@@ -57,8 +57,13 @@ def _timed(fn: Callable[[], object], device: torch.device) -> float:
     return 1e3 * (time.perf_counter() - start)
 
 
-def time_candidate_counts(model: RiskWorld, inputs: dict[int, dict[str, torch.Tensor]], device: torch.device,
-                          iters: int, warmup: int) -> dict[int, tuple[float, float]]:
+def time_candidate_counts(
+    model: RiskWorld,
+    inputs: dict[int, dict[str, torch.Tensor]],
+    device: torch.device,
+    iters: int,
+    warmup: int,
+) -> dict[int, tuple[float, float]]:
     """Median milliseconds ``(forward, shared world prediction)`` per K of ``inputs`` (K -> batch),
     the K values timed round-robin (one call of each per round) so that drift affects them alike."""
     forward: dict[int, list[float]] = {k: [] for k in inputs}
@@ -109,17 +114,41 @@ def bench_model(
     config = RiskWorldConfig.from_spec(spec, size)
     model = RiskWorld(config).to(dev).eval()
     inputs = {k: synthetic_inputs(config, batch=1, candidates=k, seed=seed, device=dev) for k in ks}
-    common = {"size": size, "device": dev.type, "device_name": device_name(dev), "batch": 1,
-              "grid": [config.grid_height, config.grid_width], "world_grid": [config.world_grid.height, config.world_grid.width]}
+    common = {
+        "size": size,
+        "device": dev.type,
+        "device_name": device_name(dev),
+        "batch": 1,
+        "grid": [config.grid_height, config.grid_width],
+        "world_grid": [config.world_grid.height, config.world_grid.width],
+    }
     for precision in precisions:
-        autocast = torch.autocast(dev.type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+        autocast = (
+            torch.autocast(dev.type, dtype=torch.bfloat16)
+            if precision == "bf16"
+            else contextlib.nullcontext()
+        )
         with autocast:
             medians = time_candidate_counts(model, inputs, dev, iters, warmup)
         for k in ks:
-            yield {"bench": "model_latency", **common, "precision": precision, "K": k, "iters": iters,
-                   "forward_ms": round(medians[k][0], 3), "world_ms": round(medians[k][1], 3)}
+            yield {
+                "bench": "model_latency",
+                **common,
+                "precision": precision,
+                "K": k,
+                "iters": iters,
+                "forward_ms": round(medians[k][0], 3),
+                "world_ms": round(medians[k][1], 3),
+            }
         lo, hi = min(ks), max(ks)
         ratio = medians[hi][0] / medians[lo][0]
-        yield {"bench": "model_k_scaling", **common, "precision": precision, "K": [lo, hi],
-               "forward_ratio": round(ratio, 4), "world_ratio": round(medians[hi][1] / medians[lo][1], 4),
-               "target": K_SCALING_TARGET, "ok": ratio <= K_SCALING_TARGET}
+        yield {
+            "bench": "model_k_scaling",
+            **common,
+            "precision": precision,
+            "K": [lo, hi],
+            "forward_ratio": round(ratio, 4),
+            "world_ratio": round(medians[hi][1] / medians[lo][1], 4),
+            "target": K_SCALING_TARGET,
+            "ok": ratio <= K_SCALING_TARGET,
+        }

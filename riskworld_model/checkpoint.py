@@ -88,15 +88,19 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as exc:  # every failure of this call is about the file's content
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a readable RiskWorld checkpoint (truncated, another format, or "
-                              f"pickled objects, which are never loaded): {reason}") from None
+        raise CheckpointError(
+            f"{path}: not a readable RiskWorld checkpoint (truncated, another format, or "
+            f"pickled objects, which are never loaded): {reason}"
+        ) from None
     missing = [k for k in REQUIRED if not isinstance(ckpt, dict) or k not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: not a RiskWorld checkpoint (no '{missing[0]}' entry)")
     return ckpt
 
 
-def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[RiskWorld, dict[str, Any]]:
+def load_model(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> tuple[RiskWorld, dict[str, Any]]:
     """The model of a checkpoint (in eval mode, on ``device``) and the checkpoint dict.
 
     Raises:
@@ -108,8 +112,10 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         model.load_state_dict(ckpt["model"])
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()
-        raise CheckpointError(f"{path}: the weights do not fit the model config stored with them "
-                              f"({first[1].strip() if len(first) > 1 else first[0] if first else exc})") from None
+        raise CheckpointError(
+            f"{path}: the weights do not fit the model config stored with them "
+            f"({first[1].strip() if len(first) > 1 else first[0] if first else exc})"
+        ) from None
     return model.to(device).eval(), ckpt
 
 
@@ -128,5 +134,9 @@ def checkpoint_config(path: str | os.PathLike, ckpt: dict[str, Any]) -> RiskWorl
 def cache_identity(cache: RiskCache) -> dict[str, Any]:
     """What a checkpoint records of the cache it trained on, and what evaluation compares."""
     m = cache.manifest
-    return {"manifest_hash12": m["hash12"], "codebook": m["codebook"]["hash"],
-            "content_version": cache.content_version, "extractor_version": cache.extractor_version}
+    return {
+        "manifest_hash12": m["hash12"],
+        "codebook": m["codebook"]["hash"],
+        "content_version": cache.content_version,
+        "extractor_version": cache.extractor_version,
+    }

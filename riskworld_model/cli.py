@@ -17,7 +17,9 @@ def _int_list(text: str, minimum: int = 1) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 1,6,12,24, got {text!r}") from exc
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers such as 1,6,12,24, got {text!r}"
+        ) from exc
     if not values or min(values) < minimum:
         raise argparse.ArgumentTypeError(f"every value must be >= {minimum}, got {text!r}")
     return values
@@ -30,15 +32,37 @@ def _seed_list(text: str) -> tuple[int, ...]:
 def _add_bench(p: argparse.ArgumentParser) -> None:
     from riskworld_model.config import SIZES
 
-    p.add_argument("--spec", type=Path, default=None,
-                   help="cache spec TOML giving the data geometry (default: the paper defaults, cache_specs/nuscenes_drf.toml)")
-    p.add_argument("--size", choices=sorted(SIZES), default="tiny", help="named model size to time (default tiny)")
+    p.add_argument(
+        "--spec",
+        type=Path,
+        default=None,
+        help="cache spec TOML giving the data geometry (default: the paper defaults, cache_specs/nuscenes_drf.toml)",
+    )
+    p.add_argument(
+        "--size",
+        choices=sorted(SIZES),
+        default="tiny",
+        help="named model size to time (default tiny)",
+    )
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
-    p.add_argument("--ks", type=_int_list, default=(1, 6, 12, 24), help="candidate counts (default 1,6,12,24)")
-    p.add_argument("--iters", type=int, default=50, help="timed calls per K and precision (default 50)")
-    p.add_argument("--warmup", type=int, default=5, help="untimed warm-up calls per K and precision (default 5)")
-    p.add_argument("--precisions", default="fp32,bf16", help="comma-separated: fp32, bf16 (default fp32,bf16)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument(
+        "--ks", type=_int_list, default=(1, 6, 12, 24), help="candidate counts (default 1,6,12,24)"
+    )
+    p.add_argument(
+        "--iters", type=int, default=50, help="timed calls per K and precision (default 50)"
+    )
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=5,
+        help="untimed warm-up calls per K and precision (default 5)",
+    )
+    p.add_argument(
+        "--precisions", default="fp32,bf16", help="comma-separated: fp32, bf16 (default fp32,bf16)"
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of weights and inputs (default 0)")
 
 
@@ -52,7 +76,9 @@ def _run_bench(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     spec = CacheSpec() if args.spec is None else load_spec(args.spec)
     precisions = tuple(p.strip() for p in args.precisions.split(",") if p.strip())
-    for line in bench_model(spec, args.size, args.device, args.ks, args.iters, args.warmup, precisions, args.seed):
+    for line in bench_model(
+        spec, args.size, args.device, args.ks, args.iters, args.warmup, precisions, args.seed
+    ):
         print_json_line(line)
     return 0
 
@@ -62,33 +88,70 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     from riskworld_model.stages import STAGES
 
     p.add_argument("--cache", required=True, help="risk cache to train on (its train split)")
-    p.add_argument("--stage", choices=(*STAGES, "all"), default="all",
-                   help="training stage (paper sec. III-E, riskworld_model/stages.py); all runs them in order (default all)")
+    p.add_argument(
+        "--stage",
+        choices=(*STAGES, "all"),
+        default="all",
+        help="training stage (paper sec. III-E, riskworld_model/stages.py); all runs them in order (default all)",
+    )
     p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, metrics.jsonl")
     p.add_argument("--steps", type=int, default=200, help="optimizer steps per stage (default 200)")
-    p.add_argument("--batch", type=int, default=16, help="global batch size over all ranks (default 16)")
+    p.add_argument(
+        "--batch", type=int, default=16, help="global batch size over all ranks (default 16)"
+    )
     p.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (default 1e-4)")
-    p.add_argument("--size", choices=sorted(SIZES), default="tiny", help="named model size (default tiny)")
-    p.add_argument("--seed", type=int, default=0, help="seed of weights and batch order (default 0)")
+    p.add_argument(
+        "--size", choices=sorted(SIZES), default="tiny", help="named model size (default tiny)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of weights and batch order (default 0)"
+    )
     p.add_argument("--workers", type=int, default=2, help="DataLoader workers per rank (default 2)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu; under torchrun cuda uses the local rank)")
-    p.add_argument("--ckpt-every", type=int, default=50, help="checkpoint every N steps (default 50)")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device (default cpu; under torchrun cuda uses the local rank)",
+    )
+    p.add_argument(
+        "--ckpt-every", type=int, default=50, help="checkpoint every N steps (default 50)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument("--pri-bce", action="store_true",
-                   help="also train PRI in the evolution stage with a BCE of p^F (not in the paper; default off)")
-    p.add_argument("--holdout-every", type=int, default=0,
-                   help="keep every k-th train scene for the calibration stage only (not in the paper; default 0: off)")
+    p.add_argument(
+        "--pri-bce",
+        action="store_true",
+        help="also train PRI in the evolution stage with a BCE of p^F (not in the paper; default off)",
+    )
+    p.add_argument(
+        "--holdout-every",
+        type=int,
+        default=0,
+        help="keep every k-th train scene for the calibration stage only (not in the paper; default 0: off)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
 def _run_train(args: argparse.Namespace) -> int:
     from riskworld_model.train import TrainConfig, train
 
-    summary = train(TrainConfig(cache=args.cache, out=str(args.out), stage=args.stage, steps=args.steps,
-                                batch=args.batch, lr=args.lr, size=args.size, seed=args.seed, workers=args.workers,
-                                device=args.device, ckpt_every=args.ckpt_every, resume=args.resume,
-                                progress=not args.no_progress, pri_bce=args.pri_bce,
-                                holdout_every=args.holdout_every))
+    summary = train(
+        TrainConfig(
+            cache=args.cache,
+            out=str(args.out),
+            stage=args.stage,
+            steps=args.steps,
+            batch=args.batch,
+            lr=args.lr,
+            size=args.size,
+            seed=args.seed,
+            workers=args.workers,
+            device=args.device,
+            ckpt_every=args.ckpt_every,
+            resume=args.resume,
+            progress=not args.no_progress,
+            pri_bce=args.pri_bce,
+            holdout_every=args.holdout_every,
+        )
+    )
     print_json_line(summary)
     return 0
 
@@ -100,34 +163,74 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", required=True, help="risk cache holding the evaluation split")
     p.add_argument("--ckpt", required=True, type=Path, help="checkpoint (e.g. RUN/model.pt)")
     p.add_argument("--split", default="val", help="split to evaluate (default val)")
-    p.add_argument("--variant", choices=VARIANTS, default="full", help="inference variant of the main row (default full)")
-    p.add_argument("--risk-features", choices=RISK_FEATURES, default="normal",
-                   help="RiskExpert features of the main row (default normal)")
-    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="vad", help="planning-metric protocol (default vad)")
-    p.add_argument("--no-ablations", action="store_true", help="only the main row (skip Tables II and III, "
-                                                                "temporal order and candidate scalability)")
-    p.add_argument("--no-experiments", action="store_true",
-                   help="with the ablations, skip the temporal-order experiment and the candidate scalability")
+    p.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        default="full",
+        help="inference variant of the main row (default full)",
+    )
+    p.add_argument(
+        "--risk-features",
+        choices=RISK_FEATURES,
+        default="normal",
+        help="RiskExpert features of the main row (default normal)",
+    )
+    p.add_argument(
+        "--protocol",
+        choices=sorted(PROTOCOLS),
+        default="vad",
+        help="planning-metric protocol (default vad)",
+    )
+    p.add_argument(
+        "--no-ablations",
+        action="store_true",
+        help="only the main row (skip Tables II and III, temporal order and candidate scalability)",
+    )
+    p.add_argument(
+        "--no-experiments",
+        action="store_true",
+        help="with the ablations, skip the temporal-order experiment and the candidate scalability",
+    )
     p.add_argument("--batch", type=int, default=8, help="inference batch size (default 8)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--out", type=Path, help="write report.json, report.md and figures into this folder")
-    p.add_argument("--write-preds", type=Path,
-                   help="write one predictions parquet per scored selection into this folder (full.parquet, "
-                        "csr.parquet, ..., bcs.parquet, oracle.parquet; rescore with riskprep eval-plan)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the history and cross-scene feature shuffles and of the bootstrap (default 0)")
+    p.add_argument(
+        "--out", type=Path, help="write report.json, report.md and figures into this folder"
+    )
+    p.add_argument(
+        "--write-preds",
+        type=Path,
+        help="write one predictions parquet per scored selection into this folder (full.parquet, "
+        "csr.parquet, ..., bcs.parquet, oracle.parquet; rescore with riskprep eval-plan)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the history and cross-scene feature shuffles and of the bootstrap (default 0)",
+    )
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
 def _run_eval(args: argparse.Namespace) -> int:
     from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint, format_report
 
-    report = evaluate_checkpoint(EvalRequest(
-        cache=args.cache, ckpt=str(args.ckpt), split=args.split, variant=args.variant,
-        risk_features=args.risk_features, protocol=args.protocol, ablations=not args.no_ablations,
-        experiments=not args.no_experiments,
-        batch=args.batch, device=args.device, out=str(args.out) if args.out else None, seed=args.seed,
-        write_preds=str(args.write_preds) if args.write_preds else None))
+    report = evaluate_checkpoint(
+        EvalRequest(
+            cache=args.cache,
+            ckpt=str(args.ckpt),
+            split=args.split,
+            variant=args.variant,
+            risk_features=args.risk_features,
+            protocol=args.protocol,
+            ablations=not args.no_ablations,
+            experiments=not args.no_experiments,
+            batch=args.batch,
+            device=args.device,
+            out=str(args.out) if args.out else None,
+            seed=args.seed,
+            write_preds=str(args.write_preds) if args.write_preds else None,
+        )
+    )
     if args.json:
         print_json_line(report)
     else:
@@ -138,13 +241,36 @@ def _run_eval(args: argparse.Namespace) -> int:
 def _add_repro(p: argparse.ArgumentParser) -> None:
     from riskworld_model.repro import PROFILES
 
-    p.add_argument("--profile", choices=sorted(PROFILES), default="cpu",
-                   help="cpu: tiny model, 48-scene town, 3 seeds, ~45 min on 2 cores; gpu: paper size (default cpu)")
-    p.add_argument("--out", type=Path, default=None, help="town, cache, runs and predictions (default out/repro-PROFILE)")
-    p.add_argument("--report", type=Path, default=Path("report"), help="folder of repro.md and repro.json (default report)")
+    p.add_argument(
+        "--profile",
+        choices=sorted(PROFILES),
+        default="cpu",
+        help="cpu: tiny model, 48-scene town, 3 seeds, ~45 min on 2 cores; gpu: paper size (default cpu)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="town, cache, runs and predictions (default out/repro-PROFILE)",
+    )
+    p.add_argument(
+        "--report",
+        type=Path,
+        default=Path("report"),
+        help="folder of repro.md and repro.json (default report)",
+    )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--seeds", type=_seed_list, default=None, help="training seeds, e.g. 0,1,2 (default: the profile's)")
-    p.add_argument("--pri-bce", action="store_true", help="train PRI with the p^F BCE in the evolution stage (not in the paper)")
+    p.add_argument(
+        "--seeds",
+        type=_seed_list,
+        default=None,
+        help="training seeds, e.g. 0,1,2 (default: the profile's)",
+    )
+    p.add_argument(
+        "--pri-bce",
+        action="store_true",
+        help="train PRI with the p^F BCE in the evolution stage (not in the paper)",
+    )
 
 
 def _run_repro(args: argparse.Namespace) -> int:
@@ -156,19 +282,37 @@ def _run_repro(args: argparse.Namespace) -> int:
     if args.seeds is not None:
         profile = dataclasses.replace(profile, seeds=args.seeds)
     out = args.out or Path("out") / f"repro-{profile.name}"
-    result = run_repro(profile, out, args.report, Path(__file__).resolve().parents[1], args.device, args.pri_bce)
-    print(f"report: {args.report / 'repro.md'}; checks: "
-          + ", ".join(f"{k} {'ok' if v else 'NOT SHOWN'}" for k, v in result["checks"].items()))
+    result = run_repro(
+        profile, out, args.report, Path(__file__).resolve().parents[1], args.device, args.pri_bce
+    )
+    print(
+        f"report: {args.report / 'repro.md'}; checks: "
+        + ", ".join(f"{k} {'ok' if v else 'NOT SHOWN'}" for k, v in result["checks"].items())
+    )
     return 0
 
 
 COMMANDS: dict[str, Command] = {
-    "bench": ("network parameter counts and forward latency vs candidate count (JSON lines)", _add_bench, _run_bench),
-    "train": ("staged training from a cache: expert, scorer, evolution, calibration", _add_train, _run_train),
-    "eval": ("open-loop evaluation of a checkpoint: Table I row, ablations, temporal order, scalability",
-             _add_eval, _run_eval),
-    "repro": ("the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, the paper's orderings",
-              _add_repro, _run_repro),
+    "bench": (
+        "network parameter counts and forward latency vs candidate count (JSON lines)",
+        _add_bench,
+        _run_bench,
+    ),
+    "train": (
+        "staged training from a cache: expert, scorer, evolution, calibration",
+        _add_train,
+        _run_train,
+    ),
+    "eval": (
+        "open-loop evaluation of a checkpoint: Table I row, ablations, temporal order, scalability",
+        _add_eval,
+        _run_eval,
+    ),
+    "repro": (
+        "the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, the paper's orderings",
+        _add_repro,
+        _run_repro,
+    ),
 }
 
 

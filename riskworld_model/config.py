@@ -165,16 +165,33 @@ class RiskWorldConfig:
         """Check cross-field constraints; raise ValueError naming the field."""
         stride = self.token_stride
         if self.grid_height % stride or self.grid_width % stride:
-            raise InputError(f"grid {self.grid_height}x{self.grid_width} is not divisible by the token stride {stride}")
-        if self.feature_stride < 1 or self.feature_stride & (self.feature_stride - 1) or self.feature_stride > stride:
-            raise InputError(f"feature_stride must be a power of two <= token stride {stride}, got {self.feature_stride}")
-        for name, width in (("encoder_widths[-1]", self.token_width), ("candidate_width", self.candidate_width)):
+            raise InputError(
+                f"grid {self.grid_height}x{self.grid_width} is not divisible by the token stride {stride}"
+            )
+        if (
+            self.feature_stride < 1
+            or self.feature_stride & (self.feature_stride - 1)
+            or self.feature_stride > stride
+        ):
+            raise InputError(
+                f"feature_stride must be a power of two <= token stride {stride}, got {self.feature_stride}"
+            )
+        for name, width in (
+            ("encoder_widths[-1]", self.token_width),
+            ("candidate_width", self.candidate_width),
+        ):
             if width % self.attention_heads:
-                raise InputError(f"{name} ({width}) must be divisible by attention_heads ({self.attention_heads})")
+                raise InputError(
+                    f"{name} ({width}) must be divisible by attention_heads ({self.attention_heads})"
+                )
         if self.visual not in VISUAL_MODES:
             raise InputError(f"visual must be one of {VISUAL_MODES}, got {self.visual!r}")
-        if self.visual == "precomputed" and (self.visual_extent is None or self.visual_shape is None or self.visual_channels < 1):
-            raise InputError("visual='precomputed' needs visual_channels, visual_extent and visual_shape")
+        if self.visual == "precomputed" and (
+            self.visual_extent is None or self.visual_shape is None or self.visual_channels < 1
+        ):
+            raise InputError(
+                "visual='precomputed' needs visual_channels, visual_extent and visual_shape"
+            )
         if not 0.0 < self.fusion_gain < 1.0:
             raise InputError(f"fusion_gain g must lie in (0, 1), got {self.fusion_gain}")
         if not 0.0 < self.occupancy_eps < 0.5:
@@ -186,15 +203,23 @@ class RiskWorldConfig:
                 f"prefix_horizons {self.prefix_horizons} do not fit {self.future} steps of {self.keyframe_interval} s"
             )
         n = len(self.prefix_horizons)
-        if len(self.risk_thresholds) != n + 1 or len(self.risk_prefix_weights) != n or len(self.error_prefix_weights) != n:
-            raise InputError("risk_thresholds needs one value per prefix plus the tail; the prefix weights one per prefix")
+        if (
+            len(self.risk_thresholds) != n + 1
+            or len(self.risk_prefix_weights) != n
+            or len(self.error_prefix_weights) != n
+        ):
+            raise InputError(
+                "risk_thresholds needs one value per prefix plus the tail; the prefix weights one per prefix"
+            )
         if self.query_patch % 2 == 0:
             raise InputError(f"query_patch must be odd, got {self.query_patch}")
         if (self.query_patch // 2) * self.query_spacing < self.footprint.half_diagonal:
-            raise InputError("the query patch does not cover the ego footprint; raise query_patch or query_spacing")
+            raise InputError(
+                "the query patch does not cover the ego footprint; raise query_patch or query_spacing"
+            )
 
     @classmethod
-    def from_spec(cls, spec: CacheSpec, size: str = "tiny", **overrides: Any) -> "RiskWorldConfig":
+    def from_spec(cls, spec: CacheSpec, size: str = "tiny", **overrides: Any) -> RiskWorldConfig:
         """A config whose data geometry is that of a cache spec, widths of a named size in `SIZES`.
 
         Args:
@@ -207,7 +232,7 @@ class RiskWorldConfig:
             raise InputError(f"unknown size {size!r} (known: {', '.join(SIZES)})")
         return cls(**{**SIZES[size], **spec_geometry(spec), **overrides})
 
-    def replace(self, **changes: Any) -> "RiskWorldConfig":
+    def replace(self, **changes: Any) -> RiskWorldConfig:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -232,7 +257,9 @@ class RiskWorldConfig:
     @property
     def risk_grid(self) -> Grid:
         """The H x W grid of the risk inputs and targets."""
-        return Grid(self.x_min, self.x_max, self.y_min, self.y_max, self.grid_height, self.grid_width)
+        return Grid(
+            self.x_min, self.x_max, self.y_min, self.y_max, self.grid_height, self.grid_width
+        )
 
     @property
     def token_grid(self) -> Grid:

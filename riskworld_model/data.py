@@ -26,10 +26,14 @@ from riskprep.errors import InputError
 from riskprep.store import RiskCache
 
 
-def _rows(cache: RiskCache, split: str | None, scenes: list[str] | None, full_future: bool | None) -> np.ndarray:
+def _rows(
+    cache: RiskCache, split: str | None, scenes: list[str] | None, full_future: bool | None
+) -> np.ndarray:
     rows = cache.select(split=split, scenes=scenes, full_future=full_future)
     if len(rows) == 0:
-        raise InputError(f"{cache.url}: no samples with split={split} scenes={scenes} full_future={full_future}")
+        raise InputError(
+            f"{cache.url}: no samples with split={split} scenes={scenes} full_future={full_future}"
+        )
     return rows
 
 
@@ -42,8 +46,14 @@ class RiskCacheDataset(Dataset):
         split, scenes, full_future: filters on the cache index (`RiskCache.select`).
     """
 
-    def __init__(self, path: str | os.PathLike, fields: tuple[str, ...] | None = None, split: str | None = None,
-                 scenes: list[str] | None = None, full_future: bool | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        fields: tuple[str, ...] | None = None,
+        split: str | None = None,
+        scenes: list[str] | None = None,
+        full_future: bool | None = None,
+    ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
 
@@ -54,7 +64,7 @@ class RiskCacheDataset(Dataset):
         row = int(self.rows[i])
         return {**self.cache[row], "row": np.int64(row)}
 
-    def __getitems__(self, indices: list[int]) -> "Batch":
+    def __getitems__(self, indices: list[int]) -> Batch:
         """A whole batch at once (the DataLoader calls this when it exists): every chunk is decoded
         straight into the batch tensors, which live in shared memory inside DataLoader workers so
         that handing the batch to the main process copies nothing."""
@@ -92,9 +102,17 @@ class StreamingRiskDataset(IterableDataset):
         seed: base seed.
     """
 
-    def __init__(self, path: str | os.PathLike, fields: tuple[str, ...] | None = None, split: str | None = None,
-                 scenes: list[str] | None = None, full_future: bool | None = None, shuffle: bool = True,
-                 buffer_size: int = 256, seed: int = 0) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        fields: tuple[str, ...] | None = None,
+        split: str | None = None,
+        scenes: list[str] | None = None,
+        full_future: bool | None = None,
+        shuffle: bool = True,
+        buffer_size: int = 256,
+        seed: int = 0,
+    ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
         self.shuffle, self.buffer_size, self.seed, self.epoch = shuffle, buffer_size, seed, 0
@@ -157,10 +175,10 @@ class Batch:
     def __len__(self) -> int:
         return int(self.data["row"].shape[0])
 
-    def pin_memory(self) -> "Batch":
+    def pin_memory(self) -> Batch:
         return Batch({k: v.pin_memory() for k, v in self.data.items()}, self.scales)
 
-    def to(self, device: torch.device | str, non_blocking: bool = True) -> "Batch":
+    def to(self, device: torch.device | str, non_blocking: bool = True) -> Batch:
         """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale; other uint8
         (binary layers, masks) and float16 -> float32; ``command``, ``row`` and int16 codes -> int64;
         float32 and float64 (the GT path) keep their dtype."""
@@ -178,11 +196,18 @@ class Batch:
         return Batch(out, {k: None for k in self.scales})
 
 
-_TORCH = {"uint8": torch.uint8, "int16": torch.int16, "float16": torch.float16, "float32": torch.float32,
-          "float64": torch.float64}
+_TORCH = {
+    "uint8": torch.uint8,
+    "int16": torch.int16,
+    "float16": torch.float16,
+    "float32": torch.float32,
+    "float64": torch.float64,
+}
 
 
-def collate(samples: "list[dict[str, np.ndarray]] | Batch", scales: dict[str, float | None] | None = None) -> Batch:
+def collate(
+    samples: list[dict[str, np.ndarray]] | Batch, scales: dict[str, float | None] | None = None
+) -> Batch:
     """Stack samples of `RiskCacheDataset` / `StreamingRiskDataset` into a `Batch` (a batch that
     `RiskCacheDataset.__getitems__` already assembled passes through).
 

@@ -63,7 +63,13 @@ from riskworld_model.checkpoint import cache_identity, load_model
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.intervention import at_candidate
 from riskworld_model.losses import collision_label_mask, to_world
-from riskworld_model.model import EXPERT_INPUTS, RISK_FEATURES, VARIANTS, RiskWorld, parameter_counts
+from riskworld_model.model import (
+    EXPERT_INPUTS,
+    RISK_FEATURES,
+    VARIANTS,
+    RiskWorld,
+    parameter_counts,
+)
 from riskworld_model.report import FigureSample, write_figures
 from riskworld_model.stages import INPUTS
 
@@ -223,18 +229,29 @@ def cross_scene_donors(scenes: np.ndarray, seed: int) -> np.ndarray:
     _, inverse, counts = np.unique(scenes, return_inverse=True, return_counts=True)
     m = int(counts.max()) if n else 0
     if 2 * m > n:
-        raise ShuffleError(f"a cross-scene shuffle needs every scene to hold at most half of the {n} samples; "
-                         f"one holds {m}")
+        raise ShuffleError(
+            f"a cross-scene shuffle needs every scene to hold at most half of the {n} samples; "
+            f"one holds {m}"
+        )
     rng = np.random.default_rng(seed)
-    ring = np.lexsort((rng.random(n), rng.permutation(len(counts))[inverse]))  # ring position -> sample
+    ring = np.lexsort(
+        (rng.random(n), rng.permutation(len(counts))[inverse])
+    )  # ring position -> sample
     donors = np.empty(n, dtype=np.int64)
     donors[ring] = ring[(np.arange(n) + m) % n]
     return donors
 
 
-def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, device: str, variant: str = "full",
-                  risk_features: str = "normal", history_order: np.ndarray | None = None,
-                  donors: np.ndarray | None = None) -> Inference:
+def run_inference(
+    model: RiskWorld,
+    dataset: RiskCacheDataset,
+    batch: int,
+    device: str,
+    variant: str = "full",
+    risk_features: str = "normal",
+    history_order: np.ndarray | None = None,
+    donors: np.ndarray | None = None,
+) -> Inference:
     """Run the network over ``dataset`` in order, under ``torch.inference_mode``.
 
     Args:
@@ -255,22 +272,28 @@ def run_inference(model: RiskWorld, dataset: RiskCacheDataset, batch: int, devic
             b = raw.to(device)
             inputs = b.data
             if history_order is not None:
-                order = torch.from_numpy(history_order[start:start + len(b)]).to(device)
+                order = torch.from_numpy(history_order[start : start + len(b)]).to(device)
                 inputs = permute_history(inputs, order)
             donor = None
             if donors is not None:
-                given = dataset.__getitems__(donors[start:start + len(b)].tolist()).to(device)
+                given = dataset.__getitems__(donors[start : start + len(b)].tolist()).to(device)
                 donor = {key: given[key] for key in EXPERT_INPUTS}
             out = model(inputs, variant, risk_features, donor)
             gt = to_world(b["occ"][:, [0, -1]], model.config, "max") > 0
             anchor = out["anchor"]
             labelled = collision_label_mask(b)
             values = {
-                "rows": b["row"], "selected": out["selected"], "anchor": out["anchor"],
-                "bcs_choice": out["bcs_choice"], "oracle": b["cand_err"][..., -1].argmin(-1),
-                "candidates": b["candidates"], "pred_last": out["occ"][:, -1].float(),
-                "gt_first": gt[:, 0], "gt_last": gt[:, 1],
-                "triggered": out["triggered"], "alternative": out["eligible"].any(-1),
+                "rows": b["row"],
+                "selected": out["selected"],
+                "anchor": out["anchor"],
+                "bcs_choice": out["bcs_choice"],
+                "oracle": b["cand_err"][..., -1].argmin(-1),
+                "candidates": b["candidates"],
+                "pred_last": out["occ"][:, -1].float(),
+                "gt_first": gt[:, 0],
+                "gt_last": gt[:, 1],
+                "triggered": out["triggered"],
+                "alternative": out["eligible"].any(-1),
                 "anchor_corrected": (at_candidate(out["correction"], anchor) > 0).any(-1),
                 "anchor_increase": at_candidate(out["risk_future"] - out["risk_csr"], anchor),
                 "anchor_labelled": at_candidate(labelled, anchor),
@@ -302,19 +325,27 @@ class RankedCells:
     last: np.ndarray
 
     @classmethod
-    def rank(cls, labels: np.ndarray, scores: np.ndarray, sample: np.ndarray) -> "RankedCells":
+    def rank(cls, labels: np.ndarray, scores: np.ndarray, sample: np.ndarray) -> RankedCells:
         """From (n,) labels, scores and sample indices."""
         s = np.asarray(scores, dtype=np.float64)
         order = np.argsort(-s, kind="stable")
         s = s[order]
-        last = np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1] if len(s) else np.zeros(0, np.int64)
-        return cls(np.asarray(labels, dtype=bool)[order], np.asarray(sample, dtype=np.int64)[order], last)
+        last = (
+            np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1] if len(s) else np.zeros(0, np.int64)
+        )
+        return cls(
+            np.asarray(labels, dtype=bool)[order], np.asarray(sample, dtype=np.int64)[order], last
+        )
 
     def average_precision(self, weights: np.ndarray | None = None) -> float:
         """AP = sum_i (R_i - R_{i-1}) P_i over the score thresholds, as sklearn's
         ``average_precision_score``, with every cell weighted by ``weights[sample]`` (default 1);
         NaN without a positive of non-zero weight. Integer weights keep every sum exact."""
-        w = np.ones(len(self.sample)) if weights is None else np.asarray(weights, dtype=np.float64)[self.sample]
+        w = (
+            np.ones(len(self.sample))
+            if weights is None
+            else np.asarray(weights, dtype=np.float64)[self.sample]
+        )
         tp = np.cumsum(np.where(self.positive, w, 0.0))[self.last]
         predicted = np.cumsum(w)[self.last]
         if len(tp) == 0 or tp[-1] <= 0:
@@ -323,7 +354,9 @@ class RankedCells:
         return float(np.sum(np.diff(tp / tp[-1], prepend=0.0) * precision))
 
 
-def incoming_cells(result: Inference, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def incoming_cells(
+    result: Inference, keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Labels (n,) bool, scores (n,) float32 and sample indices (n,) of the incoming cells of ``keep``
     (positions into ``result``): unoccupied at t = 0, positive if occupied at t = T."""
     first, last, pred = result.gt_first[keep], result.gt_last[keep], result.pred_last[keep]
@@ -332,7 +365,9 @@ def incoming_cells(result: Inference, keep: np.ndarray) -> tuple[np.ndarray, np.
     return last[incoming], pred[incoming], sample[incoming]
 
 
-def paired_bootstrap(a: RankedCells, b: RankedCells, n_samples: int, draws: int, seed: int) -> np.ndarray:
+def paired_bootstrap(
+    a: RankedCells, b: RankedCells, n_samples: int, draws: int, seed: int
+) -> np.ndarray:
     """(draws,) AP(a) - AP(b), each draw resampling the ``n_samples`` samples with replacement
     (the same resample for both)."""
     rng = np.random.default_rng(seed)
@@ -348,20 +383,38 @@ def _auprc(labels: np.ndarray, scores: np.ndarray) -> float | None:
     return float(average_precision_score(labels, scores)) if labels.any() else None
 
 
-def temporal_order(chronological: Inference, shuffled: Inference, keep: np.ndarray, seed: int,
-                   draws: int = BOOTSTRAP_DRAWS) -> dict[str, Any]:
+def temporal_order(
+    chronological: Inference,
+    shuffled: Inference,
+    keep: np.ndarray,
+    seed: int,
+    draws: int = BOOTSTRAP_DRAWS,
+) -> dict[str, Any]:
     """The temporal-order experiment on samples ``keep`` (see the module docstring)."""
     labels, chrono_scores, sample = incoming_cells(chronological, keep)
     _, shuffled_scores, _ = incoming_cells(shuffled, keep)
-    diffs = paired_bootstrap(RankedCells.rank(labels, chrono_scores, sample),
-                             RankedCells.rank(labels, shuffled_scores, sample), len(keep), draws, seed)
+    diffs = paired_bootstrap(
+        RankedCells.rank(labels, chrono_scores, sample),
+        RankedCells.rank(labels, shuffled_scores, sample),
+        len(keep),
+        draws,
+        seed,
+    )
     a, b = _auprc(labels, chrono_scores), _auprc(labels, shuffled_scores)
     finite = diffs[np.isfinite(diffs)]
     ci = [float(v) for v in np.percentile(finite, [2.5, 97.5])] if len(finite) else None
-    return {"chronological": a, "shuffled": b, "difference": None if a is None else a - b, "ci95": ci,
-            "n_samples": int(len(keep)),
-            "n_cells": int(len(labels)), "n_positive": int(labels.sum()), "draws": draws, "seed": seed,
-            "shuffle": "per-sample seeded derangement of history frames 0..T_h-2, current frame fixed"}
+    return {
+        "chronological": a,
+        "shuffled": b,
+        "difference": None if a is None else a - b,
+        "ci95": ci,
+        "n_samples": int(len(keep)),
+        "n_cells": int(len(labels)),
+        "n_positive": int(labels.sum()),
+        "draws": draws,
+        "seed": seed,
+        "shuffle": "per-sample seeded derangement of history frames 0..T_h-2, current frame fixed",
+    }
 
 
 # ------------------------------------------------------------------------------------- timings
@@ -385,15 +438,26 @@ def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
     hit = r.anchor_collides.any(1)
     increase = r.anchor_increase.max(1)
     free = r.anchor_labelled & ~r.anchor_collides
-    rho = {name: {"steps": int(m.sum()), "future": _share(r.anchor_rho_future[m]),
-                  "persistence": _share(r.anchor_rho_persistence[m])}
-           for name, m in (("colliding", r.anchor_collides), ("free", free))}
+    rho = {
+        name: {
+            "steps": int(m.sum()),
+            "future": _share(r.anchor_rho_future[m]),
+            "persistence": _share(r.anchor_rho_persistence[m]),
+        }
+        for name, m in (("colliding", r.anchor_collides), ("free", free))
+    }
     return {
-        "n_samples": len(r.rows), "margin": margin,
-        "triggered": _share(r.triggered), "alternative": _share(r.alternative),
-        "replaced": _share(r.triggered & r.alternative), "anchor_corrected": _share(r.anchor_corrected),
-        "anchor_increase_mean": float(increase.mean()), "anchor_increase_max": float(increase.max()),
-        "anchor_collides": _share(hit), "triggered_when_colliding": _share(r.triggered[hit]), "rho": rho,
+        "n_samples": len(r.rows),
+        "margin": margin,
+        "triggered": _share(r.triggered),
+        "alternative": _share(r.alternative),
+        "replaced": _share(r.triggered & r.alternative),
+        "anchor_corrected": _share(r.anchor_corrected),
+        "anchor_increase_mean": float(increase.mean()),
+        "anchor_increase_max": float(increase.max()),
+        "anchor_collides": _share(hit),
+        "triggered_when_colliding": _share(r.triggered[hit]),
+        "rho": rho,
     }
 
 
@@ -407,8 +471,15 @@ def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
     return candidates[:, index % k0] + shift
 
 
-def measure_fps(model: RiskWorld, dataset: RiskCacheDataset, device: str, variant: str, risk_features: str,
-                n: int = FPS_SAMPLES, warmup: int = TIMING_WARMUP) -> dict[str, Any]:
+def measure_fps(
+    model: RiskWorld,
+    dataset: RiskCacheDataset,
+    device: str,
+    variant: str,
+    risk_features: str,
+    n: int = FPS_SAMPLES,
+    warmup: int = TIMING_WARMUP,
+) -> dict[str, Any]:
     """Samples per second of the full forward at batch 1 over the first ``n`` samples, inputs on the
     device beforehand, after ``warmup`` untimed calls (data loading excluded)."""
     dev = torch.device(device)
@@ -420,8 +491,14 @@ def measure_fps(model: RiskWorld, dataset: RiskCacheDataset, device: str, varian
     return {"fps": 1e3 * len(ms) / sum(ms), "fps_samples": len(ms), "fps_warmup": warmup}
 
 
-def measure_scalability(model: RiskWorld, inputs: dict[str, Tensor], device: str, ks: tuple[int, ...] = SCALING_KS,
-                        iters: int = TIMING_ITERS, warmup: int = TIMING_WARMUP) -> dict[str, Any]:
+def measure_scalability(
+    model: RiskWorld,
+    inputs: dict[str, Tensor],
+    device: str,
+    ks: tuple[int, ...] = SCALING_KS,
+    iters: int = TIMING_ITERS,
+    warmup: int = TIMING_WARMUP,
+) -> dict[str, Any]:
     """Median batch-1 milliseconds of the forward and of the shared world prediction per K
     (candidates from `repeat_candidates`; `riskworld_model.bench.time_candidate_counts`), and the
     K = max / K = min ratios."""
@@ -429,8 +506,14 @@ def measure_scalability(model: RiskWorld, inputs: dict[str, Tensor], device: str
     medians = time_candidate_counts(model, per_k, torch.device(device), iters, warmup)
     rows = [{"K": k, "forward_ms": medians[k][0], "world_ms": medians[k][1]} for k in ks]
     lo, hi = rows[0], rows[-1]
-    return {"rows": rows, "iters": iters, "warmup": warmup, "batch": 1,
-            "forward_ratio": hi["forward_ms"] / lo["forward_ms"], "world_ratio": hi["world_ms"] / lo["world_ms"]}
+    return {
+        "rows": rows,
+        "iters": iters,
+        "warmup": warmup,
+        "batch": 1,
+        "forward_ratio": hi["forward_ms"] / lo["forward_ms"],
+        "world_ratio": hi["world_ms"] / lo["world_ms"],
+    }
 
 
 # ---------------------------------------------------------------------------------- evaluation
@@ -447,13 +530,21 @@ class _Passes:
     The csr variant changes only the selection (to the anchor), so its pass is the full pass with
     the anchors selected."""
 
-    def __init__(self, model: RiskWorld, dataset: RiskCacheDataset, es: EvalSet, req: EvalRequest,
-                 scenes: np.ndarray) -> None:
+    def __init__(
+        self,
+        model: RiskWorld,
+        dataset: RiskCacheDataset,
+        es: EvalSet,
+        req: EvalRequest,
+        scenes: np.ndarray,
+    ) -> None:
         self.model, self.dataset, self.es, self.req, self.scenes = model, dataset, es, req, scenes
         self._runs: dict[tuple[str, str, bool], Inference] = {}
         self._rows: dict[tuple[str, str], dict[str, Any]] = {}
 
-    def run(self, variant: str, risk_features: str = "normal", shuffled_history: bool = False) -> Inference:
+    def run(
+        self, variant: str, risk_features: str = "normal", shuffled_history: bool = False
+    ) -> Inference:
         key = (variant, risk_features, shuffled_history)
         if key not in self._runs:
             if variant == "csr":
@@ -462,11 +553,21 @@ class _Passes:
                 return self._runs[key]
             order = donors = None
             if shuffled_history:
-                order = derangements(len(self.dataset), self.model.config.history - 1, self.req.seed)
+                order = derangements(
+                    len(self.dataset), self.model.config.history - 1, self.req.seed
+                )
             if risk_features == "shuffle":
                 donors = cross_scene_donors(self.scenes, self.req.seed)
-            self._runs[key] = run_inference(self.model, self.dataset, self.req.batch, self.req.device, variant,
-                                            risk_features, order, donors)
+            self._runs[key] = run_inference(
+                self.model,
+                self.dataset,
+                self.req.batch,
+                self.req.device,
+                variant,
+                risk_features,
+                order,
+                donors,
+            )
         return self._runs[key]
 
     def row(self, variant: str, risk_features: str = "normal") -> dict[str, Any]:
@@ -474,7 +575,8 @@ class _Passes:
         if (variant, risk_features) not in self._rows:
             r = self.run(variant, risk_features)
             self._rows[variant, risk_features] = {
-                "variant": variant, "risk_features": risk_features,
+                "variant": variant,
+                "risk_features": risk_features,
                 **score(self.es, r.paths(r.selected), self.req.protocol),
                 "replaced": float(np.mean(r.selected != r.anchor)),
             }
@@ -482,16 +584,23 @@ class _Passes:
 
     def selections(self) -> dict[str, np.ndarray]:
         """``pass_name`` -> (N, T, 2) selected paths of every scored pass, then ``bcs`` and ``oracle``."""
-        paths = {pass_name(v, rf): self.run(v, rf).paths(self.run(v, rf).selected) for v, rf in self._rows}
+        paths = {
+            pass_name(v, rf): self.run(v, rf).paths(self.run(v, rf).selected)
+            for v, rf in self._rows
+        }
         main = self.run(self.req.variant, self.req.risk_features)
         return {**paths, "bcs": main.paths(main.bcs_choice), "oracle": main.paths(main.oracle)}
 
 
-def write_prediction_files(selections: dict[str, np.ndarray], tokens: np.ndarray, out: Path) -> list[Path]:
+def write_prediction_files(
+    selections: dict[str, np.ndarray], tokens: np.ndarray, out: Path
+) -> list[Path]:
     """One predictions parquet per selection, ``out/<name>.parquet`` (`riskprep.evaluate` format)."""
     out.mkdir(parents=True, exist_ok=True)
-    return [write_predictions(out / f"{name}.parquet", dict(zip(tokens.tolist(), paths)))
-            for name, paths in selections.items()]
+    return [
+        write_predictions(out / f"{name}.parquet", dict(zip(tokens.tolist(), paths)))
+        for name, paths in selections.items()
+    ]
 
 
 def _feature_row(passes: _Passes, risk_features: str) -> dict[str, Any]:
@@ -503,17 +612,32 @@ def _feature_row(passes: _Passes, risk_features: str) -> dict[str, Any]:
 
 
 def _check(req: EvalRequest) -> None:
-    if req.variant not in VARIANTS or req.risk_features not in RISK_FEATURES or req.protocol not in PROTOCOLS:
-        raise InputError(f"variant must be one of {VARIANTS}, risk_features one of {RISK_FEATURES}, "
-                         f"protocol one of {tuple(PROTOCOLS)}")
+    if (
+        req.variant not in VARIANTS
+        or req.risk_features not in RISK_FEATURES
+        or req.protocol not in PROTOCOLS
+    ):
+        raise InputError(
+            f"variant must be one of {VARIANTS}, risk_features one of {RISK_FEATURES}, "
+            f"protocol one of {tuple(PROTOCOLS)}"
+        )
     if req.batch < 1:
         raise InputError(f"batch must be >= 1, got {req.batch}")
 
 
 def _command(req: EvalRequest) -> str:
-    parts = ["riskworld eval", f"--cache {req.cache}", f"--ckpt {req.ckpt}", f"--split {req.split}",
-             f"--variant {req.variant}", f"--risk-features {req.risk_features}", f"--protocol {req.protocol}",
-             f"--batch {req.batch}", f"--device {req.device}", f"--seed {req.seed}"]
+    parts = [
+        "riskworld eval",
+        f"--cache {req.cache}",
+        f"--ckpt {req.ckpt}",
+        f"--split {req.split}",
+        f"--variant {req.variant}",
+        f"--risk-features {req.risk_features}",
+        f"--protocol {req.protocol}",
+        f"--batch {req.batch}",
+        f"--device {req.device}",
+        f"--seed {req.seed}",
+    ]
     if not req.ablations:
         parts.append("--no-ablations")
     elif not req.experiments:
@@ -531,11 +655,15 @@ def cache_warnings(cache: RiskCache, ckpt: dict[str, Any]) -> list[str]:
     out = []
     trained, now = ckpt.get("cache", {}), cache_identity(cache)
     if trained != now:
-        diff = ", ".join(f"{k} {trained.get(k)} -> {v}" for k, v in now.items() if trained.get(k) != v)
+        diff = ", ".join(
+            f"{k} {trained.get(k)} -> {v}" for k, v in now.items() if trained.get(k) != v
+        )
         out.append(f"{cache.url} is not the cache the checkpoint trained on ({diff})")
     if cache.stale:
-        out.append(f"{cache.url} was built by content version {cache.content_version}, extractor version "
-                   f"{cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, {EXTRACTOR_VERSION}")
+        out.append(
+            f"{cache.url} was built by content version {cache.content_version}, extractor version "
+            f"{cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, {EXTRACTOR_VERSION}"
+        )
     return out
 
 
@@ -543,17 +671,30 @@ def _identity(req: EvalRequest, cache: RiskCache, ckpt: dict[str, Any], n: int) 
     return {
         "command": _command(req),
         "seed": req.seed,
-        "cache": {"path": cache.url, "name": cache.manifest["name"], "hash12": cache.manifest["hash12"],
-                  "codebook_hash": cache.manifest["codebook"]["hash"], "content_version": cache.content_version,
-                  "split": req.split, "n_split_samples": n},
-        "checkpoint": {"path": req.ckpt, "stage": ckpt.get("stage"), "step": ckpt.get("step"),
-                       "done": dict(ckpt.get("done", {})), "trained_on": dict(ckpt.get("cache", {}))},
+        "cache": {
+            "path": cache.url,
+            "name": cache.manifest["name"],
+            "hash12": cache.manifest["hash12"],
+            "codebook_hash": cache.manifest["codebook"]["hash"],
+            "content_version": cache.content_version,
+            "split": req.split,
+            "n_split_samples": n,
+        },
+        "checkpoint": {
+            "path": req.ckpt,
+            "stage": ckpt.get("stage"),
+            "step": ckpt.get("step"),
+            "done": dict(ckpt.get("done", {})),
+            "trained_on": dict(ckpt.get("cache", {})),
+        },
     }
 
 
 def _reference_rows(es: EvalSet, main: Inference, protocol: str) -> dict[str, dict[str, Any]]:
-    return {name: {"selection": name, **score(es, main.paths(choice), protocol)}
-            for name, choice in (("oracle", main.oracle), ("bcs", main.bcs_choice))}
+    return {
+        name: {"selection": name, **score(es, main.paths(choice), protocol)}
+        for name, choice in (("oracle", main.oracle), ("bcs", main.bcs_choice))
+    }
 
 
 def _figure_samples(passes: _Passes, es: EvalSet) -> list[FigureSample]:
@@ -566,12 +707,21 @@ def _figure_samples(passes: _Passes, es: EvalSet) -> list[FigureSample]:
     b = passes.dataset.__getitems__(positions).to(dev)
     with torch.inference_mode():
         out = model(b.data)
-    return [FigureSample(
-        token=str(es.tokens[p]), risk=b["risk_hist"][i, -1].cpu().numpy(), layers=b["map_layers"][i].cpu().numpy(),
-        occupancy=b["occ"][i].cpu().numpy(), candidates=b["candidates"][i, :, :, :2].cpu().numpy(),
-        selected=int(out["selected"][i]), anchor=int(out["anchor"][i]), gt=es.gt[p], gt_mask=es.mask[p],
-        predicted=out["occ"][i].float().cpu().numpy(),
-    ) for i, p in enumerate(positions)]
+    return [
+        FigureSample(
+            token=str(es.tokens[p]),
+            risk=b["risk_hist"][i, -1].cpu().numpy(),
+            layers=b["map_layers"][i].cpu().numpy(),
+            occupancy=b["occ"][i].cpu().numpy(),
+            candidates=b["candidates"][i, :, :, :2].cpu().numpy(),
+            selected=int(out["selected"][i]),
+            anchor=int(out["anchor"][i]),
+            gt=es.gt[p],
+            gt_mask=es.mask[p],
+            predicted=out["occ"][i].float().cpu().numpy(),
+        )
+        for i, p in enumerate(positions)
+    ]
 
 
 def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
@@ -580,8 +730,10 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     _check(req)
     model, ckpt = load_model(req.ckpt, req.device)
     if model.config.visual != "none":
-        raise InputError(f"{req.ckpt}: visual={model.config.visual!r} needs a visual store; evaluate supports "
-                         "risk-only checkpoints")
+        raise InputError(
+            f"{req.ckpt}: visual={model.config.visual!r} needs a visual store; evaluate supports "
+            "risk-only checkpoints"
+        )
     cache = RiskCache(req.cache)
     mismatch = model.config.mismatch(cache.spec)
     if mismatch is not None:
@@ -598,26 +750,39 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     report: dict[str, Any] = {**_identity(req, cache, ckpt, len(dataset)), "warnings": warnings}
     report["protocol"] = req.protocol
     dev = torch.device(req.device)
-    report["main"] = {**passes.row(req.variant, req.risk_features), "params": parameter_counts(model)["total"],
-                      **measure_fps(model, dataset, req.device, req.variant, req.risk_features),
-                      "device": dev.type, "device_name": device_name(dev)}
+    report["main"] = {
+        **passes.row(req.variant, req.risk_features),
+        "params": parameter_counts(model)["total"],
+        **measure_fps(model, dataset, req.device, req.variant, req.risk_features),
+        "device": dev.type,
+        "device_name": device_name(dev),
+    }
     report["references"] = _reference_rows(es, main, req.protocol)
     if req.ablations:
         report["risk_features"] = [_feature_row(passes, rf) for rf in RISK_FEATURES]
         report["variants"] = [passes.row(v) for v in VARIANT_ORDER]
         report["pri"] = pri_diagnostics(main, model.config.risk_margin)
     if req.ablations and req.experiments:
-        report["temporal_order"] = temporal_order(passes.run("full"), passes.run("full", shuffled_history=True),
-                                                  np.flatnonzero(es.mask.all(1)), req.seed)
+        report["temporal_order"] = temporal_order(
+            passes.run("full"),
+            passes.run("full", shuffled_history=True),
+            np.flatnonzero(es.mask.all(1)),
+            req.seed,
+        )
         first = dataset.__getitems__([0]).to(dev).data
-        report["scalability"] = {**measure_scalability(model, first, req.device), "device": dev.type,
-                                 "device_name": device_name(dev)}
+        report["scalability"] = {
+            **measure_scalability(model, first, req.device),
+            "device": dev.type,
+            "device_name": device_name(dev),
+        }
     if req.write_preds:
         files = write_prediction_files(passes.selections(), es.tokens, Path(req.write_preds))
         report["predictions"] = {"folder": req.write_preds, "files": [p.name for p in files]}
     if req.out:
         out = Path(req.out)
-        figures = write_figures(_figure_samples(passes, es), model.config.world_grid, cache.spec, out)
+        figures = write_figures(
+            _figure_samples(passes, es), model.config.world_grid, cache.spec, out
+        )
         report["figures"] = [p.name for p in figures]
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -638,8 +803,12 @@ def _metrics(row: dict[str, Any]) -> list[str]:
 
 METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
 VARIANT_ORDER = ("csr", "no_transport", "full")
-ABLATION_MARKS = {"bcs": ("no", "no", "-"), "csr": ("yes", "no", "-"), "no_transport": ("yes", "yes", "no"),
-                  "full": ("yes", "yes", "yes")}
+ABLATION_MARKS = {
+    "bcs": ("no", "no", "-"),
+    "csr": ("yes", "no", "-"),
+    "no_transport": ("yes", "yes", "no"),
+    "full": ("yes", "yes", "yes"),
+}
 """Table III: whether CSR, PRI and flow transport are on in each selection (bcs: the base scorer's
 choice, by the anchor rule on its own scores)."""
 
@@ -649,74 +818,127 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
     m = report["main"]
     n = f"n = {m['n_samples']} ({m['denominator']}); L2 in m, CR in %"
     tables = [
-        ("Table I: planning (main row)", ["variant", "risk features", "params (M)", "FPS"] + METRIC_HEADER,
-         [[m["variant"], m["risk_features"], _f(m["params"] / 1e6, 3), _f(m["fps"], 1)] + _metrics(m)],
-         f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; FPS at batch 1 over "
-         f"{m['fps_samples']} samples on {m['device']} ({m['device_name']})"),
-        ("Reference: the cache's candidate set", ["selection"] + METRIC_HEADER,
-         [[name] + _metrics(r) for name, r in report["references"].items()],
-         "oracle: the candidate with the lowest GT 3 s error; bcs: the BCS choice of the main pass"),
+        (
+            "Table I: planning (main row)",
+            ["variant", "risk features", "params (M)", "FPS"] + METRIC_HEADER,
+            [
+                [m["variant"], m["risk_features"], _f(m["params"] / 1e6, 3), _f(m["fps"], 1)]
+                + _metrics(m)
+            ],
+            f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; FPS at batch 1 over "
+            f"{m['fps_samples']} samples on {m['device']} ({m['device_name']})",
+        ),
+        (
+            "Reference: the cache's candidate set",
+            ["selection"] + METRIC_HEADER,
+            [[name] + _metrics(r) for name, r in report["references"].items()],
+            "oracle: the candidate with the lowest GT 3 s error; bcs: the BCS choice of the main pass",
+        ),
     ]
     if "risk_features" in report:
-        tables.append(("Table II: RiskExpert features at inference (variant full)",
-                       ["risk features", "L2 avg", "CR avg", "replaced"],
-                       [[r["risk_features"], _f(r["L2"]["avg"]), _f(r["CR"]["avg"]), _f(r["replaced"])]
-                        if "unavailable" not in r else [r["risk_features"], "n/a", "n/a", "n/a"]
-                        for r in report["risk_features"]],
-                       "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample from another "
-                       "scene (seeded cross-scene permutation); the weights, candidates, command and ego context, and "
-                       "CSR's direct read of the current occupancy channel stay the sample's own; replaced: share of "
-                       "samples where PRI replaced the anchor"
-                       + "".join(f"; {r['risk_features']}: {r['unavailable']}" for r in report["risk_features"]
-                                 if "unavailable" in r)))
-        rows = [("bcs", report["references"]["bcs"], None)] + [(r["variant"], r, r["replaced"]) for r in report["variants"]]
-        tables.append(("Table III: does each stage help? BCS choice, CSR anchor, No-Transport, Full",
-                       ["selection", "CSR", "PRI", "FT"] + METRIC_HEADER + ["replaced"],
-                       [[name, *ABLATION_MARKS[name]] + _metrics(r) + [_f(rep)] for name, r, rep in rows],
-                       "one checkpoint, one sample set; replaced: share of samples where the selection is not the "
-                       "CSR anchor"))
+        tables.append(
+            (
+                "Table II: RiskExpert features at inference (variant full)",
+                ["risk features", "L2 avg", "CR avg", "replaced"],
+                [
+                    [r["risk_features"], _f(r["L2"]["avg"]), _f(r["CR"]["avg"]), _f(r["replaced"])]
+                    if "unavailable" not in r
+                    else [r["risk_features"], "n/a", "n/a", "n/a"]
+                    for r in report["risk_features"]
+                ],
+                "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample from another "
+                "scene (seeded cross-scene permutation); the weights, candidates, command and ego context, and "
+                "CSR's direct read of the current occupancy channel stay the sample's own; replaced: share of "
+                "samples where PRI replaced the anchor"
+                + "".join(
+                    f"; {r['risk_features']}: {r['unavailable']}"
+                    for r in report["risk_features"]
+                    if "unavailable" in r
+                ),
+            )
+        )
+        rows = [("bcs", report["references"]["bcs"], None)] + [
+            (r["variant"], r, r["replaced"]) for r in report["variants"]
+        ]
+        tables.append(
+            (
+                "Table III: does each stage help? BCS choice, CSR anchor, No-Transport, Full",
+                ["selection", "CSR", "PRI", "FT"] + METRIC_HEADER + ["replaced"],
+                [[name, *ABLATION_MARKS[name]] + _metrics(r) + [_f(rep)] for name, r, rep in rows],
+                "one checkpoint, one sample set; replaced: share of samples where the selection is not the "
+                "CSR anchor",
+            )
+        )
         tables.append(_pri_table(report["pri"]))
     if "temporal_order" in report:
         t = report["temporal_order"]
-        tables.append(("Temporal order: 3 s incoming-cell AUPRC", ["history", "AUPRC"],
-                       [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],
-                       f"difference {_f(t['difference'], 4)}, paired bootstrap 95% CI "
-                       f"[{', '.join(_f(v, 4) for v in t['ci95'] or (None, None))}] ({t['draws']} draws); "
-                       f"{t['n_samples']} samples, "
-                       f"{t['n_cells']} incoming cells, {t['n_positive']} positive"))
+        tables.append(
+            (
+                "Temporal order: 3 s incoming-cell AUPRC",
+                ["history", "AUPRC"],
+                [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],
+                f"difference {_f(t['difference'], 4)}, paired bootstrap 95% CI "
+                f"[{', '.join(_f(v, 4) for v in t['ci95'] or (None, None))}] ({t['draws']} draws); "
+                f"{t['n_samples']} samples, "
+                f"{t['n_cells']} incoming cells, {t['n_positive']} positive",
+            )
+        )
         s = report["scalability"]
-        tables.append(("Candidate-count scalability (batch 1)", ["K", "forward ms", "world ms"],
-                       [[str(r["K"]), _f(r["forward_ms"], 2), _f(r["world_ms"], 2)] for r in s["rows"]],
-                       f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: forward x{_f(s['forward_ratio'])}, "
-                       f"world x{_f(s['world_ratio'])}; medians of {s['iters']} calls on {s['device']} "
-                       f"({s['device_name']})"))
+        tables.append(
+            (
+                "Candidate-count scalability (batch 1)",
+                ["K", "forward ms", "world ms"],
+                [[str(r["K"]), _f(r["forward_ms"], 2), _f(r["world_ms"], 2)] for r in s["rows"]],
+                f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: forward x{_f(s['forward_ratio'])}, "
+                f"world x{_f(s['world_ratio'])}; medians of {s['iters']} calls on {s['device']} "
+                f"({s['device_name']})",
+            )
+        )
     return tables
 
 
 def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
     rho = d["rho"]
-    rows = [["trigger fires", _f(d["triggered"])], ["an alternative is eligible", _f(d["alternative"])],
-            ["replaced (both)", _f(d["replaced"])], ["anchor correction b > 0 at some step", _f(d["anchor_corrected"])],
-            ["anchor max_j (r^F - r^C), mean / max", f"{_f(d['anchor_increase_mean'], 4)} / "
-                                                    f"{_f(d['anchor_increase_max'], 4)} (eta {d['margin']})"],
-            ["anchor collides (GT labels)", _f(d["anchor_collides"])],
-            ["trigger fires when the anchor collides", _f(d["triggered_when_colliding"])]]
-    rows += [[f"anchor rho^F / rho^C, {name} steps (n = {v['steps']})", f"{_f(v['future'])} / {_f(v['persistence'])}"]
-             for name, v in rho.items()]
-    return ("PRI diagnostics (main pass)", ["quantity", "value"], rows,
-            f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its forecast occupancy "
-            "rho^F exceeds the persistence rho^C")
+    rows = [
+        ["trigger fires", _f(d["triggered"])],
+        ["an alternative is eligible", _f(d["alternative"])],
+        ["replaced (both)", _f(d["replaced"])],
+        ["anchor correction b > 0 at some step", _f(d["anchor_corrected"])],
+        [
+            "anchor max_j (r^F - r^C), mean / max",
+            f"{_f(d['anchor_increase_mean'], 4)} / "
+            f"{_f(d['anchor_increase_max'], 4)} (eta {d['margin']})",
+        ],
+        ["anchor collides (GT labels)", _f(d["anchor_collides"])],
+        ["trigger fires when the anchor collides", _f(d["triggered_when_colliding"])],
+    ]
+    rows += [
+        [
+            f"anchor rho^F / rho^C, {name} steps (n = {v['steps']})",
+            f"{_f(v['future'])} / {_f(v['persistence'])}",
+        ]
+        for name, v in rho.items()
+    ]
+    return (
+        "PRI diagnostics (main pass)",
+        ["quantity", "value"],
+        rows,
+        f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its forecast occupancy "
+        "rho^F exceeds the persistence rho^C",
+    )
 
 
 def _identity_lines(report: dict[str, Any]) -> list[str]:
     c, k = report["cache"], report["checkpoint"]
-    return [f"command: {report['command']} (seed {report['seed']})",
-            f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), split {c['split']} "
-            f"({c['n_split_samples']} samples)",
-            f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
-            f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
-            f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
-            *(f"WARNING: {w}" for w in report.get("warnings", []))]
+    return [
+        f"command: {report['command']} (seed {report['seed']})",
+        f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), split {c['split']} "
+        f"({c['n_split_samples']} samples)",
+        f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
+        f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
+        f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
+        *(f"WARNING: {w}" for w in report.get("warnings", [])),
+    ]
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -724,7 +946,9 @@ def format_report(report: dict[str, Any]) -> str:
     blocks = ["\n".join(_identity_lines(report))]
     for title, header, rows, note in _tables(report):
         widths = [max(len(x) for x in col) for col in zip(header, *rows)]
-        lines = [title] + ["  ".join(x.rjust(w) for x, w in zip(r, widths)) for r in [header, *rows]]
+        lines = [title] + [
+            "  ".join(x.rjust(w) for x, w in zip(r, widths)) for r in [header, *rows]
+        ]
         blocks.append("\n".join(lines + ([note] if note else [])))
     return "\n\n".join(blocks)
 
@@ -737,5 +961,7 @@ def format_markdown(report: dict[str, Any]) -> str:
         table += [f"| {' | '.join(r)} |" for r in rows]
         parts.append(f"## {title}\n\n" + "\n".join(table) + (f"\n\n{note}" if note else ""))
     if "figures" in report:
-        parts.append("## Figures\n\n" + "\n".join(f"![{name}]({name})" for name in report["figures"]))
+        parts.append(
+            "## Figures\n\n" + "\n".join(f"![{name}]({name})" for name in report["figures"])
+        )
     return "\n\n".join(parts) + "\n"

@@ -47,7 +47,9 @@ def backward_warp(x: Tensor, flow: Tensor, grid: Grid) -> Tensor:
     Returns:
         (B, C, H, W), zero where x - F(x) falls outside the grid.
     """
-    uv = grid.normalized_centres(x.device) - grid.normalize_displacement(flow.permute(0, 2, 3, 1).float())
+    uv = grid.normalized_centres(x.device) - grid.normalize_displacement(
+        flow.permute(0, 2, 3, 1).float()
+    )
     return sample_normalized(x, uv)
 
 
@@ -104,7 +106,9 @@ class OccupancyEvolution(nn.Module):
         """F_t = s_F tanh(f_F(m_{t-1})): (B, 2, H_w, W_w) backward displacement (dx, dy) in metres."""
         return self.config.flow_scale * torch.tanh(self.flow(motion).float())
 
-    def shared_transport(self, occ: Tensor, motion: Tensor, scene: Tensor, flow: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def shared_transport(
+        self, occ: Tensor, motion: Tensor, scene: Tensor, flow: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """eq:shared_transport: one backward warp by F_t of O_{t-1}, m_{t-1} and S_{t-1} together.
 
         Args:
@@ -117,10 +121,20 @@ class OccupancyEvolution(nn.Module):
             O~_t = Pi_eps(W(O_{t-1}, F_t)), m~_t = W(m_{t-1}, F_t), S_t = W(S_{t-1}, F_t).
         """
         s = motion.shape[1]
-        warped = backward_warp(torch.cat([occ[:, None], motion.float(), scene.float()], dim=1), flow, self.config.world_grid)
-        return clip_occupancy(warped[:, 0], self.config.occupancy_eps), warped[:, 1 : 1 + s], warped[:, 1 + s :]
+        warped = backward_warp(
+            torch.cat([occ[:, None], motion.float(), scene.float()], dim=1),
+            flow,
+            self.config.world_grid,
+        )
+        return (
+            clip_occupancy(warped[:, 0], self.config.occupancy_eps),
+            warped[:, 1 : 1 + s],
+            warped[:, 1 + s :],
+        )
 
-    def motion_recurrence(self, context: Tensor, occ_moved: Tensor, occ0: Tensor, motion_moved: Tensor, step: int) -> Tensor:
+    def motion_recurrence(
+        self, context: Tensor, occ_moved: Tensor, occ0: Tensor, motion_moved: Tensor, step: int
+    ) -> Tensor:
         """eq:motion_recurrence: m_t = U(C + e_t + f_fb(O~_t - O_0), m~_t).
 
         Args:
@@ -133,7 +147,9 @@ class OccupancyEvolution(nn.Module):
         e_t = self.time[step - 1][None, :, None, None]
         return self.update(context + e_t + self.feedback((occ_moved - occ0)[:, None]), motion_moved)
 
-    def occupancy_correction(self, occ_moved: Tensor, motion: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def occupancy_correction(
+        self, occ_moved: Tensor, motion: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """eq:occupancy_correction: O_t = Pi_eps(O~_t + alpha [tanh(B_t) - tanh(D_t)]).
 
         Returns:
@@ -143,7 +159,9 @@ class OccupancyEvolution(nn.Module):
         delta = self.config.correction_scale * (torch.tanh(source) - torch.tanh(sink))
         return clip_occupancy(occ_moved + delta, self.config.occupancy_eps), source, sink
 
-    def forward(self, world: Tensor, scene: Tensor, occ0_logits: Tensor, zero_flow: bool = False) -> dict[str, Tensor]:
+    def forward(
+        self, world: Tensor, scene: Tensor, occ0_logits: Tensor, zero_flow: bool = False
+    ) -> dict[str, Tensor]:
         """Roll out T steps.
 
         Args:
@@ -160,9 +178,19 @@ class OccupancyEvolution(nn.Module):
         context = scene + self.context(world)  # C = m_0
         occ0 = torch.sigmoid(occ0_logits)
         occ, motion = occ0, context
-        out: dict[str, list[Tensor]] = {"occ": [occ0], "scene": [scene], "flow": [], "source_logits": [], "sink_logits": []}
+        out: dict[str, list[Tensor]] = {
+            "occ": [occ0],
+            "scene": [scene],
+            "flow": [],
+            "source_logits": [],
+            "sink_logits": [],
+        }
         for step in range(1, self.config.future + 1):
-            flow = torch.zeros_like(occ)[:, None].expand(-1, 2, -1, -1) if zero_flow else self.displacement(motion)
+            flow = (
+                torch.zeros_like(occ)[:, None].expand(-1, 2, -1, -1)
+                if zero_flow
+                else self.displacement(motion)
+            )
             occ_moved, motion_moved, scene = self.shared_transport(occ, motion, scene, flow)
             motion = self.motion_recurrence(context, occ_moved, occ0, motion_moved, step)
             occ, source, sink = self.occupancy_correction(occ_moved, motion)

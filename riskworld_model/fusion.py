@@ -56,7 +56,9 @@ class RiskVisualFusion(nn.Module):
             (B, D, H_v, W_v).
         """
         m = coverage.expand(visual.shape[0], -1, -1, -1)
-        return self.residual(torch.cat([visual, risk, (visual - risk).abs(), visual * risk, m], dim=1))
+        return self.residual(
+            torch.cat([visual, risk, (visual - risk).abs(), visual * risk, m], dim=1)
+        )
 
     def forward(self, risk: Tensor, visual: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         """Fuse.
@@ -79,7 +81,9 @@ class RiskVisualFusion(nn.Module):
             raise ValueError("the config has visual='precomputed' but inputs['visual'] is missing")
         expected = (cfg.visual_channels, *cfg.visual_shape)
         if tuple(visual.shape[1:]) != expected:
-            raise ValueError(f"inputs['visual'] has shape {tuple(visual.shape)}, expected (B, {', '.join(map(str, expected))})")
+            raise ValueError(
+                f"inputs['visual'] has shape {tuple(visual.shape)}, expected (B, {', '.join(map(str, expected))})"
+            )
         r, coverage = resample(risk, cfg.feature_grid, cfg.world_grid)
         v = self.visual_proj(visual.to(r.dtype))
         delta = self.visual_risk_residual(v, r, coverage)

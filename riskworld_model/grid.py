@@ -57,9 +57,16 @@ class Grid:
         """Cell height in metres."""
         return (self.y_max - self.y_min) / self.height
 
-    def strided(self, stride: int) -> "Grid":
+    def strided(self, stride: int) -> Grid:
         """The same extent with ``stride`` times fewer rows and columns."""
-        return Grid(self.x_min, self.x_max, self.y_min, self.y_max, self.height // stride, self.width // stride)
+        return Grid(
+            self.x_min,
+            self.x_max,
+            self.y_min,
+            self.y_max,
+            self.height // stride,
+            self.width // stride,
+        )
 
     def normalize(self, xy: Tensor) -> Tensor:
         """Metric points (..., 2) as (x, y) -> grid_sample coordinates (..., 2) as (u, v)."""
@@ -75,14 +82,24 @@ class Grid:
 
     def normalized_centres(self, device: torch.device | None = None) -> Tensor:
         """Cell centres in normalized coordinates, (H, W, 2) float32 as (u, v)."""
-        u = (2.0 * torch.arange(self.width, device=device, dtype=torch.float32) + 1.0) / self.width - 1.0
-        v = (2.0 * torch.arange(self.height, device=device, dtype=torch.float32) + 1.0) / self.height - 1.0
+        u = (
+            2.0 * torch.arange(self.width, device=device, dtype=torch.float32) + 1.0
+        ) / self.width - 1.0
+        v = (
+            2.0 * torch.arange(self.height, device=device, dtype=torch.float32) + 1.0
+        ) / self.height - 1.0
         return torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1)
 
     def centres(self, device: torch.device | None = None) -> Tensor:
         """Cell centres in metres, (H, W, 2) float32 as (x, y)."""
-        x = self.x_min + (torch.arange(self.width, device=device, dtype=torch.float32) + 0.5) * self.res_x
-        y = self.y_max - (torch.arange(self.height, device=device, dtype=torch.float32) + 0.5) * self.res_y
+        x = (
+            self.x_min
+            + (torch.arange(self.width, device=device, dtype=torch.float32) + 0.5) * self.res_x
+        )
+        y = (
+            self.y_max
+            - (torch.arange(self.height, device=device, dtype=torch.float32) + 0.5) * self.res_y
+        )
         return torch.stack(torch.meshgrid(x, y, indexing="xy"), dim=-1)
 
     def contains(self, xy: Tensor) -> Tensor:
@@ -101,7 +118,9 @@ def sample_normalized(x: Tensor, uv: Tensor) -> Tensor:
     Returns:
         (N, C, H_out, W_out) in the dtype of ``x``.
     """
-    out = F.grid_sample(x.float(), uv.float(), mode="bilinear", padding_mode="zeros", align_corners=False)
+    out = F.grid_sample(
+        x.float(), uv.float(), mode="bilinear", padding_mode="zeros", align_corners=False
+    )
     return out.to(x.dtype)
 
 
@@ -167,7 +186,9 @@ class Footprint:
     def centres(self, poses: Tensor) -> Tensor:
         """Footprint centres (..., 2) of lidar-origin poses (..., 3)."""
         c, s = torch.cos(poses[..., 2]), torch.sin(poses[..., 2])
-        return torch.stack([poses[..., 0] + self.offset * c, poses[..., 1] + self.offset * s], dim=-1)
+        return torch.stack(
+            [poses[..., 0] + self.offset * c, poses[..., 1] + self.offset * s], dim=-1
+        )
 
     def lattice(self, poses: Tensor, n_long: int, n_lat: int) -> Tensor:
         """The regular n_long x n_lat lattice of cell centres of the footprint, in metres.
@@ -182,8 +203,12 @@ class Footprint:
         Returns:
             (..., n_long * n_lat, 2) metric points (x, y).
         """
-        u = self.offset + self.length * ((torch.arange(n_long, device=poses.device, dtype=torch.float32) + 0.5) / n_long - 0.5)
-        v = self.width * ((torch.arange(n_lat, device=poses.device, dtype=torch.float32) + 0.5) / n_lat - 0.5)
+        u = self.offset + self.length * (
+            (torch.arange(n_long, device=poses.device, dtype=torch.float32) + 0.5) / n_long - 0.5
+        )
+        v = self.width * (
+            (torch.arange(n_lat, device=poses.device, dtype=torch.float32) + 0.5) / n_lat - 0.5
+        )
         uu, vv = (t.reshape(-1) for t in torch.meshgrid(u, v, indexing="ij"))
         c, s = torch.cos(poses[..., 2:3]).float(), torch.sin(poses[..., 2:3]).float()
         x = poses[..., 0:1].float() + uu * c - vv * s
@@ -214,7 +239,9 @@ def query_patch(centres: Tensor, size: int, spacing: float) -> Tensor:
     Returns:
         (..., size * size, 2) metric points.
     """
-    offsets = (torch.arange(size, device=centres.device, dtype=torch.float32) - (size - 1) / 2) * spacing
+    offsets = (
+        torch.arange(size, device=centres.device, dtype=torch.float32) - (size - 1) / 2
+    ) * spacing
     dx, dy = torch.meshgrid(offsets, offsets.flip(0), indexing="xy")
     delta = torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=-1)
     return centres[..., None, :].float() + delta

@@ -68,7 +68,9 @@ def planning_risk_summary(p: Tensor, prefix_steps: tuple[int, ...], reduce: str 
     """
     if reduce not in ("mean", "max"):
         raise ValueError(f"reduce must be 'mean' or 'max', got {reduce!r}")
-    prefixes = [(p[..., :n].mean(-1) if reduce == "mean" else p[..., :n].amax(-1)) for n in prefix_steps]
+    prefixes = [
+        (p[..., :n].mean(-1) if reduce == "mean" else p[..., :n].amax(-1)) for n in prefix_steps
+    ]
     tail = 1.0 - (1.0 - p[..., -2]) * (1.0 - p[..., -1])
     return torch.stack([*prefixes, tail], dim=-1)
 
@@ -115,7 +117,9 @@ def at_candidate(x: Tensor, index: Tensor) -> Tensor:
     return x[torch.arange(x.shape[0], device=x.device), index]
 
 
-def intervention_trigger(future_risk: Tensor, csr_risk: Tensor, b: Tensor, anchor: Tensor, config: RiskWorldConfig) -> Tensor:
+def intervention_trigger(
+    future_risk: Tensor, csr_risk: Tensor, b: Tensor, anchor: Tensor, config: RiskWorldConfig
+) -> Tensor:
     """The trigger rule: a positive anchor correction and, for some component j,
     r^F_{k_C,j} > r^C_{k_C,j} + eta or r^C_{k_C,j} <= tau_j < r^F_{k_C,j}.
 
@@ -134,7 +138,9 @@ def intervention_trigger(future_risk: Tensor, csr_risk: Tensor, b: Tensor, ancho
     return (at_candidate(b, anchor) > 0).any(-1) & exceeds.any(-1)
 
 
-def replacement_constraints(future_risk: Tensor, errors: Tensor, anchor: Tensor, config: RiskWorldConfig) -> Tensor:
+def replacement_constraints(
+    future_risk: Tensor, errors: Tensor, anchor: Tensor, config: RiskWorldConfig
+) -> Tensor:
     """eq:replacement_constraints: which k != k_C are valid alternatives (component-wise).
 
     r^F_k <= r^F_{k_C}; some j with r^F_{k,j} + eta < r^F_{k_C,j};
@@ -149,7 +155,10 @@ def replacement_constraints(future_risk: Tensor, errors: Tensor, anchor: Tensor,
         (B, K) bool, False at the anchor.
     """
     r_a, l_a = at_candidate(future_risk, anchor)[:, None], at_candidate(errors, anchor)[:, None]
-    mean, mean_a = weighted_mean(errors, config.error_prefix_weights), weighted_mean(l_a, config.error_prefix_weights)
+    mean, mean_a = (
+        weighted_mean(errors, config.error_prefix_weights),
+        weighted_mean(l_a, config.error_prefix_weights),
+    )
     not_anchor = torch.arange(errors.shape[1], device=errors.device)[None] != anchor[:, None]
     return (
         not_anchor
@@ -161,7 +170,12 @@ def replacement_constraints(future_risk: Tensor, errors: Tensor, anchor: Tensor,
 
 
 def constrained_replacement(
-    future_risk: Tensor, csr_risk: Tensor, errors: Tensor, b: Tensor, anchor: Tensor, config: RiskWorldConfig
+    future_risk: Tensor,
+    csr_risk: Tensor,
+    errors: Tensor,
+    b: Tensor,
+    anchor: Tensor,
+    config: RiskWorldConfig,
 ) -> dict[str, Tensor]:
     """Select: the eligible candidate of least J_k (on r^F) if intervention triggers, else the anchor.
 
@@ -174,7 +188,12 @@ def constrained_replacement(
     triggered = intervention_trigger(future_risk, csr_risk, b, anchor, config)
     best = objective.masked_fill(~eligible, math.inf).argmin(-1)
     selected = torch.where(triggered & eligible.any(-1), best, anchor)
-    return {"selected": selected, "triggered": triggered, "eligible": eligible, "objective": objective}
+    return {
+        "selected": selected,
+        "triggered": triggered,
+        "eligible": eligible,
+        "objective": objective,
+    }
 
 
 class EvidenceEncoder(nn.Module):
@@ -230,7 +249,9 @@ class IncomingRiskBridge(nn.Module):
         super().__init__()
         self.temporal = nn.GRU(config.evidence_width + 1, config.bridge_width, batch_first=True)
         self.head = nn.Linear(config.bridge_width, 1)
-        nn.init.constant_(self.head.bias, BRIDGE_INIT_Z)  # draws no random number: other weights unchanged
+        nn.init.constant_(
+            self.head.bias, BRIDGE_INIT_Z
+        )  # draws no random number: other weights unchanged
 
     def forward(self, delta_evidence: Tensor, delta_rho: Tensor) -> Tensor:
         """Contrasts (B, K, T, d) and (B, K, T) -> z (B, K, T)."""
@@ -248,7 +269,9 @@ class PersistenceReferencedIntervention(nn.Module):
         self.evidence = EvidenceEncoder(config)
         self.bridge = IncomingRiskBridge(config)
 
-    def queries(self, occ: Tensor, scene: Tensor, candidates: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def queries(
+        self, occ: Tensor, scene: Tensor, candidates: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Forecast and persistence queries at matched locations.
 
         Args:
@@ -267,12 +290,16 @@ class PersistenceReferencedIntervention(nn.Module):
         points = query_patch(cfg.footprint.centres(candidates), cfg.query_patch, cfg.query_spacing)
         mask = cfg.footprint.contains(points, candidates.float()) & grid.contains(points)
         fields = torch.cat([occ[:, :, None].to(scene.dtype), scene], dim=2)  # (B, T+1, 1+S, H, W)
-        future = sample_points(fields[:, 1:].flatten(0, 1), grid, points.transpose(1, 2).flatten(0, 1))
+        future = sample_points(
+            fields[:, 1:].flatten(0, 1), grid, points.transpose(1, 2).flatten(0, 1)
+        )
         future = future.unflatten(0, (b, t)).transpose(1, 2)
         persistence = sample_points(fields[:, 0], grid, points)
         return future, persistence, mask
 
-    def forward(self, occ: Tensor, scene: Tensor, candidates: Tensor, csr_logits: Tensor) -> dict[str, Tensor]:
+    def forward(
+        self, occ: Tensor, scene: Tensor, candidates: Tensor, csr_logits: Tensor
+    ) -> dict[str, Tensor]:
         """Corrections for every candidate and step.
 
         Args:
@@ -289,12 +316,16 @@ class PersistenceReferencedIntervention(nn.Module):
         future, persistence, mask = self.queries(occ, scene, candidates)
         condition = self.evidence.condition(candidates)
         both = torch.stack([future, persistence])  # one encoder pass for E^F and E^C
-        e_f, e_c = self.evidence(both, mask.expand(2, *mask.shape), condition.expand(2, *condition.shape))
+        e_f, e_c = self.evidence(
+            both, mask.expand(2, *mask.shape), condition.expand(2, *condition.shape)
+        )
         rho_f = torch.where(mask, future[..., 0], 0.0).amax(-1).float()
         rho_c = torch.where(mask, persistence[..., 0], 0.0).amax(-1).float()
         delta_e, delta_rho = (e_f - e_c).float(), rho_f - rho_c
         z = self.bridge(delta_e, delta_rho).float()
-        gamma, b, p_future = incoming_risk_correction(csr_logits.float(), z, delta_e, delta_rho, self.config.bridge_scale)
+        gamma, b, p_future = incoming_risk_correction(
+            csr_logits.float(), z, delta_e, delta_rho, self.config.bridge_scale
+        )
         return {
             "p_future": p_future,
             "correction": b,

@@ -18,7 +18,11 @@ class ConvBlock(nn.Sequential):
     """3x3 convolution, GroupNorm, GELU: (N, c_in, H, W) -> (N, c_out, H / stride, W / stride)."""
 
     def __init__(self, c_in: int, c_out: int, stride: int = 1) -> None:
-        super().__init__(nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False), group_norm(c_out), nn.GELU())
+        super().__init__(
+            nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+            group_norm(c_out),
+            nn.GELU(),
+        )
 
 
 class ResidualBlock(nn.Module):
@@ -29,7 +33,9 @@ class ResidualBlock(nn.Module):
         self.spatial = nn.Conv2d(channels, channels, 7, padding=3, groups=channels)
         self.norm = group_norm(channels)
         self.mlp = nn.Sequential(
-            nn.Conv2d(channels, expansion * channels, 1), nn.GELU(), nn.Conv2d(expansion * channels, channels, 1)
+            nn.Conv2d(channels, expansion * channels, 1),
+            nn.GELU(),
+            nn.Conv2d(expansion * channels, channels, 1),
         )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -41,7 +47,14 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
 
 
-STATE_SCALE = {"x": 1 / 32, "y": 1 / 32, "vx": 1 / 10, "vy": 1 / 10, "length": 1 / 5, "width": 1 / 5}
+STATE_SCALE = {
+    "x": 1 / 32,
+    "y": 1 / 32,
+    "vx": 1 / 10,
+    "vy": 1 / 10,
+    "length": 1 / 5,
+    "width": 1 / 5,
+}
 """Fixed input scaling of state features to O(1): positions per 32 m, speeds per 10 m/s, sizes per
 5 m; headings (cos, sin) and one-hot groups stay as they are."""
 

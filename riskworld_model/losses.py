@@ -108,24 +108,38 @@ def _horizon_mask(batch, config: RiskWorldConfig) -> Tensor:
     return torch.stack([m[:, :n].any(dim=1) for n in config.prefix_steps], dim=1)
 
 
-def expert_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
+def expert_loss(
+    out: dict[str, Tensor], batch, config: RiskWorldConfig
+) -> tuple[Tensor, dict[str, float]]:
     """RiskExpert pretraining: BCE of ``risk_fut_logits`` on ``risk_fut`` at existing future steps."""
-    loss = F.binary_cross_entropy_with_logits(out["risk_fut_logits"], batch["risk_fut"], reduction="none")
+    loss = F.binary_cross_entropy_with_logits(
+        out["risk_fut_logits"], batch["risk_fut"], reduction="none"
+    )
     total = masked_mean(loss, batch["ego_fut_mask"][:, :, None, None, None])
     return total, _logged({"risk_fut_bce": total})
 
 
-def scorer_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
+def scorer_loss(
+    out: dict[str, Tensor], batch, config: RiskWorldConfig
+) -> tuple[Tensor, dict[str, float]]:
     """Current-world scoring: collision BCE (BCS, CSR), prefix-error smooth-L1, and the O_0 BCE."""
     y = batch["cand_coll"].float()
     m = collision_label_mask(batch)
     hm = _horizon_mask(batch, config)[:, None, :]
     occ0 = to_world(batch["occ"][:, 0].float(), config, "mean")  # soft occupancy on the world grid
     parts = {
-        "bcs_bce": masked_mean(F.binary_cross_entropy_with_logits(out["bcs_logits"], y, reduction="none"), m),
-        "csr_bce": masked_mean(F.binary_cross_entropy_with_logits(out["csr_logits"], y, reduction="none"), m),
-        "bcs_err": masked_mean(F.smooth_l1_loss(out["bcs_errors"], batch["cand_err"], reduction="none"), hm),
-        "csr_err": masked_mean(F.smooth_l1_loss(out["pred_errors"], batch["cand_err"], reduction="none"), hm),
+        "bcs_bce": masked_mean(
+            F.binary_cross_entropy_with_logits(out["bcs_logits"], y, reduction="none"), m
+        ),
+        "csr_bce": masked_mean(
+            F.binary_cross_entropy_with_logits(out["csr_logits"], y, reduction="none"), m
+        ),
+        "bcs_err": masked_mean(
+            F.smooth_l1_loss(out["bcs_errors"], batch["cand_err"], reduction="none"), hm
+        ),
+        "csr_err": masked_mean(
+            F.smooth_l1_loss(out["pred_errors"], batch["cand_err"], reduction="none"), hm
+        ),
         "occ0_bce": F.binary_cross_entropy_with_logits(out["occ0_logits"], occ0),
     }
     return sum(parts.values()), _logged(parts)
@@ -142,21 +156,29 @@ def _evolution_parts(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> 
     flow_valid = (fcnt > 0) & valid[:, :, None, None, None]
     flow = masked_mean(F.smooth_l1_loss(out["flow"], flow_target, reduction="none"), flow_valid)
     steps = valid[:, :, None, None]
-    source = _balanced_bce(out["source_logits"], to_world(batch["source"].float(), config, "max"), steps)
+    source = _balanced_bce(
+        out["source_logits"], to_world(batch["source"].float(), config, "max"), steps
+    )
     sink = _balanced_bce(out["sink_logits"], to_world(batch["sink"].float(), config, "max"), steps)
     return {"occ_bce": occ_t, "flow_l1": flow, "source_bce": source, "sink_bce": sink}
 
 
-def evolution_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
+def evolution_loss(
+    out: dict[str, Tensor], batch, config: RiskWorldConfig
+) -> tuple[Tensor, dict[str, float]]:
     """Occupancy evolution (the paper's terms): O_t BCE, masked flow smooth-L1, balanced source/sink BCE."""
     parts = _evolution_parts(out, batch, config)
     return sum(parts.values()), _logged(parts)
 
 
-def evolution_pri_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> tuple[Tensor, dict[str, float]]:
+def evolution_pri_loss(
+    out: dict[str, Tensor], batch, config: RiskWorldConfig
+) -> tuple[Tensor, dict[str, float]]:
     """`evolution_loss` plus BCE of p^F on the collision labels, whose gradient trains PRI's evidence
     encoder and bridge and reaches the evolution module through the contrasts (not in the paper)."""
-    pri = masked_mean(_bce_prob(out["p_future"], batch["cand_coll"].float()), collision_label_mask(batch))
+    pri = masked_mean(
+        _bce_prob(out["p_future"], batch["cand_coll"].float()), collision_label_mask(batch)
+    )
     parts = {**_evolution_parts(out, batch, config), "pri_bce": pri}
     return sum(parts.values()), _logged(parts)
 
@@ -168,8 +190,12 @@ def _hinge_pairs(r: Tensor, worse: Tensor, better: Tensor, margin: float) -> Ten
     return masked_mean(F.relu(margin - diff), pairs)
 
 
-def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
-                     w: CalibrationWeights = CalibrationWeights()) -> tuple[Tensor, dict[str, float]]:
+def calibration_loss(
+    out: dict[str, Tensor],
+    batch,
+    config: RiskWorldConfig,
+    w: CalibrationWeights = CalibrationWeights(),
+) -> tuple[Tensor, dict[str, float]]:
     """``eq:calibration_objective`` on p^F (only the bridge has gradients in this stage).
 
     * L_BCE: per-step BCE of p^F on the collision labels (valid candidate steps).
@@ -189,7 +215,9 @@ def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
     full = batch["ego_fut_mask"].bool().all(dim=1)  # (B,)
     r = out["risk_future"]  # (B, K, J)
     bce = masked_mean(_bce_prob(p, y), m)
-    brier = masked_mean((r - planning_risk_summary(y, config.prefix_steps)) ** 2, full[:, None, None])
+    brier = masked_mean(
+        (r - planning_risk_summary(y, config.prefix_steps)) ** 2, full[:, None, None]
+    )
     pt = torch.where(y > 0, p, 1 - p).clamp(1e-6, 1.0)
     focal_terms = -((1 - pt) ** w.gamma) * torch.log(pt) * m
     focal = masked_mean(focal_terms, m)
@@ -210,10 +238,20 @@ def calibration_loss(out: dict[str, Tensor], batch, config: RiskWorldConfig,
     r3b = at_candidate(r3, kb)[:, None]
     safer = near & ~any3 & any_b  # k safer than the BCS choice: want r_k + margin <= r_b
     riskier = near & any3 & ~any_b  # k riskier: want r_k >= r_b + margin
-    pairwise = masked_mean(F.relu(w.margin - (r3b - r3)), safer) + masked_mean(F.relu(w.margin - (r3 - r3b)), riskier)
+    pairwise = masked_mean(F.relu(w.margin - (r3b - r3)), safer) + masked_mean(
+        F.relu(w.margin - (r3 - r3b)), riskier
+    )
     aux = rank + false_safe + hazard + pairwise
     correction = masked_mean(out["correction"] ** 2, m)
-    parts = {"bce": bce, "brier": brier, "focal": w.focal * focal, "hard": hard, "aux": w.aux * aux,
-             "correction": w.correction * correction}
-    logged = _logged({**parts, "rank": rank, "false_safe": false_safe, "hazard": hazard, "pairwise": pairwise})
+    parts = {
+        "bce": bce,
+        "brier": brier,
+        "focal": w.focal * focal,
+        "hard": hard,
+        "aux": w.aux * aux,
+        "correction": w.correction * correction,
+    }
+    logged = _logged(
+        {**parts, "rank": rank, "false_safe": false_safe, "hazard": hazard, "pairwise": pairwise}
+    )
     return sum(parts.values()), logged

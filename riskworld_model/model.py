@@ -93,10 +93,14 @@ class RiskWorld(nn.Module):
         With only ``intervention.bridge.`` trainable (calibration), the contrasts dE, d rho carry
         no gradient, so none reaches the forecast, the evidence encoder or the scorers.
         """
-        known = {name for name, _ in self.named_modules()} | {name for name, _ in self.named_parameters()}
+        known = {name for name, _ in self.named_modules()} | {
+            name for name, _ in self.named_parameters()
+        }
         unknown = [p for p in prefixes if p and p.rstrip(".") not in known]
         if not prefixes or unknown:
-            raise ValueError(f"{unknown[0] if unknown else 'no prefix'!r} names no module or parameter of the model")
+            raise ValueError(
+                f"{unknown[0] if unknown else 'no prefix'!r} names no module or parameter of the model"
+            )
         for name, param in self.named_parameters():
             param.requires_grad_(name.startswith(tuple(prefixes)))
 
@@ -118,12 +122,18 @@ class RiskWorld(nn.Module):
                 raise ValueError(f"inputs[{key!r}] is missing")
             got = tuple(inputs[key].shape)
             if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
-                raise ValueError(f"inputs[{key!r}] has shape {got}, expected {tuple('*' if s is None else s for s in shape)}")
+                raise ValueError(
+                    f"inputs[{key!r}] has shape {got}, expected {tuple('*' if s is None else s for s in shape)}"
+                )
         if inputs["actors"].shape[:3] != inputs["actors_mask"].shape:
             raise ValueError("inputs['actors'] and inputs['actors_mask'] disagree on (B, A, T_h)")
 
-    def current_world(self, inputs: dict[str, Tensor], risk_features: str = "normal",
-                      donor: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+    def current_world(
+        self,
+        inputs: dict[str, Tensor],
+        risk_features: str = "normal",
+        donor: dict[str, Tensor] | None = None,
+    ) -> dict[str, Tensor]:
         """RiskExpert (with the ``risk_features`` switch), fusion and the current state (S_0, O_0).
 
         ``donor`` (the `EXPERT_INPUTS` of other samples, batch first) is needed by, and only by,
@@ -141,22 +151,41 @@ class RiskWorld(nn.Module):
             risk = self.risk_expert(*(donor[key] for key in EXPERT_INPUTS))[0]
         world, risk_on_world, coverage = self.fusion(risk, inputs.get("visual"))
         scene, occ0_logits = self.current(world)
-        return {"risk_features": risk_on_world, "world": world, "coverage": coverage,
-                "risk_fut_logits": reconstruction, "scene0": scene, "occ0_logits": occ0_logits}
+        return {
+            "risk_features": risk_on_world,
+            "world": world,
+            "coverage": coverage,
+            "risk_fut_logits": reconstruction,
+            "scene0": scene,
+            "occ0_logits": occ0_logits,
+        }
 
-    def predict_world(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal",
-                      donor: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+    def predict_world(
+        self,
+        inputs: dict[str, Tensor],
+        variant: str = "full",
+        risk_features: str = "normal",
+        donor: dict[str, Tensor] | None = None,
+    ) -> dict[str, Tensor]:
         """The shared world prediction (RiskExpert + fusion + current state + evolution), once per
         sample, for all K (``donor`` as in `current_world`). Returns the world keys of the module docstring."""
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         out = self.current_world(inputs, risk_features, donor)
         scene = out.pop("scene0")
-        forecast = self.evolution(out["world"], scene, out["occ0_logits"], zero_flow=variant == "no_transport")
+        forecast = self.evolution(
+            out["world"], scene, out["occ0_logits"], zero_flow=variant == "no_transport"
+        )
         return {**out, **forecast}
 
-    def forward(self, inputs: dict[str, Tensor], variant: str = "full", risk_features: str = "normal",
-                donor: dict[str, Tensor] | None = None, until: str = "selection") -> dict[str, Tensor]:
+    def forward(
+        self,
+        inputs: dict[str, Tensor],
+        variant: str = "full",
+        risk_features: str = "normal",
+        donor: dict[str, Tensor] | None = None,
+        until: str = "selection",
+    ) -> dict[str, Tensor]:
         """Score, forecast, correct and select (see the module docstring; ``donor`` as in `current_world`).
 
         ``until`` stops early for training stages that need less (`riskworld_model.stages`):
@@ -180,10 +209,18 @@ class RiskWorld(nn.Module):
                 return out
         candidates = inputs["candidates"].float()
         lattice = cfg.footprint.lattice(candidates, *cfg.footprint_lattice)
-        hidden, bcs_logits, bcs_errors = self.bcs(out["world"], lattice, candidates, inputs["command"].long(), inputs["ego_hist"])
-        csr_logits, errors = self.csr(hidden, lattice, torch.sigmoid(out["occ0_logits"]), inputs["risk_hist"][:, -1])
-        bcs_logits, bcs_errors, csr_logits, errors = (x.float() for x in (bcs_logits, bcs_errors, csr_logits, errors))
-        out.update(bcs_logits=bcs_logits, bcs_errors=bcs_errors, csr_logits=csr_logits, pred_errors=errors)
+        hidden, bcs_logits, bcs_errors = self.bcs(
+            out["world"], lattice, candidates, inputs["command"].long(), inputs["ego_hist"]
+        )
+        csr_logits, errors = self.csr(
+            hidden, lattice, torch.sigmoid(out["occ0_logits"]), inputs["risk_hist"][:, -1]
+        )
+        bcs_logits, bcs_errors, csr_logits, errors = (
+            x.float() for x in (bcs_logits, bcs_errors, csr_logits, errors)
+        )
+        out.update(
+            bcs_logits=bcs_logits, bcs_errors=bcs_errors, csr_logits=csr_logits, pred_errors=errors
+        )
         if until == "scores":
             return out
         pri = self.intervention(out["occ"], out["scene"], candidates, csr_logits)
@@ -191,19 +228,31 @@ class RiskWorld(nn.Module):
         risk_csr = planning_risk_summary(p_csr, cfg.prefix_steps)
         risk_future = planning_risk_summary(pri["p_future"], cfg.prefix_steps)
         anchor = anchor_index(risk_csr, errors, cfg)
-        selection = constrained_replacement(risk_future, risk_csr, errors, pri["correction"], anchor, cfg)
+        selection = constrained_replacement(
+            risk_future, risk_csr, errors, pri["correction"], anchor, cfg
+        )
         if variant == "csr":
             selection["selected"] = anchor
-        bcs_choice = anchor_index(planning_risk_summary(torch.sigmoid(bcs_logits), cfg.prefix_steps), bcs_errors, cfg)
+        bcs_choice = anchor_index(
+            planning_risk_summary(torch.sigmoid(bcs_logits), cfg.prefix_steps), bcs_errors, cfg
+        )
         out.update(pri)
         out.update(selection)
-        out.update(anchor=anchor, bcs_choice=bcs_choice, p_csr=p_csr, risk_csr=risk_csr, risk_future=risk_future)
+        out.update(
+            anchor=anchor,
+            bcs_choice=bcs_choice,
+            p_csr=p_csr,
+            risk_csr=risk_csr,
+            risk_future=risk_future,
+        )
         return out
 
 
 def parameter_counts(model: RiskWorld) -> dict[str, int]:
     """Parameters per top-level module and ``total``."""
-    counts = {name: sum(p.numel() for p in module.parameters()) for name, module in model.named_children()}
+    counts = {
+        name: sum(p.numel() for p in module.parameters()) for name, module in model.named_children()
+    }
     counts["total"] = sum(p.numel() for p in model.parameters())
     return counts
 
@@ -237,17 +286,39 @@ def synthetic_inputs(
     x0 = uniform(batch, actors, 1, lo=cfg.x_min, hi=cfg.x_max)
     y0 = uniform(batch, actors, 1, lo=cfg.y_min, hi=cfg.y_max)
     vx, vy = speed * torch.cos(heading), speed * torch.sin(heading)
-    group = torch.nn.functional.one_hot(torch.randint(0, 3, (batch, actors), generator=gen), 3).float()
+    group = torch.nn.functional.one_hot(
+        torch.randint(0, 3, (batch, actors), generator=gen), 3
+    ).float()
     group = group[:, :, None].expand(-1, -1, th, -1)
     actor_states = torch.cat(
-        [torch.stack([x0 + vx * ago, y0 + vy * ago, torch.cos(heading), torch.sin(heading), vx, vy,
-                      torch.full_like(vx, 4.5), torch.full_like(vx, 1.9)], dim=-1), group], dim=-1)
-    actors_mask = (torch.arange(actors) < max(1, 3 * actors // 4))[None, :, None].expand(batch, -1, th)
+        [
+            torch.stack(
+                [
+                    x0 + vx * ago,
+                    y0 + vy * ago,
+                    torch.cos(heading),
+                    torch.sin(heading),
+                    vx,
+                    vy,
+                    torch.full_like(vx, 4.5),
+                    torch.full_like(vx, 1.9),
+                ],
+                dim=-1,
+            ),
+            group,
+        ],
+        dim=-1,
+    )
+    actors_mask = (torch.arange(actors) < max(1, 3 * actors // 4))[None, :, None].expand(
+        batch, -1, th
+    )
 
     ego_speed = uniform(batch, 1, hi=12.0)
     ego_y = ego_speed * ago
     zeros = torch.zeros_like(ego_y)
-    ego_hist = torch.stack([zeros, ego_y, zeros, torch.ones_like(ego_y), zeros, ego_speed.expand(-1, th)], dim=-1)
+    ego_hist = torch.stack(
+        [zeros, ego_y, zeros, torch.ones_like(ego_y), zeros, ego_speed.expand(-1, th)], dim=-1
+    )
 
     steps = (torch.arange(1, t + 1) * dt)[None, None]  # (1, 1, T) seconds
     cand_speed = uniform(batch, k, 1, hi=14.0)

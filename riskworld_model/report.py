@@ -84,13 +84,26 @@ def _save(plt, fig, out: Path) -> Path:
 def plan_figure(samples: list[FigureSample], spec: CacheSpec, out: str | Path) -> Path:
     """Candidates, the selected one, the CSR anchor and GT over map and occupancy, one panel per sample."""
     plt, fig, axes = axes_grid(len(samples), cols=min(3, len(samples)), size=4.2)
-    drivable = spec.channels.map.index("drivable_area") if "drivable_area" in spec.channels.map else None
+    drivable = (
+        spec.channels.map.index("drivable_area") if "drivable_area" in spec.channels.map else None
+    )
     for ax, s in zip(axes, samples):
         occupied = s.occupancy[0] > 0
-        background = 0.25 * s.layers[drivable].astype(np.float32) if drivable is not None else np.zeros(occupied.shape)
+        background = (
+            0.25 * s.layers[drivable].astype(np.float32)
+            if drivable is not None
+            else np.zeros(occupied.shape)
+        )
         background = np.maximum(background, 0.8 * occupied)
-        ax.imshow(background, extent=_extent(spec), origin="upper", cmap="Greys", vmin=0.0, vmax=1.0,
-                  interpolation="nearest")
+        ax.imshow(
+            background,
+            extent=_extent(spec),
+            origin="upper",
+            cmap="Greys",
+            vmin=0.0,
+            vmax=1.0,
+            interpolation="nearest",
+        )
         for cand in s.candidates:
             ax.plot(cand[:, 0], cand[:, 1], **CANDIDATE)
         gt = s.gt[s.gt_mask.astype(bool)]
@@ -112,28 +125,52 @@ def evolution_figure(sample: FigureSample, world: Grid, spec: CacheSpec, out: st
     path = sample.candidates[sample.selected]
     mappable = None
     for t, ax in enumerate(axes, start=1):
-        mappable = ax.imshow(sample.predicted[t], extent=_extent(world), origin="upper", cmap="viridis",
-                             vmin=0.0, vmax=1.0, interpolation="nearest")
+        mappable = ax.imshow(
+            sample.predicted[t],
+            extent=_extent(world),
+            origin="upper",
+            cmap="viridis",
+            vmin=0.0,
+            vmax=1.0,
+            interpolation="nearest",
+        )
         if sample.occupancy[t].any():
-            ax.contour(sample.occupancy[t].astype(np.float32), levels=[0.5], extent=_extent(spec), origin="upper",
-                       colors="tab:red", linewidths=1.0)
+            ax.contour(
+                sample.occupancy[t].astype(np.float32),
+                levels=[0.5],
+                extent=_extent(spec),
+                origin="upper",
+                colors="tab:red",
+                linewidths=1.0,
+            )
         ax.plot(path[:, 0], path[:, 1], color="white", lw=1.5)
         ax.plot(path[t - 1, 0], path[t - 1, 1], marker="o", color="tab:red", ms=5)
         _frame(ax, spec)
         ax.set_title(f"O_{t} (t = {t * spec.time.keyframe_interval:.1f} s)", fontsize=9)
-    fig.suptitle(f"predicted occupancy (GT outlined red), planned path: {sample.token}", fontsize=10)
+    fig.suptitle(
+        f"predicted occupancy (GT outlined red), planned path: {sample.token}", fontsize=10
+    )
     fig.tight_layout(rect=(0, 0, 0.92, 0.96))
-    fig.colorbar(mappable, cax=fig.add_axes((0.93, 0.15, 0.015, 0.7)), label="occupancy probability")
+    fig.colorbar(
+        mappable, cax=fig.add_axes((0.93, 0.15, 0.015, 0.7)), label="occupancy probability"
+    )
     return _save(plt, fig, Path(out))
 
 
-def write_figures(samples: list[FigureSample], world: Grid, spec: CacheSpec, out_dir: str | Path) -> list[Path]:
+def write_figures(
+    samples: list[FigureSample], world: Grid, spec: CacheSpec, out_dir: str | Path
+) -> list[Path]:
     """The risk channels and the occupancy evolution of the first sample, the plans of all of them."""
     out_dir = Path(out_dir)
     first = samples[0]
     return [
-        render_channels(first.risk, first.layers, spec, out_dir / f"risk_{first.token}.png",
-                        title=f"current-frame risk channels and map layers: {first.token}"),
+        render_channels(
+            first.risk,
+            first.layers,
+            spec,
+            out_dir / f"risk_{first.token}.png",
+            title=f"current-frame risk channels and map layers: {first.token}",
+        ),
         plan_figure(samples, spec, out_dir / "plans.png"),
         evolution_figure(first, world, spec, out_dir / f"evolution_{first.token}.png"),
     ]

@@ -79,21 +79,44 @@ PROFILES: dict[str, Profile] = {
     # 48 scenes at nuScenes-like density (about 40 annotated actors within 50 m, a cut-in per scene):
     # 36 train scenes (27 fit the network, 9 calibrate the bridge) and 12 val scenes over every
     # plan (turns, queues, jaywalkers, cut-ins); about 45 minutes on 2 CPU cores in all.
-    "cpu": Profile("cpu", scenes=48, density=1.0, blocks=(2, 2), town_seed=0, spec="cache_specs/mini.toml",
-                   size="tiny", steps=(("expert", 300), ("scorer", 600), ("evolution", 400), ("calibration", 400)),
-                   lr=1e-3, batch=16, seeds=(0, 1, 2)),
+    "cpu": Profile(
+        "cpu",
+        scenes=48,
+        density=1.0,
+        blocks=(2, 2),
+        town_seed=0,
+        spec="cache_specs/mini.toml",
+        size="tiny",
+        steps=(("expert", 300), ("scorer", 600), ("evolution", 400), ("calibration", 400)),
+        lr=1e-3,
+        batch=16,
+        seeds=(0, 1, 2),
+    ),
     # the paper's input scale and model size, a larger town and a longer schedule (a GPU's work)
-    "gpu": Profile("gpu", scenes=80, density=1.0, blocks=(3, 3), town_seed=0, spec="cache_specs/nuscenes_drf.toml",
-                   size="paper", steps=(("expert", 3000), ("scorer", 4000), ("evolution", 3000), ("calibration", 4000)),
-                   lr=3e-4, batch=16, seeds=(0, 1, 2), workers=8),
+    "gpu": Profile(
+        "gpu",
+        scenes=80,
+        density=1.0,
+        blocks=(3, 3),
+        town_seed=0,
+        spec="cache_specs/nuscenes_drf.toml",
+        size="paper",
+        steps=(("expert", 3000), ("scorer", 4000), ("evolution", 3000), ("calibration", 4000)),
+        lr=3e-4,
+        batch=16,
+        seeds=(0, 1, 2),
+        workers=8,
+    ),
 }
 
 
 def _summary(l2: np.ndarray, col: np.ndarray) -> dict[str, Any]:
     """R of per-sample (..., n, 3) L2 (m) and collision shares, pooled over every leading axis."""
     l2, col = l2.reshape(-1, 3), col.reshape(-1, 3)
-    row = {"L2": {h: float(l2[:, i].mean()) for i, h in enumerate(HORIZONS)},
-           "CR": {h: float(100.0 * col[:, i].mean()) for i, h in enumerate(HORIZONS)}}
+    row = {
+        "L2": {h: float(l2[:, i].mean()) for i, h in enumerate(HORIZONS)},
+        "CR": {h: float(100.0 * col[:, i].mean()) for i, h in enumerate(HORIZONS)},
+    }
     for metric in row.values():
         metric["avg"] = float(np.mean([metric[h] for h in HORIZONS]))
     return {**row, "n_samples": int(l2.shape[0])}
@@ -104,7 +127,9 @@ def _with_avg(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x, x.mean(-1, keepdims=True)], axis=-1)
 
 
-def paired_bootstrap_ci(a: np.ndarray, b: np.ndarray, draws: int = BOOTSTRAP_DRAWS, seed: int = 0) -> dict[str, Any]:
+def paired_bootstrap_ci(
+    a: np.ndarray, b: np.ndarray, draws: int = BOOTSTRAP_DRAWS, seed: int = 0
+) -> dict[str, Any]:
     """Paired bootstrap over samples of mean(a - b), pooled over seeds.
 
     Args:
@@ -119,11 +144,15 @@ def paired_bootstrap_ci(a: np.ndarray, b: np.ndarray, draws: int = BOOTSTRAP_DRA
     n = diff.shape[0]
     boot = np.stack([diff[rng.integers(0, n, n)].mean(axis=0) for _ in range(draws)])  # (draws, 4)
     lo, hi = np.percentile(boot, [2.5, 97.5], axis=0)
-    return {level: {"difference": float(diff[:, i].mean()), "ci95": [float(lo[i]), float(hi[i])]}
-            for i, level in enumerate(LEVELS)} | {"draws": draws, "seed": seed, "n_samples": n}
+    return {
+        level: {"difference": float(diff[:, i].mean()), "ci95": [float(lo[i]), float(hi[i])]}
+        for i, level in enumerate(LEVELS)
+    } | {"draws": draws, "seed": seed, "n_samples": n}
 
 
-def rescore(cache: str, preds: Path, names: tuple[str, ...], protocol: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def rescore(
+    cache: str, preds: Path, names: tuple[str, ...], protocol: str
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """name -> (n, 3) L2 and collision shares per sample of ``preds/<name>.parquet`` on the val split."""
     es = load_eval_set(RiskCache(cache), "val")
     out = {}
@@ -136,11 +165,16 @@ def rescore(cache: str, preds: Path, names: tuple[str, ...], protocol: str) -> d
 
 def summarize(scores: list[dict[str, tuple[np.ndarray, np.ndarray]]]) -> dict[str, Any]:
     """Table III and Table II rows of per-seed rescored predictions (pooled when several seeds)."""
-    def row(name: str) -> dict[str, Any]:
-        return _summary(np.stack([s[name][0] for s in scores]), np.stack([s[name][1] for s in scores]))
 
-    return {"rows": {name: row(name) for name in ROWS},
-            "risk_features": {rf: row(name) for rf, name in FEATURE_ROWS.items()}}
+    def row(name: str) -> dict[str, Any]:
+        return _summary(
+            np.stack([s[name][0] for s in scores]), np.stack([s[name][1] for s in scores])
+        )
+
+    return {
+        "rows": {name: row(name) for name in ROWS},
+        "risk_features": {rf: row(name) for rf, name in FEATURE_ROWS.items()},
+    }
 
 
 def confidence_intervals(scores: list[dict[str, tuple[np.ndarray, np.ndarray]]]) -> dict[str, Any]:
@@ -150,9 +184,15 @@ def confidence_intervals(scores: list[dict[str, tuple[np.ndarray, np.ndarray]]])
 
 
 CHECKS: tuple[tuple[str, str], ...] = (
-    ("csr_refines_bcs", "CSR anchor CR avg <= BCS choice CR avg and CSR L2 avg <= BCS L2 avg + 0.05 m (pooled)"),
+    (
+        "csr_refines_bcs",
+        "CSR anchor CR avg <= BCS choice CR avg and CSR L2 avg <= BCS L2 avg + 0.05 m (pooled)",
+    ),
     ("full_beats_csr_3s_every_seed", "Full CR 3 s < CSR CR 3 s in every seed"),
-    ("full_minus_csr_3s_ci_below_0", "pooled paired-bootstrap 95 % CI of Full - CSR CR 3 s entirely below 0"),
+    (
+        "full_minus_csr_3s_ci_below_0",
+        "pooled paired-bootstrap 95 % CI of Full - CSR CR 3 s entirely below 0",
+    ),
     ("full_beats_no_transport_avg", "Full CR avg < No-Transport CR avg (pooled)"),
     ("zeroed_features_hurt", "Table II: CR avg with zeroed features > normal (pooled)"),
     ("shuffled_features_hurt", "Table II: CR avg with shuffled features > normal (pooled)"),
@@ -167,10 +207,12 @@ def check_orderings(seeds: dict[str, dict[str, Any]], pooled: dict[str, Any]) ->
     return {
         "csr_refines_bcs": rows["csr"]["CR"]["avg"] <= rows["bcs"]["CR"]["avg"]
         and rows["csr"]["L2"]["avg"] <= rows["bcs"]["L2"]["avg"] + 0.05,
-        "full_beats_csr_3s_every_seed": all(s["rows"]["full"]["CR"]["3s"] < s["rows"]["csr"]["CR"]["3s"]
-                                            for s in seeds.values()),
+        "full_beats_csr_3s_every_seed": all(
+            s["rows"]["full"]["CR"]["3s"] < s["rows"]["csr"]["CR"]["3s"] for s in seeds.values()
+        ),
         "full_minus_csr_3s_ci_below_0": pooled["ci"]["full_minus_csr"]["3s"]["ci95"][1] < 0,
-        "full_beats_no_transport_avg": rows["full"]["CR"]["avg"] < rows["no_transport"]["CR"]["avg"],
+        "full_beats_no_transport_avg": rows["full"]["CR"]["avg"]
+        < rows["no_transport"]["CR"]["avg"],
         "zeroed_features_hurt": rf["zero"]["CR"]["avg"] > rf["normal"]["CR"]["avg"],
         "shuffled_features_hurt": rf["shuffle"]["CR"]["avg"] > rf["normal"]["CR"]["avg"],
         "full_keeps_csr_l2": abs(rows["full"]["L2"]["avg"] - rows["csr"]["L2"]["avg"]) <= 0.05,
@@ -183,11 +225,23 @@ def _prepare(profile: Profile, out: Path, root: Path) -> str:
     from riskprep.synthetic import SynthConfig, write_dataroot
 
     dataroot = out / "synth"
-    config = SynthConfig(scenes=profile.scenes, seed=profile.town_seed, density=profile.density, blocks=profile.blocks)
+    config = SynthConfig(
+        scenes=profile.scenes,
+        seed=profile.town_seed,
+        density=profile.density,
+        blocks=profile.blocks,
+    )
     if not (dataroot / config.version / "scene.json").exists():
         write_dataroot(dataroot, config, progress=True)
-    summary = build_cache(BuildRequest(spec_path=root / profile.spec, dataroot=dataroot, version=config.version,
-                                       out=str(out), workers=profile.workers))
+    summary = build_cache(
+        BuildRequest(
+            spec_path=root / profile.spec,
+            dataroot=dataroot,
+            version=config.version,
+            out=str(out),
+            workers=profile.workers,
+        )
+    )
     return summary.cache
 
 
@@ -196,23 +250,54 @@ def _seed_dir(seed: int, pri_bce: bool) -> str:
     return f"seed-{seed}" + ("-pri-bce" if pri_bce else "")
 
 
-def _train_and_eval(profile: Profile, cache: str, seed: int, out: Path, device: str, pri_bce: bool) -> dict[str, Any]:
+def _train_and_eval(
+    profile: Profile, cache: str, seed: int, out: Path, device: str, pri_bce: bool
+) -> dict[str, Any]:
     """Train every stage of one seed (resumable) and evaluate it with the ablations and predictions."""
     from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint
     from riskworld_model.train import TrainConfig, train
 
     run = out / _seed_dir(seed, pri_bce)
     for stage, steps in profile.steps:
-        train(TrainConfig(cache=cache, out=str(run / "run"), stage=stage, steps=steps, batch=profile.batch,
-                          lr=profile.lr, size=profile.size, seed=seed, workers=profile.workers, device=device,
-                          resume=True, pri_bce=pri_bce, holdout_every=profile.holdout_every))
-    return evaluate_checkpoint(EvalRequest(cache=cache, ckpt=str(run / "run" / "model.pt"), protocol=profile.protocol,
-                                           experiments=False, device=device, seed=seed, out=str(run / "report"),
-                                           write_preds=str(run / "preds")))
+        train(
+            TrainConfig(
+                cache=cache,
+                out=str(run / "run"),
+                stage=stage,
+                steps=steps,
+                batch=profile.batch,
+                lr=profile.lr,
+                size=profile.size,
+                seed=seed,
+                workers=profile.workers,
+                device=device,
+                resume=True,
+                pri_bce=pri_bce,
+                holdout_every=profile.holdout_every,
+            )
+        )
+    return evaluate_checkpoint(
+        EvalRequest(
+            cache=cache,
+            ckpt=str(run / "run" / "model.pt"),
+            protocol=profile.protocol,
+            experiments=False,
+            device=device,
+            seed=seed,
+            out=str(run / "report"),
+            write_preds=str(run / "preds"),
+        )
+    )
 
 
-def run_repro(profile: Profile, out: Path, report: Path, root: Path, device: str = "cpu",
-              pri_bce: bool = False) -> dict[str, Any]:
+def run_repro(
+    profile: Profile,
+    out: Path,
+    report: Path,
+    root: Path,
+    device: str = "cpu",
+    pri_bce: bool = False,
+) -> dict[str, Any]:
     """The whole benchmark (see the module docstring); writes ``report/repro.md`` and ``report/repro.json``."""
     t0 = time.perf_counter()
     cache = _prepare(profile, out, root)
@@ -220,15 +305,28 @@ def run_repro(profile: Profile, out: Path, report: Path, root: Path, device: str
     per_seed, reports, scores = {}, {}, []
     for seed in profile.seeds:
         reports[str(seed)] = _train_and_eval(profile, cache, seed, out, device, pri_bce)
-        scores.append(rescore(cache, out / _seed_dir(seed, pri_bce) / "preds", names, profile.protocol))
-        per_seed[str(seed)] = {**summarize(scores[-1:]), "pri": reports[str(seed)]["pri"],
-                               "replaced": {r["variant"]: r["replaced"] for r in reports[str(seed)]["variants"]}}
+        scores.append(
+            rescore(cache, out / _seed_dir(seed, pri_bce) / "preds", names, profile.protocol)
+        )
+        per_seed[str(seed)] = {
+            **summarize(scores[-1:]),
+            "pri": reports[str(seed)]["pri"],
+            "replaced": {r["variant"]: r["replaced"] for r in reports[str(seed)]["variants"]},
+        }
     pooled = {**summarize(scores), "ci": confidence_intervals(scores)}
     result = {
-        "profile": profile.name, "settings": {**asdict(profile), "device": device, "pri_bce": pri_bce, "cache": cache,
-                                              "out": str(out), "constants": "RiskWorldConfig and CalibrationWeights "
-                                              "defaults, not tuned on any split"},
-        "seeds": per_seed, "pooled": pooled, "seconds": round(time.perf_counter() - t0, 1),
+        "profile": profile.name,
+        "settings": {
+            **asdict(profile),
+            "device": device,
+            "pri_bce": pri_bce,
+            "cache": cache,
+            "out": str(out),
+            "constants": "RiskWorldConfig and CalibrationWeights defaults, not tuned on any split",
+        },
+        "seeds": per_seed,
+        "pooled": pooled,
+        "seconds": round(time.perf_counter() - t0, 1),
     }
     result["checks"] = check_orderings(per_seed, pooled)
     report.mkdir(parents=True, exist_ok=True)
@@ -238,7 +336,11 @@ def run_repro(profile: Profile, out: Path, report: Path, root: Path, device: str
 
 
 def _cells(r: dict[str, Any]) -> list[str]:
-    return [f"{r['L2'][h]:.3f}" for h in LEVELS] + [f"{r['CR'][h]:.3f}" for h in LEVELS] + [str(r["n_samples"])]
+    return (
+        [f"{r['L2'][h]:.3f}" for h in LEVELS]
+        + [f"{r['CR'][h]:.3f}" for h in LEVELS]
+        + [str(r["n_samples"])]
+    )
 
 
 def _table(rows: dict[str, dict[str, Any]], label: str) -> str:
@@ -257,31 +359,51 @@ def format_repro(result: dict[str, Any]) -> str:
         f"seed {s['town_seed']}; spec {s['spec']}; cache {s['cache']}\n"
         f"- model {s['size']}, steps per stage: {steps}; lr {s['lr']}, batch {s['batch']}, seeds "
         f"{', '.join(map(str, s['seeds']))}; p^F BCE in the evolution stage: {'on' if s['pri_bce'] else 'off'}; "
-        + (f"bridge calibrated on every {s['holdout_every']}th train scene, held out of the other stages; "
-           if s["holdout_every"] else "every stage on the whole train split; ") +
-        f"device {s['device']}\n"
+        + (
+            f"bridge calibrated on every {s['holdout_every']}th train scene, held out of the other stages; "
+            if s["holdout_every"]
+            else "every stage on the whole train split; "
+        )
+        + f"device {s['device']}\n"
         f"- protocol {s['protocol']} on the val split; L2 in m, CR in %; every row rescored from the predictions "
         f"files under {s['out']}/seed-*/preds\n- constants: {s['constants']}\n- wall time {result['seconds']:.0f} s",
-        "## Table III, pooled over seeds\n\n" + _table(pooled["rows"], "selection") + "\n\nPRI replaced the CSR "
-        "anchor on " + ", ".join(f"{100 * r['replaced']['full']:.1f} %" for r in result["seeds"].values())
-        + " of the val samples (seeds " + ", ".join(result["seeds"]) + ")",
-        "## Table II (variant full), pooled over seeds\n\n" + _table(pooled["risk_features"], "risk features"),
+        "## Table III, pooled over seeds\n\n"
+        + _table(pooled["rows"], "selection")
+        + "\n\nPRI replaced the CSR "
+        "anchor on "
+        + ", ".join(f"{100 * r['replaced']['full']:.1f} %" for r in result["seeds"].values())
+        + " of the val samples (seeds "
+        + ", ".join(result["seeds"])
+        + ")",
+        "## Table II (variant full), pooled over seeds\n\n"
+        + _table(pooled["risk_features"], "risk features"),
     ]
     ci_lines = ["| difference (pp) | level | estimate | 95 % CI |", "|---|---|---|---|"]
     for pair, ci in pooled["ci"].items():
-        ci_lines += [f"| {pair.replace('_minus_', ' - ')} | {level} | {ci[level]['difference']:+.3f} | "
-                     f"[{ci[level]['ci95'][0]:+.3f}, {ci[level]['ci95'][1]:+.3f}] |" for level in ("3s", "avg")]
+        ci_lines += [
+            f"| {pair.replace('_minus_', ' - ')} | {level} | {ci[level]['difference']:+.3f} | "
+            f"[{ci[level]['ci95'][0]:+.3f}, {ci[level]['ci95'][1]:+.3f}] |"
+            for level in ("3s", "avg")
+        ]
     first = next(iter(pooled["ci"].values()))
-    parts.append("## Paired bootstrap over samples, pooled over seeds\n\n" + "\n".join(ci_lines)
-                 + f"\n\n{first['draws']} draws of the {first['n_samples']} val samples (the same draw for every "
-                 "seed and both rows); collision-rate differences in percentage points")
+    parts.append(
+        "## Paired bootstrap over samples, pooled over seeds\n\n"
+        + "\n".join(ci_lines)
+        + f"\n\n{first['draws']} draws of the {first['n_samples']} val samples (the same draw for every "
+        "seed and both rows); collision-rate differences in percentage points"
+    )
     for seed, r in result["seeds"].items():
         pri = r["pri"]
-        parts.append(f"## Seed {seed}\n\n" + _table(r["rows"], "selection") + "\n\n"
-                     + _table(r["risk_features"], "risk features") + "\n\n"
-                     f"PRI replaced the anchor on {100 * r['replaced']['full']:.1f} % of samples; trigger fired on "
-                     f"{100 * pri['triggered']:.1f} %, an alternative was eligible on {100 * pri['alternative']:.1f} %; "
-                     f"the anchor collides (GT labels) on {100 * pri['anchor_collides']:.1f} %")
+        parts.append(
+            f"## Seed {seed}\n\n"
+            + _table(r["rows"], "selection")
+            + "\n\n"
+            + _table(r["risk_features"], "risk features")
+            + "\n\n"
+            f"PRI replaced the anchor on {100 * r['replaced']['full']:.1f} % of samples; trigger fired on "
+            f"{100 * pri['triggered']:.1f} %, an alternative was eligible on {100 * pri['alternative']:.1f} %; "
+            f"the anchor collides (GT labels) on {100 * pri['anchor_collides']:.1f} %"
+        )
     checks = [f"- [{'x' if result['checks'][name] else ' '}] {text}" for name, text in CHECKS]
     parts.append("## The paper's orderings\n\n" + "\n".join(checks))
     return "\n\n".join(parts) + "\n"

@@ -43,7 +43,8 @@ class ConvEncoder(nn.Module):
         super().__init__()
         self.stem = ConvBlock(c_in, widths[0])
         self.stages = nn.ModuleList(
-            nn.Sequential(ConvBlock(a, b, stride=2), ResidualBlock(b)) for a, b in zip(widths, widths[1:])
+            nn.Sequential(ConvBlock(a, b, stride=2), ResidualBlock(b))
+            for a, b in zip(widths, widths[1:])
         )
 
     def forward(self, x: Tensor) -> list[Tensor]:
@@ -73,7 +74,15 @@ class TemporalAttention(nn.Module):
         super().__init__()
         self.frame = nn.Parameter(0.02 * torch.randn(frames, width))
         self.layers = nn.ModuleList(
-            nn.TransformerEncoderLayer(width, heads, 4 * width, dropout=0.0, activation="gelu", batch_first=True, norm_first=True)
+            nn.TransformerEncoderLayer(
+                width,
+                heads,
+                4 * width,
+                dropout=0.0,
+                activation="gelu",
+                batch_first=True,
+                norm_first=True,
+            )
             for _ in range(layers)
         )
         self.norm = nn.LayerNorm(width)
@@ -115,16 +124,24 @@ class AgentContext(nn.Module):
         self.norm_kv = nn.LayerNorm(width)
         self.attention = nn.MultiheadAttention(width, heads, batch_first=True)
 
-    def forward(self, tokens: Tensor, actors: Tensor, actors_mask: Tensor, ego_hist: Tensor) -> Tensor:
+    def forward(
+        self, tokens: Tensor, actors: Tensor, actors_mask: Tensor, ego_hist: Tensor
+    ) -> Tensor:
         """Risk tokens (B, N, D); actors (B, A, T_h, F) and mask (B, A, T_h); ego (B, T_h, 6) -> (B, N, D)."""
         b, a, th, _ = actors.shape
         mask = actors_mask.to(actors.dtype)[..., None]
-        actor_in = torch.cat([actors * self.actor_scale * mask, mask], dim=-1).reshape(b * a, th, -1)
+        actor_in = torch.cat([actors * self.actor_scale * mask, mask], dim=-1).reshape(
+            b * a, th, -1
+        )
         actor_tok = self.actor_gru(actor_in)[1][0].reshape(b, a, -1) + self.kind[0]
         ego_tok = self.ego_gru(ego_hist * self.ego_scale)[1][0][:, None] + self.kind[1]
         kv = self.norm_kv(torch.cat([actor_tok, ego_tok], dim=1))
-        absent = torch.cat([~actors_mask.bool().any(-1), actors_mask.new_zeros(b, 1, dtype=torch.bool)], dim=1)
-        context = self.attention(self.norm_q(tokens), kv, kv, key_padding_mask=absent, need_weights=False)[0]
+        absent = torch.cat(
+            [~actors_mask.bool().any(-1), actors_mask.new_zeros(b, 1, dtype=torch.bool)], dim=1
+        )
+        context = self.attention(
+            self.norm_q(tokens), kv, kv, key_padding_mask=absent, need_weights=False
+        )[0]
         return tokens + context
 
 
@@ -138,8 +155,14 @@ class RiskExpert(nn.Module):
         self.feature_level = int(math.log2(config.feature_stride))
         self.risk_encoder = ConvEncoder(config.risk_channels, config.encoder_widths)
         self.map_encoder = ConvEncoder(config.map_channels, config.encoder_widths)
-        self.temporal = TemporalAttention(d, config.attention_heads, config.temporal_layers, config.history)
-        self.register_buffer("positions", fourier_positions(config.token_grid, POSITION_FREQUENCIES), persistent=False)
+        self.temporal = TemporalAttention(
+            d, config.attention_heads, config.temporal_layers, config.history
+        )
+        self.register_buffer(
+            "positions",
+            fourier_positions(config.token_grid, POSITION_FREQUENCIES),
+            persistent=False,
+        )
         self.position = nn.Linear(4 * POSITION_FREQUENCIES, d)
         self.map_fusion = MapFusion(d)
         self.agents = AgentContext(d, config.attention_heads)
@@ -150,12 +173,22 @@ class RiskExpert(nn.Module):
         s = config.feature_stride
         self.reconstruction = nn.Sequential(
             ConvBlock(config.world_width, config.world_width),
-            nn.Conv2d(config.world_width, config.future * config.future_risk_channels * s * s, 3, padding=1),
+            nn.Conv2d(
+                config.world_width,
+                config.future * config.future_risk_channels * s * s,
+                3,
+                padding=1,
+            ),
             nn.PixelShuffle(s),
         )
 
     def forward(
-        self, risk_hist: Tensor, map_layers: Tensor, actors: Tensor, actors_mask: Tensor, ego_hist: Tensor
+        self,
+        risk_hist: Tensor,
+        map_layers: Tensor,
+        actors: Tensor,
+        actors_mask: Tensor,
+        ego_hist: Tensor,
     ) -> tuple[Tensor, Tensor]:
         """Encode one batch.
 
@@ -182,8 +215,15 @@ class RiskExpert(nn.Module):
         x = self.map_fusion(x, map_tok)
         x = self.agents(x, actors, actors_mask, ego_hist)
         x = self.mixer(x.transpose(1, 2).reshape(b, d, ht, wt))
-        up = F.interpolate(x, scale_factor=cfg.token_stride // cfg.feature_stride, mode="bilinear", align_corners=False)
+        up = F.interpolate(
+            x,
+            scale_factor=cfg.token_stride // cfg.feature_stride,
+            mode="bilinear",
+            align_corners=False,
+        )
         skip = levels[self.feature_level].unflatten(0, (b, th))[:, -1]
         features = self.feature_block(self.token_proj(up) + self.skip_proj(skip))
-        logits = self.reconstruction(features).reshape(b, cfg.future, cfg.future_risk_channels, cfg.grid_height, cfg.grid_width)
+        logits = self.reconstruction(features).reshape(
+            b, cfg.future, cfg.future_risk_channels, cfg.grid_height, cfg.grid_width
+        )
         return features, logits

@@ -39,7 +39,13 @@ class BaseCandidateScorer(nn.Module):
         self.command = nn.Embedding(len(COMMANDS), d)
         self.ego = mlp(config.history * len(EGO_FEATURES), d, d)
         self.temporal = nn.TransformerEncoderLayer(
-            d, config.attention_heads, 2 * d, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
+            d,
+            config.attention_heads,
+            2 * d,
+            dropout=0.0,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
         )
         self.norm = nn.LayerNorm(d)
         self.collision = nn.Linear(d, 1)
@@ -64,7 +70,12 @@ class BaseCandidateScorer(nn.Module):
         b, k, t = candidates.shape[:3]
         feats = sample_points(world, self.config.world_grid, lattice)
         context = self.command(command) + self.ego((ego_hist * self.ego_scale).flatten(1))
-        h = self.footprint(feats.flatten(-2)) + self.pose(pose_features(candidates)) + self.step + context[:, None, None]
+        h = (
+            self.footprint(feats.flatten(-2))
+            + self.pose(pose_features(candidates))
+            + self.step
+            + context[:, None, None]
+        )
         h = self.norm(self.temporal(h.flatten(0, 1))).unflatten(0, (b, k))
         return h, self.collision(h)[..., 0], F.softplus(self.errors(h.mean(2)))
 
@@ -89,7 +100,9 @@ class CurrentStateRescoring(nn.Module):
         self.collision = nn.Linear(d, 1)
         self.errors = nn.Linear(d, len(config.prefix_horizons))
 
-    def forward(self, hidden: Tensor, lattice: Tensor, occ0: Tensor, risk_now: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, hidden: Tensor, lattice: Tensor, occ0: Tensor, risk_now: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """Rescore.
 
         Args:

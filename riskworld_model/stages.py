@@ -46,7 +46,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from riskworld_model.losses import calibration_loss, evolution_loss, evolution_pri_loss, expert_loss, scorer_loss
+from riskworld_model.losses import (
+    calibration_loss,
+    evolution_loss,
+    evolution_pri_loss,
+    expert_loss,
+    scorer_loss,
+)
 
 INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
 """Cache arrays the network reads (`riskworld_model.model`)."""
@@ -79,16 +85,42 @@ class Stage:
 _SCORING = ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask")
 _EVOLUTION = ("occ", "flow", "flow_mask", "source", "sink", "ego_fut_mask")
 
-STAGES: dict[str, Stage] = {s.name: s for s in (
-    Stage("expert", ("risk_expert.",), expert_loss, ("risk_fut", "ego_fut_mask"), until="reconstruction"),
-    Stage("scorer", ("fusion.", "bcs.", "csr.", "current."), scorer_loss, (*_SCORING, "occ"), until="scores"),
-    Stage("evolution", ("evolution.",), evolution_loss, _EVOLUTION, until="forecast"),
-    Stage("calibration", ("intervention.bridge.",), calibration_loss, _SCORING, balanced=True, heldout=True),
-)}
+STAGES: dict[str, Stage] = {
+    s.name: s
+    for s in (
+        Stage(
+            "expert",
+            ("risk_expert.",),
+            expert_loss,
+            ("risk_fut", "ego_fut_mask"),
+            until="reconstruction",
+        ),
+        Stage(
+            "scorer",
+            ("fusion.", "bcs.", "csr.", "current."),
+            scorer_loss,
+            (*_SCORING, "occ"),
+            until="scores",
+        ),
+        Stage("evolution", ("evolution.",), evolution_loss, _EVOLUTION, until="forecast"),
+        Stage(
+            "calibration",
+            ("intervention.bridge.",),
+            calibration_loss,
+            _SCORING,
+            balanced=True,
+            heldout=True,
+        ),
+    )
+}
 """The stages in training order."""
 
-PRI_BCE_EVOLUTION = Stage("evolution", ("evolution.", "intervention."), evolution_pri_loss,
-                          (*_EVOLUTION, "cand_coll", "cand_coll_mask"))
+PRI_BCE_EVOLUTION = Stage(
+    "evolution",
+    ("evolution.", "intervention."),
+    evolution_pri_loss,
+    (*_EVOLUTION, "cand_coll", "cand_coll_mask"),
+)
 """The evolution stage of ``pri_bce=True``: also PRI, with the p^F BCE."""
 
 

@@ -103,10 +103,32 @@ class StepBatches(Sampler[list[int]]):
     by those probabilities), and this rank takes every ``world``-th. Stateless, so a run resumes at
     any step exactly."""
 
-    def __init__(self, pool: np.ndarray, batch: int, seed: int, stage: int, start: int, stop: int, rank: int,
-                 world: int, weights: np.ndarray | None = None) -> None:
-        self.pool, self.n, self.batch, self.seed, self.stage = np.asarray(pool), len(pool), batch, seed, stage
-        self.start, self.stop, self.rank, self.world, self.weights = start, stop, rank, world, weights
+    def __init__(
+        self,
+        pool: np.ndarray,
+        batch: int,
+        seed: int,
+        stage: int,
+        start: int,
+        stop: int,
+        rank: int,
+        world: int,
+        weights: np.ndarray | None = None,
+    ) -> None:
+        self.pool, self.n, self.batch, self.seed, self.stage = (
+            np.asarray(pool),
+            len(pool),
+            batch,
+            seed,
+            stage,
+        )
+        self.start, self.stop, self.rank, self.world, self.weights = (
+            start,
+            stop,
+            rank,
+            world,
+            weights,
+        )
 
     def __len__(self) -> int:
         return max(self.stop - self.start, 0)
@@ -118,7 +140,7 @@ class StepBatches(Sampler[list[int]]):
                 idx = rng.choice(self.n, size=self.batch, replace=True, p=self.weights)
             else:
                 idx = rng.choice(self.n, size=self.batch, replace=self.batch > self.n)
-            yield [int(i) for i in self.pool[idx[self.rank::self.world]]]
+            yield [int(i) for i in self.pool[idx[self.rank :: self.world]]]
 
 
 def holdout_scenes(scenes: np.ndarray, every: int) -> np.ndarray:
@@ -156,7 +178,9 @@ def _distributed() -> tuple[int, int, int]:
     return torch.distributed.get_rank(), world, int(os.environ.get("LOCAL_RANK", 0))
 
 
-def _model_config(cfg: TrainConfig, cache: RiskCache, ckpt: dict[str, Any] | None) -> RiskWorldConfig:
+def _model_config(
+    cfg: TrainConfig, cache: RiskCache, ckpt: dict[str, Any] | None
+) -> RiskWorldConfig:
     if ckpt is not None:
         return checkpoint_config(Path(cfg.out) / "checkpoint.pt", ckpt)
     return RiskWorldConfig.from_spec(cache.spec, cfg.size)
@@ -166,11 +190,23 @@ def _check(cfg: TrainConfig) -> None:
     """Refuse settings no run can use, naming the option."""
     if cfg.stage != "all" and cfg.stage not in STAGES:
         raise InputError(f"stage must be one of {', '.join(STAGES)} or all, got {cfg.stage!r}")
-    for name, minimum in (("steps", 1), ("batch", 1), ("ckpt_every", 1), ("workers", 0), ("holdout_every", 0)):
+    for name, minimum in (
+        ("steps", 1),
+        ("batch", 1),
+        ("ckpt_every", 1),
+        ("workers", 0),
+        ("holdout_every", 0),
+    ):
         if getattr(cfg, name) < minimum:
-            raise InputError(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(cfg, name)}")
-    if not (math.isfinite(cfg.lr) and cfg.lr > 0) or not (math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0):
-        raise InputError(f"--lr must be a finite number > 0 and weight decay >= 0, got {cfg.lr}, {cfg.weight_decay}")
+            raise InputError(
+                f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(cfg, name)}"
+            )
+    if not (math.isfinite(cfg.lr) and cfg.lr > 0) or not (
+        math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0
+    ):
+        raise InputError(
+            f"--lr must be a finite number > 0 and weight decay >= 0, got {cfg.lr}, {cfg.weight_decay}"
+        )
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -179,7 +215,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     rank, world, local_rank = _distributed()
     if cfg.batch % world:
         raise InputError(f"batch {cfg.batch} does not divide over {world} ranks")
-    device = torch.device(f"cuda:{local_rank}" if cfg.device == "cuda" and world > 1 else cfg.device)
+    device = torch.device(
+        f"cuda:{local_rank}" if cfg.device == "cuda" and world > 1 else cfg.device
+    )
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
     ckpt = read_checkpoint(ckpt_path, "cpu") if cfg.resume and ckpt_path.exists() else None
@@ -188,12 +226,17 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     cache = RiskCache(cfg.cache)
     identity = cache_identity(cache)
     if cache.stale and rank == 0:
-        print(f"riskworld train: warning: {cfg.cache} was built by content version {cache.content_version}, "
-              f"extractor version {cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, "
-              f"{EXTRACTOR_VERSION} (rebuild it for the current features)", file=sys.stderr)
+        print(
+            f"riskworld train: warning: {cfg.cache} was built by content version {cache.content_version}, "
+            f"extractor version {cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, "
+            f"{EXTRACTOR_VERSION} (rebuild it for the current features)",
+            file=sys.stderr,
+        )
     if ckpt is not None and ckpt["cache"] != identity:
-        raise CheckpointError(f"{ckpt_path} was trained on cache {ckpt['cache']}, not {identity} ({cfg.cache}); "
-                         f"use another --out")
+        raise CheckpointError(
+            f"{ckpt_path} was trained on cache {ckpt['cache']}, not {identity} ({cfg.cache}); "
+            f"use another --out"
+        )
     torch.manual_seed(cfg.seed)
     model = RiskWorld(_model_config(cfg, cache, ckpt))
     done: dict[str, int] = {k: int(v) for k, v in ckpt["done"].items()} if ckpt else {}
@@ -216,22 +259,46 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         if start > 0 and ckpt is not None and ckpt["stage"] == name:
             optimizer.load_state_dict(ckpt["optimizer"])
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
+        net = (
+            torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+            if world > 1
+            else model
+        )
         dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + stage.reads, split="train")
         held = holdout_scenes(cache.columns["scene"][dataset.rows], cfg.holdout_every)
-        pool = np.flatnonzero(held == stage.heldout) if cfg.holdout_every else np.arange(len(dataset))
+        pool = (
+            np.flatnonzero(held == stage.heldout) if cfg.holdout_every else np.arange(len(dataset))
+        )
         if len(pool) == 0:
-            raise InputError(f"stage {name}: holdout_every={cfg.holdout_every} leaves it no train sample")
+            raise InputError(
+                f"stage {name}: holdout_every={cfg.holdout_every} leaves it no train sample"
+            )
         weights = event_weights(cache, dataset.rows[pool]) if stage.balanced else None
-        sampler = StepBatches(pool, cfg.batch, cfg.seed, list(table).index(name), start, cfg.steps, rank,
-                              world, weights)
-        loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate)
-        losses = _run_stage(stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity)
+        sampler = StepBatches(
+            pool,
+            cfg.batch,
+            cfg.seed,
+            list(table).index(name),
+            start,
+            cfg.steps,
+            rank,
+            world,
+            weights,
+        )
+        loader = DataLoader(
+            dataset, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate
+        )
+        losses = _run_stage(
+            stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity
+        )
         done[name] = cfg.steps
         _save(out, model, optimizer, name, cfg.steps, done, cfg, identity, rank)
         summary["stages"][name] = losses
     if rank == 0:
-        save_checkpoint(out / "model.pt", _payload(model, names[-1], done.get(names[-1], 0), done, cfg, identity))
+        save_checkpoint(
+            out / "model.pt",
+            _payload(model, names[-1], done.get(names[-1], 0), done, cfg, identity),
+        )
     summary["model"] = str(out / "model.pt")
     summary["rank"] = rank
     summary["param_sum"] = float(sum(p.detach().double().sum() for p in model.parameters()))
@@ -240,11 +307,18 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     return summary
 
 
-def _run_stage(stage: Stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity) -> dict:
+def _run_stage(
+    stage: Stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity
+) -> dict:
     net.train()
     first = last = None
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {stage.name}", unit="step",
-               disable=not (cfg.progress and rank == 0))
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        desc=f"train {stage.name}",
+        unit="step",
+        disable=not (cfg.progress and rank == 0),
+    )
     with open(out / "metrics.jsonl", "a") if rank == 0 else contextlib.nullcontext() as log:
         for step, batch in enumerate(loader, start=start):
             t0 = time.perf_counter()
@@ -258,24 +332,59 @@ def _run_stage(stage: Stage, net, model, optimizer, loader, start, cfg, rank, de
             first = value if first is None else first
             last = value
             if rank == 0:
-                log.write(json.dumps({"stage": stage.name, "step": step + 1, "loss": value, **parts,
-                                      "seconds": round(time.perf_counter() - t0, 4)}) + "\n")
+                log.write(
+                    json.dumps(
+                        {
+                            "stage": stage.name,
+                            "step": step + 1,
+                            "loss": value,
+                            **parts,
+                            "seconds": round(time.perf_counter() - t0, 4),
+                        }
+                    )
+                    + "\n"
+                )
                 log.flush()
             bar.update(1)
             if (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
-                _save(out, model, optimizer, stage.name, step + 1, {**done, stage.name: step + 1}, cfg, identity, rank)
+                _save(
+                    out,
+                    model,
+                    optimizer,
+                    stage.name,
+                    step + 1,
+                    {**done, stage.name: step + 1},
+                    cfg,
+                    identity,
+                    rank,
+                )
     bar.close()
     return {"steps": cfg.steps, "first_loss": first, "last_loss": last}
 
 
-def _payload(model, stage: str, step: int, done: dict[str, int], cfg: TrainConfig, identity) -> dict[str, Any]:
+def _payload(
+    model, stage: str, step: int, done: dict[str, int], cfg: TrainConfig, identity
+) -> dict[str, Any]:
     """What ``model.pt`` holds; the resumable ``checkpoint.pt`` adds the optimizer and RNG state."""
-    return {"model": model.state_dict(), "config": config_to_dict(model.config), "stage": stage, "step": step,
-            "done": dict(done), "train": dataclasses.asdict(cfg), "cache": identity}
+    return {
+        "model": model.state_dict(),
+        "config": config_to_dict(model.config),
+        "stage": stage,
+        "step": step,
+        "done": dict(done),
+        "train": dataclasses.asdict(cfg),
+        "cache": identity,
+    }
 
 
 def _save(out, model, optimizer, stage, step, done, cfg, identity, rank) -> None:
     if rank != 0:
         return
-    save_checkpoint(out / "checkpoint.pt", {**_payload(model, stage, step, done, cfg, identity),
-                                            "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state()})
+    save_checkpoint(
+        out / "checkpoint.pt",
+        {
+            **_payload(model, stage, step, done, cfg, identity),
+            "optimizer": optimizer.state_dict(),
+            "rng": torch.get_rng_state(),
+        },
+    )

@@ -48,9 +48,13 @@ class PrecomputedBEV:
             x0, x1, y0, y1 = (float(v) for v in attrs["extent"])
             c, h, w = (int(v) for v in attrs["shape"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{self.path}: attributes need extent [x_min, x_max, y_min, y_max] and shape [C, H, W]") from exc
+            raise InputError(
+                f"{self.path}: attributes need extent [x_min, x_max, y_min, y_max] and shape [C, H, W]"
+            ) from exc
         if x1 <= x0 or y1 <= y0 or min(c, h, w) < 1:
-            raise InputError(f"{self.path}: invalid extent {attrs['extent']} or shape {attrs['shape']}")
+            raise InputError(
+                f"{self.path}: invalid extent {attrs['extent']} or shape {attrs['shape']}"
+            )
         self.extent = (x0, x1, y0, y1)
         self.shape = (c, h, w)
 
@@ -62,7 +66,9 @@ class PrecomputedBEV:
     def config_overrides(self) -> dict[str, Any]:
         """The `RiskWorldConfig` fields of this store, for ``RiskWorldConfig.from_spec(..., **overrides)``."""
         c, h, w = self.shape
-        return dict(visual="precomputed", visual_channels=c, visual_extent=self.extent, visual_shape=(h, w))
+        return dict(
+            visual="precomputed", visual_channels=c, visual_extent=self.extent, visual_shape=(h, w)
+        )
 
     def __contains__(self, token: str) -> bool:
         return token in self.root
@@ -73,7 +79,9 @@ class PrecomputedBEV:
             raise UnknownSampleError(f"{self.path}: no BEV features for sample token {token!r}")
         array = np.asarray(self.root[token][...], dtype=np.float32)
         if array.shape != self.shape:
-            raise InputError(f"{self.path}/{token}: shape {array.shape}, the store declares {self.shape}")
+            raise InputError(
+                f"{self.path}/{token}: shape {array.shape}, the store declares {self.shape}"
+            )
         return array
 
     def load(self, tokens: Sequence[str]) -> torch.Tensor:
@@ -82,7 +90,10 @@ class PrecomputedBEV:
 
 
 def write_precomputed(
-    path: str | Path, features: Mapping[str, np.ndarray], extent: tuple[float, float, float, float], dtype: str = "float16"
+    path: str | Path,
+    features: Mapping[str, np.ndarray],
+    extent: tuple[float, float, float, float],
+    dtype: str = "float16",
 ) -> None:
     """Write a precomputed BEV store: one array per sample token, all of one shape (C_v, H_v, W_v).
 
@@ -99,4 +110,6 @@ def write_precomputed(
     root = zarr.open_group(str(path), mode="w", zarr_format=3)
     root.attrs.update({"extent": [float(v) for v in extent], "shape": list(shape)})
     for token, array in features.items():
-        root.create_array(token, shape=shape, dtype=dtype, chunks=shape)[...] = np.asarray(array, dtype=dtype)
+        root.create_array(token, shape=shape, dtype=dtype, chunks=shape)[...] = np.asarray(
+            array, dtype=dtype
+        )

@@ -8,7 +8,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL_MINI = Path(os.environ.get("RISKWORLD_REAL_MINI", ROOT / "tests" / "data" / "nuscenes_mini_real"))
+REAL_MINI = Path(
+    os.environ.get("RISKWORLD_REAL_MINI", ROOT / "tests" / "data" / "nuscenes_mini_real")
+)
 """Real nuScenes v1.0-mini scenes (its README says what is exact); ``RISKWORLD_REAL_MINI`` overrides."""
 SPECS = ROOT / "cache_specs"
 
@@ -16,7 +18,9 @@ SPECS = ROOT / "cache_specs"
 @pytest.fixture(scope="session")
 def real_mini() -> Path:
     """The real v1.0-mini dataroot (mini_train scenes), in the repository."""
-    assert (REAL_MINI / "v1.0-mini" / "scene.json").exists(), f"real mini dataroot missing at {REAL_MINI}"
+    assert (REAL_MINI / "v1.0-mini" / "scene.json").exists(), (
+        f"real mini dataroot missing at {REAL_MINI}"
+    )
     return REAL_MINI
 
 
@@ -96,19 +100,30 @@ def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     from riskprep.build import BuildRequest, build_cache
 
     out = tmp_path_factory.mktemp("toy_cache")
-    summary = build_cache(BuildRequest(spec_path=SPECS / "mini.toml", dataroot=None, version="toy", out=str(out),
-                                       logs=toy_logs_dir, workers=1, progress=False))
+    summary = build_cache(
+        BuildRequest(
+            spec_path=SPECS / "mini.toml",
+            dataroot=None,
+            version="toy",
+            out=str(out),
+            logs=toy_logs_dir,
+            workers=1,
+            progress=False,
+        )
+    )
     return summary.cache
 
 
-SHARD4 = "inherit = \"{base}\"\nname = \"tiny4\"\n[store]\nshard_size = 4\n"
+SHARD4 = 'inherit = "{base}"\nname = "tiny4"\n[store]\nshard_size = 4\n'
 
 
 def build_request(spec, logs, out, **kw):
     """A quiet `BuildRequest` of canonical logs (no dataroot)."""
     from riskprep.build import BuildRequest
 
-    return BuildRequest(spec_path=spec, dataroot=None, version="toy", out=str(out), logs=logs, progress=False, **kw)
+    return BuildRequest(
+        spec_path=spec, dataroot=None, version="toy", out=str(out), logs=logs, progress=False, **kw
+    )
 
 
 def hostile_pickle(marker: Path) -> bytes:
@@ -138,4 +153,6 @@ def built(spec4, toy_logs_dir, tmp_path_factory):
     """A clean build of the toy logs at `spec4` (2 workers): the reference bytes of fault tests."""
     from riskprep.build import build_cache
 
-    return build_cache(build_request(spec4, toy_logs_dir, tmp_path_factory.mktemp("cache_a"), workers=2))
+    return build_cache(
+        build_request(spec4, toy_logs_dir, tmp_path_factory.mktemp("cache_a"), workers=2)
+    )

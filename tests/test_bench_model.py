@@ -19,7 +19,21 @@ MINI = ROOT / "cache_specs" / "mini.toml"
 
 
 def test_bench_json_lines(capsys):
-    rc = main(["bench", "--spec", str(MINI), "--iters", "2", "--warmup", "1", "--ks", "1,3", "--precisions", "fp32,bf16"])
+    rc = main(
+        [
+            "bench",
+            "--spec",
+            str(MINI),
+            "--iters",
+            "2",
+            "--warmup",
+            "1",
+            "--ks",
+            "1,3",
+            "--precisions",
+            "fp32,bf16",
+        ]
+    )
     assert rc == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     params = {(d["size"], d["module"]): d["params"] for d in lines if d["bench"] == "model_params"}
@@ -28,16 +42,36 @@ def test_bench_json_lines(capsys):
     assert {m: params[("tiny", m)] for m in tiny} == tiny
     # against torch's own count: every parameter belongs to exactly one listed module
     assert params[("tiny", "total")] == sum(p.numel() for p in net.parameters())
-    assert params[("tiny", "total")] == sum(v for (size, m), v in params.items() if size == "tiny" and m != "total")
+    assert params[("tiny", "total")] == sum(
+        v for (size, m), v in params.items() if size == "tiny" and m != "total"
+    )
     assert params[("paper", "total")] > 10 * tiny["total"]
     latency = [d for d in lines if d["bench"] == "model_latency"]
-    assert sorted((d["precision"], d["K"]) for d in latency) == [("bf16", 1), ("bf16", 3), ("fp32", 1), ("fp32", 3)]
-    assert all(d["forward_ms"] > 0 and d["world_ms"] > 0 and d["device"] == "cpu" and d["device_name"] for d in latency)
+    assert sorted((d["precision"], d["K"]) for d in latency) == [
+        ("bf16", 1),
+        ("bf16", 3),
+        ("fp32", 1),
+        ("fp32", 3),
+    ]
+    assert all(
+        d["forward_ms"] > 0 and d["world_ms"] > 0 and d["device"] == "cpu" and d["device_name"]
+        for d in latency
+    )
     scaling = [d for d in lines if d["bench"] == "model_k_scaling"]
     assert len(scaling) == 2 and all(d["K"] == [1, 3] and d["target"] == 1.05 for d in scaling)
-    assert all(s["forward_ratio"] == pytest.approx(
-        next(d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 3)
-        / next(d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 1), rel=1e-2) for s in scaling)
+    assert all(
+        s["forward_ratio"]
+        == pytest.approx(
+            next(
+                d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 3
+            )
+            / next(
+                d["forward_ms"] for d in latency if d["precision"] == s["precision"] and d["K"] == 1
+            ),
+            rel=1e-2,
+        )
+        for s in scaling
+    )
     assert all(s["ok"] == (s["forward_ratio"] <= s["target"]) for s in scaling)
 
 
@@ -47,9 +81,30 @@ def test_bench_help_and_errors(capsys):
     assert exc.value.code == 0 and "--device" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["bench", "--ks", "0,2"])
-    assert main(["bench", "--spec", str(MINI), "--precisions", "fp8", "--iters", "1", "--warmup", "0", "--ks", "1"]) == 1
+    assert (
+        main(
+            [
+                "bench",
+                "--spec",
+                str(MINI),
+                "--precisions",
+                "fp8",
+                "--iters",
+                "1",
+                "--warmup",
+                "0",
+                "--ks",
+                "1",
+            ]
+        )
+        == 1
+    )
 
 
 def test_pipeline_script_help():
-    done = subprocess.run([sys.executable, str(ROOT / "pipelines" / "bench_model.py"), "--help"], capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "pipelines" / "bench_model.py"), "--help"],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0 and "candidate" in done.stdout

@@ -6,8 +6,10 @@ import os
 import subprocess
 import sys
 
-WRITER = ("import sys\nfrom riskprep.commands import print_json_line\n"
-          "for i in range(800): print_json_line({'writer': int(sys.argv[1]), 'i': i, 'pad': 'x' * 300})")
+WRITER = (
+    "import sys\nfrom riskprep.commands import print_json_line\n"
+    "for i in range(800): print_json_line({'writer': int(sys.argv[1]), 'i': i, 'pad': 'x' * 300})"
+)
 
 
 def test_json_lines_of_two_unbuffered_processes_never_interleave():
@@ -15,7 +17,10 @@ def test_json_lines_of_two_unbuffered_processes_never_interleave():
     # separately, and two processes' lines then run together; one write per line cannot.
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     read, write = os.pipe()
-    procs = [subprocess.Popen([sys.executable, "-c", WRITER, str(w)], stdout=write, env=env) for w in (0, 1)]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", WRITER, str(w)], stdout=write, env=env)
+        for w in (0, 1)
+    ]
     os.close(write)
     with os.fdopen(read) as f:
         lines = f.read().splitlines()
@@ -38,17 +43,27 @@ def test_expected_errors_are_one_line_and_bugs_keep_their_traceback(capsys):
     from riskprep.commands import run
     from riskprep.errors import CacheError, InputError, RiskprepError, UnknownSampleError
 
-    for exc in (CacheError("/x/cache: shard 3 is corrupted"), InputError("--steps must be >= 1"),
-                UnknownSampleError("sample abc not in canonical logs /l"), FileNotFoundError(2, "No such file", "/y"),
-                PermissionError(13, "Permission denied", "/z")):
+    for exc in (
+        CacheError("/x/cache: shard 3 is corrupted"),
+        InputError("--steps must be >= 1"),
+        UnknownSampleError("sample abc not in canonical logs /l"),
+        FileNotFoundError(2, "No such file", "/y"),
+        PermissionError(13, "Permission denied", "/z"),
+    ):
         assert isinstance(exc, (RiskprepError, OSError))
         assert run("tool", "", _commands(exc), ["go"]) == 1
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and err.startswith("tool go: error: ") and "Traceback" not in err, err
-    assert "sample abc not in canonical logs /l" in str(UnknownSampleError("sample abc not in canonical logs /l"))
+        assert (
+            err.count("\n") == 1 and err.startswith("tool go: error: ") and "Traceback" not in err
+        ), err
+    assert "sample abc not in canonical logs /l" in str(
+        UnknownSampleError("sample abc not in canonical logs /l")
+    )
     assert run("tool", "", _commands(CacheError("/x: bad")), ["--traceback", "go"]) == 1
     err = capsys.readouterr().err
-    assert "Traceback (most recent call last)" in err and err.rstrip().endswith("tool go: error: /x: bad")
+    assert "Traceback (most recent call last)" in err and err.rstrip().endswith(
+        "tool go: error: /x: bad"
+    )
     for bug in (ValueError("a bug"), KeyError("k"), RuntimeError("r"), ZeroDivisionError()):
         with pytest.raises(type(bug)):  # never dressed up as a user error
             run("tool", "", _commands(bug), ["go"])
@@ -58,7 +73,9 @@ def test_a_dataloader_worker_error_prints_the_workers_own_message(capsys):
     from riskprep.commands import run
     from riskprep.errors import CacheError
 
-    wrapped = CacheError("Caught CacheError in DataLoader worker process 0.\nOriginal Traceback (most recent call "
-                         "last):\n  File \"x.py\", line 1, in f\nriskprep.errors.CacheError: /c: shard 2 is corrupted\n")
+    wrapped = CacheError(
+        "Caught CacheError in DataLoader worker process 0.\nOriginal Traceback (most recent call "
+        'last):\n  File "x.py", line 1, in f\nriskprep.errors.CacheError: /c: shard 2 is corrupted\n'
+    )
     assert run("tool", "", _commands(wrapped), ["go"]) == 1
     assert capsys.readouterr().err == "tool go: error: /c: shard 2 is corrupted\n"

@@ -43,7 +43,10 @@ def cache_digests(cache_dir: str) -> dict[str, str]:
     """sha256 of every array (all rows, little-endian storage bytes) and of the index's content."""
     cache = RiskCache(cache_dir)
     data = cache.read_rows(np.arange(len(cache)))
-    out = {name: _sha(np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<")).tobytes()) for name, v in data.items()}
+    out = {
+        name: _sha(np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<")).tobytes())
+        for name, v in data.items()
+    }
     out["index"] = _sha(json.dumps(cache.index.to_pydict(), sort_keys=True).encode())
     return dict(sorted(out.items()))
 
@@ -51,20 +54,28 @@ def cache_digests(cache_dir: str) -> dict[str, str]:
 def logs_digests(logs_dir: Path) -> dict[str, str]:
     """sha256 of the content of every canonical table and map table."""
     paths = sorted(logs_dir.glob("*.parquet")) + sorted((logs_dir / "maps").glob("*.parquet"))
-    return {str(p.relative_to(logs_dir)): _sha(json.dumps(pq.read_table(p).to_pydict(), sort_keys=True).encode())
-            for p in paths}
+    return {
+        str(p.relative_to(logs_dir)): _sha(
+            json.dumps(pq.read_table(p).to_pydict(), sort_keys=True).encode()
+        )
+        for p in paths
+    }
 
 
 def _check(kind: str, version_name: str, version: int, digests: dict[str, str]) -> None:
     golden = json.loads(GOLDEN.read_text())[kind]
     assert golden["version"] == version, (
         f"{version_name} is {version} but the golden {kind} digests are of version {golden['version']}: "
-        f"record the new ones with `{RECORD}`")
-    changed = sorted(k for k in set(golden["sha256"]) | set(digests) if golden["sha256"].get(k) != digests.get(k))
+        f"record the new ones with `{RECORD}`"
+    )
+    changed = sorted(
+        k for k in set(golden["sha256"]) | set(digests) if golden["sha256"].get(k) != digests.get(k)
+    )
     assert not changed, (
         f"the bytes of {', '.join(changed)} changed but {version_name} is still {version}: bump {version_name} in "
         f"riskprep/versions.py in this change (a build of this code is another cache) and record the digests with "
-        f"`{RECORD}` (if you changed tests/toylogs.py instead, record them without a bump)")
+        f"`{RECORD}` (if you changed tests/toylogs.py instead, record them without a bump)"
+    )
 
 
 def test_toy_cache_bytes_are_those_of_this_content_version(toy_cache):
@@ -75,7 +86,9 @@ def test_real_mini_logs_are_those_of_this_extractor_version(real_logs_dir):
     _check("real_mini_logs", "EXTRACTOR_VERSION", EXTRACTOR_VERSION, logs_digests(real_logs_dir))
 
 
-def test_a_resume_over_units_of_another_content_version_refuses(built, spec4, toy_logs_dir, tmp_path):
+def test_a_resume_over_units_of_another_content_version_refuses(
+    built, spec4, toy_logs_dir, tmp_path
+):
     name = Path(built.cache).name
     shutil.copytree(built.cache, tmp_path / name)
     unit = tmp_path / name / "units" / "7.json"
@@ -88,18 +101,23 @@ def test_a_resume_over_units_of_another_content_version_refuses(built, spec4, to
     assert f"this riskprep is {CONTENT_VERSION}" in message and "rerun riskprep build" in message
 
 
-def test_a_resume_after_a_source_edit_checks_two_units_and_refuses_other_bytes(built, spec4, toy_logs_dir, tmp_path,
-                                                                               monkeypatch):
+def test_a_resume_after_a_source_edit_checks_two_units_and_refuses_other_bytes(
+    built, spec4, toy_logs_dir, tmp_path, monkeypatch
+):
     """An edit without a CONTENT_VERSION bump: the same bytes resume, other bytes are refused."""
     import riskprep.build as build
 
     name = Path(built.cache).name
     shutil.copytree(built.cache, tmp_path / name)
     original = json.loads((tmp_path / name / "units" / "0.json").read_text())["sources"]
-    monkeypatch.setattr(build, "sources_digest", lambda folder="": "refactor0000")  # an edit that keeps the bytes
+    monkeypatch.setattr(
+        build, "sources_digest", lambda folder="": "refactor0000"
+    )  # an edit that keeps the bytes
     resumed = build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert resumed.skipped == 21 and shard_digests(resumed.cache) == shard_digests(built.cache)
-    assert json.loads((tmp_path / name / "units" / "sources.json").read_text()) == sorted([original, "refactor0000"])
+    assert json.loads((tmp_path / name / "units" / "sources.json").read_text()) == sorted(
+        [original, "refactor0000"]
+    )
     assert RiskCache(resumed.cache).manifest["sources_digest"] == "refactor0000"
     compute = build.compute_sample
 
@@ -113,7 +131,10 @@ def test_a_resume_after_a_source_edit_checks_two_units_and_refuses_other_bytes(b
         build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
     message = str(err.value)
     assert "sources changed since this cache was built (sources fieldsedit00" in message
-    assert "other bytes for shard 0 (occ)" in message and "bump CONTENT_VERSION in riskprep/versions.py" in message
+    assert (
+        "other bytes for shard 0 (occ)" in message
+        and "bump CONTENT_VERSION in riskprep/versions.py" in message
+    )
     assert shard_digests(str(tmp_path / name)) == shard_digests(built.cache)  # nothing overwritten
 
 
@@ -121,20 +142,31 @@ def test_logs_of_another_extractor_version_are_refused_with_the_command(toy_logs
     copy = tmp_path / "logs"
     shutil.copytree(toy_logs_dir, copy)
     meta = json.loads((copy / "logs.json").read_text())
-    (copy / "logs.json").write_text(json.dumps({**meta, "extractor_version": EXTRACTOR_VERSION + 1}))
+    (copy / "logs.json").write_text(
+        json.dumps({**meta, "extractor_version": EXTRACTOR_VERSION + 1})
+    )
     with pytest.raises(LogsError) as err:
         open_logs(copy)
     message = str(err.value)
-    assert f"extractor version {EXTRACTOR_VERSION + 1}" in message and f"writes version {EXTRACTOR_VERSION}" in message
-    assert f"riskprep extract --dataroot {meta['dataroot'] if 'dataroot' in meta else 'DATAROOT'}" in message
+    assert (
+        f"extractor version {EXTRACTOR_VERSION + 1}" in message
+        and f"writes version {EXTRACTOR_VERSION}" in message
+    )
+    assert (
+        f"riskprep extract --dataroot {meta['dataroot'] if 'dataroot' in meta else 'DATAROOT'}"
+        in message
+    )
 
 
 def _as_if_built_by(cache_dir: Path, content_version: int) -> None:
     """Rewrite a manifest as an older riskprep would have signed it."""
     path = cache_dir / "manifest.json"
     m = {k: v for k, v in json.loads(path.read_text()).items() if k != MANIFEST_DIGEST}
-    m = {**m, "content_version": content_version,
-         "hash12": cache_key(m["spec_hash"], content_version, m["extractor_version"])}
+    m = {
+        **m,
+        "content_version": content_version,
+        "hash12": cache_key(m["spec_hash"], content_version, m["extractor_version"]),
+    }
     path.write_text(json.dumps({**m, MANIFEST_DIGEST: manifest_digest(m)}))
 
 
@@ -169,14 +201,20 @@ def _record() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         logs = write_toy_logs(Path(tmp) / "toy_logs", default_scenes())
-        cache = build_cache(build_request(SPECS / "mini.toml", logs, Path(tmp) / "cache", workers=1)).cache
+        cache = build_cache(
+            build_request(SPECS / "mini.toml", logs, Path(tmp) / "cache", workers=1)
+        ).cache
         real = Path(tmp) / "real_logs"
         NuScenesSource(REAL_MINI, "v1.0-mini").extract(real, progress=False)
-        golden = {"toy_cache": {"version": CONTENT_VERSION, "sha256": cache_digests(cache)},
-                  "real_mini_logs": {"version": EXTRACTOR_VERSION, "sha256": logs_digests(real)}}
+        golden = {
+            "toy_cache": {"version": CONTENT_VERSION, "sha256": cache_digests(cache)},
+            "real_mini_logs": {"version": EXTRACTOR_VERSION, "sha256": logs_digests(real)},
+        }
     GOLDEN.parent.mkdir(exist_ok=True)
     GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")
-    print(f"recorded {GOLDEN}: content version {CONTENT_VERSION}, extractor version {EXTRACTOR_VERSION}")
+    print(
+        f"recorded {GOLDEN}: content version {CONTENT_VERSION}, extractor version {EXTRACTOR_VERSION}"
+    )
 
 
 if __name__ == "__main__":
@@ -189,28 +227,45 @@ def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
     import subprocess
 
     copy = tmp_path / "src"
-    shutil.copytree(Path(__file__).resolve().parents[1] / "riskprep", copy / "riskprep",
-                    ignore=shutil.ignore_patterns("__pycache__"))
-    code = ("import os, subprocess, sys, riskprep; print(os.environ['NUMBA_CACHE_DIR']); "
-            "print(subprocess.run([sys.executable, '-c', 'import os, riskprep; print(os.environ[\"NUMBA_CACHE_DIR\"])'], "
-            "capture_output=True, text=True).stdout.strip())")
+    shutil.copytree(
+        Path(__file__).resolve().parents[1] / "riskprep",
+        copy / "riskprep",
+        ignore=shutil.ignore_patterns("__pycache__"),
+    )
+    code = (
+        "import os, subprocess, sys, riskprep; print(os.environ['NUMBA_CACHE_DIR']); "
+        "print(subprocess.run([sys.executable, '-c', 'import os, riskprep; print(os.environ[\"NUMBA_CACHE_DIR\"])'], "
+        "capture_output=True, text=True).stdout.strip())"
+    )
 
     def keyed() -> str:
         env = {**os.environ, "PYTHONPATH": str(copy), "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-        parent, child = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                       check=True, cwd=tmp_path).stdout.split()
+        parent, child = subprocess.run(
+            [sys.executable, "-c", code],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=tmp_path,
+        ).stdout.split()
         assert child == parent  # a worker process uses the folder of its parent
-        assert Path(parent).parent == tmp_path / "numba" and Path(parent).name.startswith("riskprep-")
+        assert Path(parent).parent == tmp_path / "numba" and Path(parent).name.startswith(
+            "riskprep-"
+        )
         return parent
 
     before = keyed()
     assert keyed() == before
     grid = copy / "riskprep" / "raster" / "grid.py"
-    grid.write_text(grid.read_text() + "\n# an edit to a helper that kernels in other files inline\n")
+    grid.write_text(
+        grid.read_text() + "\n# an edit to a helper that kernels in other files inline\n"
+    )
     assert keyed() != before
 
 
-def test_logs_from_other_extractor_sources_warn_with_the_extract_command(spec4, toy_logs_dir, tmp_path, capsys):
+def test_logs_from_other_extractor_sources_warn_with_the_extract_command(
+    spec4, toy_logs_dir, tmp_path, capsys
+):
     from riskprep.build import BuildRequest, _ensure_logs
     from riskprep.versions import sources_digest
 
@@ -218,11 +273,28 @@ def test_logs_from_other_extractor_sources_warn_with_the_extract_command(spec4, 
     shutil.copytree(toy_logs_dir, copy)
     dataroot = tmp_path / "dataroot"
     meta = json.loads((copy / "logs.json").read_text())
-    req = BuildRequest(spec_path=spec4, dataroot=dataroot, version="toy", out=str(tmp_path), logs=copy, progress=False)
+    req = BuildRequest(
+        spec_path=spec4,
+        dataroot=dataroot,
+        version="toy",
+        out=str(tmp_path),
+        logs=copy,
+        progress=False,
+    )
     for sources, warned in ((sources_digest("sources"), False), ("0ld50urce5", True)):
-        (copy / "logs.json").write_text(json.dumps({**meta, "dataroot": str(dataroot.resolve()), "version": "toy",
-                                                    "extractor_sources": sources}))
+        (copy / "logs.json").write_text(
+            json.dumps(
+                {
+                    **meta,
+                    "dataroot": str(dataroot.resolve()),
+                    "version": "toy",
+                    "extractor_sources": sources,
+                }
+            )
+        )
         assert _ensure_logs(req) == copy
         err = capsys.readouterr().err
         assert ("was extracted by other extractor sources (0ld50urce5" in err) == warned, err
-        assert (f"riskprep extract --dataroot {dataroot} --version toy --out {copy}" in err) == warned
+        assert (
+            f"riskprep extract --dataroot {dataroot} --version toy --out {copy}" in err
+        ) == warned

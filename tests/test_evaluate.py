@@ -53,7 +53,11 @@ def test_known_collision_by_hand():
     pred = STRAIGHT[None]
     r = score(es, pred, "vad")
     assert r["n_samples"] == 1
-    assert r["CR"]["1s"] == 0.0 and r["CR"]["2s"] == pytest.approx(50.0) and r["CR"]["3s"] == pytest.approx(400 / 6)
+    assert (
+        r["CR"]["1s"] == 0.0
+        and r["CR"]["2s"] == pytest.approx(50.0)
+        and r["CR"]["3s"] == pytest.approx(400 / 6)
+    )
     assert r["L2"] == pytest.approx({"1s": 4.0, "2s": 4.0, "3s": 4.0, "avg": 4.0})
     # polygons: footprint centre y + 0.5, half length 2.042 -> overlaps [8, 12] for y in [5.458, 13.542]
     sd = score(es, pred, "sparsedrive")
@@ -76,20 +80,36 @@ def test_a_step_where_the_gt_collides_is_not_counted():
     es = _set([("vehicle.car", 5, _still(0.0, 10.0), 4.0, 2.0), gt_hit])
     r = score(es, STRAIGHT[None], "vad")
     assert r["CR"] == pytest.approx({"1s": 0.0, "2s": 0.0, "3s": 100 / 6, "avg": 100 / 18})
-    only_early = _set([("vehicle.car", 5, _still(0.0, 10.0), 4.0, 2.0),
-                       ("vehicle.car", 5, {0: (-4.0, 25.0, math.pi / 2), 3: (-4.0, 8.0, math.pi / 2)}, 4.0, 2.0)])
+    only_early = _set(
+        [
+            ("vehicle.car", 5, _still(0.0, 10.0), 4.0, 2.0),
+            (
+                "vehicle.car",
+                5,
+                {0: (-4.0, 25.0, math.pi / 2), 3: (-4.0, 8.0, math.pi / 2)},
+                4.0,
+                2.0,
+            ),
+        ]
+    )
     r = score(only_early, STRAIGHT[None], "vad")
-    assert r["CR"]["3s"] == pytest.approx(100 * 3 / 6)  # the GT meets that car only at step 3: 4, 5, 6 count
+    assert r["CR"]["3s"] == pytest.approx(
+        100 * 3 / 6
+    )  # the GT meets that car only at step 3: 4, 5, 6 count
 
 
 def test_boundary_cells_clip_to_the_grid_border():
     # VAD clamps footprint cells that leave the grid to its border instead of dropping them, so a
     # prediction far ahead "hits" whatever occupies row 0 (y = 50); an object filling row 1 does not.
     far = np.stack([np.zeros(6), np.full(6, 120.0)], -1)
-    top = _set([("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)])  # rows round((50-y)/0.5) ~ 39..41
+    top = _set(
+        [("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)]
+    )  # rows round((50-y)/0.5) ~ 39..41
     assert score(top, far[None], "vad")["CR"]["avg"] == 0.0
     border = _set([("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)], gt=LEFT4)
-    border.boxes[0, 0, 1:, 1] = 49.9  # moved to the top edge after t = 0 (its t = 0 box passes the range filter)
+    border.boxes[0, 0, 1:, 1] = (
+        49.9  # moved to the top edge after t = 0 (its t = 0 box passes the range filter)
+    )
     assert score(border, far[None], "vad")["CR"]["1s"] == 100.0
     # Round half to even (numpy, as VAD): a box whose left edge is x = -1.75 has its corner at column
     # round((x + 50) / 0.5) = round(96.5) = 96 (half-up would give 97). A prediction along x = -2.5
@@ -108,24 +128,46 @@ def test_the_three_protocols_disagree_where_their_rules_differ():
         # a barrier: VAD and UniAD ignore static classes, SparseDrive counts every box
         "barrier": (_set([("movable_object.barrier", 5, _still(0.0, 10.0), 4.0, 2.0)]), (0, 1, 0)),
         # a pedestrian: UniAD is vehicle-only
-        "pedestrian": (_set([("human.pedestrian.adult", 5, _still(0.0, 10.0), 4.0, 2.0)]), (1, 1, 0)),
+        "pedestrian": (
+            _set([("human.pedestrian.adult", 5, _still(0.0, 10.0), 4.0, 2.0)]),
+            (1, 1, 0),
+        ),
         # no lidar points: VAD and SparseDrive drop it, UniAD keeps it
         "no_points": (_set([("vehicle.car", 0, _still(0.0, 10.0), 4.0, 2.0)]), (0, 0, 1)),
         # a car that appears after t = 0: VAD only propagates current boxes
-        "appears": (_set([("vehicle.car", 5, _still(0.0, 10.0, steps=range(2, 7)), 4.0, 2.0)]), (0, 1, 1)),
+        "appears": (
+            _set([("vehicle.car", 5, _still(0.0, 10.0, steps=range(2, 7)), 4.0, 2.0)]),
+            (0, 1, 1),
+        ),
         # a current box outside VAD's +-15 x +-30 m range filter that later stands on the path
-        "out_of_range": (_set([("vehicle.car", 5, {0: (0.0, 35.0, math.pi / 2), **_still(0.0, 10.0, steps=range(1, 7))},
-                                4.0, 2.0)]), (0, 1, 1)),
+        "out_of_range": (
+            _set(
+                [
+                    (
+                        "vehicle.car",
+                        5,
+                        {0: (0.0, 35.0, math.pi / 2), **_still(0.0, 10.0, steps=range(1, 7))},
+                        4.0,
+                        2.0,
+                    )
+                ]
+            ),
+            (0, 1, 1),
+        ),
     }
     for name, (es, expected) in cases.items():
-        got = tuple(int(score(es, pred, p)["CR"]["avg"] > 0) for p in ("vad", "sparsedrive", "uniad"))
+        got = tuple(
+            int(score(es, pred, p)["CR"]["avg"] > 0) for p in ("vad", "sparsedrive", "uniad")
+        )
         assert got == expected, name
 
 
 def test_sparsedrive_heading_rule():
     np.testing.assert_allclose(sparsedrive_headings(STRAIGHT), math.pi / 2)
     still = np.tile([[0.1, 0.1]], (6, 1))
-    np.testing.assert_allclose(sparsedrive_headings(still), math.pi / 2)  # moves < 0.5 m: heading +y
+    np.testing.assert_allclose(
+        sparsedrive_headings(still), math.pi / 2
+    )  # moves < 0.5 m: heading +y
     turn = np.stack([np.arange(1, 7) * 1.0, np.zeros(6)], -1)
     np.testing.assert_allclose(sparsedrive_headings(turn), 0.0, atol=1e-12)
 
@@ -150,8 +192,12 @@ def test_predictions_file_round_trip_and_errors(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    pq.write_table(pa.table({"sample_token": ["a"], "traj": [[1.0] * 11]}), tmp_path / "bad.parquet")
-    with pytest.raises(PredictionError, match=r"1 sample\(s\) where traj is not 12 numbers: a \(11\)"):
+    pq.write_table(
+        pa.table({"sample_token": ["a"], "traj": [[1.0] * 11]}), tmp_path / "bad.parquet"
+    )
+    with pytest.raises(
+        PredictionError, match=r"1 sample\(s\) where traj is not 12 numbers: a \(11\)"
+    ):
         read_predictions(tmp_path / "bad.parquet")
 
 
@@ -161,26 +207,83 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     from riskprep.store import RiskCache
 
     out = tmp_path / "out"
-    assert main(["build", "--spec", "cache_specs/mini.toml", "--dataroot", str(real_mini), "--version", "v1.0-mini",
-                 "--out", str(out), "--splits", "train", "--no-progress", "--workers", "2"]) == 0
+    assert (
+        main(
+            [
+                "build",
+                "--spec",
+                "cache_specs/mini.toml",
+                "--dataroot",
+                str(real_mini),
+                "--version",
+                "v1.0-mini",
+                "--out",
+                str(out),
+                "--splits",
+                "train",
+                "--no-progress",
+                "--workers",
+                "2",
+            ]
+        )
+        == 0
+    )
     cache = next(p for p in out.iterdir() if p.name.startswith("mini-"))
     es = load_eval_set(RiskCache(cache), split="train")
     write_predictions(tmp_path / "gt.parquet", dict(zip(es.tokens, es.gt)))
     capsys.readouterr()
-    assert main(["eval-plan", "--cache", str(cache), "--pred", str(tmp_path / "gt.parquet"), "--protocol", "vad",
-                 "--split", "train", "--json"]) == 0
+    assert (
+        main(
+            [
+                "eval-plan",
+                "--cache",
+                str(cache),
+                "--pred",
+                str(tmp_path / "gt.parquet"),
+                "--protocol",
+                "vad",
+                "--split",
+                "train",
+                "--json",
+            ]
+        )
+        == 0
+    )
     result = json.loads(capsys.readouterr().out)
     assert set(result) == {"protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR"}
     assert result["protocol"] == "vad" and result["n_samples"] == result["n_protocol"] == 275
-    assert result["n_ignored"] == 323 - 275  # samples without a complete future: VAD does not score them
-    assert result["L2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0} and result["CR"]["avg"] == 0.0
-    write_predictions(tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0])))  # 1 m to the right
-    assert main(["eval-plan", "--cache", str(cache), "--pred", str(tmp_path / "right.parquet"), "--protocol", "vad",
-                 "--split", "train", "--json"]) == 0
+    assert (
+        result["n_ignored"] == 323 - 275
+    )  # samples without a complete future: VAD does not score them
+    assert (
+        result["L2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0} and result["CR"]["avg"] == 0.0
+    )
+    write_predictions(
+        tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0]))
+    )  # 1 m to the right
+    assert (
+        main(
+            [
+                "eval-plan",
+                "--cache",
+                str(cache),
+                "--pred",
+                str(tmp_path / "right.parquet"),
+                "--protocol",
+                "vad",
+                "--split",
+                "train",
+                "--json",
+            ]
+        )
+        == 0
+    )
     right = json.loads(capsys.readouterr().out)
     assert right["L2"] == pytest.approx({"1s": 1.0, "2s": 1.0, "3s": 1.0, "avg": 1.0})
     full = es.mask.all(axis=1)
     short = {t: g for t, g in zip(es.tokens, es.gt) if t != es.tokens[full][-1]}
     write_predictions(tmp_path / "short.parquet", short)
-    with pytest.raises(PredictionError, match=f"no prediction for 1 of the 275 samples .*: {es.tokens[full][-1]} "):
+    with pytest.raises(
+        PredictionError, match=f"no prediction for 1 of the 275 samples .*: {es.tokens[full][-1]} "
+    ):
         evaluate_predictions(str(cache), tmp_path / "short.parquet", "vad", split="train")

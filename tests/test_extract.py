@@ -14,9 +14,11 @@ from riskprep.sources import open_logs
 from riskprep.sources.base import CATEGORY_GROUPS, GROUPS
 from riskprep.sources.nuscenes import DatarootError, NuScenesSource
 
-
-DATASETS = pytest.mark.parametrize("data", [("real_logs", "real_nusc"), ("synth_logs", "synth_nusc")],
-                                   ids=["real_mini", "synthetic"])
+DATASETS = pytest.mark.parametrize(
+    "data",
+    [("real_logs", "real_nusc"), ("synth_logs", "synth_nusc")],
+    ids=["real_mini", "synthetic"],
+)
 
 
 @pytest.fixture()
@@ -54,8 +56,10 @@ def test_splits_and_scene_order(pair):
     names = logs.scenes.column("name").to_pylist()
     assert names == sorted(names)
     for name, split in zip(names, logs.scenes.column("split").to_pylist()):
-        expected = {"v1.0-mini": {"train": "mini_train", "val": "mini_val"},
-                    "v1.0-trainval": {"train": "train", "val": "val"}}[version][split]
+        expected = {
+            "v1.0-mini": {"train": "mini_train", "val": "mini_val"},
+            "v1.0-trainval": {"train": "train", "val": "val"},
+        }[version][split]
         assert name in splits[expected]
     if version == "v1.0-mini":
         assert set(names) == set(splits["mini_train"])
@@ -89,7 +93,9 @@ def test_boxes_in_lidar_frame_equal_get_sample_data(pair):
             i = ours[box.token]
             center = frame.points(logs.box_xyz[i])
             rot = frame.rotation @ Quaternion(logs.box_q[i]).rotation_matrix
-            worst = max(worst, np.abs(center - box.center).max(), np.abs(rot - box.rotation_matrix).max())
+            worst = max(
+                worst, np.abs(center - box.center).max(), np.abs(rot - box.rotation_matrix).max()
+            )
             np.testing.assert_array_equal(logs.box_wlh[i], box.wlh)
     assert worst < 1e-6
 
@@ -117,7 +123,9 @@ def test_velocity_rotates_like_devkit_box_and_nan_stays_nan(pair):
             box.rotate(Quaternion(pose["rotation"]).inverse)
             box.translate(-np.array(cal["translation"]))
             box.rotate(Quaternion(cal["rotation"]).inverse)
-            np.testing.assert_allclose(frame.vectors(logs.box_vel[i]), box.velocity, atol=1e-9, equal_nan=True)
+            np.testing.assert_allclose(
+                frame.vectors(logs.box_vel[i]), box.velocity, atol=1e-9, equal_nan=True
+            )
     assert n_nan > 0  # the real data has single-annotation instances
 
 
@@ -127,12 +135,14 @@ def test_future_lidar_origins_match_devkit_transforms(pair):
     from pyquaternion import Quaternion
 
     logs, nusc = pair
+
     def lidar_to_global(sample_token):
         sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
         pose = nusc.get("ego_pose", sd["ego_pose_token"])
         cal = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        return transform_matrix(pose["translation"], Quaternion(pose["rotation"])) @ transform_matrix(
-            cal["translation"], Quaternion(cal["rotation"]))
+        return transform_matrix(
+            pose["translation"], Quaternion(pose["rotation"])
+        ) @ transform_matrix(cal["translation"], Quaternion(cal["rotation"]))
 
     for row in range(0, len(logs.sample_tokens) - 6, 11):
         frame = sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
@@ -143,7 +153,9 @@ def test_future_lidar_origins_match_devkit_transforms(pair):
             if nxt < 0:
                 break
             expected = (current @ lidar_to_global(logs.sample_tokens[nxt]))[:3, 3]
-            ours = frame.points(lidar_origin_global(logs.ego_t[nxt], logs.ego_q[nxt], logs.lidar_t[nxt]))
+            ours = frame.points(
+                lidar_origin_global(logs.ego_t[nxt], logs.ego_q[nxt], logs.lidar_t[nxt])
+            )
             np.testing.assert_allclose(ours, expected, atol=1e-6)
 
 
@@ -166,14 +178,27 @@ def test_map_geometry_matches_devkit_records(real_logs, real_mini):
         rings = table.column("rings").to_pylist()
         assert layers.count("lane") == len(nmap.lane)
         assert layers.count("lane_divider") == len(nmap.lane_divider)
-        assert layers.count("drivable_area") == sum(len(r["polygon_tokens"]) for r in nmap.drivable_area)
+        assert layers.count("drivable_area") == sum(
+            len(r["polygon_tokens"]) for r in nmap.drivable_area
+        )
         for layer, token, rr in zip(layers, tokens, rings):
             if layer == "drivable_area":
-                poly = shapely.Polygon(np.reshape(rr[0], (-1, 2)), [np.reshape(h, (-1, 2)) for h in rr[1:]])
+                poly = shapely.Polygon(
+                    np.reshape(rr[0], (-1, 2)), [np.reshape(h, (-1, 2)) for h in rr[1:]]
+                )
                 assert math.isclose(poly.area, nmap.extract_polygon(token).area, rel_tol=1e-9)
-        edges = [shapely.LineString(np.reshape(r[0], (-1, 2))) for r, l in zip(rings, layers) if l == "road_edge"]
-        union = shapely.unary_union([shapely.make_valid(nmap.extract_polygon(t)) for r in nmap.drivable_area
-                                     for t in r["polygon_tokens"]])
+        edges = [
+            shapely.LineString(np.reshape(r[0], (-1, 2)))
+            for r, l in zip(rings, layers)
+            if l == "road_edge"
+        ]
+        union = shapely.unary_union(
+            [
+                shapely.make_valid(nmap.extract_polygon(t))
+                for r in nmap.drivable_area
+                for t in r["polygon_tokens"]
+            ]
+        )
         assert math.isclose(sum(e.length for e in edges), union.boundary.length, rel_tol=1e-9)
 
 
@@ -209,13 +234,17 @@ def test_missing_version_folder(real_mini, tmp_path):
 
 def test_missing_map_file_names_file_and_scenes(broken_root, tmp_path):
     (broken_root / "maps" / "expansion" / "singapore-queenstown.json").unlink()
-    with pytest.raises(DatarootError, match=r"singapore-queenstown\.json: map expansion file missing .*scene-0796"):
+    with pytest.raises(
+        DatarootError, match=r"singapore-queenstown\.json: map expansion file missing .*scene-0796"
+    ):
         NuScenesSource(broken_root, "v1.0-mini").extract(tmp_path / "logs", progress=False)
     assert not (tmp_path / "logs" / "logs.json").exists()
 
 
 def test_bad_records_are_counted_skips(broken_root, tmp_path):
-    scenes = {s["name"]: s for s in json.loads((broken_root / "v1.0-mini" / "scene.json").read_text())}
+    scenes = {
+        s["name"]: s for s in json.loads((broken_root / "v1.0-mini" / "scene.json").read_text())
+    }
     samples = json.loads((broken_root / "v1.0-mini" / "sample.json").read_text())
     by_scene = {}
     for s in samples:
@@ -225,7 +254,9 @@ def test_bad_records_are_counted_skips(broken_root, tmp_path):
     # scene-0757: one sample's LIDAR_TOP ego pose has a NaN translation -> the scene is skipped.
     bad_pose_sample = by_scene[scenes["scene-0757"]["token"]][5]["token"]
     sds = json.loads((broken_root / "v1.0-mini" / "sample_data.json").read_text())
-    bad_pose_token = next(sd["ego_pose_token"] for sd in sds if sd["sample_token"] == bad_pose_sample)
+    bad_pose_token = next(
+        sd["ego_pose_token"] for sd in sds if sd["sample_token"] == bad_pose_sample
+    )
 
     def break_next(records):
         for r in records:
@@ -267,11 +298,19 @@ def test_bad_records_are_counted_skips(broken_root, tmp_path):
     by_record = {(s.kind, s.record): s for s in summary.skips}
     assert ("scene", "scene-0553") in by_record and ("scene", "scene-0757") in by_record
     assert bad_pose_sample in by_record[("scene", "scene-0757")].detail
-    assert {("annotation", zero_size), ("annotation", nan_trans), ("velocity", bad_link)} <= set(by_record)
+    assert {("annotation", zero_size), ("annotation", nan_trans), ("velocity", bad_link)} <= set(
+        by_record
+    )
     logs = open_logs(tmp_path / "logs")
     assert logs.meta["skip_counts"] == counts and len(logs.meta["skips"]) == 5
     assert set(logs.scenes.column("name").to_pylist()) == {
-        "scene-0061", "scene-0655", "scene-0796", "scene-1077", "scene-1094", "scene-1100"}
+        "scene-0061",
+        "scene-0655",
+        "scene-0796",
+        "scene-1077",
+        "scene-1094",
+        "scene-1100",
+    }
     tokens = logs.boxes.column("token").to_pylist()
     assert zero_size not in tokens and nan_trans not in tokens
     assert np.isnan(logs.box_vel[tokens.index(bad_link)]).all()
@@ -285,10 +324,35 @@ def test_bad_records_are_counted_skips(broken_root, tmp_path):
 def test_cli_extract_prints_summary(real_mini, tmp_path, capsys):
     from riskprep.cli import main
 
-    assert main(["extract", "--dataroot", str(real_mini), "--version", "v1.0-mini",
-                 "--out", str(tmp_path / "logs"), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "extract",
+                "--dataroot",
+                str(real_mini),
+                "--version",
+                "v1.0-mini",
+                "--out",
+                str(tmp_path / "logs"),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "scenes=8, samples=323, boxes=13948, instances=690" in out and "peak RSS" in out
-    assert main(["extract", "--dataroot", str(tmp_path / "nowhere"), "--version", "v1.0-mini",
-                 "--out", str(tmp_path / "x")]) == 1
+    assert (
+        main(
+            [
+                "extract",
+                "--dataroot",
+                str(tmp_path / "nowhere"),
+                "--version",
+                "v1.0-mini",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 1
+    )
     assert "version folder not found" in capsys.readouterr().err

@@ -31,12 +31,24 @@ from riskprep.errors import CacheError, CheckpointError, LogsError
 from riskprep.store import LOCK, UNITS, first_bad_file
 
 RISKPREP = [sys.executable, "-c", "import sys; from riskprep.cli import main; sys.exit(main())"]
-RISKWORLD = [sys.executable, "-c", "import sys; from riskworld_model.cli import main; sys.exit(main())"]
+RISKWORLD = [
+    sys.executable,
+    "-c",
+    "import sys; from riskworld_model.cli import main; sys.exit(main())",
+]
 
 
-def _cli(cmd: list[str], *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*cmd, *args], capture_output=True, text=True, cwd=ROOT, timeout=300,
-                          env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
+def _cli(
+    cmd: list[str], *args: str, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*cmd, *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
+    )
 
 
 def _one_error_line(proc: subprocess.CompletedProcess, *needles: str) -> str:
@@ -55,11 +67,18 @@ def _mount_tmpfs(path: Path, size: str, *options: str) -> bool:
     if shutil.which("mount") is None:
         return False
     opts = ",".join((f"size={size}", *options))
-    return subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True).returncode == 0
+    return (
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True
+        ).returncode
+        == 0
+    )
 
 
 def _remount(path: Path, *options: str) -> None:
-    subprocess.run(["mount", "-o", ",".join(("remount", *options)), str(path)], check=True, capture_output=True)
+    subprocess.run(
+        ["mount", "-o", ",".join(("remount", *options)), str(path)], check=True, capture_output=True
+    )
 
 
 @contextlib.contextmanager
@@ -98,16 +117,31 @@ def _assert_same_cache(cache_dir: str, reference: str) -> None:
 # ------------------------------------------------------------------------------------ disk full
 
 
-def test_disk_full_names_the_shard_records_nothing_partial_and_a_rerun_resumes(built, spec4, toy_logs_dir, tmp_path):
+def test_disk_full_names_the_shard_records_nothing_partial_and_a_rerun_resumes(
+    built, spec4, toy_logs_dir, tmp_path
+):
     disk = tmp_path / "disk"
     name = Path(built.cache).name
     with _tmpfs(disk, "600k") as mounted:
-        if not mounted:  # no mount rights: one shard file is a link to /dev/full, which fails every write
+        if (
+            not mounted
+        ):  # no mount rights: one shard file is a link to /dev/full, which fails every write
             victim = disk / name / "arrays.zarr" / "occ" / "c" / "5" / "0" / "0" / "0"
             victim.parent.mkdir(parents=True)
             victim.symlink_to("/dev/full")
-        proc = _cli(RISKPREP, "build", "--spec", str(spec4), "--logs", str(toy_logs_dir), "--out", str(disk),
-                    "--workers", "1", "--no-progress")
+        proc = _cli(
+            RISKPREP,
+            "build",
+            "--spec",
+            str(spec4),
+            "--logs",
+            str(toy_logs_dir),
+            "--out",
+            str(disk),
+            "--workers",
+            "1",
+            "--no-progress",
+        )
         line = _one_error_line(proc, "No space left on device", f"{disk / name}: shard ")
         failed = int(line.split(": shard ")[1].split()[0])
         done = _recorded_units_verify(disk / name)
@@ -137,15 +171,37 @@ def test_read_only_or_unusable_output_root_is_one_line(spec4, toy_logs_dir, tmp_
             ro.rmdir()
             ro.write_text("not a folder")
             reason = "Not a directory"
-        proc = _cli(RISKPREP, "build", "--spec", str(spec4), "--logs", str(toy_logs_dir), "--out", str(ro / "out"),
-                    "--no-progress")
+        proc = _cli(
+            RISKPREP,
+            "build",
+            "--spec",
+            str(spec4),
+            "--logs",
+            str(toy_logs_dir),
+            "--out",
+            str(ro / "out"),
+            "--no-progress",
+        )
         _one_error_line(proc, f"output root {ro / 'out'}", reason)
-        with pytest.raises(LogsError, match=f"{ro / 'logs'}: could not write the canonical logs .*{reason}"):
-            write_toy_logs(ro / "logs", default_scenes())  # what `riskprep extract` writes, through write_logs
+        with pytest.raises(
+            LogsError, match=f"{ro / 'logs'}: could not write the canonical logs .*{reason}"
+        ):
+            write_toy_logs(
+                ro / "logs", default_scenes()
+            )  # what `riskprep extract` writes, through write_logs
     a_file = tmp_path / "a_file"
     a_file.write_text("not a folder")
-    proc = _cli(RISKPREP, "build", "--spec", str(spec4), "--logs", str(toy_logs_dir), "--out", str(a_file / "out"),
-                "--no-progress")
+    proc = _cli(
+        RISKPREP,
+        "build",
+        "--spec",
+        str(spec4),
+        "--logs",
+        str(toy_logs_dir),
+        "--out",
+        str(a_file / "out"),
+        "--no-progress",
+    )
     _one_error_line(proc, f"output root {a_file / 'out'}", "Not a directory")
     proc = _cli(RISKPREP, "inspect", str(tmp_path / "no_such_cache"))
     _one_error_line(proc, str(tmp_path / "no_such_cache"), "no manifest.json")
@@ -155,25 +211,48 @@ def test_unwritable_numba_cache_dir_is_one_line(spec4, tmp_path):
     a_file = tmp_path / "a_file"
     a_file.write_text("not a folder")
     proc = _cli(RISKPREP, "spec", str(spec4), env={"NUMBA_CACHE_DIR": str(a_file / "numba")})
-    _one_error_line(proc, f"NUMBA_CACHE_DIR={a_file / 'numba'}/riskprep-", "is not a writable folder")
+    _one_error_line(
+        proc, f"NUMBA_CACHE_DIR={a_file / 'numba'}/riskprep-", "is not a writable folder"
+    )
     ro = tmp_path / "ro"
     with _tmpfs(ro, "1m", "ro") as mounted:
         if mounted:
             proc = _cli(RISKPREP, "spec", str(spec4), env={"NUMBA_CACHE_DIR": str(ro)})
-            _one_error_line(proc, f"NUMBA_CACHE_DIR={ro}/riskprep-", "is not a writable folder", "Read-only")
+            _one_error_line(
+                proc, f"NUMBA_CACHE_DIR={ro}/riskprep-", "is not a writable folder", "Read-only"
+            )
 
 
 # ------------------------------------------------------------------------------------- signals
 
 
 @pytest.mark.parametrize("signame, status", [("SIGTERM", 143), ("SIGINT", 130)])
-def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(built, spec4, toy_logs_dir, tmp_path,
-                                                                          signame, status):
+def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
+    built, spec4, toy_logs_dir, tmp_path, signame, status
+):
     name = Path(built.cache).name
     units = tmp_path / name / UNITS
-    proc = subprocess.Popen([*RISKPREP, "build", "--spec", str(spec4), "--logs", str(toy_logs_dir), "--out", str(tmp_path),
-                             "--workers", "2", "--no-progress"], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            *RISKPREP,
+            "build",
+            "--spec",
+            str(spec4),
+            "--logs",
+            str(toy_logs_dir),
+            "--out",
+            str(tmp_path),
+            "--workers",
+            "2",
+            "--no-progress",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and len(list(units.glob("*.json"))) < 3:
         time.sleep(0.02)
@@ -185,7 +264,11 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(built, 
         proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == status, err[-2000:]
-    assert "Traceback" not in err and f"riskprep build: {'terminated' if status == 143 else 'interrupted'}; stopped cleanly" in err
+    assert (
+        "Traceback" not in err
+        and f"riskprep build: {'terminated' if status == 143 else 'interrupted'}; stopped cleanly"
+        in err
+    )
     _, alive = psutil.wait_procs(workers, timeout=10)
     assert not alive, f"workers still running: {alive}"
     assert not (tmp_path / name / LOCK).exists()
@@ -213,7 +296,9 @@ def test_sigkill_during_an_atomic_manifest_write_leaves_the_old_file_or_the_new_
     path.write_text(json.dumps({"i": 0, "pad": ""}))
     seen = set()
     for delay in (0.3, 0.45, 0.6, 0.75, 0.9, 1.2):
-        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], env={**os.environ, "PYTHONPATH": str(ROOT)})
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(path)], env={**os.environ, "PYTHONPATH": str(ROOT)}
+        )
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
@@ -251,7 +336,9 @@ def test_every_flipped_bit_of_a_shard_raises_or_reads_the_true_values(built, tmp
             assert "arrays.zarr/ego_fut/c/20/0/0" in str(exc)
             detected += 1
             continue
-        np.testing.assert_array_equal(got, truth, err_msg=f"byte {i} flipped: different values read silently")
+        np.testing.assert_array_equal(
+            got, truth, err_msg=f"byte {i} flipped: different values read silently"
+        )
     shard.write_bytes(data)
     assert detected >= 0.9 * len(data)
     RiskCache(copy).verify()
@@ -267,12 +354,20 @@ def test_datasets_raise_on_a_corrupted_shard_never_return_garbage(built, tmp_pat
     raw = bytearray(shard.read_bytes())
     raw[len(raw) // 3] ^= 0x10  # inside a chunk: the index still checks out
     shard.write_bytes(bytes(raw))
-    with pytest.raises(CacheError, match="shard 16 file arrays.zarr/risk_hist/c/16/0/0/0/0 is corrupted"):
+    with pytest.raises(
+        CacheError, match="shard 16 file arrays.zarr/risk_hist/c/16/0/0/0/0 is corrupted"
+    ):
         RiskCache(copy).verify()
-    with pytest.raises(CacheError, match="risk_hist/c/16/0/0/0/0: shard 16 of 'risk_hist' is corrupted"):
+    with pytest.raises(
+        CacheError, match="risk_hist/c/16/0/0/0/0: shard 16 of 'risk_hist' is corrupted"
+    ):
         RiskCacheDataset(copy, fields=("risk_hist",)).__getitems__([64, 65, 66, 67])
-    loader = torch.utils.data.DataLoader(StreamingRiskDataset(copy, fields=("risk_hist",), shuffle=False),
-                                         batch_size=8, num_workers=1, collate_fn=collate)
+    loader = torch.utils.data.DataLoader(
+        StreamingRiskDataset(copy, fields=("risk_hist",), shuffle=False),
+        batch_size=8,
+        num_workers=1,
+        collate_fn=collate,
+    )
     with pytest.raises(CacheError, match="shard 16 of 'risk_hist' is corrupted"):
         for _ in loader:
             pass
@@ -292,7 +387,9 @@ def test_index_manifest_and_metadata_corruption_is_named(built, tmp_path):
     index.write_bytes(good)
     manifest = copy / "manifest.json"
     text = manifest.read_text()
-    manifest.write_text(text.replace('"full_future": ', '"full_future": 1'))  # a plausible hand edit
+    manifest.write_text(
+        text.replace('"full_future": ', '"full_future": 1')
+    )  # a plausible hand edit
     with pytest.raises(CacheError, match="manifest.json: edited or corrupted"):
         RiskCache(copy)
     manifest.write_text(text[: len(text) // 2])  # torn
@@ -320,8 +417,18 @@ def tiny_ckpt(toy_cache, tmp_path_factory) -> Path:
     torch.manual_seed(0)
     config = RiskWorldConfig.from_spec(cache.spec, "tiny")
     path = tmp_path_factory.mktemp("ckpt") / "model.pt"
-    save_checkpoint(path, {"model": RiskWorld(config).state_dict(), "config": config_to_dict(config), "stage": "none",
-                           "step": 0, "done": {}, "train": {}, "cache": cache_identity(cache)})
+    save_checkpoint(
+        path,
+        {
+            "model": RiskWorld(config).state_dict(),
+            "config": config_to_dict(config),
+            "stage": "none",
+            "step": 0,
+            "done": {},
+            "train": {},
+            "cache": cache_identity(cache),
+        },
+    )
     return path
 
 
@@ -355,11 +462,18 @@ def test_checkpoints_of_another_model_are_named(tiny_ckpt, toy_cache, tmp_path):
     from riskworld_model.model import RiskWorld
 
     ckpt = torch.load(tiny_ckpt, weights_only=True)
-    paper_grid = RiskWorldConfig.from_spec(CacheSpec(), "tiny")  # a 128 x 128 grid; the toy cache has 64 x 64
+    paper_grid = RiskWorldConfig.from_spec(
+        CacheSpec(), "tiny"
+    )  # a 128 x 128 grid; the toy cache has 64 x 64
     other = tmp_path / "paper_grid.pt"
-    save_checkpoint(other, {**ckpt, "model": RiskWorld(paper_grid).state_dict(), "config": config_to_dict(paper_grid)})
+    save_checkpoint(
+        other,
+        {**ckpt, "model": RiskWorld(paper_grid).state_dict(), "config": config_to_dict(paper_grid)},
+    )
     proc = _cli(RISKWORLD, "eval", "--cache", toy_cache, "--ckpt", str(other), "--no-ablations")
-    _one_error_line(proc, "paper_grid.pt: the model does not read", "grid_height: model 128, cache 64")
+    _one_error_line(
+        proc, "paper_grid.pt: the model does not read", "grid_height: model 128, cache 64"
+    )
     wider = RiskWorldConfig.from_spec(RiskCache(toy_cache).spec, "paper")
     mixed = tmp_path / "mixed.pt"  # tiny config, weights of the paper size
     save_checkpoint(mixed, {**ckpt, "model": RiskWorld(wider).state_dict()})

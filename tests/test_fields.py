@@ -21,12 +21,20 @@ Why the devkit oracle needs tolerances (and the shapely one does not):
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import shapely
+from conftest import SPECS
 
-from riskprep.fields import VEHICLE, EgoPose, FieldRasterizer, MapContext, frame_channels, motion_raw, occupancy_raw
+from riskprep.fields import (
+    VEHICLE,
+    EgoPose,
+    FieldRasterizer,
+    MapContext,
+    frame_channels,
+    motion_raw,
+    occupancy_raw,
+)
 from riskprep.geometry import box_corners_xy
 from riskprep.maps import MapIndex, devkit_patch, rasterize_map
 from riskprep.raster.grid import RasterGrid
@@ -34,11 +42,13 @@ from riskprep.sources import open_logs
 from riskprep.spec import LINE_LAYERS, MAP_LAYERS, POLYGON_LAYERS, load_spec
 from riskprep.states import actor_states, planning_frame
 
-from conftest import SPECS
-
 SPEC = load_spec(SPECS / "nuscenes_drf.toml")
 GRID = RasterGrid.from_spec(SPEC.grid)
-WIDE_LAYERS = ("drivable_area", "lane", "carpark_area")  # shapes >= ~7 cells deep: IoU >= 0.90 reachable
+WIDE_LAYERS = (
+    "drivable_area",
+    "lane",
+    "carpark_area",
+)  # shapes >= ~7 cells deep: IoU >= 0.90 reachable
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -69,10 +79,16 @@ class _Oracle:
         if (location, layer) not in self.cache:
             table = self.logs.map_table(location)
             geoms = []
-            for lay, rings in zip(table.column("layer").to_pylist(), table.column("rings").to_pylist()):
+            for lay, rings in zip(
+                table.column("layer").to_pylist(), table.column("rings").to_pylist()
+            ):
                 if lay == layer:
                     pts = [np.reshape(r, (-1, 2)) for r in rings]
-                    geoms.append(shapely.Polygon(pts[0], pts[1:]) if layer in POLYGON_LAYERS else shapely.LineString(pts[0]))
+                    geoms.append(
+                        shapely.Polygon(pts[0], pts[1:])
+                        if layer in POLYGON_LAYERS
+                        else shapely.LineString(pts[0])
+                    )
             self.cache[(location, layer)] = (geoms, shapely.STRtree(geoms))
         return self.cache[(location, layer)]
 
@@ -152,8 +168,12 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
         frame = planning_frame(logs, row)
         ours = rasterize_map(index[loc], frame, GRID, SPEC)
         patch, angle = devkit_patch(frame, GRID)
-        masks = maps[loc].get_map_mask(patch, angle, devkit_layers, canvas_size=(GRID.height, GRID.width))
-        devkit = {m: masks[k][::-1] > 0 for k, m in enumerate(devkit_layers)}  # devkit row 0 = rear edge
+        masks = maps[loc].get_map_mask(
+            patch, angle, devkit_layers, canvas_size=(GRID.height, GRID.width)
+        )
+        devkit = {
+            m: masks[k][::-1] > 0 for k, m in enumerate(devkit_layers)
+        }  # devkit row 0 = rear edge
         drv = devkit["drivable_area"]
         edge = drv ^ np.roll(drv, 1, 0) | drv ^ np.roll(drv, 1, 1)
         edge[0, :] = edge[:, 0] = False
@@ -172,7 +192,9 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
                 precision = (a & _dilate(_dilate(b))).sum() / a.sum()
                 stats[layer].append((min(recall, precision), None))
     assert sum(len(v) for v in stats.values()) >= 20
-    if logs.meta["version"] == "v1.0-trainval":  # the synthetic town holds every layer: none goes unchecked
+    if (
+        logs.meta["version"] == "v1.0-trainval"
+    ):  # the synthetic town holds every layer: none goes unchecked
         assert all(stats[m] for m in MAP_LAYERS), {m: len(v) for m, v in stats.items()}
     for layer, values in stats.items():
         if not values:
@@ -189,8 +211,12 @@ def _occupancy_oracle(actors) -> np.ndarray:
     oracle = np.zeros(x.shape)
     for g in (0, 1, 2):
         sel = actors.group == g
-        polys = [shapely.Polygon(c) for c in box_corners_xy(actors.xy[sel], actors.length[sel],
-                                                               actors.width[sel], actors.yaw[sel])]
+        polys = [
+            shapely.Polygon(c)
+            for c in box_corners_xy(
+                actors.xy[sel], actors.length[sel], actors.width[sel], actors.yaw[sel]
+            )
+        ]
         if polys:
             oracle += shapely.intersects_xy(shapely.unary_union(polys), x, y)
     return oracle
@@ -214,13 +240,20 @@ def test_frame_offsets_of_placed_actors(real_logs_dir):
     i, j = logs.box_start[row], logs.box_start[row] + 1
     for k, local in ((i, (0.0, 10.0)), (j, (4.0, 0.0))):
         logs.box_xyz[k] = inv.points(np.array([local[0], local[1], 0.0]))
-        logs.box_wlh[k] = (1.0, 1.0, 1.5)  # 1 m boxes on a cell corner cover the 2 x 2 cells around it
+        logs.box_wlh[k] = (
+            1.0,
+            1.0,
+            1.5,
+        )  # 1 m boxes on a cell corner cover the 2 x 2 cells around it
         logs.box_group[k] = VEHICLE
     actors = actor_states(logs, row, frame)
     np.testing.assert_allclose(actors.xy[:2], [[0.0, 10.0], [4.0, 0.0]], atol=1e-9)
     occ = occupancy_raw(actors.select(np.isin(actors.rows, [i, j])), GRID)
     ego_r, ego_c = GRID.cell_of(0.0, 0.0)  # the cell holding the lidar origin
-    assert GRID.cell_of(0.0, 10.0) == (ego_r - 20, ego_c) and GRID.cell_of(4.0, 0.0) == (ego_r, ego_c + 8)
+    assert GRID.cell_of(0.0, 10.0) == (ego_r - 20, ego_c) and GRID.cell_of(4.0, 0.0) == (
+        ego_r,
+        ego_c + 8,
+    )
     expected = {(ego_r - 20 + di, ego_c + dj) for di in (0, -1) for dj in (0, -1)}
     expected |= {(ego_r + di, ego_c + 8 + dj) for di in (0, -1) for dj in (0, -1)}
     assert set(zip(*np.nonzero(occ))) == expected
@@ -236,10 +269,16 @@ def test_nan_velocity_is_a_standing_actor_and_never_nan(logs):
     frame = planning_frame(logs, row)
     actors = actor_states(logs, row, frame)
     assert np.isnan(actors.velocity).any()
-    drivable = rasterize_map(fr.map_index(logs.sample_location(row)), frame, GRID, SPEC).layer("drivable_area")
-    zeroed = actors.__class__(**{**actors.__dict__, "velocity": np.nan_to_num(actors.velocity, nan=0.0)})
-    np.testing.assert_array_equal(motion_raw(actors, (0,), drivable, GRID, SPEC),
-                                  motion_raw(zeroed, (0,), drivable, GRID, SPEC))
+    drivable = rasterize_map(fr.map_index(logs.sample_location(row)), frame, GRID, SPEC).layer(
+        "drivable_area"
+    )
+    zeroed = actors.__class__(
+        **{**actors.__dict__, "velocity": np.nan_to_num(actors.velocity, nan=0.0)}
+    )
+    np.testing.assert_array_equal(
+        motion_raw(actors, (0,), drivable, GRID, SPEC),
+        motion_raw(zeroed, (0,), drivable, GRID, SPEC),
+    )
 
 
 def test_channel_order_and_shapes_follow_the_spec(logs):
@@ -258,15 +297,18 @@ def test_channel_order_and_shapes_follow_the_spec(logs):
 
     ego = ego_states(logs, np.array([row]), frame)
     pose = EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])
-    sub = frame_channels(MapContext.build(maps, SPEC), actors, pose, GRID, SPEC, ("occupancy", "aggregate"))
+    sub = frame_channels(
+        MapContext.build(maps, SPEC), actors, pose, GRID, SPEC, ("occupancy", "aggregate")
+    )
     np.testing.assert_array_equal(sub[0], out["risk_hist"][-1, 1])  # current frame is last
     np.testing.assert_array_equal(sub[1], out["risk_hist"][-1, 6])
     np.testing.assert_array_equal(out["map_layers"][0], maps.layer("drivable_area"))
     for k, name in enumerate(SPEC.channels.map):  # every layer in the spec's order
         np.testing.assert_array_equal(out["map_layers"][k], maps.layer(name), err_msg=name)
     # the current frame's occupancy channel against the shapely union oracle, scaled
-    np.testing.assert_allclose(out["risk_hist"][-1, 1], _occupancy_oracle(actors) / SPEC.normalize.occupancy_max,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        out["risk_hist"][-1, 1], _occupancy_oracle(actors) / SPEC.normalize.occupancy_max, atol=1e-7
+    )
     with pytest.raises(KeyError, match="not in canonical logs"):
         rasterize_sample(logs, "nope", SPEC)
     assert LINE_LAYERS == MAP_LAYERS[6:]

@@ -15,17 +15,23 @@ from riskworld_model.grid import resample
 from riskworld_model.model import RiskWorld, synthetic_inputs
 from riskworld_model.visual import PrecomputedBEV, write_precomputed
 
-SPEC = CacheSpec(grid=GridSpec(resolution=1.0, x_min=-16.0, x_max=16.0, y_min=-12.0, y_max=20.0))  # 32 x 32
+SPEC = CacheSpec(
+    grid=GridSpec(resolution=1.0, x_min=-16.0, x_max=16.0, y_min=-12.0, y_max=20.0)
+)  # 32 x 32
 BASE = RiskWorldConfig.from_spec(SPEC, "tiny")  # feature grid 16 x 16 at 2 m
 
 
 def _visual(extent, shape, channels=5) -> RiskWorldConfig:
-    return BASE.replace(visual="precomputed", visual_channels=channels, visual_extent=extent, visual_shape=shape)
+    return BASE.replace(
+        visual="precomputed", visual_channels=channels, visual_extent=extent, visual_shape=shape
+    )
 
 
 def _risk(config: RiskWorldConfig, seed: int = 0) -> torch.Tensor:
     g = config.feature_grid
-    return torch.randn(2, config.world_width, g.height, g.width, generator=torch.Generator().manual_seed(seed))
+    return torch.randn(
+        2, config.world_width, g.height, g.width, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def test_none_is_identity():
@@ -77,7 +83,9 @@ def test_resample_onto_a_finer_grid_is_bilinear_in_metres():
     dst = BASE.risk_grid.strided(1)
     out, coverage = resample(x, src, dst)
     interior = (slice(None), slice(None), slice(1, -1), slice(1, -1))
-    torch.testing.assert_close(out[interior], dst.centres().permute(2, 0, 1)[None][interior], rtol=0, atol=1e-5)
+    torch.testing.assert_close(
+        out[interior], dst.centres().permute(2, 0, 1)[None][interior], rtol=0, atol=1e-5
+    )
     assert bool((coverage == 1).all())
 
 
@@ -86,22 +94,36 @@ def test_model_runs_on_a_larger_visual_grid():
     cfg = _visual((-20.0, 20.0, -16.0, 24.0), (20, 16))  # 2.5 m x 2 m cells, beyond the risk grid
     model = RiskWorld(cfg)
     out = model(synthetic_inputs(cfg, batch=2, candidates=3))
-    assert out["occ"].shape == (2, cfg.future + 1, 20, 16) and out["world"].shape == (2, cfg.world_width, 20, 16)
+    assert out["occ"].shape == (2, cfg.future + 1, 20, 16) and out["world"].shape == (
+        2,
+        cfg.world_width,
+        20,
+        16,
+    )
     m = out["coverage"][0, 0]
-    assert m[:, 0].max() == 0 and m[:, -1].max() == 0 and m[8, 8] == 1  # columns at x = -18.75 and 18.75 m lie outside
+    assert (
+        m[:, 0].max() == 0 and m[:, -1].max() == 0 and m[8, 8] == 1
+    )  # columns at x = -18.75 and 18.75 m lie outside
     with pytest.raises(ValueError, match="visual"):
         model(synthetic_inputs(BASE, batch=2, candidates=3))
 
 
 def test_precomputed_store_round_trip(tmp_path):
     extent = (-20.0, 20.0, -16.0, 24.0)
-    feats = {f"tok{i}": np.random.default_rng(i).standard_normal((5, 20, 16)).astype(np.float32) for i in range(3)}
+    feats = {
+        f"tok{i}": np.random.default_rng(i).standard_normal((5, 20, 16)).astype(np.float32)
+        for i in range(3)
+    }
     write_precomputed(tmp_path / "bev.zarr", feats, extent)
     store = PrecomputedBEV(tmp_path / "bev.zarr")
     assert store.extent == extent and store.shape == (5, 20, 16)
-    assert store.config_overrides() == dict(visual="precomputed", visual_channels=5, visual_extent=extent, visual_shape=(20, 16))
+    assert store.config_overrides() == dict(
+        visual="precomputed", visual_channels=5, visual_extent=extent, visual_shape=(20, 16)
+    )
     batch = store.load(["tok2", "tok0"])
-    np.testing.assert_allclose(batch.numpy(), np.stack([feats["tok2"], feats["tok0"]]).astype(np.float16), rtol=0, atol=0)
+    np.testing.assert_allclose(
+        batch.numpy(), np.stack([feats["tok2"], feats["tok0"]]).astype(np.float16), rtol=0, atol=0
+    )
     assert "tok1" in store and "nope" not in store
     with pytest.raises(KeyError, match="nope"):
         store["nope"]

@@ -57,6 +57,7 @@ def _row(draw, t: pa.Table, ok=lambda row: True) -> int:
 
 # Each corruption edits one table row (or column) and returns (table, what the message must name).
 
+
 def duplicated_token(tables, draw):
     name = draw(st.sampled_from(list(TABLES)))
     t = tables[name]
@@ -77,13 +78,19 @@ def unknown_label(tables, draw):
     column = draw(st.sampled_from(["group", "category"]))
     j = _row(draw, tables["boxes"])
     other = [g for g in GROUPS if g != _get(tables["boxes"], "group", j)]
-    value = draw(st.sampled_from(["alien", "vehicle.ufo", "", "Vehicle.car"] + (other if column == "group" else [])))
+    value = draw(
+        st.sampled_from(
+            ["alien", "vehicle.ufo", "", "Vehicle.car"] + (other if column == "group" else [])
+        )
+    )
     tables["boxes"] = _set(tables["boxes"], column, j, value)
     return "boxes", _get(tables["boxes"], "token", j)
 
 
-VECTORS = [("samples", c) for c in ("ego_translation", "ego_rotation", "lidar_translation", "lidar_rotation")] + [
-    ("boxes", c) for c in ("translation", "size", "rotation")]
+VECTORS = [
+    ("samples", c)
+    for c in ("ego_translation", "ego_rotation", "lidar_translation", "lidar_rotation")
+] + [("boxes", c) for c in ("translation", "size", "rotation")]
 
 
 def non_finite(tables, draw):
@@ -113,7 +120,9 @@ def bad_size(tables, draw):
 
 def infinite_velocity(tables, draw):
     j = _row(draw, tables["boxes"])
-    tables["boxes"] = _set(tables["boxes"], "velocity", j, [draw(st.sampled_from([math.inf, -math.inf])), 0.0, 0.0])
+    tables["boxes"] = _set(
+        tables["boxes"], "velocity", j, [draw(st.sampled_from([math.inf, -math.inf])), 0.0, 0.0]
+    )
     return "boxes", _get(tables["boxes"], "token", j)
 
 
@@ -129,7 +138,9 @@ def wrong_index(tables, draw):
     s = tables["samples"]
     j = _row(draw, s)
     index = _get(s, "index", j)
-    tables["samples"] = _set(s, "index", j, draw(st.sampled_from([index - 1, index + 1, -1, 10_000])))
+    tables["samples"] = _set(
+        s, "index", j, draw(st.sampled_from([index - 1, index + 1, -1, 10_000]))
+    )
     return "samples", _get(s, "token", j)
 
 
@@ -154,14 +165,23 @@ def boxes_out_of_order(tables, draw):
 def null_value(tables, draw):
     """A null scalar (a null vector cannot be read back at all: `test_unreadable_table_names_the_file`)."""
     name = draw(st.sampled_from(list(TABLES)))
-    scalars = [f.name for f in TABLES[name] if f.name != "token" and not pa.types.is_fixed_size_list(f.type)]
+    scalars = [
+        f.name
+        for f in TABLES[name]
+        if f.name != "token" and not pa.types.is_fixed_size_list(f.type)
+    ]
     column = draw(st.sampled_from(scalars))
     j = _row(draw, tables[name])
     tables[name] = _set(tables[name], column, j, None)
     return name, _get(tables[name], "token", j)
 
 
-OTHER_TYPE = {pa.int8(): pa.int16(), pa.int32(): pa.int64(), pa.int64(): pa.float64(), pa.string(): pa.large_string()}
+OTHER_TYPE = {
+    pa.int8(): pa.int16(),
+    pa.int32(): pa.int64(),
+    pa.int64(): pa.float64(),
+    pa.string(): pa.large_string(),
+}
 
 
 def wrong_column(tables, draw):
@@ -174,16 +194,30 @@ def wrong_column(tables, draw):
         tables[name] = t.remove_column(i)
     elif how == "retype":
         typ = t.schema.field(i).type
-        tables[name] = t.set_column(i, column, t.column(i).cast(OTHER_TYPE.get(typ, pa.list_(pa.float64()))))
+        tables[name] = t.set_column(
+            i, column, t.column(i).cast(OTHER_TYPE.get(typ, pa.list_(pa.float64())))
+        )
     else:
         column = column + "_copy"
         tables[name] = t.append_column(column, t.column(i))
     return name, f"'{column}'"
 
 
-CORRUPTIONS = [duplicated_token, dangling_reference, unknown_label, non_finite, bad_quaternion, bad_size,
-               infinite_velocity, unordered_timestamp, wrong_index, foreign_link, boxes_out_of_order, null_value,
-               wrong_column]
+CORRUPTIONS = [
+    duplicated_token,
+    dangling_reference,
+    unknown_label,
+    non_finite,
+    bad_quaternion,
+    bad_size,
+    infinite_velocity,
+    unordered_timestamp,
+    wrong_index,
+    foreign_link,
+    boxes_out_of_order,
+    null_value,
+    wrong_column,
+]
 
 
 @pytest.mark.parametrize("corrupt", CORRUPTIONS, ids=lambda f: f.__name__)
@@ -206,16 +240,30 @@ def test_legal_values_open(toy_tables, toy_logs_dir, data):
     """NaN (unknown) velocities and quaternions within rounding of unit length are not corruption."""
     b = toy_tables["boxes"]
     j = _row(data.draw, b)
-    rotation = [x * (1 + data.draw(st.sampled_from([-1e-9, 0.0, 1e-9]))) for x in _get(b, "rotation", j)]
-    tables = {**toy_tables, "boxes": _set(_set(b, "velocity", j, [math.nan] * 3), "rotation", j, rotation)}
+    rotation = [
+        x * (1 + data.draw(st.sampled_from([-1e-9, 0.0, 1e-9]))) for x in _get(b, "rotation", j)
+    ]
+    tables = {
+        **toy_tables,
+        "boxes": _set(_set(b, "velocity", j, [math.nan] * 3), "rotation", j, rotation),
+    }
     logs = _open(tables, toy_logs_dir)
     assert np.isnan(logs.box_vel[j]).all() and len(logs.box_vel) == len(b)
 
 
 def test_untouched_round_trip_opens_with_the_same_views(toy, toy_tables, toy_logs_dir):
     logs = _open(dict(toy_tables), toy_logs_dir)
-    for attr in ("sample_scene", "sample_index", "prev_row", "next_row", "box_start", "box_end", "box_group",
-                 "box_category", "box_axis"):
+    for attr in (
+        "sample_scene",
+        "sample_index",
+        "prev_row",
+        "next_row",
+        "box_start",
+        "box_end",
+        "box_group",
+        "box_category",
+        "box_axis",
+    ):
         np.testing.assert_array_equal(getattr(logs, attr), getattr(toy, attr), err_msg=attr)
 
 

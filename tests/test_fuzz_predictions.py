@@ -11,14 +11,19 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from conftest import hostile_pickle
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from riskprep.errors import PredictionError
-from riskprep.evaluate import evaluate_predictions, load_eval_set, sample_scores, score, write_predictions
+from riskprep.evaluate import (
+    evaluate_predictions,
+    load_eval_set,
+    sample_scores,
+    score,
+    write_predictions,
+)
 from riskprep.store import RiskCache
-
-from conftest import hostile_pickle
 
 PROTOCOLS = ("vad", "sparsedrive", "uniad")
 GHOSTS = [f"ghost-s{k:03d}" for k in range(20)]  # tokens of no cache at all
@@ -35,8 +40,14 @@ def world(toy_cache, tmp_path_factory):
     ref = {p: score(es, pred, p) for p in PROTOCOLS}
     assert all(r["CR"]["avg"] > 0 for r in ref.values())  # collisions to get right, not only zeros
     train = load_eval_set(cache, "train").tokens.tolist()
-    return {"cache": toy_cache, "es": es, "pred": pred, "ref": ref, "train": train,
-            "dir": tmp_path_factory.mktemp("fuzz")}
+    return {
+        "cache": toy_cache,
+        "es": es,
+        "pred": pred,
+        "ref": ref,
+        "train": train,
+        "dir": tmp_path_factory.mktemp("fuzz"),
+    }
 
 
 def scored_tokens(es, protocol: str) -> list[str]:
@@ -55,8 +66,16 @@ def metrics(r: dict) -> tuple:
     return r["n_samples"], r["L2"], r["CR"]
 
 
-def write(world, name: str, tokens, trajs, tok_type=pa.string(), traj_type=pa.list_(pa.float64()),
-          row_group_size=None, extra=False):
+def write(
+    world,
+    name: str,
+    tokens,
+    trajs,
+    tok_type=pa.string(),
+    traj_type=pa.list_(pa.float64()),
+    row_group_size=None,
+    extra=False,
+):
     path = world["dir"] / name
     cols = {"sample_token": pa.array(tokens, tok_type), "traj": pa.array(trajs, traj_type)}
     if extra:
@@ -75,10 +94,20 @@ def corrupted(draw):
     """(protocol, operations, rows left out if the protocol skips them, a shuffler, encodings): 0..3
     random corruptions of the reference rows of val, mixed with valid changes."""
     protocol = draw(st.sampled_from(PROTOCOLS))
-    ops = draw(st.lists(st.tuples(st.sampled_from(OPS), st.integers(0, 10**6), st.integers(0, 10**6)), max_size=3))
+    ops = draw(
+        st.lists(
+            st.tuples(st.sampled_from(OPS), st.integers(0, 10**6), st.integers(0, 10**6)),
+            max_size=3,
+        )
+    )
     leave_out = draw(st.sets(st.integers(0, 23)))
-    enc = {"large_string": draw(st.booleans()), "large_list": draw(st.booleans()), "dictionary": draw(st.booleans()),
-           "row_group_size": draw(st.sampled_from([None, 1, 5])), "extra": draw(st.booleans())}
+    enc = {
+        "large_string": draw(st.booleans()),
+        "large_list": draw(st.booleans()),
+        "dictionary": draw(st.booleans()),
+        "row_group_size": draw(st.sampled_from([None, 1, 5])),
+        "extra": draw(st.booleans()),
+    }
     return protocol, ops, leave_out, draw(st.randoms(use_true_random=False)), enc
 
 
@@ -86,8 +115,11 @@ def apply(world, protocol, ops, leave_out, rnd):
     """The rows (token, traj list or None) after the operations, shuffled."""
     es, pred = world["es"], world["pred"]
     skipped = set(es.tokens.tolist()) - set(scored_tokens(es, protocol))
-    rows = [(t, pred[i].reshape(-1).tolist()) for i, t in enumerate(es.tokens.tolist())
-            if not (i in leave_out and t in skipped)]
+    rows = [
+        (t, pred[i].reshape(-1).tolist())
+        for i, t in enumerate(es.tokens.tolist())
+        if not (i in leave_out and t in skipped)
+    ]
     for op, a, b in ops:
         i = a % len(rows)
         token, traj = rows[i]
@@ -100,10 +132,15 @@ def apply(world, protocol, ops, leave_out, rnd):
             pool = world["train"] + GHOSTS
             rows.append((pool[b % len(pool)], traj12))
         elif op == "length":
-            rows[i] = (token, (traj12 * 2)[:b % 24 if b % 24 != 12 else 13])
+            rows[i] = (token, (traj12 * 2)[: b % 24 if b % 24 != 12 else 13])
         elif op == "bad_value":
-            rows[i] = (token, [(math.nan, math.inf, -math.inf, 1e300, -2e5)[b % 5] if j == b % 12 else v
-                               for j, v in enumerate(traj12)])
+            rows[i] = (
+                token,
+                [
+                    (math.nan, math.inf, -math.inf, 1e300, -2e5)[b % 5] if j == b % 12 else v
+                    for j, v in enumerate(traj12)
+                ],
+            )
         elif op == "null_traj":
             rows[i] = (token, None)
         elif op == "null_value":
@@ -117,7 +154,11 @@ def offenders(world, protocol, rows) -> set[str]:
     tokens = [t for t, _ in rows]
     val = set(world["es"].tokens.tolist())
     bad = {t for t in tokens if tokens.count(t) > 1 or t not in val}
-    bad |= {t for t, x in rows if x is None or len(x) != 12 or any(v is None or not abs(v) <= 1e5 for v in x)}
+    bad |= {
+        t
+        for t, x in rows
+        if x is None or len(x) != 12 or any(v is None or not abs(v) <= 1e5 for v in x)
+    }
     return bad | (set(scored_tokens(world["es"], protocol)) - set(tokens))
 
 
@@ -126,13 +167,21 @@ def offenders(world, protocol, rows) -> set[str]:
 def test_corrupted_tables_name_an_offending_token_and_valid_ones_score_the_reference(world, case):
     protocol, ops, leave_out, rnd, enc = case
     rows = apply(world, protocol, ops, leave_out, rnd)
-    path = write(world, "fuzz.parquet", [t for t, _ in rows], [x for _, x in rows],
-                 tok_type=pa.large_string() if enc["large_string"] else pa.string(),
-                 traj_type=pa.large_list(pa.float64()) if enc["large_list"] else pa.list_(pa.float64()),
-                 row_group_size=enc["row_group_size"], extra=enc["extra"])
+    path = write(
+        world,
+        "fuzz.parquet",
+        [t for t, _ in rows],
+        [x for _, x in rows],
+        tok_type=pa.large_string() if enc["large_string"] else pa.string(),
+        traj_type=pa.large_list(pa.float64()) if enc["large_list"] else pa.list_(pa.float64()),
+        row_group_size=enc["row_group_size"],
+        extra=enc["extra"],
+    )
     if enc["dictionary"]:
         table = pq.read_table(path)
-        table = table.set_column(0, "sample_token", table.column("sample_token").dictionary_encode())
+        table = table.set_column(
+            0, "sample_token", table.column("sample_token").dictionary_encode()
+        )
         pq.write_table(table, path)
     bad = offenders(world, protocol, rows)
     event("corrupted" if bad else "valid")
@@ -149,14 +198,27 @@ def test_corrupted_tables_name_an_offending_token_and_valid_ones_score_the_refer
 
 RETYPES = {  # how the column is rewritten -> the column the error must name and the type it must show
     "traj as strings": (lambda t, x: (t, pa.array([json.dumps(v) for v in x])), "traj", "string"),
-    "traj as lists of strings": (lambda t, x: (t, pa.array([[str(u) for u in v] for v in x])), "traj",
-                                 "list<element: string>"),
-    "traj as a list of lists": (lambda t, x: (t, pa.array([np.reshape(v, (6, 2)).tolist() for v in x])), "traj",
-                                "list<element: list<element: double>>"),
-    "traj as booleans": (lambda t, x: (t, pa.array([[u > 0 for u in v] for v in x])), "traj", "list<element: bool>"),
+    "traj as lists of strings": (
+        lambda t, x: (t, pa.array([[str(u) for u in v] for v in x])),
+        "traj",
+        "list<element: string>",
+    ),
+    "traj as a list of lists": (
+        lambda t, x: (t, pa.array([np.reshape(v, (6, 2)).tolist() for v in x])),
+        "traj",
+        "list<element: list<element: double>>",
+    ),
+    "traj as booleans": (
+        lambda t, x: (t, pa.array([[u > 0 for u in v] for v in x])),
+        "traj",
+        "list<element: bool>",
+    ),
     "sample_token as ints": (lambda t, x: (pa.array(range(len(t))), x), "sample_token", "int64"),
-    "sample_token as bytes": (lambda t, x: (pa.array([s.encode() for s in t], pa.binary()), x), "sample_token",
-                              "binary"),
+    "sample_token as bytes": (
+        lambda t, x: (pa.array([s.encode() for s in t], pa.binary()), x),
+        "sample_token",
+        "binary",
+    ),
 }
 
 
@@ -164,7 +226,10 @@ RETYPES = {  # how the column is rewritten -> the column the error must name and
 @given(st.sampled_from(sorted(RETYPES)), st.sampled_from(PROTOCOLS), st.integers(1, 24))
 def test_a_mistyped_column_is_named_with_its_type(world, kind, protocol, n):
     retype, column, type_name = RETYPES[kind]
-    tokens, trajs = world["es"].tokens[:n].tolist(), [p.reshape(-1).tolist() for p in world["pred"][:n]]
+    tokens, trajs = (
+        world["es"].tokens[:n].tolist(),
+        [p.reshape(-1).tolist() for p in world["pred"][:n]],
+    )
     tok, traj = retype(tokens, trajs)
     pq.write_table(pa.table({"sample_token": tok, "traj": traj}), world["dir"] / "typed.parquet")
     with pytest.raises(PredictionError, match=re.escape(f"column {column} is {type_name}, not")):
@@ -175,11 +240,13 @@ def test_a_mistyped_column_is_named_with_its_type(world, kind, protocol, n):
 @given(st.data())
 def test_damaged_bytes_give_a_prediction_error_or_a_result(world, data):
     """Truncated files always fail; flipped bytes fail or score (parquet has no checksum by default)."""
-    path = write_predictions(world["dir"] / "clean.parquet", dict(zip(world["es"].tokens.tolist(), world["pred"])))
+    path = write_predictions(
+        world["dir"] / "clean.parquet", dict(zip(world["es"].tokens.tolist(), world["pred"]))
+    )
     raw = bytearray(path.read_bytes())
     truncate = data.draw(st.booleans())
     if truncate:
-        raw = raw[:data.draw(st.integers(0, len(raw) - 1))]
+        raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
     else:
         for at in data.draw(st.lists(st.integers(0, len(raw) - 1), min_size=1, max_size=8)):
             raw[at] ^= data.draw(st.integers(1, 255))
@@ -199,17 +266,25 @@ def test_damaged_bytes_give_a_prediction_error_or_a_result(world, data):
 
 def test_files_that_are_not_parquet(world):
     marker = world["dir"] / "unpickled"
-    cases = {"empty.parquet": b"", "random.parquet": np.random.default_rng(1).bytes(4096),
-             "pickle.parquet": hostile_pickle(marker), "text.parquet": b"sample_token,traj\na,1\n"}
+    cases = {
+        "empty.parquet": b"",
+        "random.parquet": np.random.default_rng(1).bytes(4096),
+        "pickle.parquet": hostile_pickle(marker),
+        "text.parquet": b"sample_token,traj\na,1\n",
+    }
     for name, raw in cases.items():
         (world["dir"] / name).write_bytes(raw)
-        with pytest.raises(PredictionError, match="empty file" if not raw else "not a readable parquet file"):
+        with pytest.raises(
+            PredictionError, match="empty file" if not raw else "not a readable parquet file"
+        ):
             evaluate_predictions(world["cache"], world["dir"] / name, "vad")
     assert not marker.exists()
     empty = write(world, "no_rows.parquet", [], [])
     with pytest.raises(PredictionError, match="no rows"):
         evaluate_predictions(world["cache"], empty, "vad")
-    pq.write_table(pa.table({"token": ["a"], "traj": [[0.0] * 12]}), world["dir"] / "renamed.parquet")
+    pq.write_table(
+        pa.table({"token": ["a"], "traj": [[0.0] * 12]}), world["dir"] / "renamed.parquet"
+    )
     with pytest.raises(PredictionError, match="missing column.s. sample_token .has token, traj."):
         evaluate_predictions(world["cache"], world["dir"] / "renamed.parquet", "vad")
     nulls = write(world, "null_token.parquet", ["a", None, "b"], [[0.0] * 12] * 3)
@@ -221,8 +296,12 @@ def test_vad_accepts_exactly_the_samples_it_scores(world):
     es, pred = world["es"], world["pred"]
     full = es.mask.all(axis=1)
     assert 0 < full.sum() < len(full)  # val holds samples without a complete future
-    everything = write_predictions(world["dir"] / "all.parquet", dict(zip(es.tokens.tolist(), pred)))
-    only_full = write_predictions(world["dir"] / "full.parquet", dict(zip(es.tokens[full].tolist(), pred[full])))
+    everything = write_predictions(
+        world["dir"] / "all.parquet", dict(zip(es.tokens.tolist(), pred))
+    )
+    only_full = write_predictions(
+        world["dir"] / "full.parquet", dict(zip(es.tokens[full].tolist(), pred[full]))
+    )
     for protocol in ("vad", "sparsedrive"):
         a = evaluate_predictions(world["cache"], everything, protocol)
         b = evaluate_predictions(world["cache"], only_full, protocol)
@@ -230,7 +309,9 @@ def test_vad_accepts_exactly_the_samples_it_scores(world):
         assert a["n_samples"] == b["n_samples"] == b["n_protocol"] == full.sum()
         assert (a["n_ignored"], b["n_ignored"]) == ((~full).sum(), 0)
     short = es.tokens[~full].tolist()
-    with pytest.raises(PredictionError, match=f"no prediction for {len(short)} of the {len(full)} samples") as err:
+    with pytest.raises(
+        PredictionError, match=f"no prediction for {len(short)} of the {len(full)} samples"
+    ) as err:
         evaluate_predictions(world["cache"], only_full, "uniad")  # UniAD scores every sample
     assert named(str(err.value), world) == set(short[:5])
 
@@ -240,16 +321,22 @@ def test_allow_missing_scores_exactly_the_covered_samples(world, protocol):
     es, pred = world["es"], world["pred"]
     scored = scored_tokens(es, protocol)
     covered = scored[1::2]  # the others have no prediction; this half holds the colliding samples
-    path = write_predictions(world["dir"] / "some.parquet",
-                             {t: p for t, p in zip(es.tokens.tolist(), pred) if t in covered})
+    path = write_predictions(
+        world["dir"] / "some.parquet",
+        {t: p for t, p in zip(es.tokens.tolist(), pred) if t in covered},
+    )
     with pytest.raises(PredictionError) as err:
         evaluate_predictions(world["cache"], path, protocol)
     absent = [t for t in scored if t not in covered]
     assert f"no prediction for {len(absent)} of the {len(scored)} samples" in str(err.value)
-    assert named(str(err.value), world) == set(absent[:5]) and f"and {len(absent) - 5} more" in str(err.value)
+    assert named(str(err.value), world) == set(absent[:5]) and f"and {len(absent) - 5} more" in str(
+        err.value
+    )
     r = evaluate_predictions(world["cache"], path, protocol, allow_missing=True)
     assert (r["n_samples"], r["n_protocol"], r["n_ignored"]) == (len(covered), len(scored), 0)
-    keep, l2, col = sample_scores(es, pred, protocol)  # every sample, then restricted to the covered ones
+    keep, l2, col = sample_scores(
+        es, pred, protocol
+    )  # every sample, then restricted to the covered ones
     sel = np.isin(es.tokens[keep], covered)
     assert r["CR"]["avg"] > 0
     for i, h in enumerate(("1s", "2s", "3s")):
@@ -260,8 +347,12 @@ def test_allow_missing_scores_exactly_the_covered_samples(world, protocol):
 def test_allow_missing_still_needs_one_scored_sample(world):
     es = world["es"]
     short = ~es.mask.all(axis=1)
-    path = write_predictions(world["dir"] / "unscored.parquet", dict(zip(es.tokens[short].tolist(), es.gt[short])))
-    with pytest.raises(PredictionError, match=f"no prediction for any of the {(~short).sum()} samples"):
+    path = write_predictions(
+        world["dir"] / "unscored.parquet", dict(zip(es.tokens[short].tolist(), es.gt[short]))
+    )
+    with pytest.raises(
+        PredictionError, match=f"no prediction for any of the {(~short).sum()} samples"
+    ):
         evaluate_predictions(world["cache"], path, "vad", allow_missing=True)
 
 
@@ -279,7 +370,9 @@ def test_cli_prints_one_line_and_exits_1_on_a_bad_file(world, capsys):
     assert out == "" and err.count("\n") == 1
     assert err.startswith("riskprep eval-plan: error: ") and f"NaN or inf: {es.tokens[3]}\n" in err
     full = es.mask.all(axis=1)
-    some = write_predictions(world["dir"] / "cli_some.parquet", dict(zip(es.tokens[full][:4], world["pred"][full][:4])))
+    some = write_predictions(
+        world["dir"] / "cli_some.parquet", dict(zip(es.tokens[full][:4], world["pred"][full][:4]))
+    )
     assert main([*args, "--pred", str(some), "--allow-missing", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert (r["n_samples"], r["n_protocol"], r["n_ignored"]) == (4, full.sum(), 0)
@@ -291,25 +384,42 @@ def test_messages_count_the_offenders_and_list_the_first_five(world):
     es, pred = world["es"], world["pred"]
     tokens, trajs = es.tokens.tolist(), [p.reshape(-1).tolist() for p in pred]
     dup = write(world, "dup.parquet", tokens + tokens[:7], trajs + trajs[:7])
-    with pytest.raises(PredictionError, match=re.escape(
-            ": 7 duplicated sample_token(s): " + ", ".join(f"{t} (2 rows)" for t in tokens[:5]) + " and 2 more")):
+    with pytest.raises(
+        PredictionError,
+        match=re.escape(
+            ": 7 duplicated sample_token(s): "
+            + ", ".join(f"{t} (2 rows)" for t in tokens[:5])
+            + " and 2 more"
+        ),
+    ):
         evaluate_predictions(world["cache"], dup, "vad")
-    ghosts = write_predictions(world["dir"] / "ghosts.parquet",
-                               {**dict(zip(tokens, pred)), **{g: pred[0] for g in GHOSTS}})
-    with pytest.raises(PredictionError, match=re.escape(
-            f": 20 prediction(s) for samples not in split 'val': {', '.join(GHOSTS[:5])} and 15 more")):
+    ghosts = write_predictions(
+        world["dir"] / "ghosts.parquet", {**dict(zip(tokens, pred)), **{g: pred[0] for g in GHOSTS}}
+    )
+    with pytest.raises(
+        PredictionError,
+        match=re.escape(
+            f": 20 prediction(s) for samples not in split 'val': {', '.join(GHOSTS[:5])} and 15 more"
+        ),
+    ):
         evaluate_predictions(world["cache"], ghosts, "uniad")
 
 
 def test_a_predictions_dict_follows_the_rules_of_a_file(world):
     es, pred = world["es"], world["pred"]
     good = dict(zip(es.tokens.tolist(), pred))
-    assert metrics(evaluate_predictions(world["cache"], good, "uniad")) == metrics(world["ref"]["uniad"])
+    assert metrics(evaluate_predictions(world["cache"], good, "uniad")) == metrics(
+        world["ref"]["uniad"]
+    )
     flat = {t: p.reshape(-1) for t, p in good.items()}  # (12,) as in a file
-    assert metrics(evaluate_predictions(world["cache"], flat, "vad")) == metrics(world["ref"]["vad"])
+    assert metrics(evaluate_predictions(world["cache"], flat, "vad")) == metrics(
+        world["ref"]["vad"]
+    )
     token = es.tokens[7]
-    for value, what in ((np.zeros((6, 3)), r"not \(6, 2\) numbers: " + token + r" \(\(6, 3\)\)"),
-                        ("fast", r"not \(6, 2\) numbers: " + token + r" \(not numbers\)"),
-                        (np.full((6, 2), np.inf), "NaN or inf: " + token)):
+    for value, what in (
+        (np.zeros((6, 3)), r"not \(6, 2\) numbers: " + token + r" \(\(6, 3\)\)"),
+        ("fast", r"not \(6, 2\) numbers: " + token + r" \(not numbers\)"),
+        (np.full((6, 2), np.inf), "NaN or inf: " + token),
+    ):
         with pytest.raises(PredictionError, match=what):
             evaluate_predictions(world["cache"], {**good, token: value}, "uniad")

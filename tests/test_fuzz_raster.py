@@ -37,8 +37,13 @@ from riskprep.raster.normalize import normalize_field, percentile
 from riskprep.raster.pairs import closest_approach
 from riskprep.raster.polygons import fill_polygons
 
-FUZZ = settings(max_examples=50, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=50,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 ARGS = GRID.params[:3]  # (x_min, y_max, res) as the kernels take them
 SHAPE = (GRID.height, GRID.width)
 PAIRS = (3.0, 30.0, 4.0, 1.5, 1.5, 1.0)  # horizon, max distance, max clearance, the three scales
@@ -49,7 +54,9 @@ EGO = (4.0, 1.9, 1.2)  # length, width, offset
 # ------------------------------------------------------------------------------------ strategies
 
 NONFINITE = st.sampled_from([math.nan, math.inf, -math.inf])
-LATTICE = st.integers(-160, 200).map(lambda k: k * 0.25)  # cell centres and edges: exact boundary cases
+LATTICE = st.integers(-160, 200).map(
+    lambda k: k * 0.25
+)  # cell centres and edges: exact boundary cases
 
 
 def coords(far: float) -> st.SearchStrategy[float]:
@@ -57,7 +64,9 @@ def coords(far: float) -> st.SearchStrategy[float]:
     return st.one_of(st.floats(-60, 60), LATTICE, st.floats(-far, far))
 
 
-SIZE = st.one_of(st.floats(1e-9, 1e-3), st.floats(0.1, 20), st.floats(1e3, 1e12))  # tiny, usual, huge
+SIZE = st.one_of(
+    st.floats(1e-9, 1e-3), st.floats(0.1, 20), st.floats(1e3, 1e12)
+)  # tiny, usual, huge
 BAD_SIZE = st.one_of(st.floats(-20, 0), NONFINITE)  # zero, negative, non-finite
 YAW = st.one_of(st.floats(-10, 10), st.integers(-8, 8).map(lambda k: k * math.pi / 4))
 UNIT = st.floats(0, 1)
@@ -88,13 +97,17 @@ def finite_rows(a: np.ndarray, *positive: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------- boxes
 
-BOXES = rows([coords(1e12), coords(1e12), SIZE, SIZE, YAW, st.floats(-1, 1)],  # cx cy length width yaw value
-             {0: NONFINITE, 1: NONFINITE, 2: BAD_SIZE, 3: BAD_SIZE, 4: NONFINITE, 5: NONFINITE})
+BOXES = rows(
+    [coords(1e12), coords(1e12), SIZE, SIZE, YAW, st.floats(-1, 1)],  # cx cy length width yaw value
+    {0: NONFINITE, 1: NONFINITE, 2: BAD_SIZE, 3: BAD_SIZE, 4: NONFINITE, 5: NONFINITE},
+)
 
 
 @FUZZ
 @given(boxes=BOXES)
-@example(boxes=np.array([[0.25, 0.25, 0.0, 2.0, 0.0, 1.0]]))  # zero length on a cell centre painted a line
+@example(
+    boxes=np.array([[0.25, 0.25, 0.0, 2.0, 0.0, 1.0]])
+)  # zero length on a cell centre painted a line
 @example(boxes=np.array([[0.0, 0.0, 2.0, 2.0, 0.0, math.inf]]))  # an infinite value was painted
 @example(boxes=np.array([[0.0, 0.0, 1e12, 1e12, 0.7, 1.0], [0.0, 0.0, 2.0, 2.0, math.nan, 1.0]]))
 def test_fill_boxes_skips_invalid_and_matches_numpy(boxes):
@@ -115,7 +128,9 @@ def star_ring(draw) -> np.ndarray:
     cx, cy, radius = draw(POLY_COORD), draw(POLY_COORD), draw(st.floats(0.3, 40))
     factor = np.array(draw(st.lists(st.floats(0.2, 1.0), min_size=k, max_size=k)))
     angle = draw(st.floats(0, 1)) + np.arange(k) * (2 * np.pi / k)
-    return np.column_stack([cx + radius * factor * np.cos(angle), cy + radius * factor * np.sin(angle)])
+    return np.column_stack(
+        [cx + radius * factor * np.cos(angle), cy + radius * factor * np.sin(angle)]
+    )
 
 
 @st.composite
@@ -141,8 +156,12 @@ def subdivided(ring: np.ndarray, times: int) -> np.ndarray:
     return np.repeat(out, 2, axis=0)
 
 
-RING = st.one_of(star_ring(), lattice_ring(), spoiled_ring(),
-                 st.builds(subdivided, star_ring(), st.integers(1, 3)))
+RING = st.one_of(
+    star_ring(),
+    lattice_ring(),
+    spoiled_ring(),
+    st.builds(subdivided, star_ring(), st.integers(1, 3)),
+)
 POLYGON = st.lists(RING, min_size=1, max_size=3)  # exterior, then holes
 
 
@@ -219,8 +238,12 @@ SQUARE = np.array([[-20.0, -15.0], [20.0, -15.0], [20.0, 25.0], [-20.0, 25.0]])
 @FUZZ
 @given(polygons=st.lists(POLYGON, max_size=4))
 @example(polygons=[[BOWTIE]])
-@example(polygons=[[SQUARE, np.zeros((0, 2)), np.array([[0.25, 0.25]]), SQUARE * 0.5]])  # empty, 1-point ring
-@example(polygons=[[SQUARE + [[0.0, 0.0], [math.nan, 0.0], [0.0, 0.0], [0.0, 0.0]]], [BOWTIE]])  # wrote out of bounds
+@example(
+    polygons=[[SQUARE, np.zeros((0, 2)), np.array([[0.25, 0.25]]), SQUARE * 0.5]]
+)  # empty, 1-point ring
+@example(
+    polygons=[[SQUARE + [[0.0, 0.0], [math.nan, 0.0], [0.0, 0.0], [0.0, 0.0]]], [BOWTIE]]
+)  # wrote out of bounds
 @example(polygons=[[SQUARE * 1e6, SQUARE * 0.25]])  # far outside the grid, covering it
 def test_fill_polygons_even_odd_matches_oracles(polygons):
     assert_fill_matches(polygons)
@@ -256,7 +279,9 @@ def finite_segments(segs: list) -> list:
 
 @FUZZ
 @given(polylines=POLYLINES, closed=st.booleans(), radius=st.floats(0.1, 6.0))
-@example(polylines=[[(0.0, 0.0), (math.nan, 1.0), (5.0, 5.0), (-3.0, 8.0)]], closed=True, radius=3.0)
+@example(
+    polylines=[[(0.0, 0.0), (math.nan, 1.0), (5.0, 5.0), (-3.0, 8.0)]], closed=True, radius=3.0
+)
 @example(polylines=[[(-1e6, 0.25), (1e6, 0.25)], [(2.25, 3.75)], []], closed=False, radius=3.0)
 def test_polyline_distance_skips_non_finite_segments(polylines, closed, radius):
     xy, start = pack_lines(polylines)
@@ -266,17 +291,23 @@ def test_polyline_distance_skips_non_finite_segments(polylines, closed, radius):
     np.testing.assert_allclose(dist, ref, rtol=0, atol=1e-8)
 
 
-TUBES = rows([coords(1e6), coords(1e6), coords(1e6), coords(1e6), st.floats(-1, 2)],  # ax ay bx by peak
-             {k: NONFINITE for k in range(5)})
+TUBES = rows(
+    [coords(1e6), coords(1e6), coords(1e6), coords(1e6), st.floats(-1, 2)],  # ax ay bx by peak
+    {k: NONFINITE for k in range(5)},
+)
 
 
 @FUZZ
 @given(tubes=TUBES)
-@example(tubes=np.array([[0.0, 0.0, 1.0, 1.0, math.nan], [2.0, 2.0, 2.0, 2.0, 0.5]]))  # NaN peak painted NaN
+@example(
+    tubes=np.array([[0.0, 0.0, 1.0, 1.0, math.nan], [2.0, 2.0, 2.0, 2.0, 0.5]])
+)  # NaN peak painted NaN
 def test_accumulate_tubes_skips_invalid_and_matches_numpy(tubes):
     sigma, truncation = TUBE
     out = np.zeros(SHAPE)
-    accumulate_tubes(out, np.ascontiguousarray(tubes[:, :4]), np.ascontiguousarray(tubes[:, 4]), *TUBE, *ARGS)
+    accumulate_tubes(
+        out, np.ascontiguousarray(tubes[:, :4]), np.ascontiguousarray(tubes[:, 4]), *TUBE, *ARGS
+    )
     ref = np.zeros(SHAPE)
     for ax, ay, bx, by, peak in tubes[np.isfinite(tubes).all(axis=1)]:
         d = _distance_reference([(np.array([ax, ay]), np.array([bx, by]))], truncation * sigma)
@@ -286,10 +317,22 @@ def test_accumulate_tubes_skips_invalid_and_matches_numpy(tubes):
 
 # ---------------------------------------------------------------- motion, flow, collisions, pairs
 
-EXTENT = st.one_of(st.floats(1e-3, 50), st.sampled_from([1e-200, 1e200]))  # the last two: squares under/overflow
-MOTION_ROWS = rows([coords(1e6), coords(1e6), YAW, EXTENT, EXTENT, UNIT, st.floats(-0.9, 0.9), UNIT],
-                   {0: NONFINITE, 1: NONFINITE, 2: NONFINITE, 3: BAD_SIZE, 4: BAD_SIZE, 5: NONFINITE,
-                    6: NONFINITE, 7: NONFINITE})
+EXTENT = st.one_of(
+    st.floats(1e-3, 50), st.sampled_from([1e-200, 1e200])
+)  # the last two: squares under/overflow
+MOTION_ROWS = rows(
+    [coords(1e6), coords(1e6), YAW, EXTENT, EXTENT, UNIT, st.floats(-0.9, 0.9), UNIT],
+    {
+        0: NONFINITE,
+        1: NONFINITE,
+        2: NONFINITE,
+        3: BAD_SIZE,
+        4: BAD_SIZE,
+        5: NONFINITE,
+        6: NONFINITE,
+        7: NONFINITE,
+    },
+)
 DRIVABLE = (np.abs(_centers()[0]) < 12).astype(np.uint8)
 
 
@@ -302,25 +345,52 @@ def motion_field(actors: np.ndarray) -> np.ndarray:
 @FUZZ
 @given(actors=MOTION_ROWS)
 @example(actors=np.array([[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 1.0]]))  # sx = 0: ZeroDivisionError
-@example(actors=np.array([[0.0, 0.0, 0.0, 1e200, 1.0, 1.0, 0.0, 1.0]]))  # sx^2 overflows: ZeroDivisionError
+@example(
+    actors=np.array([[0.0, 0.0, 0.0, 1e200, 1.0, 1.0, 0.0, 1.0]])
+)  # sx^2 overflows: ZeroDivisionError
 def test_accumulate_motion_skips_invalid_actors(actors):
     """Hostile actors add nothing: the field equals the one of the usable actors alone (the values
     of usable actors are checked against numpy in test_raster_kernels)."""
     with np.errstate(over="ignore"):
-        usable = finite_rows(actors, 3, 4) & np.all((actors[:, 3:5] ** 2 > 0) & (actors[:, 3:5] ** 2 < np.inf), axis=1)
+        usable = finite_rows(actors, 3, 4) & np.all(
+            (actors[:, 3:5] ** 2 > 0) & (actors[:, 3:5] ** 2 < np.inf), axis=1
+        )
     out = motion_field(actors)
     assert np.isfinite(out).all()
     np.testing.assert_array_equal(out, motion_field(actors[usable]))
 
 
-FLOW_BOXES = rows([coords(1e3), coords(1e3), YAW, SIZE, SIZE, coords(1e3), coords(1e3), YAW],  # box, other x y yaw
-                  {0: NONFINITE, 1: NONFINITE, 2: NONFINITE, 3: BAD_SIZE, 4: BAD_SIZE, 5: NONFINITE,
-                   6: NONFINITE, 7: NONFINITE})
+FLOW_BOXES = rows(
+    [
+        coords(1e3),
+        coords(1e3),
+        YAW,
+        SIZE,
+        SIZE,
+        coords(1e3),
+        coords(1e3),
+        YAW,
+    ],  # box, other x y yaw
+    {
+        0: NONFINITE,
+        1: NONFINITE,
+        2: NONFINITE,
+        3: BAD_SIZE,
+        4: BAD_SIZE,
+        5: NONFINITE,
+        6: NONFINITE,
+        7: NONFINITE,
+    },
+)
 
 
 def flow_targets(b: np.ndarray, backward: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(flow, flow_mask, events) of boxes ``b[:, :5]`` matched to ``b[:, 5:8]`` (x, y, yaw)."""
-    flow, mask, events = np.zeros((2, *SHAPE), np.float32), np.zeros(SHAPE, np.uint8), np.zeros(SHAPE, np.uint8)
+    flow, mask, events = (
+        np.zeros((2, *SHAPE), np.float32),
+        np.zeros(SHAPE, np.uint8),
+        np.zeros(SHAPE, np.uint8),
+    )
     other = np.column_stack([b[:, 5:8], b[:, 3:5]])
     transport_targets(flow, mask, events, np.ascontiguousarray(b[:, :5]), other, backward, *ARGS)
     return flow, mask, events
@@ -333,7 +403,9 @@ def box_union(b: np.ndarray) -> np.ndarray:
 
 @FUZZ
 @given(boxes=FLOW_BOXES, backward=st.booleans())
-@example(boxes=np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, math.nan, 0.0]]), backward=True)  # NaN flow written
+@example(
+    boxes=np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, math.nan, 0.0]]), backward=True
+)  # NaN flow written
 def test_transport_targets_skip_invalid_boxes(boxes, backward):
     """Invalid boxes are skipped and a partly non-finite match is an absent instance; every cell
     of a valid box gets flow (matched, backward) or an event (absent)."""
@@ -357,16 +429,25 @@ def test_transport_targets_skip_invalid_boxes(boxes, backward):
 def rectangles(x, y, yaw, length, width) -> np.ndarray:
     """shapely polygons of oriented rectangles (any broadcastable shapes -> flat array)."""
     x, y, yaw, length, width = np.broadcast_arrays(x, y, yaw, length, width)
-    corners = box_corners_xy(np.column_stack([x.ravel(), y.ravel()]), length.ravel(), width.ravel(), yaw.ravel())
+    corners = box_corners_xy(
+        np.column_stack([x.ravel(), y.ravel()]), length.ravel(), width.ravel(), yaw.ravel()
+    )
     return shapely.polygons(corners)
 
 
 @FUZZ
-@given(waypoints=rows([coords(40), coords(40), YAW], {k: NONFINITE for k in range(3)}, 12),
-       boxes=rows([coords(40), coords(40), YAW, SIZE, SIZE, st.sampled_from([0.0, 1.0])],
-                  {0: NONFINITE, 1: NONFINITE, 2: NONFINITE, 3: BAD_SIZE, 4: BAD_SIZE}, 12))
-@example(waypoints=np.array([[0.0, 0.0, 0.0], [math.nan, 0.0, 0.0]]),  # NaN boxes and poses collided
-         boxes=np.array([[math.nan, 0.0, 0.0, 4.0, 2.0, 1.0], [50.0, 0.0, 0.0, 4.0, 2.0, 1.0]]))
+@given(
+    waypoints=rows([coords(40), coords(40), YAW], {k: NONFINITE for k in range(3)}, 12),
+    boxes=rows(
+        [coords(40), coords(40), YAW, SIZE, SIZE, st.sampled_from([0.0, 1.0])],
+        {0: NONFINITE, 1: NONFINITE, 2: NONFINITE, 3: BAD_SIZE, 4: BAD_SIZE},
+        12,
+    ),
+)
+@example(
+    waypoints=np.array([[0.0, 0.0, 0.0], [math.nan, 0.0, 0.0]]),  # NaN boxes and poses collided
+    boxes=np.array([[math.nan, 0.0, 0.0, 4.0, 2.0, 1.0], [50.0, 0.0, 0.0, 4.0, 2.0, 1.0]]),
+)
 def test_footprint_collisions_match_shapely(waypoints, boxes):
     """Waypoints form one (K=1, T) trajectory and every box exists at every step (mask column 5)."""
     length, width, offset = EGO
@@ -384,22 +465,35 @@ def test_footprint_collisions_match_shapely(waypoints, boxes):
         x, y, h = waypoints[t]
         cx, cy = x + offset * math.cos(h), y + offset * math.sin(h)
         shapes = rectangles(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4])
-        inner, outer = rectangles(cx, cy, h, [length - 2e-6, length + 2e-6], [width - 2e-6, width + 2e-6])
+        inner, outer = rectangles(
+            cx, cy, h, [length - 2e-6, length + 2e-6], [width - 2e-6, width + 2e-6]
+        )
         if shapely.intersects(inner, shapes).any():
             assert got[0, t] == 1
         elif not shapely.intersects(outer, shapes).any():
             assert got[0, t] == 0  # within 1e-6 m of touching either answer is right
 
 
-PAIR_ROWS = rows([coords(40), coords(40), st.floats(-8, 8), st.floats(-8, 8), st.floats(0, 2), st.floats(0, 1)],
-                 {0: NONFINITE, 1: NONFINITE, 2: NONFINITE, 3: NONFINITE, 4: NONFINITE,
-                  5: st.sampled_from([math.nan, math.inf])}, 12)  # the reference's math.sqrt refuses w < 0
+PAIR_ROWS = rows(
+    [coords(40), coords(40), st.floats(-8, 8), st.floats(-8, 8), st.floats(0, 2), st.floats(0, 1)],
+    {
+        0: NONFINITE,
+        1: NONFINITE,
+        2: NONFINITE,
+        3: NONFINITE,
+        4: NONFINITE,
+        5: st.sampled_from([math.nan, math.inf]),
+    },
+    12,
+)  # the reference's math.sqrt refuses w < 0
 
 
 @FUZZ
 @given(actors=PAIR_ROWS, upper=st.booleans())
-@example(actors=np.array([[0.0, 0.0, 1.0, 0.0, math.nan, 1.0], [0.0, 5.0, 0.0, 0.0, 1.0, 1.0]]),
-         upper=True)  # a NaN radius kept the pair with a NaN peak
+@example(
+    actors=np.array([[0.0, 0.0, 1.0, 0.0, math.nan, 1.0], [0.0, 5.0, 0.0, 0.0, 1.0, 1.0]]),
+    upper=True,
+)  # a NaN radius kept the pair with a NaN peak
 def test_closest_approach_drops_non_finite_pairs(actors, upper):
     """Rows are (x, y, vx, vy, half width, class weight); the reference keeps the pairs whose
     peak is finite and > 0."""
@@ -417,14 +511,23 @@ def test_closest_approach_drops_non_finite_pairs(actors, upper):
 
 # ------------------------------------------------------------------------------------- normalize
 
-CELL_VALUE = st.one_of(st.just(0.0), st.floats(1e-3, 1e6), st.floats(-5, 0), st.floats(1e-300, 1e-3), NONFINITE)
+CELL_VALUE = st.one_of(
+    st.just(0.0), st.floats(1e-3, 1e6), st.floats(-5, 0), st.floats(1e-300, 1e-3), NONFINITE
+)
 
 
 @FUZZ
-@given(cells=st.lists(CELL_VALUE, min_size=48, max_size=48), q=st.tuples(st.floats(0, 100), st.floats(0, 100)),
-       support_only=st.booleans())
-@example(cells=[1e-308, 2.3e-308] + [0.0] * 46, q=(5.0, 95.0), support_only=True)  # subnormal range: out of bounds
-@example(cells=[math.inf, 1.0, 2.0] + [0.0] * 45, q=(5.0, 95.0), support_only=False)  # +inf: out of bounds
+@given(
+    cells=st.lists(CELL_VALUE, min_size=48, max_size=48),
+    q=st.tuples(st.floats(0, 100), st.floats(0, 100)),
+    support_only=st.booleans(),
+)
+@example(
+    cells=[1e-308, 2.3e-308] + [0.0] * 46, q=(5.0, 95.0), support_only=True
+)  # subnormal range: out of bounds
+@example(
+    cells=[math.inf, 1.0, 2.0] + [0.0] * 45, q=(5.0, 95.0), support_only=False
+)  # +inf: out of bounds
 def test_normalize_field_counts_non_finite_as_zero(cells, q, support_only):
     field = np.array(cells).reshape(6, 8)
     lo, hi = sorted(q)
@@ -436,9 +539,14 @@ def test_normalize_field_counts_non_finite_as_zero(cells, q, support_only):
 
 
 @FUZZ
-@given(values=st.lists(st.one_of(st.floats(-1e300, 1e300), st.floats(-1e-300, 1e-300), st.just(0.0)),
-                       min_size=1, max_size=40),
-       q=st.floats(0, 100))
+@given(
+    values=st.lists(
+        st.one_of(st.floats(-1e300, 1e300), st.floats(-1e-300, 1e-300), st.just(0.0)),
+        min_size=1,
+        max_size=40,
+    ),
+    q=st.floats(0, 100),
+)
 @example(values=[1e-310, 2e-310, 3e-310], q=50.0)  # subnormal range: out of bounds
 def test_percentile_matches_numpy_on_any_finite_values(values, q):
     a = np.array(values)
@@ -446,18 +554,31 @@ def test_percentile_matches_numpy_on_any_finite_values(values, q):
     assert percentile(a, q) == pytest.approx(want, rel=1e-12, abs=1e-12 * np.abs(a).max())
 
 
-@pytest.mark.parametrize("call", [
-    lambda: normalize_field(np.ones((2, 2)), 5.0, 150.0, 1.0, 1e-6, True),  # wrote out of bounds
-    lambda: normalize_field(np.ones((2, 2)), 95.0, 5.0, 1.0, 1e-6, True),
-    lambda: normalize_field(np.ones((2, 2)), 5.0, 95.0, 0.0, 1e-6, True),  # ZeroDivisionError
-])
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: normalize_field(
+            np.ones((2, 2)), 5.0, 150.0, 1.0, 1e-6, True
+        ),  # wrote out of bounds
+        lambda: normalize_field(np.ones((2, 2)), 95.0, 5.0, 1.0, 1e-6, True),
+        lambda: normalize_field(np.ones((2, 2)), 5.0, 95.0, 0.0, 1e-6, True),  # ZeroDivisionError
+    ],
+)
 def test_normalize_field_rejects_invalid_options(call):
     with pytest.raises(InputError):
         call()
 
 
-@pytest.mark.parametrize("values, q", [([math.nan, 1.0, 2.0], 50.0), ([1.0, math.inf], 50.0), ([], 50.0),
-                                       ([1.0, 2.0], 101.0), ([1.0, 2.0], math.nan)])
+@pytest.mark.parametrize(
+    "values, q",
+    [
+        ([math.nan, 1.0, 2.0], 50.0),
+        ([1.0, math.inf], 50.0),
+        ([], 50.0),
+        ([1.0, 2.0], 101.0),
+        ([1.0, 2.0], math.nan),
+    ],
+)
 def test_percentile_rejects_invalid_input(values, q):
     with pytest.raises(ValueError):
         percentile(np.array(values, dtype=np.float64), q)
@@ -467,7 +588,13 @@ def test_percentile_rejects_invalid_input(values, q):
 
 HUGE = [1e300, -1e300, 1.7e308, -1.7e308, 1e19, -1e19]
 BAD = [math.nan, math.inf, -math.inf, 0.0, -1.0, 5e-324, *HUGE]  # coordinates and sizes
-BAD_VALUE = [math.nan, math.inf, -math.inf, 0.0, -1.0]  # amplitudes, peaks (huge ones overflow, as they may)
+BAD_VALUE = [
+    math.nan,
+    math.inf,
+    -math.inf,
+    0.0,
+    -1.0,
+]  # amplitudes, peaks (huge ones overflow, as they may)
 
 
 def hostile_batch() -> dict[str, np.ndarray]:
@@ -500,40 +627,73 @@ def hostile_batch() -> dict[str, np.ndarray]:
         polyline_distance(res[f"distance {closed}"], xy, start, closed, 3.0, *ARGS)
     tubes = spoil(5, 1)
     res["tubes"] = np.zeros(SHAPE)
-    accumulate_tubes(res["tubes"], np.ascontiguousarray(tubes[:, :4]), np.ascontiguousarray(tubes[:, 4]), *TUBE, *ARGS)
+    accumulate_tubes(
+        res["tubes"],
+        np.ascontiguousarray(tubes[:, :4]),
+        np.ascontiguousarray(tubes[:, 4]),
+        *TUBE,
+        *ARGS,
+    )
     actors = spoil(6)
-    res["pair peaks"] = closest_approach(actors[:, :2].copy(), actors[:, 2:4].copy(), actors[:, 4].copy(),
-                                         actors[:, 5].copy(), actors[:, :2].copy(), actors[:, 2:4].copy(),
-                                         actors[:, 4].copy(), actors[:, 5].copy(), True, *PAIRS)[1]
+    res["pair peaks"] = closest_approach(
+        actors[:, :2].copy(),
+        actors[:, 2:4].copy(),
+        actors[:, 4].copy(),
+        actors[:, 5].copy(),
+        actors[:, :2].copy(),
+        actors[:, 2:4].copy(),
+        actors[:, 4].copy(),
+        actors[:, 5].copy(),
+        True,
+        *PAIRS,
+    )[1]
     for backward in (True, False):
         for name, a in zip(("flow", "flow mask", "events"), flow_targets(spoil(8), backward)):
             res[f"{name} {backward}"] = a
     way, b = spoil(3), spoil(5)
-    res["collisions"] = footprint_collisions(way[None, :, :2].copy(), way[None, :, 2].copy(), *EGO,
-                                             np.repeat(b[:, None, :], len(way), axis=1),
-                                             np.ones((len(b), len(way)), np.uint8))
+    res["collisions"] = footprint_collisions(
+        way[None, :, :2].copy(),
+        way[None, :, 2].copy(),
+        *EGO,
+        np.repeat(b[:, None, :], len(way), axis=1),
+        np.ones((len(b), len(way)), np.uint8),
+    )
     for k, v in enumerate(BAD):
         field = np.zeros((4, 4))
         field.flat[[0, 5, 9]] = [v, 1.0, 2.0]
         res[f"normalized {k}"] = normalize_field(field, 5.0, 95.0, 1.0, 1e-6, k % 2 == 0)
-    res["normalized subnormal"] = normalize_field(np.array([[1e-308, 2.3e-308]]), 5.0, 95.0, 1.0, 1e-6, True)
-    res["percentiles"] = np.array([percentile(np.array(a), q) for a in ([-1.7e308, 0.0, 1.7e308], [1e-310, 3e-310])
-                                   for q in (0.0, 50.0, 100.0)])
+    res["normalized subnormal"] = normalize_field(
+        np.array([[1e-308, 2.3e-308]]), 5.0, 95.0, 1.0, 1e-6, True
+    )
+    res["percentiles"] = np.array(
+        [
+            percentile(np.array(a), q)
+            for a in ([-1.7e308, 0.0, 1.7e308], [1e-310, 3e-310])
+            for q in (0.0, 50.0, 100.0)
+        ]
+    )
     return res
 
 
 def test_hostile_batch_outputs_are_sane():
     """What the batch leaves: painted values only, no NaN, finite fields, masks of 0/1."""
     res = hostile_batch()
-    assert set(np.unique(res["boxes"])) <= {0.0, 0.5}  # the one valid value: nothing else was painted
+    assert set(np.unique(res["boxes"])) <= {
+        0.0,
+        0.5,
+    }  # the one valid value: nothing else was painted
     x, y = _centers()
-    np.testing.assert_array_equal(res["polygon 1e19"], ~((np.abs(x) < 10) & (np.abs(y) < 10)))  # was left empty
+    np.testing.assert_array_equal(
+        res["polygon 1e19"], ~((np.abs(x) < 10) & (np.abs(y) < 10))
+    )  # was left empty
     for closed in (False, True):
         d = res[f"distance {closed}"]
         assert np.all(np.isinf(d) | ((d >= 0) & (d < 3.0))) and np.isfinite(d).any()
     for name in ("motion", "tubes", "pair peaks"):
         assert np.isfinite(res[name]).all(), name
-    assert not np.isnan(res["flow True"]).any()  # a match at 1e300 m is an infinite float32 flow, not NaN
+    assert not np.isnan(
+        res["flow True"]
+    ).any()  # a match at 1e300 m is an infinite float32 flow, not NaN
     for name in ("flow mask True", "events True", "events False", "collisions"):
         assert set(np.unique(res[name])) <= {0, 1}, name
     assert res["motion"].any() and res["tubes"].any() and res["events True"].any()
@@ -541,7 +701,9 @@ def test_hostile_batch_outputs_are_sane():
         out = res[f"normalized {k}"]
         assert out.dtype == np.float32 and 0 <= out.min() and out.max() == 1.0
     np.testing.assert_allclose(res["normalized subnormal"], [[1e-308 / 2.3e-308, 1.0]], rtol=1e-6)
-    assert res["percentiles"][1] == 0.0 and res["percentiles"][4] == pytest.approx(2e-310, rel=1e-6, abs=0)
+    assert res["percentiles"][1] == 0.0 and res["percentiles"][4] == pytest.approx(
+        2e-310, rel=1e-6, abs=0
+    )
 
 
 BOUNDSCHECK = """
@@ -570,9 +732,25 @@ def test_no_kernel_writes_out_of_bounds(tmp_path):
     """The hostile batch under numba bounds checking in a subprocess: an out-of-bounds index raises
     IndexError and fails it. Its JIT cache is a folder of its own that only ever holds bounds-checked
     code (the usual one holds unchecked code), keyed by the sources like the usual one."""
-    folder = Path(os.environ["NUMBA_CACHE_DIR"]) / "boundscheck" if "NUMBA_CACHE_DIR" in os.environ else tmp_path
-    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(folder),
-           "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
-    run = subprocess.run([sys.executable, "-c", BOUNDSCHECK], check=False, env=env, capture_output=True,
-                         text=True, timeout=300)
+    folder = (
+        Path(os.environ["NUMBA_CACHE_DIR"]) / "boundscheck"
+        if "NUMBA_CACHE_DIR" in os.environ
+        else tmp_path
+    )
+    env = {
+        **os.environ,
+        "NUMBA_BOUNDSCHECK": "1",
+        "NUMBA_CACHE_DIR": str(folder),
+        "PYTHONPATH": os.pathsep.join(
+            [str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]
+        ),
+    }
+    run = subprocess.run(
+        [sys.executable, "-c", BOUNDSCHECK],
+        check=False,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-4000:]

@@ -69,16 +69,44 @@ def _names(msg: str, key: str) -> bool:
     return re.search(rf"(?<![\w.]){re.escape(key.split('[')[0])}(?!\w)", msg) is not None
 
 
-SCALARS = st.sampled_from([0, -1, 1, 0.0, -0.5, 1e-300, 5e-324, math.nan, math.inf, -math.inf, 1e308, -1e308,
-                           2**63 - 1, 2**63, -2**64, 10**30, True, False, "", "x", "nan", "occupancy"])
-NUMBERS = st.one_of(SCALARS, st.integers(-10**6, 10**6), st.floats())
+SCALARS = st.sampled_from(
+    [
+        0,
+        -1,
+        1,
+        0.0,
+        -0.5,
+        1e-300,
+        5e-324,
+        math.nan,
+        math.inf,
+        -math.inf,
+        1e308,
+        -1e308,
+        2**63 - 1,
+        2**63,
+        -(2**64),
+        10**30,
+        True,
+        False,
+        "",
+        "x",
+        "nan",
+        "occupancy",
+    ]
+)
+NUMBERS = st.one_of(SCALARS, st.integers(-(10**6), 10**6), st.floats())
 OTHERS = st.one_of(
     st.just(DELETE),
-    st.text(st.characters(exclude_categories=["Cs"]), max_size=4),  # TOML strings hold no lone surrogates
+    st.text(
+        st.characters(exclude_categories=["Cs"]), max_size=4
+    ),  # TOML strings hold no lone surrogates
     st.lists(st.one_of(SCALARS, st.floats(-20, 20)), max_size=4),
     st.dictionaries(st.sampled_from(["a", "sigma"]), SCALARS, max_size=2),
 )
-VALUES = st.sampled_from([NUMBERS, NUMBERS, OTHERS]).flatmap(lambda s: s)  # most keys are numeric ranges
+VALUES = st.sampled_from([NUMBERS, NUMBERS, OTHERS]).flatmap(
+    lambda s: s
+)  # most keys are numeric ranges
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +146,10 @@ CASES = [
     ("[actors]\nradius = -5.0", "actors.radius"),
     ("[actors]\nbox_radius = 0.0", "actors.box_radius"),
     ("[ego]\nwidth = -1.85", "ego.width"),
-    ("[static]\nroad_edge = { amplitude = 1.0, sigma = -0.75, truncation = 3.0 }", "static.road_edge.sigma"),
+    (
+        "[static]\nroad_edge = { amplitude = 1.0, sigma = -0.75, truncation = 3.0 }",
+        "static.road_edge.sigma",
+    ),
     ("[interaction]\nsigma = 0.0", "interaction.sigma"),
     ("[interaction]\ncyclist = -0.9", "interaction.cyclist"),
     ("[motion.vehicle]\noffroad_weight = 1.5", "motion.vehicle.offroad_weight"),
@@ -135,7 +166,9 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("text,key", CASES, ids=[key + ":" + text.split("=")[-1].strip() for text, key in CASES])
+@pytest.mark.parametrize(
+    "text,key", CASES, ids=[key + ":" + text.split("=")[-1].strip() for text, key in CASES]
+)
 def test_invalid_value_names_file_and_key(tmp_path, text, key):
     path = tmp_path / "bad.toml"
     path.write_text(f'inherit = "{MINI}"\n{text}\n')
@@ -144,9 +177,17 @@ def test_invalid_value_names_file_and_key(tmp_path, text, key):
     assert str(err.value).startswith(f"{path}: ") and _names(str(err.value), key), str(err.value)
 
 
-@pytest.mark.parametrize("text", ["[store]\nzstd_level = 22", "[time]\nhistory = 2", "[motion]\ndirectional_gain = 0.0",
-                                  "[normalize]\npercentile_low = 0\npercentile_high = 100",
-                                  "[static]\nstatic_object = 0.0", "[candidates]\nslow_factors = [1.0, 0.0]"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[store]\nzstd_level = 22",
+        "[time]\nhistory = 2",
+        "[motion]\ndirectional_gain = 0.0",
+        "[normalize]\npercentile_low = 0\npercentile_high = 100",
+        "[static]\nstatic_object = 0.0",
+        "[candidates]\nslow_factors = [1.0, 0.0]",
+    ],
+)
 def test_boundary_values_load(tmp_path, text):
     """The ranges are closed where the docs say so: a boundary value loads and changes the hash."""
     path = tmp_path / "edge.toml"
@@ -156,7 +197,9 @@ def test_boundary_values_load(tmp_path, text):
 
 def test_plain_data_is_checked_like_a_file():
     data = _mutate(RESOLVED, "motion.pedestrian.amplitude", -0.8)
-    with pytest.raises(SpecError, match=r"^manifest\.json: motion\.pedestrian\.amplitude must be >= 0"):
+    with pytest.raises(
+        SpecError, match=r"^manifest\.json: motion\.pedestrian\.amplitude must be >= 0"
+    ):
         spec_from_dict(data, "manifest.json")
 
 

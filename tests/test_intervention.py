@@ -21,7 +21,9 @@ from riskworld_model.intervention import (
     selection_objective,
 )
 
-CFG = RiskWorldConfig.from_spec(CacheSpec(), "tiny")  # eta 0.02, tau (0.1, 0.15, 0.2, 0.25), slacks 0.15 / 0.3 m
+CFG = RiskWorldConfig.from_spec(
+    CacheSpec(), "tiny"
+)  # eta 0.02, tau (0.1, 0.15, 0.2, 0.25), slacks 0.15 / 0.3 m
 
 
 def test_correction_hand_value():
@@ -57,7 +59,9 @@ def test_risk_summary_hand_values():
     p = torch.tensor([[[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]]])
     r = planning_risk_summary(p, (2, 4, 6))
     torch.testing.assert_close(r, torch.tensor([[[0.15, 0.25, 0.35, 1 - 0.5 * 0.4]]]))
-    y = torch.tensor([[[0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]])  # step labels
+    y = torch.tensor(
+        [[[0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]]
+    )  # step labels
     labels = planning_risk_summary(y, (2, 4, 6), "max")
     torch.testing.assert_close(labels, torch.tensor([[[1.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]]]))
     with pytest.raises(ValueError, match="reduce"):
@@ -70,30 +74,44 @@ def test_objective_and_anchor_hand_values():
     j = selection_objective(risk, errors, CFG)
     torch.testing.assert_close(j, torch.tensor([[0.4 + 0.2 + 0.6, 0.05 + 0.0 + 2.0]]))
     assert anchor_index(risk, errors, CFG).tolist() == [0]
-    weighted = CFG.replace(risk_prefix_weights=(1.0, 0.0, 0.0), error_prefix_weights=(0.0, 0.0, 1.0), objective_max_weight=0.0)
-    torch.testing.assert_close(selection_objective(risk, errors, weighted), torch.tensor([[0.1 + 0.9, 0.0 + 3.0]]))
+    weighted = CFG.replace(
+        risk_prefix_weights=(1.0, 0.0, 0.0),
+        error_prefix_weights=(0.0, 0.0, 1.0),
+        objective_max_weight=0.0,
+    )
+    torch.testing.assert_close(
+        selection_objective(risk, errors, weighted), torch.tensor([[0.1 + 0.9, 0.0 + 3.0]])
+    )
 
 
 def _case():
     """Anchor 0 plus five alternatives, each violating one constraint except 2 and 6."""
-    r_f = torch.tensor([[
-        [0.50, 0.50, 0.50, 0.50],  # 0 anchor
-        [0.10, 0.10, 0.10, 0.10],  # 1 safer, but mean error + 0.2 > delta_mean
-        [0.40, 0.50, 0.50, 0.50],  # 2 eligible: no component worse, one better by > eta
-        [0.10, 0.10, 0.10, 0.55],  # 3 worse tail: not component-wise <=
-        [0.49, 0.49, 0.49, 0.49],  # 4 better by less than eta everywhere
-        [0.10, 0.10, 0.10, 0.10],  # 5 3 s prefix error + 0.35 > delta_prefix, mean fine
-        [0.30, 0.30, 0.30, 0.30],  # 6 eligible, lower J than 2
-    ]])
-    errors = torch.tensor([[
-        [0.30, 0.60, 1.00],
-        [0.50, 0.80, 1.20],
-        [0.30, 0.60, 1.00],
-        [0.30, 0.60, 1.00],
-        [0.30, 0.60, 1.00],
-        [0.00, 0.00, 1.35],
-        [0.35, 0.65, 1.05],
-    ]])
+    r_f = torch.tensor(
+        [
+            [
+                [0.50, 0.50, 0.50, 0.50],  # 0 anchor
+                [0.10, 0.10, 0.10, 0.10],  # 1 safer, but mean error + 0.2 > delta_mean
+                [0.40, 0.50, 0.50, 0.50],  # 2 eligible: no component worse, one better by > eta
+                [0.10, 0.10, 0.10, 0.55],  # 3 worse tail: not component-wise <=
+                [0.49, 0.49, 0.49, 0.49],  # 4 better by less than eta everywhere
+                [0.10, 0.10, 0.10, 0.10],  # 5 3 s prefix error + 0.35 > delta_prefix, mean fine
+                [0.30, 0.30, 0.30, 0.30],  # 6 eligible, lower J than 2
+            ]
+        ]
+    )
+    errors = torch.tensor(
+        [
+            [
+                [0.30, 0.60, 1.00],
+                [0.50, 0.80, 1.20],
+                [0.30, 0.60, 1.00],
+                [0.30, 0.60, 1.00],
+                [0.30, 0.60, 1.00],
+                [0.00, 0.00, 1.35],
+                [0.35, 0.65, 1.05],
+            ]
+        ]
+    )
     return r_f, errors
 
 
@@ -106,7 +124,9 @@ def test_eligibility_hand_built():
 def test_selection_replaces_with_least_objective_eligible():
     r_f, errors = _case()
     r_c = r_f.clone()
-    r_c[0, 0] = torch.tensor([0.40, 0.40, 0.40, 0.40])  # the anchor's future risk exceeds CSR's by 0.1 > eta
+    r_c[0, 0] = torch.tensor(
+        [0.40, 0.40, 0.40, 0.40]
+    )  # the anchor's future risk exceeds CSR's by 0.1 > eta
     b = torch.zeros(1, 7, 6)
     b[0, 0, 3] = 0.7
     out = constrained_replacement(r_f, r_c, errors, b, torch.tensor([0]), CFG)
@@ -114,7 +134,9 @@ def test_selection_replaces_with_least_objective_eligible():
     assert out["selected"].tolist() == [6]
     # without 6 the next best eligible is 2
     r_f2, r_c2, err2 = r_f[:, :6], r_c[:, :6], errors[:, :6]
-    assert constrained_replacement(r_f2, r_c2, err2, b[:, :6], torch.tensor([0]), CFG)["selected"].tolist() == [2]
+    assert constrained_replacement(r_f2, r_c2, err2, b[:, :6], torch.tensor([0]), CFG)[
+        "selected"
+    ].tolist() == [2]
 
 
 def test_anchor_kept_without_trigger_or_eligible_alternative():
@@ -132,8 +154,14 @@ def test_anchor_kept_without_trigger_or_eligible_alternative():
     assert out["triggered"].tolist() == [False] and out["selected"].tolist() == [0]
     # triggered, but nothing is eligible
     keep = [0, 1, 3, 4, 5]
-    out = constrained_replacement(r_f[:, keep], r_c[:, keep], errors[:, keep], b[:, :5], anchor, CFG)
-    assert out["triggered"].tolist() == [True] and not out["eligible"].any() and out["selected"].tolist() == [0]
+    out = constrained_replacement(
+        r_f[:, keep], r_c[:, keep], errors[:, keep], b[:, :5], anchor, CFG
+    )
+    assert (
+        out["triggered"].tolist() == [True]
+        and not out["eligible"].any()
+        and out["selected"].tolist() == [0]
+    )
 
 
 def test_trigger_threshold_crossing():
@@ -141,5 +169,7 @@ def test_trigger_threshold_crossing():
     anchor = torch.tensor([0, 0])
     b = torch.ones(2, 1, 6)
     r_c = torch.tensor([[[0.09, 0.0, 0.0, 0.0]], [[0.11, 0.0, 0.0, 0.0]]])
-    r_f = torch.tensor([[[0.105, 0.0, 0.0, 0.0]], [[0.125, 0.0, 0.0, 0.0]]])  # +0.015 < eta; only row 0 crosses tau_1 = 0.1
+    r_f = torch.tensor(
+        [[[0.105, 0.0, 0.0, 0.0]], [[0.125, 0.0, 0.0, 0.0]]]
+    )  # +0.015 < eta; only row 0 crosses tau_1 = 0.1
     assert intervention_trigger(r_f, r_c, b, anchor, CFG).tolist() == [True, False]

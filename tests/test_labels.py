@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
+from conftest import SPECS
 
 from riskprep.codebook import Codebook, _finish, fit_codebook, load_codebook, save_codebook
 from riskprep.geometry import box_corners_xy
@@ -15,9 +16,15 @@ from riskprep.raster.collide import footprint_collisions, rectangles_intersect
 from riskprep.schema import sample_arrays
 from riskprep.sources import open_logs
 from riskprep.spec import load_spec
-from riskprep.trajectory import LEFT, RIGHT, STRAIGHT, command_of, path_headings, prefix_errors, reference_path
-
-from conftest import SPECS
+from riskprep.trajectory import (
+    LEFT,
+    RIGHT,
+    STRAIGHT,
+    command_of,
+    path_headings,
+    prefix_errors,
+    reference_path,
+)
 
 SPEC = load_spec(SPECS / "nuscenes_drf.toml")
 MINI = load_spec(SPECS / "mini.toml")
@@ -26,7 +33,14 @@ MINI = load_spec(SPECS / "mini.toml")
 def zero_codebook(spec=SPEC) -> Codebook:
     n_bins = len(spec.codebook.speed_bins)
     protos = np.zeros((n_bins, 3, spec.codebook.prototypes, spec.time.future, 2))
-    return _finish(spec.codebook.speed_bins, protos, np.ones((n_bins, 3), int), (("zero",) * 3,) * n_bins, 0.5, 1)
+    return _finish(
+        spec.codebook.speed_bins,
+        protos,
+        np.ones((n_bins, 3), int),
+        (("zero",) * 3,) * n_bins,
+        0.5,
+        1,
+    )
 
 
 # ---------------------------------------------------------------------------------- trajectories
@@ -44,7 +58,9 @@ def test_zero_residual_gives_the_straight_constant_speed_reference():
     np.testing.assert_allclose(cands[11, :, :2], 0.0)  # standing still keeps the current heading
     np.testing.assert_allclose(cands[11, :, 2], math.pi / 2)
     ref = reference_path(5.0, 0.3, 3, 0.5)
-    np.testing.assert_allclose(ref, [[2.5 * math.cos(0.3) * k, 2.5 * math.sin(0.3) * k] for k in (1, 2, 3)])
+    np.testing.assert_allclose(
+        ref, [[2.5 * math.cos(0.3) * k, 2.5 * math.sin(0.3) * k] for k in (1, 2, 3)]
+    )
 
 
 def test_headings_of_a_circular_arc():
@@ -52,8 +68,12 @@ def test_headings_of_a_circular_arc():
     theta = step * np.arange(1, 7)
     xy = np.stack([r - r * np.cos(theta), r * np.sin(theta)], -1)  # a right turn from heading +y
     heading = path_headings(xy, math.pi / 2)
-    np.testing.assert_allclose(heading[:5], math.pi / 2 - theta[:5], atol=1e-12)  # central chords = tangents
-    np.testing.assert_allclose(heading[5], math.pi / 2 - 5.5 * step, atol=1e-12)  # last: backward chord
+    np.testing.assert_allclose(
+        heading[:5], math.pi / 2 - theta[:5], atol=1e-12
+    )  # central chords = tangents
+    np.testing.assert_allclose(
+        heading[5], math.pi / 2 - 5.5 * step, atol=1e-12
+    )  # last: backward chord
 
 
 def test_command_rule_and_prefix_errors_by_hand():
@@ -71,7 +91,9 @@ def test_command_rule_and_prefix_errors_by_hand():
     gt = np.zeros((6, 2))
     pred = np.stack([np.zeros(6), np.arange(1.0, 7.0)], -1)  # errors 1..6 m
     np.testing.assert_allclose(prefix_errors(pred, gt, np.ones(6), (2, 4, 6)), [1.5, 2.5, 3.5])
-    np.testing.assert_allclose(prefix_errors(pred, gt, np.r_[1, 1, 1, 0, 0, 0], (2, 4, 6)), [1.5, 2.0, 2.0])
+    np.testing.assert_allclose(
+        prefix_errors(pred, gt, np.r_[1, 1, 1, 0, 0, 0], (2, 4, 6)), [1.5, 2.0, 2.0]
+    )
 
 
 # ------------------------------------------------------------------------------------ collisions
@@ -80,14 +102,30 @@ def test_command_rule_and_prefix_errors_by_hand():
 def test_rectangle_intersection_agrees_with_shapely_on_random_pairs():
     rng = np.random.default_rng(0)
     n = 12000
-    a = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(-np.pi, np.pi, n),
-                         rng.uniform(0.2, 6, n), rng.uniform(0.2, 3, n)])
-    b = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(-np.pi, np.pi, n),
-                         rng.uniform(0.2, 6, n), rng.uniform(0.2, 3, n)])
+    a = np.column_stack(
+        [
+            rng.uniform(-3, 3, n),
+            rng.uniform(-3, 3, n),
+            rng.uniform(-np.pi, np.pi, n),
+            rng.uniform(0.2, 6, n),
+            rng.uniform(0.2, 3, n),
+        ]
+    )
+    b = np.column_stack(
+        [
+            rng.uniform(-3, 3, n),
+            rng.uniform(-3, 3, n),
+            rng.uniform(-np.pi, np.pi, n),
+            rng.uniform(0.2, 6, n),
+            rng.uniform(0.2, 3, n),
+        ]
+    )
     pa = shapely.polygons(box_corners_xy(a[:, :2], a[:, 3], a[:, 4], a[:, 2]))
     pb = shapely.polygons(box_corners_xy(b[:, :2], b[:, 3], b[:, 4], b[:, 2]))
     oracle = shapely.intersects(pa, pb)
-    ambiguous = (shapely.distance(pa, pb) < 1e-6) & (shapely.area(shapely.intersection(pa, pb)) < 1e-9)
+    ambiguous = (shapely.distance(pa, pb) < 1e-6) & (
+        shapely.area(shapely.intersection(pa, pb)) < 1e-9
+    )
     ours = np.array([rectangles_intersect(*a[i], *b[i]) for i in range(n)])
     assert 0.2 < oracle.mean() < 0.8
     assert np.array_equal(ours[~ambiguous], oracle[~ambiguous])
@@ -98,22 +136,38 @@ def test_footprint_is_offset_and_rotated_with_the_heading():
     # a 1 x 1 box centred 3.0 m ahead: the footprint (centre 0.5 m ahead, half length 2.042) reaches 2.542
     boxes = np.array([[[0.0, 3.0, 0.0, 1.0, 1.0]]])
     on = np.ones((1, 1), np.uint8)
-    hit = footprint_collisions(np.zeros((1, 1, 2)), np.full((1, 1), math.pi / 2), 4.084, 1.85, 0.5, boxes, on)
+    hit = footprint_collisions(
+        np.zeros((1, 1, 2)), np.full((1, 1), math.pi / 2), 4.084, 1.85, 0.5, boxes, on
+    )
     assert hit[0, 0] == 1  # 2.542 >= 2.5
     boxes[0, 0, 1] = 3.05
-    hit = footprint_collisions(np.zeros((1, 1, 2)), np.full((1, 1), math.pi / 2), 4.084, 1.85, 0.5, boxes, on)
+    hit = footprint_collisions(
+        np.zeros((1, 1, 2)), np.full((1, 1), math.pi / 2), 4.084, 1.85, 0.5, boxes, on
+    )
     assert hit[0, 0] == 0
     # turned to face +x, the footprint no longer reaches the box ahead, but one to the right
-    hit = footprint_collisions(np.zeros((1, 1, 2)), np.zeros((1, 1)), 4.084, 1.85, 0.5,
-                               np.array([[[2.9, 0.0, 0.0, 1.0, 1.0]]]), on)
+    hit = footprint_collisions(
+        np.zeros((1, 1, 2)),
+        np.zeros((1, 1)),
+        4.084,
+        1.85,
+        0.5,
+        np.array([[[2.9, 0.0, 0.0, 1.0, 1.0]]]),
+        on,
+    )
     assert hit[0, 0] == 1
 
 
 # ------------------------------------------------------------------------------ toy-scene labels
 
+
 def _label(logs, scene, index, spec=MINI, codebook=None):
-    row = int(np.flatnonzero((logs.samples.column("scene_name").to_numpy(zero_copy_only=False) == scene)
-                             & (logs.sample_index == index))[0])
+    row = int(
+        np.flatnonzero(
+            (logs.samples.column("scene_name").to_numpy(zero_copy_only=False) == scene)
+            & (logs.sample_index == index)
+        )[0]
+    )
     labeller = Labeller(logs, spec, codebook or zero_codebook(spec))
     return labeller.label(labeller.rasterizer.context(row))
 
@@ -142,10 +196,15 @@ def test_collision_labels_against_a_parked_car(toy):
     # The footprint [y - 1.542, y + 2.542] overlaps it for y in [5.458, 13.542].
     for k in range(10):
         np.testing.assert_array_equal(out["cand_coll"][k], [0, 1, 0, 0, 0, 0])
-    np.testing.assert_array_equal(out["cand_coll"][10], [0, 0, 1, 1, 1, 0])  # half speed: y = 2.5 .. 15
+    np.testing.assert_array_equal(
+        out["cand_coll"][10], [0, 0, 1, 1, 1, 0]
+    )  # half speed: y = 2.5 .. 15
     np.testing.assert_array_equal(out["cand_coll"][11], 0)  # standing still
-    np.testing.assert_allclose(out["cand_err"][11], [np.mean([5, 10]), np.mean([5, 10, 15, 20]),
-                                                      np.mean([5, 10, 15, 20, 25, 30])], rtol=1e-6)
+    np.testing.assert_allclose(
+        out["cand_err"][11],
+        [np.mean([5, 10]), np.mean([5, 10, 15, 20]), np.mean([5, 10, 15, 20, 25, 30])],
+        rtol=1e-6,
+    )
 
 
 def _cells(mask):
@@ -158,8 +217,18 @@ def _footprint(logs, x, y, yaw=math.pi / 2, l=4.0, w=2.0):
 
     grid = RasterGrid.from_spec(MINI.grid)
     out = np.zeros((grid.height, grid.width))
-    fill_boxes(out, np.array([x]), np.array([y]), np.array([l]), np.array([w]), np.array([yaw]), np.ones(1),
-               grid.x_min, grid.y_max, grid.res)
+    fill_boxes(
+        out,
+        np.array([x]),
+        np.array([y]),
+        np.array([l]),
+        np.array([w]),
+        np.array([yaw]),
+        np.ones(1),
+        grid.x_min,
+        grid.y_max,
+        grid.res,
+    )
     return out > 0
 
 
@@ -168,9 +237,14 @@ def test_sources_and_sinks_of_entering_leaving_and_appearing_actors(toy):
     src, snk = out["source"][0], out["sink"][0]
     appears, enters = _footprint(toy, 10, 10), _footprint(toy, 20, -20)
     vanishes, leaves = _footprint(toy, -10, 5), _footprint(toy, 0, 37)
-    assert _cells(src) == _cells(appears) | _cells(enters)  # every entering cell comes from outside the grid
+    assert _cells(src) == _cells(appears) | _cells(
+        enters
+    )  # every entering cell comes from outside the grid
     assert _cells(snk) == _cells(vanishes) | _cells(leaves)
-    assert not (src & ~out["occ"][1].astype(bool)).any() and not (snk & ~out["occ"][0].astype(bool)).any()
+    assert (
+        not (src & ~out["occ"][1].astype(bool)).any()
+        and not (snk & ~out["occ"][0].astype(bool)).any()
+    )
     # the entering car has flow (it was annotated before), pointing back 10 m
     r, c = next(iter(_cells(enters)))
     assert out["flow_mask"][0, r, c] == 1
@@ -178,7 +252,9 @@ def test_sources_and_sinks_of_entering_leaving_and_appearing_actors(toy):
     # step 2: nothing appears; the cars annotated only up to t = 1 vanish where they were at t = 1
     assert not out["source"][1].any()
     assert _cells(out["sink"][1]) == _cells(appears) | _cells(enters)
-    assert out["flow_mask"][1].sum() == 2 * _footprint(toy, 0, 0).sum()  # the two movers keep flowing
+    assert (
+        out["flow_mask"][1].sum() == 2 * _footprint(toy, 0, 0).sum()
+    )  # the two movers keep flowing
 
 
 def _warp(prev, flow, mask, grid):
@@ -187,7 +263,10 @@ def _warp(prev, flow, mask, grid):
     rows, cols = np.nonzero(mask)
     x = grid.x_min + (cols + 0.5) * grid.res - flow[0, rows, cols]
     y = grid.y_max - (rows + 0.5) * grid.res - flow[1, rows, cols]
-    fc, fr = (x - grid.x_min) / grid.res - 0.5, (grid.y_max - y) / grid.res - 0.5  # continuous cell index
+    fc, fr = (
+        (x - grid.x_min) / grid.res - 0.5,
+        (grid.y_max - y) / grid.res - 0.5,
+    )  # continuous cell index
     c0, r0 = np.floor(fc).astype(int), np.floor(fr).astype(int)
     out = np.zeros(prev.shape)
     for dr in (0, 1):
@@ -207,8 +286,18 @@ def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
 
     cases, bound, min_cells = [], (0.95 if which == "toy" else 0.85), (8 if which == "toy" else 20)
     if which == "toy":
-        spec, logs, rows = MINI, toy, [int(np.flatnonzero(toy.samples.column("scene_name").to_numpy(
-            zero_copy_only=False) == "scene-still")[0])]
+        spec, logs, rows = (
+            MINI,
+            toy,
+            [
+                int(
+                    np.flatnonzero(
+                        toy.samples.column("scene_name").to_numpy(zero_copy_only=False)
+                        == "scene-still"
+                    )[0]
+                )
+            ],
+        )
     else:
         spec, logs, rows = SPEC, real_logs, list(range(5, 300, 37))
     grid = RasterGrid.from_spec(spec.grid)
@@ -219,7 +308,12 @@ def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
             mask = out["flow_mask"][t - 1] > 0
             if mask.sum() < min_cells:
                 continue
-            warped = _warp(out["occ"][t - 1], out["flow"][t - 1], mask & ~(out["source"][t - 1] > 0), grid) >= 0.5
+            warped = (
+                _warp(
+                    out["occ"][t - 1], out["flow"][t - 1], mask & ~(out["source"][t - 1] > 0), grid
+                )
+                >= 0.5
+            )
             target = (out["occ"][t] > 0) & mask & ~(out["source"][t - 1] > 0)
             cases.append(np.logical_and(warped, target).sum() / np.logical_or(warped, target).sum())
     assert len(cases) >= 3 and min(cases) >= bound, cases
@@ -258,7 +352,9 @@ def test_label_sample_names_shapes_and_dtypes_follow_the_schema(real_logs):
             assert np.shape(arr) == arrays[name].shape, name
             assert np.can_cast(np.asarray(arr).dtype, np.float64), name
             got, spec = np.asarray(arr), arrays[name]
-            if spec.scale is not None or np.dtype(spec.dtype).kind == "f":  # quantized later, or floats
+            if (
+                spec.scale is not None or np.dtype(spec.dtype).kind == "f"
+            ):  # quantized later, or floats
                 assert got.dtype.kind == "f", name
             elif name == "command":
                 assert got.dtype.kind in "iu" and int(got) in (0, 1, 2), name

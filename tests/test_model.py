@@ -19,10 +19,23 @@ from riskworld_model.stages import STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = RiskWorldConfig.from_spec(load_spec(ROOT / "cache_specs" / "mini.toml"), "tiny")
-WORLD_KEYS = ("risk_features", "world", "coverage", "risk_fut_logits", "occ", "occ0_logits", "scene", "flow", "source_logits", "sink_logits")
+WORLD_KEYS = (
+    "risk_features",
+    "world",
+    "coverage",
+    "risk_fut_logits",
+    "occ",
+    "occ0_logits",
+    "scene",
+    "flow",
+    "source_logits",
+    "sink_logits",
+)
 
 
-def build(seed: int = 0, config: RiskWorldConfig = CFG, bridge_bias: float | None = 3.0) -> RiskWorld:
+def build(
+    seed: int = 0, config: RiskWorldConfig = CFG, bridge_bias: float | None = 3.0
+) -> RiskWorld:
     """A model with seeded weights; a positive bridge bias makes gamma > 0 so corrections can fire."""
     torch.manual_seed(seed)
     model = RiskWorld(config)
@@ -49,7 +62,13 @@ def full(model, inputs) -> dict[str, torch.Tensor]:
 
 
 def test_config_from_spec():
-    assert (CFG.grid_height, CFG.grid_width, CFG.history, CFG.future, CFG.candidates) == (64, 64, 4, 6, 12)
+    assert (CFG.grid_height, CFG.grid_width, CFG.history, CFG.future, CFG.candidates) == (
+        64,
+        64,
+        4,
+        6,
+        12,
+    )
     assert CFG.occupancy_channel == 1 and CFG.prefix_steps == (2, 4, 6) and CFG.risk_components == 4
     assert (CFG.token_grid.height, CFG.world_grid.height, CFG.world_grid.res_x) == (16, 32, 2.0)
     paper = RiskWorldConfig.from_spec(CacheSpec(), "paper")
@@ -81,8 +100,15 @@ def test_output_shapes(full):
     torch.testing.assert_close(full["p_csr"], torch.sigmoid(full["csr_logits"]))
     p = full["p_csr"].double().numpy()
     n = CFG.prefix_steps
-    ref = np.stack([p[..., :n[0]].mean(-1), p[..., :n[1]].mean(-1), p[..., :n[2]].mean(-1),
-                    1 - (1 - p[..., -2]) * (1 - p[..., -1])], -1)
+    ref = np.stack(
+        [
+            p[..., : n[0]].mean(-1),
+            p[..., : n[1]].mean(-1),
+            p[..., : n[2]].mean(-1),
+            1 - (1 - p[..., -2]) * (1 - p[..., -1]),
+        ],
+        -1,
+    )
     np.testing.assert_allclose(full["risk_csr"].numpy(), ref, atol=1e-6)
 
 
@@ -115,7 +141,9 @@ def test_p_future_never_below_p_csr(seed, bias, beta):
     assert (out["p_future"] >= out["p_csr"]).all()
     assert (out["correction"] >= 0).all()
     assert (out["correction"][out["delta_rho"] <= 0] == 0).all()
-    torch.testing.assert_close(out["p_future"], torch.sigmoid(out["csr_logits"] + out["correction"]))
+    torch.testing.assert_close(
+        out["p_future"], torch.sigmoid(out["csr_logits"] + out["correction"])
+    )
 
 
 def test_correction_fires_where_occupancy_rises(full):
@@ -183,17 +211,32 @@ def test_no_transport_equals_an_explicit_zero_flow_rollout(model, inputs, full):
     assert out["flow"].abs().max() == 0 and full["flow"].abs().max() > 0
     for key in out:
         assert torch.equal(out[key], ref[key]), key
-    for key in ("risk_features", "world", "risk_fut_logits", "occ0_logits", "bcs_logits", "csr_logits", "pred_errors", "anchor"):
+    for key in (
+        "risk_features",
+        "world",
+        "risk_fut_logits",
+        "occ0_logits",
+        "bcs_logits",
+        "csr_logits",
+        "pred_errors",
+        "anchor",
+    ):
         assert torch.equal(out[key], full[key]), key
-    assert torch.equal(out["occ"][:, 0], full["occ"][:, 0]) and torch.equal(out["scene"][:, 0], full["scene"][:, 0])
+    assert torch.equal(out["occ"][:, 0], full["occ"][:, 0]) and torch.equal(
+        out["scene"][:, 0], full["scene"][:, 0]
+    )
     assert not torch.allclose(out["occ"][:, 1:], full["occ"][:, 1:])
 
 
 def test_zeroed_risk_features(model, inputs, full):
     with torch.no_grad():
         out = model(inputs, risk_features="zero")
-    assert out["risk_features"].abs().max() == 0 and out["world"].abs().max() == 0  # visual none: W0 = R
-    assert torch.equal(out["risk_fut_logits"], full["risk_fut_logits"])  # the reconstruction head is not perturbed
+    assert (
+        out["risk_features"].abs().max() == 0 and out["world"].abs().max() == 0
+    )  # visual none: W0 = R
+    assert torch.equal(
+        out["risk_fut_logits"], full["risk_fut_logits"]
+    )  # the reconstruction head is not perturbed
     assert not torch.allclose(out["bcs_logits"], full["bcs_logits"])
 
 
@@ -201,13 +244,17 @@ def test_shuffled_risk_features_come_from_the_donor_samples_only(model, inputs, 
     rolled = {key: inputs[key].roll(1, dims=0) for key in EXPERT_INPUTS}
     with torch.no_grad():
         out = model(inputs, risk_features="shuffle", donor=rolled)
-        own = model(inputs, risk_features="shuffle", donor={key: inputs[key] for key in EXPERT_INPUTS})
+        own = model(
+            inputs, risk_features="shuffle", donor={key: inputs[key] for key in EXPERT_INPUTS}
+        )
     torch.testing.assert_close(out["risk_features"], full["risk_features"].roll(1, dims=0))
     assert torch.equal(out["risk_fut_logits"], full["risk_fut_logits"])
     for key in ("occ", "scene", "flow"):  # sample 0 now evolves sample 2's world
         torch.testing.assert_close(out[key], full[key].roll(1, dims=0), rtol=1e-4, atol=1e-4)
     assert not torch.allclose(out["bcs_logits"], full["bcs_logits"])
-    assert not torch.allclose(out["csr_logits"], full["csr_logits"].roll(1, dims=0))  # CSR still reads its own frame
+    assert not torch.allclose(
+        out["csr_logits"], full["csr_logits"].roll(1, dims=0)
+    )  # CSR still reads its own frame
     for key in full:  # a sample that donates to itself is the normal pass: nothing else was swapped
         torch.testing.assert_close(own[key], full[key], rtol=0, atol=0, msg=key)
     with pytest.raises(ValueError, match="donor"):
@@ -245,7 +292,9 @@ def test_early_stops_return_what_the_full_forward_returns(model, inputs, full):
         forecast = model(inputs, until="forecast")
     assert set(reconstruction) == {"risk_fut_logits"}
     assert torch.equal(reconstruction["risk_fut_logits"], full["risk_fut_logits"])
-    assert {"bcs_logits", "csr_logits", "pred_errors", "occ0_logits", "world"} <= set(scores) and "occ" not in scores
+    assert {"bcs_logits", "csr_logits", "pred_errors", "occ0_logits", "world"} <= set(
+        scores
+    ) and "occ" not in scores
     assert set(forecast) == set(WORLD_KEYS)
     for key in [*scores, *forecast]:
         assert torch.equal({**scores, **forecast}[key], full[key]), key

@@ -47,8 +47,18 @@ def ckpt(toy_cache, tmp_path_factory) -> str:
     with torch.no_grad():
         model.intervention.bridge.head.bias.fill_(6.0)
     path = tmp_path_factory.mktemp("eval_ckpt") / "model.pt"
-    save_checkpoint(path, {"model": model.state_dict(), "config": config_to_dict(config), "stage": "none",
-                           "step": 0, "done": {}, "train": {}, "cache": {}})
+    save_checkpoint(
+        path,
+        {
+            "model": model.state_dict(),
+            "config": config_to_dict(config),
+            "stage": "none",
+            "step": 0,
+            "done": {},
+            "train": {},
+            "cache": {},
+        },
+    )
     return str(path)
 
 
@@ -56,12 +66,17 @@ def ckpt(toy_cache, tmp_path_factory) -> str:
 def full(toy_cache, ckpt, tmp_path_factory):
     """The report with ablations and files, and its folder."""
     out = tmp_path_factory.mktemp("eval_out")
-    return evaluate_checkpoint(EvalRequest(toy_cache, ckpt, out=str(out), write_preds=str(out / "preds"))), out
+    return evaluate_checkpoint(
+        EvalRequest(toy_cache, ckpt, out=str(out), write_preds=str(out / "preds"))
+    ), out
 
 
 def _untimed(report: dict) -> dict:
     main_row = {k: v for k, v in report["main"].items() if k != "fps"}
-    return {**{k: v for k, v in report.items() if k not in ("main", "scalability", "command")}, "main": main_row}
+    return {
+        **{k: v for k, v in report.items() if k not in ("main", "scalability", "command")},
+        "main": main_row,
+    }
 
 
 def test_evaluation_is_deterministic(toy_cache, ckpt, full):
@@ -84,10 +99,18 @@ def test_oracle_row_equals_the_cand_err_minimum(toy_cache, full):
     for j, h in enumerate(("1s", "2s", "3s")):
         assert oracle["L2"][h] == pytest.approx(err[np.arange(len(rows)), best, j].mean(), abs=1e-5)
     # the same from the candidates and the GT path: mean over the 6 steps of the waypoint distance
-    by_hand = np.mean([np.linalg.norm(r["candidates"][k, :, :2] - r["ego_fut"][:, :2], axis=-1).mean()
-                       for r, k in zip(rows, best)])
+    by_hand = np.mean(
+        [
+            np.linalg.norm(r["candidates"][k, :, :2] - r["ego_fut"][:, :2], axis=-1).mean()
+            for r, k in zip(rows, best)
+        ]
+    )
     assert oracle["L2"]["3s"] == pytest.approx(by_hand, rel=1e-6)
-    assert oracle["L2"]["3s"] <= full[0]["references"]["bcs"]["L2"]["3s"] <= full[0]["main"]["L2"]["3s"] + 1e-9
+    assert (
+        oracle["L2"]["3s"]
+        <= full[0]["references"]["bcs"]["L2"]["3s"]
+        <= full[0]["main"]["L2"]["3s"] + 1e-9
+    )
 
 
 def test_csr_selects_the_anchor_and_its_row_scores_the_anchors(toy_cache, ckpt, full):
@@ -108,25 +131,49 @@ def test_average_precision_matches_sklearn_with_ties_and_weights():
     scores = np.array([0.9, 0.8, 0.8, 0.3, 0.3, 0.1, 0.05, 0.05])
     sample = np.array([0, 0, 1, 1, 2, 2, 2, 0])
     ranked = RankedCells.rank(labels, scores, sample)
-    assert ranked.average_precision() == pytest.approx(average_precision_score(labels, scores), abs=1e-12)
+    assert ranked.average_precision() == pytest.approx(
+        average_precision_score(labels, scores), abs=1e-12
+    )
     counts = np.array([2, 0, 3])
     assert ranked.average_precision(counts) == pytest.approx(
-        average_precision_score(labels, scores, sample_weight=counts[sample]), abs=1e-12)
+        average_precision_score(labels, scores, sample_weight=counts[sample]), abs=1e-12
+    )
     # by hand: thresholds 0.9 (P 1, R 1/2), 0.5 (P 1/2, R 1/2), 0.1 (P 2/3, R 1)
-    assert RankedCells.rank(np.array([1, 0, 1], bool), np.array([0.9, 0.5, 0.1]), np.zeros(3, int)
-                            ).average_precision() == pytest.approx(0.5 + 0.5 * 2 / 3)
-    assert np.isnan(RankedCells.rank(np.zeros(3, bool), np.arange(3.0), np.zeros(3, int)).average_precision())
+    assert RankedCells.rank(
+        np.array([1, 0, 1], bool), np.array([0.9, 0.5, 0.1]), np.zeros(3, int)
+    ).average_precision() == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert np.isnan(
+        RankedCells.rank(np.zeros(3, bool), np.arange(3.0), np.zeros(3, int)).average_precision()
+    )
 
 
-def _inference(pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray, **pri: np.ndarray) -> Inference:
+def _inference(
+    pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray, **pri: np.ndarray
+) -> Inference:
     n = len(pred_last)
     zeros, flags, steps = np.zeros(n, np.int64), np.zeros(n, bool), np.zeros((n, 6), bool)
-    fields = dict(triggered=flags, alternative=flags, anchor_corrected=flags, anchor_increase=np.zeros((n, 4), np.float32),
-                  anchor_labelled=steps, anchor_collides=steps, anchor_rho_future=np.zeros((n, 6), np.float32),
-                  anchor_rho_persistence=np.zeros((n, 6), np.float32))
-    return Inference(rows=np.arange(n), selected=zeros, anchor=zeros, bcs_choice=zeros, oracle=zeros,
-                     candidates=np.zeros((n, 1, 6, 3), np.float32), pred_last=pred_last, gt_first=gt_first,
-                     gt_last=gt_last, **{**fields, **pri})
+    fields = dict(
+        triggered=flags,
+        alternative=flags,
+        anchor_corrected=flags,
+        anchor_increase=np.zeros((n, 4), np.float32),
+        anchor_labelled=steps,
+        anchor_collides=steps,
+        anchor_rho_future=np.zeros((n, 6), np.float32),
+        anchor_rho_persistence=np.zeros((n, 6), np.float32),
+    )
+    return Inference(
+        rows=np.arange(n),
+        selected=zeros,
+        anchor=zeros,
+        bcs_choice=zeros,
+        oracle=zeros,
+        candidates=np.zeros((n, 1, 6, 3), np.float32),
+        pred_last=pred_last,
+        gt_first=gt_first,
+        gt_last=gt_last,
+        **{**fields, **pri},
+    )
 
 
 def test_pri_diagnostics_by_hand():
@@ -136,18 +183,40 @@ def test_pri_diagnostics_by_hand():
     collides[1, 3] = collides[2, 2] = collides[2, 3] = True
     rho_f = np.tile(np.arange(6, dtype=np.float32) / 10, (4, 1))  # 0.0 .. 0.5 by step
     rho_c = np.full((4, 6), 0.2, np.float32)
-    increase = np.array([[0, 0, 0, 0.01], [0, 0.03, 0, 0], [0, 0, 0, 0], [-0.01, 0, 0, 0.005]], np.float32)
-    d = pri_diagnostics(_inference(empty, empty > 0, empty > 0, triggered=np.array([0, 1, 1, 0], bool),
-                                   alternative=np.array([1, 1, 0, 0], bool), anchor_corrected=np.array([1, 1, 1, 0], bool),
-                                   anchor_increase=increase, anchor_labelled=labelled, anchor_collides=collides,
-                                   anchor_rho_future=rho_f, anchor_rho_persistence=rho_c), margin=0.02)
+    increase = np.array(
+        [[0, 0, 0, 0.01], [0, 0.03, 0, 0], [0, 0, 0, 0], [-0.01, 0, 0, 0.005]], np.float32
+    )
+    d = pri_diagnostics(
+        _inference(
+            empty,
+            empty > 0,
+            empty > 0,
+            triggered=np.array([0, 1, 1, 0], bool),
+            alternative=np.array([1, 1, 0, 0], bool),
+            anchor_corrected=np.array([1, 1, 1, 0], bool),
+            anchor_increase=increase,
+            anchor_labelled=labelled,
+            anchor_collides=collides,
+            anchor_rho_future=rho_f,
+            anchor_rho_persistence=rho_c,
+        ),
+        margin=0.02,
+    )
     assert d["n_samples"] == 4 and d["margin"] == 0.02
-    assert (d["triggered"], d["alternative"], d["replaced"], d["anchor_corrected"]) == (0.5, 0.5, 0.25, 0.75)
+    assert (d["triggered"], d["alternative"], d["replaced"], d["anchor_corrected"]) == (
+        0.5,
+        0.5,
+        0.25,
+        0.75,
+    )
     assert d["anchor_increase_mean"] == pytest.approx((0.01 + 0.03 + 0 + 0.005) / 4)
     assert d["anchor_increase_max"] == pytest.approx(0.03)
     assert d["anchor_collides"] == 0.5 and d["triggered_when_colliding"] == 1.0  # samples 1 and 2
-    assert d["rho"]["colliding"] == {"steps": 3, "future": pytest.approx((0.3 + 0.2 + 0.3) / 3),
-                                     "persistence": pytest.approx(0.2)}
+    assert d["rho"]["colliding"] == {
+        "steps": 3,
+        "future": pytest.approx((0.3 + 0.2 + 0.3) / 3),
+        "persistence": pytest.approx(0.2),
+    }
     # free labelled steps: 4 per sample over steps 0..3, minus the three colliding ones
     assert d["rho"]["free"]["steps"] == 13
     assert d["rho"]["free"]["future"] == pytest.approx((4 * (0 + 0.1 + 0.2 + 0.3) - 0.8) / 13)
@@ -157,18 +226,31 @@ def test_temporal_order_scores_incoming_cells_only():
     rng = np.random.default_rng(3)
     first = rng.random((6, 4, 4)) < 0.3
     last = rng.random((6, 4, 4)) < 0.4
-    good = np.where(last, 0.7, 0.2) + 0.1 * rng.random((6, 4, 4))  # separates the incoming positives
+    good = np.where(last, 0.7, 0.2) + 0.1 * rng.random(
+        (6, 4, 4)
+    )  # separates the incoming positives
     bad = rng.random((6, 4, 4))
     keep = np.array([0, 2, 3, 5])
-    t = temporal_order(_inference(good, first, last), _inference(bad, first, last), keep, seed=1, draws=200)
+    t = temporal_order(
+        _inference(good, first, last), _inference(bad, first, last), keep, seed=1, draws=200
+    )
     incoming = ~first[keep]
     assert t["n_cells"] == incoming.sum() and t["n_positive"] == last[keep][incoming].sum()
-    assert t["chronological"] == pytest.approx(average_precision_score(last[keep][incoming], good[keep][incoming]))
+    assert t["chronological"] == pytest.approx(
+        average_precision_score(last[keep][incoming], good[keep][incoming])
+    )
     assert t["chronological"] == pytest.approx(1.0)
-    assert t["shuffled"] == pytest.approx(average_precision_score(last[keep][incoming], bad[keep][incoming]))
+    assert t["shuffled"] == pytest.approx(
+        average_precision_score(last[keep][incoming], bad[keep][incoming])
+    )
     assert t["difference"] == pytest.approx(t["chronological"] - t["shuffled"])
     assert 0.0 <= t["ci95"][0] <= t["ci95"][1]
-    assert temporal_order(_inference(good, first, last), _inference(bad, first, last), keep, seed=1, draws=200) == t
+    assert (
+        temporal_order(
+            _inference(good, first, last), _inference(bad, first, last), keep, seed=1, draws=200
+        )
+        == t
+    )
 
 
 def test_history_shuffle_keeps_the_current_frame_and_moves_all_inputs_alike():
@@ -176,11 +258,13 @@ def test_history_shuffle_keeps_the_current_frame_and_moves_all_inputs_alike():
     assert (np.sort(order, 1) == np.arange(3)).all() and not (order == np.arange(3)).any()
     np.testing.assert_array_equal(order, derangements(50, 3, seed=0))
     frame = torch.arange(4.0)  # the value of every input is its history frame index
-    inputs = {"risk_hist": frame.view(1, 4, 1, 1, 1).expand(2, 4, 2, 3, 3),
-              "ego_hist": frame.view(1, 4, 1).expand(2, 4, 6),
-              "actors": frame.view(1, 1, 4, 1).expand(2, 5, 4, 11),
-              "actors_mask": frame.view(1, 1, 4).expand(2, 5, 4),
-              "command": torch.tensor([0, 2])}
+    inputs = {
+        "risk_hist": frame.view(1, 4, 1, 1, 1).expand(2, 4, 2, 3, 3),
+        "ego_hist": frame.view(1, 4, 1).expand(2, 4, 6),
+        "actors": frame.view(1, 1, 4, 1).expand(2, 5, 4, 11),
+        "actors_mask": frame.view(1, 1, 4).expand(2, 5, 4),
+        "command": torch.tensor([0, 2]),
+    }
     perm = torch.tensor([[1, 2, 0], [2, 0, 1]])
     out = permute_history(inputs, perm)
     for b in range(2):
@@ -195,7 +279,9 @@ def test_history_shuffle_keeps_the_current_frame_and_moves_all_inputs_alike():
 def test_repeated_candidates_are_shifted_copies():
     cands = torch.randn(1, 12, 6, 3)
     out = repeat_candidates(cands, 24)
-    assert torch.equal(out[:, :12], cands) and torch.equal(repeat_candidates(cands, 6), cands[:, :6])
+    assert torch.equal(out[:, :12], cands) and torch.equal(
+        repeat_candidates(cands, 6), cands[:, :6]
+    )
     assert torch.allclose(out[:, 12:, :, 0], cands[..., 0] + JITTER_M)
     assert torch.equal(out[:, 12:, :, 1:], cands[..., 1:])
 
@@ -209,8 +295,17 @@ def test_report_files_and_tables(toy_cache, full):
     main_row = f"| full | normal | {m['params'] / 1e6:.3f} | {m['fps']:.1f} | {m['L2']['1s']:.3f} |"
     assert main_row in md
     assert c["hash12"] in md and c["codebook"]["hash"][:12] in md and "stage none, step 0" in md
-    for row in ("| oracle |", "| bcs | no | no | - |", "| zero |", "| shuffle | n/a |", "| csr | yes | no | - |",
-                "| no_transport | yes | yes | no |", "| full | yes | yes | yes |", "| chronological |", "| 24 |"):
+    for row in (
+        "| oracle |",
+        "| bcs | no | no | - |",
+        "| zero |",
+        "| shuffle | n/a |",
+        "| csr | yes | no | - |",
+        "| no_transport | yes | yes | no |",
+        "| full | yes | yes | yes |",
+        "| chronological |",
+        "| 24 |",
+    ):
         assert row in md
     # the toy val split has one scene of 20 of its 24 samples: no cross-scene shuffle, said so
     assert "unavailable" in report["risk_features"][2] and "one holds 20" in md
@@ -222,7 +317,9 @@ def test_report_files_and_tables(toy_cache, full):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
     assert "Table III: does each stage help?" in format_report(report)
     full_row = next(r for r in report["variants"] if r["variant"] == "full")
-    assert report["pri"]["replaced"] == full_row["replaced"] > 0  # the diagnostics agree with the selections
+    assert (
+        report["pri"]["replaced"] == full_row["replaced"] > 0
+    )  # the diagnostics agree with the selections
     assert report["pri"]["n_samples"] == report["cache"]["n_split_samples"]
     assert "| trigger fires |" in md
 
@@ -237,7 +334,9 @@ def test_cli_eval(toy_cache, ckpt, capsys):
     lines = text.splitlines()
     row = lines[lines.index("Table I: planning (main row)") + 2].split()
     assert row[:2] == ["full", "normal"]
-    assert row[4:12] == [f"{report['main'][m][h]:.3f}" for m in ("L2", "CR") for h in ("1s", "2s", "3s", "avg")]
+    assert row[4:12] == [
+        f"{report['main'][m][h]:.3f}" for m in ("L2", "CR") for h in ("1s", "2s", "3s", "avg")
+    ]
     assert "Table II" not in text
     assert main(["eval", "--cache", toy_cache, "--ckpt", ckpt + ".missing", "--no-ablations"]) == 1
     assert "no such checkpoint" in capsys.readouterr().err
@@ -247,7 +346,9 @@ def test_cross_scene_donors_are_a_seeded_permutation_across_scenes():
     scenes = np.array(["a"] * 5 + ["b"] * 3 + ["c"] * 4 + ["d"] * 1 + ["e"] * 5)
     for seed in range(20):
         donors = cross_scene_donors(scenes, seed)
-        assert sorted(donors.tolist()) == list(range(len(scenes)))  # a permutation: every sample donates once
+        assert sorted(donors.tolist()) == list(
+            range(len(scenes))
+        )  # a permutation: every sample donates once
         assert (scenes[donors] != scenes).all()  # never a sample of its own scene
         np.testing.assert_array_equal(donors, cross_scene_donors(scenes, seed))
     assert len({tuple(cross_scene_donors(scenes, s)) for s in range(20)}) > 10  # the seed matters
@@ -259,27 +360,61 @@ def test_cross_scene_donors_are_a_seeded_permutation_across_scenes():
 
 def test_shuffled_features_come_from_the_donor_positions(toy_cache, ckpt):
     model, _ = load_model(ckpt)
-    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split=None)  # 84 samples in 5 scenes: shuffle-able
+    ds = RiskCacheDataset(
+        toy_cache, EVAL_FIELDS, split=None
+    )  # 84 samples in 5 scenes: shuffle-able
     normal = run_inference(model, ds, 8, "cpu")
     own = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=np.arange(len(ds)))
-    for field in ("selected", "anchor", "bcs_choice", "pred_last", "anchor_increase"):  # each batch got its own rows
+    for field in (
+        "selected",
+        "anchor",
+        "bcs_choice",
+        "pred_last",
+        "anchor_increase",
+    ):  # each batch got its own rows
         np.testing.assert_array_equal(getattr(own, field), getattr(normal, field), err_msg=field)
     donors = cross_scene_donors(RiskCache(toy_cache).columns["scene"][ds.rows], 0)
     shuffled = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=donors)
     assert not np.array_equal(shuffled.pred_last, normal.pred_last)
-    np.testing.assert_array_equal(shuffled.candidates, normal.candidates)  # the candidates stay the sample's own
+    np.testing.assert_array_equal(
+        shuffled.candidates, normal.candidates
+    )  # the candidates stay the sample's own
 
 
 def test_written_predictions_rescore_to_the_report_rows(toy_cache, full, capsys):
     from riskprep.cli import main as riskprep_main
 
     report, out = full
-    rows = {"bcs": report["references"]["bcs"], "oracle": report["references"]["oracle"],
-            **{r["variant"]: r for r in report["variants"]},
-            **{f"full_{r['risk_features']}": r for r in report["risk_features"][1:] if "unavailable" not in r}}
+    rows = {
+        "bcs": report["references"]["bcs"],
+        "oracle": report["references"]["oracle"],
+        **{r["variant"]: r for r in report["variants"]},
+        **{
+            f"full_{r['risk_features']}": r
+            for r in report["risk_features"][1:]
+            if "unavailable" not in r
+        },
+    }
     assert sorted(report["predictions"]["files"]) == sorted(f"{name}.parquet" for name in rows)
     for name, row in rows.items():
-        assert riskprep_main(["eval-plan", "--cache", toy_cache, "--pred", str(out / "preds" / f"{name}.parquet"),
-                              "--protocol", "vad", "--json"]) == 0
+        assert (
+            riskprep_main(
+                [
+                    "eval-plan",
+                    "--cache",
+                    toy_cache,
+                    "--pred",
+                    str(out / "preds" / f"{name}.parquet"),
+                    "--protocol",
+                    "vad",
+                    "--json",
+                ]
+            )
+            == 0
+        )
         rescored = json.loads(capsys.readouterr().out)
-        assert (rescored["L2"], rescored["CR"], rescored["n_samples"]) == (row["L2"], row["CR"], row["n_samples"]), name
+        assert (rescored["L2"], rescored["CR"], rescored["n_samples"]) == (
+            row["L2"],
+            row["CR"],
+            row["n_samples"],
+        ), name

@@ -93,13 +93,18 @@ def _random_polygon(rng, cx, cy, radius, holes):
     for _ in range(holes):
         hx, hy = cx + rng.uniform(-0.2, 0.2) * radius, cy + rng.uniform(-0.2, 0.2) * radius
         a = np.linspace(0, 2 * np.pi, 7)[:-1]
-        interiors.append(np.stack([hx + 0.15 * radius * np.cos(a), hy + 0.15 * radius * np.sin(a)], 1))
+        interiors.append(
+            np.stack([hx + 0.15 * radius * np.cos(a), hy + 0.15 * radius * np.sin(a)], 1)
+        )
     return shapely.Polygon(shell, interiors[:1])
 
 
 def test_fill_polygons_matches_shapely_cell_centres():
     rng = np.random.default_rng(1)
-    polys = [_random_polygon(rng, *rng.uniform(-30, 40, 2), rng.uniform(3, 25), holes=i % 2) for i in range(25)]
+    polys = [
+        _random_polygon(rng, *rng.uniform(-30, 40, 2), rng.uniform(3, 25), holes=i % 2)
+        for i in range(25)
+    ]
     xy, rings, starts = _pack(polys)
     out = np.zeros((GRID.height, GRID.width), np.uint8)
     fill_polygons(out, xy, rings, starts, 1, *GRID.params[:3])
@@ -128,7 +133,7 @@ def test_overlapping_polygons_are_a_union_not_xor():
 def _segments(xy, rings, closed):
     segs = []
     for r in range(len(rings) - 1):
-        pts = xy[rings[r]:rings[r + 1]]
+        pts = xy[rings[r] : rings[r + 1]]
         if closed:
             pts = np.vstack([pts, pts[:1]])
         segs += [(pts[k], pts[k + 1]) for k in range(len(pts) - 1)]
@@ -161,7 +166,9 @@ def test_polyline_distance_matches_numpy(closed):
     x, y = _centers()
     d = shapely.distance(line, shapely.points(x, y))
     one = np.full(dist.shape, np.inf)
-    polyline_distance(one, xy[8:20].copy(), np.array([0, 12], np.int64), False, 3.0, *GRID.params[:3])
+    polyline_distance(
+        one, xy[8:20].copy(), np.array([0, 12], np.int64), False, 3.0, *GRID.params[:3]
+    )
     np.testing.assert_allclose(np.where(d < 3.0, d, np.inf), one, atol=1e-9)
 
 
@@ -177,7 +184,7 @@ def test_accumulate_tubes_matches_numpy():
     ref = np.zeros_like(out)
     for n in range(len(seg)):
         d = _distance_reference([(seg[n, :2], seg[n, 2:])], 3.6)
-        ref += np.where(np.isfinite(d), peak[n] * np.exp(-d**2 / (2 * 1.2**2)), 0.0)
+        ref += np.where(np.isfinite(d), peak[n] * np.exp(-(d**2) / (2 * 1.2**2)), 0.0)
     np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
 
 
@@ -189,11 +196,17 @@ def test_accumulate_motion_matches_numpy():
     n = 40
     cx, cy, yaw = rng.uniform(-35, 35, n), rng.uniform(-28, 44, n), rng.uniform(-np.pi, np.pi, n)
     sx, sy = rng.uniform(0.5, 8, n), rng.uniform(0.3, 2.5, n)
-    amp, direction, offroad = rng.uniform(0.5, 1, n), rng.uniform(-0.6, 0.6, n), rng.uniform(0, 1, n)
+    amp, direction, offroad = (
+        rng.uniform(0.5, 1, n),
+        rng.uniform(-0.6, 0.6, n),
+        rng.uniform(0, 1, n),
+    )
     x, y = _centers()
     drivable = (np.abs(x) < 12).astype(np.uint8)
     out = np.zeros((GRID.height, GRID.width))
-    accumulate_motion(out, cx, cy, yaw, sx, sy, amp, direction, offroad, drivable, 3.0, 1e-3, *GRID.params[:3])
+    accumulate_motion(
+        out, cx, cy, yaw, sx, sy, amp, direction, offroad, drivable, 3.0, 1e-3, *GRID.params[:3]
+    )
     ref = np.zeros_like(out)
     for k in range(n):
         dx, dy = x - cx[k], y - cy[k]
@@ -210,8 +223,21 @@ def test_accumulate_motion_matches_numpy():
 def test_motion_kernel_weights_ahead_of_a_moving_actor():
     out = np.zeros((GRID.height, GRID.width))
     one = np.ones(1)
-    accumulate_motion(out, np.zeros(1), np.full(1, 10.0), np.full(1, np.pi / 2), np.full(1, 4.0), one, one,
-                      np.full(1, 0.5), one, np.ones((128, 128), np.uint8), 3.0, 1e-3, *GRID.params[:3])
+    accumulate_motion(
+        out,
+        np.zeros(1),
+        np.full(1, 10.0),
+        np.full(1, np.pi / 2),
+        np.full(1, 4.0),
+        one,
+        one,
+        np.full(1, 0.5),
+        one,
+        np.ones((128, 128), np.uint8),
+        3.0,
+        1e-3,
+        *GRID.params[:3],
+    )
     r, c = GRID.cell_of(0.25, 10.25)
     assert out[r - 4, c] > out[r + 4, c]  # heading +y (yaw pi/2): 2 m ahead beats 2 m behind
 
@@ -247,7 +273,11 @@ def test_closest_approach_matches_reference(upper):
     pa, va = rng.uniform(-20, 20, (25, 2)), rng.normal(0, 4, (25, 2))
     va[3] = 0.0
     ra, wa = rng.uniform(0.3, 1.2, 25), rng.uniform(0.5, 1, 25)
-    pb, vb, rb, wb = (pa, va, ra, wa) if upper else (np.zeros((1, 2)), np.array([[0.0, 8.0]]), np.ones(1), np.ones(1))
+    pb, vb, rb, wb = (
+        (pa, va, ra, wa)
+        if upper
+        else (np.zeros((1, 2)), np.array([[0.0, 8.0]]), np.ones(1), np.ones(1))
+    )
     params = (3.0, 30.0, 4.0, 1.5, 1.5, 1.0)
     seg, peak = closest_approach(pa, va, ra, wa, pb, vb, rb, wb, upper, *params)
     ref_seg, ref_peak = _pairs_reference(pa, va, ra, wa, pb, vb, rb, wb, upper, params)
@@ -259,9 +289,26 @@ def test_closest_approach_matches_reference(upper):
 def test_head_on_pair_meets_in_the_middle():
     pa, va = np.array([[0.0, -10.0]]), np.array([[0.0, 5.0]])
     pb, vb = np.array([[0.0, 10.0]]), np.array([[0.0, -5.0]])
-    seg, peak = closest_approach(pa, va, np.ones(1), np.ones(1), pb, vb, np.ones(1), np.ones(1), False,
-                                 3.0, 30.0, 4.0, 1.5, 1.5, 1.0)
-    np.testing.assert_allclose(seg, [[0.0, 0.0, 0.0, 0.0]], atol=1e-12)  # t* = 2 s, both at the origin
+    seg, peak = closest_approach(
+        pa,
+        va,
+        np.ones(1),
+        np.ones(1),
+        pb,
+        vb,
+        np.ones(1),
+        np.ones(1),
+        False,
+        3.0,
+        30.0,
+        4.0,
+        1.5,
+        1.5,
+        1.0,
+    )
+    np.testing.assert_allclose(
+        seg, [[0.0, 0.0, 0.0, 0.0]], atol=1e-12
+    )  # t* = 2 s, both at the origin
     assert peak[0] == pytest.approx(math.exp(-2 / 1.5) * (1 - math.exp(-10.0)))
 
 
@@ -315,8 +362,13 @@ def test_normalize_matches_reference_and_edge_cases(case, support_only):
     if case == "one_hot" or (case == "sparse" and not support_only):
         g = np.log1p(f)  # all-cell percentiles of a 3 %-support field: p5 = p95 = 0 -> max scaling
         np.testing.assert_allclose(out, g / g.max(), atol=1e-6)
-    if case == "sparse" and support_only:  # percentile scaling over the support: 5 % clip at each end
+    if (
+        case == "sparse" and support_only
+    ):  # percentile scaling over the support: 5 % clip at each end
         support = f > 0
-        assert 0.03 < np.mean(out[support] == 1.0) < 0.07 and 0.03 < np.mean(out[support] == 0.0) < 0.07
+        assert (
+            0.03 < np.mean(out[support] == 1.0) < 0.07
+            and 0.03 < np.mean(out[support] == 0.0) < 0.07
+        )
     if case == "one_hot":
         assert out[40, 50] == 1.0 and out.sum() == 1.0

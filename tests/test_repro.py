@@ -35,7 +35,10 @@ def test_rescoring_the_gt_and_a_shifted_gt(toy_cache, tmp_path):
 
 def _seed(rng, n=50):
     names = ("bcs", "csr", "no_transport", "full", "full_zero", "full_shuffle")
-    return {k: (rng.uniform(0, 3, (n, 3)), (rng.uniform(size=(n, 3)) < 0.1).astype(float)) for k in names}
+    return {
+        k: (rng.uniform(0, 3, (n, 3)), (rng.uniform(size=(n, 3)) < 0.1).astype(float))
+        for k in names
+    }
 
 
 def test_pooled_rows_are_the_means_of_the_seed_rows():
@@ -47,10 +50,14 @@ def test_pooled_rows_are_the_means_of_the_seed_rows():
             assert row["n_samples"] == 100 and one[table][name]["n_samples"] == 50
             for metric in ("L2", "CR"):
                 for h in ("1s", "2s", "3s", "avg"):
-                    assert row[metric][h] == pytest.approx((one[table][name][metric][h] + two[table][name][metric][h]) / 2)
+                    assert row[metric][h] == pytest.approx(
+                        (one[table][name][metric][h] + two[table][name][metric][h]) / 2
+                    )
     col = seeds[0]["full"][1]
     assert one["rows"]["full"]["CR"]["3s"] == pytest.approx(100 * col[:, 2].mean())
-    assert one["risk_features"]["zero"]["L2"]["avg"] == pytest.approx(seeds[0]["full_zero"][0].mean())
+    assert one["risk_features"]["zero"]["L2"]["avg"] == pytest.approx(
+        seeds[0]["full_zero"][0].mean()
+    )
 
 
 def test_paired_bootstrap_by_hand():
@@ -62,7 +69,10 @@ def test_paired_bootstrap_by_hand():
     lo, hi = ci["3s"]["ci95"]
     assert 5 < lo < 25 < hi < 45  # binomial spread of a 1/4 share over 40 samples (sd 6.8 points)
     same = paired_bootstrap_ci(a + 0.5, a, draws=50, seed=1)  # a constant difference has no spread
-    assert same["avg"] == {"difference": pytest.approx(50.0), "ci95": [pytest.approx(50.0), pytest.approx(50.0)]}
+    assert same["avg"] == {
+        "difference": pytest.approx(50.0),
+        "ci95": [pytest.approx(50.0), pytest.approx(50.0)],
+    }
     assert paired_bootstrap_ci(a, b, draws=500, seed=1) == ci  # seeded
     # the pairing: a difference that cancels within each sample has no spread although a and b vary
     varied = np.random.default_rng(0).uniform(size=(3, 40, 4))
@@ -75,7 +85,9 @@ def test_confidence_intervals_use_the_seed_mean_of_each_sample():
     ci = confidence_intervals(seeds)
     full = np.stack([s["full"][1] for s in seeds])
     csr = np.stack([s["csr"][1] for s in seeds])
-    assert ci["full_minus_csr"]["3s"]["difference"] == pytest.approx(100 * (full - csr)[..., 2].mean())
+    assert ci["full_minus_csr"]["3s"]["difference"] == pytest.approx(
+        100 * (full - csr)[..., 2].mean()
+    )
     assert ci["full_minus_csr"]["avg"]["difference"] == pytest.approx(100 * (full - csr).mean())
     assert set(ci) == {"full_minus_csr", "full_minus_no_transport"}
 
@@ -88,15 +100,23 @@ def test_ordering_checks_follow_the_numbers():
     checks = check_orderings(per_seed, pooled)
     assert list(checks) == [name for name, _ in CHECKS]
     better = copy.deepcopy(pooled)
-    better["risk_features"]["zero"]["CR"]["avg"] = pooled["risk_features"]["normal"]["CR"]["avg"] + 1
+    better["risk_features"]["zero"]["CR"]["avg"] = (
+        pooled["risk_features"]["normal"]["CR"]["avg"] + 1
+    )
     better["rows"]["full"]["CR"]["avg"] = pooled["rows"]["no_transport"]["CR"]["avg"] - 1
     better["ci"]["full_minus_csr"]["3s"]["ci95"] = [-2.0, -0.5]
     shown = check_orderings(per_seed, better)
-    assert shown["zeroed_features_hurt"] and shown["full_beats_no_transport_avg"] and shown["full_minus_csr_3s_ci_below_0"]
+    assert (
+        shown["zeroed_features_hurt"]
+        and shown["full_beats_no_transport_avg"]
+        and shown["full_minus_csr_3s_ci_below_0"]
+    )
     worse = copy.deepcopy(better)
     worse["ci"]["full_minus_csr"]["3s"]["ci95"] = [-2.0, 0.1]
     assert not check_orderings(per_seed, worse)["full_minus_csr_3s_ci_below_0"]
-    per_seed["1"]["rows"]["full"]["CR"]["3s"] = per_seed["1"]["rows"]["csr"]["CR"]["3s"]  # a tie is no improvement
+    per_seed["1"]["rows"]["full"]["CR"]["3s"] = per_seed["1"]["rows"]["csr"]["CR"][
+        "3s"
+    ]  # a tie is no improvement
     assert not check_orderings(per_seed, better)["full_beats_csr_3s_every_seed"]
 
 

@@ -48,22 +48,42 @@ def test_round_trip_through_plain_data():
 
 def test_hash_is_sha256_of_canonical_json_and_the_content_versions():
     spec = CacheSpec()
-    payload = json.dumps({"schema_version": SCHEMA_VERSION, "spec": spec.to_dict()}, sort_keys=True,
-                         separators=(",", ":"))
+    payload = json.dumps(
+        {"schema_version": SCHEMA_VERSION, "spec": spec.to_dict()},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
     digest = hashlib.sha256(payload.encode()).hexdigest()
     assert spec_hash(spec) == digest
-    key = json.dumps({"content_version": CONTENT_VERSION, "extractor_version": EXTRACTOR_VERSION, "spec_hash": digest},
-                     sort_keys=True, separators=(",", ":"))
+    key = json.dumps(
+        {
+            "content_version": CONTENT_VERSION,
+            "extractor_version": EXTRACTOR_VERSION,
+            "spec_hash": digest,
+        },
+        sort_keys=True,
+        separators=(",", ":"),
+    )
     assert spec.hash12 == hashlib.sha256(key.encode()).hexdigest()[:12]
     assert spec.cache_dirname == f"nuscenes_drf-{spec.hash12}"
     # a content-changing code change (a bumped version) gives another cache folder
-    assert len({cache_key(digest), cache_key(digest, CONTENT_VERSION + 1), cache_key(digest, CONTENT_VERSION,
-                                                                                  EXTRACTOR_VERSION + 1)}) == 3
+    assert (
+        len(
+            {
+                cache_key(digest),
+                cache_key(digest, CONTENT_VERSION + 1),
+                cache_key(digest, CONTENT_VERSION, EXTRACTOR_VERSION + 1),
+            }
+        )
+        == 3
+    )
 
 
 def test_hash_stable_across_processes():
     code = "from riskprep.spec import load_spec; print(load_spec(%r).hash12)" % str(PAPER)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    )
     assert out.stdout.strip() == load_spec(PAPER).hash12
 
 
@@ -106,7 +126,10 @@ def test_unknown_key_names_key_and_file(tmp_path):
 
 
 def test_unknown_nested_key(tmp_path):
-    path = _write(tmp_path, "[static]\nroad_edge = { amplitude = 1.0, sigma = 1.0, truncation = 3.0, x = 1 }\n")
+    path = _write(
+        tmp_path,
+        "[static]\nroad_edge = { amplitude = 1.0, sigma = 1.0, truncation = 3.0, x = 1 }\n",
+    )
     with pytest.raises(SpecError, match=r"unknown key 'static\.road_edge\.x'"):
         load_spec(path)
 
@@ -133,7 +156,9 @@ def test_invalid_values_are_errors(tmp_path):
     with pytest.raises(SpecError, match="unknown channel 'speed'"):
         load_spec(_write(tmp_path, '[channels]\nrisk = ["static_map", "speed"]\n'))
     with pytest.raises(SpecError, match="in the order"):
-        load_spec(_write(tmp_path, '[channels]\nrisk = ["occupancy", "static_map"]\nrisk_future = []\n'))
+        load_spec(
+            _write(tmp_path, '[channels]\nrisk = ["occupancy", "static_map"]\nrisk_future = []\n')
+        )
 
 
 def test_inherit_cycle_is_an_error(tmp_path):

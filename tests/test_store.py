@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, SPECS
+from conftest import ROOT
 from conftest import build_request as _request
 from conftest import shard_digests as _digests
 
@@ -30,7 +30,9 @@ def test_round_trip_equals_direct_computation(built, toy, spec4):
     assert len(cache) == 84 and built.shards == 21 and built.built == 21
     assert cache.manifest["counts"]["per_split"] == {"train": 60, "val": 24}
     # rows run split by split: the 60 train samples first
-    assert list(cache.columns["split"][:60]) == ["train"] * 60 and cache.columns["split"][60] == "val"
+    assert (
+        list(cache.columns["split"][:60]) == ["train"] * 60 and cache.columns["split"][60] == "val"
+    )
     spec = load_spec(spec4)
     codebook = load_codebook(Path(built.cache) / "codebook.json")
     assert codebook.hash == cache.manifest["codebook"]["hash"]
@@ -43,9 +45,13 @@ def test_round_trip_equals_direct_computation(built, toy, spec4):
             np.testing.assert_array_equal(got[name], expected[name], err_msg=name)
         assert meta["command"] == cache.columns["command"][row]
     assert cache[0]["risk_hist"].dtype == np.uint8
-    np.testing.assert_array_equal(cache.read_shard(15)["ego_fut"], np.stack([cache[r]["ego_fut"] for r in range(60, 64)]))
+    np.testing.assert_array_equal(
+        cache.read_shard(15)["ego_fut"], np.stack([cache[r]["ego_fut"] for r in range(60, 64)])
+    )
     assert set(cache.select(split="val")) == set(range(60, 84))
-    assert len(cache.select(full_future=True)) == 3 * 14 + 14  # scene-straight has 14, scene-still none
+    assert (
+        len(cache.select(full_future=True)) == 3 * 14 + 14
+    )  # scene-straight has 14, scene-still none
     cache.verify()
 
 
@@ -55,7 +61,9 @@ def test_zarr_reads_the_shards_like_its_own(built):
     group = zarr.open_group(str(Path(built.cache) / "arrays.zarr"), mode="r")
     cache = RiskCache(built.cache)
     for name in ("risk_hist", "ego_fut", "flow", "command", "fut_boxes_class"):
-        np.testing.assert_array_equal(group[name][10:30], np.stack([cache[r][name] for r in range(10, 30)]))
+        np.testing.assert_array_equal(
+            group[name][10:30], np.stack([cache[r][name] for r in range(10, 30)])
+        )
     assert group["risk_hist"].shape[0] == len(cache) == 84
 
 
@@ -67,7 +75,9 @@ def test_read_rows_equals_per_sample_reads(built):
     for name, value in data.items():
         np.testing.assert_array_equal(value, np.stack([cache[int(r)][name] for r in rows]))
     fresh = RiskCache(built.cache)  # whole-shard read first: its index comes from the same bytes
-    np.testing.assert_array_equal(fresh.read_shard(2)["flow"][1], cache[2 * cache.spec.store.shard_size + 1]["flow"])
+    np.testing.assert_array_equal(
+        fresh.read_shard(2)["flow"][1], cache[2 * cache.spec.store.shard_size + 1]["flow"]
+    )
     with pytest.raises(KeyError, match="not among the opened"):
         RiskCache(built.cache, ("ego_fut",)).read_shard(0, ("flow",))
 
@@ -76,16 +86,22 @@ def test_zarr_reads_a_partial_last_shard(spec4, toy_logs_dir, tmp_path):
     import zarr
 
     spec8 = tmp_path / "tiny8.toml"
-    spec8.write_text(spec4.read_text().replace("shard_size = 4", "shard_size = 8").replace('"tiny4"', '"tiny8"'))
+    spec8.write_text(
+        spec4.read_text().replace("shard_size = 4", "shard_size = 8").replace('"tiny4"', '"tiny8"')
+    )
     summary = build_cache(_request(spec8, toy_logs_dir, tmp_path, workers=1))
     assert summary.shards == 11  # 10 x 8 + 4
     group = zarr.open_group(str(Path(summary.cache) / "arrays.zarr"), mode="r")
     cache = RiskCache(summary.cache)
     for name in ("occ", "candidates", "ego_fut_mask"):
-        np.testing.assert_array_equal(group[name][76:84], np.stack([cache[r][name] for r in range(76, 84)]))
+        np.testing.assert_array_equal(
+            group[name][76:84], np.stack([cache[r][name] for r in range(76, 84)])
+        )
 
 
-def test_rebuild_is_byte_identical_and_resume_skips_everything(built, spec4, toy_logs_dir, tmp_path):
+def test_rebuild_is_byte_identical_and_resume_skips_everything(
+    built, spec4, toy_logs_dir, tmp_path
+):
     again = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert _digests(again.cache) == _digests(built.cache)
     for name in ("index.parquet", "codebook.json"):
@@ -93,7 +109,11 @@ def test_rebuild_is_byte_identical_and_resume_skips_everything(built, spec4, toy
     a, b = (json.loads((Path(c) / "manifest.json").read_text()) for c in (again.cache, built.cache))
     assert a == b
     resumed = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
-    assert resumed.built == 0 and resumed.skipped == 21 and _digests(resumed.cache) == _digests(built.cache)
+    assert (
+        resumed.built == 0
+        and resumed.skipped == 21
+        and _digests(resumed.cache) == _digests(built.cache)
+    )
 
 
 def test_dask_backend_writes_the_same_bytes(built, spec4, toy_logs_dir, tmp_path):
@@ -120,8 +140,13 @@ build_cache(BuildRequest(spec_path=Path(sys.argv[1]), dataroot=None, version="to
 
 def test_sigkill_mid_build_then_resume_matches_a_clean_build(built, spec4, toy_logs_dir, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-c", BUILD_SCRIPT, str(spec4), str(tmp_path), str(toy_logs_dir)],
-                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BUILD_SCRIPT, str(spec4), str(tmp_path), str(toy_logs_dir)],
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     units = tmp_path / Path(built.cache).name / "units"
     deadline = time.time() + 120
     while time.time() < deadline and (not units.exists() or len(list(units.glob("*.json"))) < 4):
@@ -134,7 +159,9 @@ def test_sigkill_mid_build_then_resume_matches_a_clean_build(built, spec4, toy_l
     with pytest.raises(CacheError, match="no manifest.json"):
         RiskCache(units.parent)
     resumed = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=2))
-    assert resumed.skipped >= done - 1 and resumed.built == 21 - resumed.skipped  # a unit may die while recording
+    assert (
+        resumed.skipped >= done - 1 and resumed.built == 21 - resumed.skipped
+    )  # a unit may die while recording
     assert _digests(resumed.cache) == _digests(built.cache)
     RiskCache(resumed.cache).verify()
 
@@ -148,9 +175,13 @@ def test_truncated_or_altered_shard_is_named(built, tmp_path):
     data = victim.read_bytes()
     victim.write_bytes(data[: len(data) // 2])
     cache = RiskCache(copy)
-    with pytest.raises(CacheError, match=r"shard 3 file arrays.zarr/risk_hist/c/3/0/0/0/0 is corrupted"):
+    with pytest.raises(
+        CacheError, match=r"shard 3 file arrays.zarr/risk_hist/c/3/0/0/0/0 is corrupted"
+    ):
         cache.verify()
-    with pytest.raises(CacheError, match=r"risk_hist/c/3/0/0/0/0: shard 3 of 'risk_hist' is truncated"):
+    with pytest.raises(
+        CacheError, match=r"risk_hist/c/3/0/0/0/0: shard 3 of 'risk_hist' is truncated"
+    ):
         cache[13]
     from riskworld_model.data import RiskCacheDataset
 
@@ -186,7 +217,9 @@ def test_manifest_from_another_schema_or_spec_is_refused(built, tmp_path):
         RiskCache(copy)
 
 
-def test_a_second_builder_refuses_and_a_dead_ones_lock_is_taken_over(built, spec4, toy_logs_dir, tmp_path):
+def test_a_second_builder_refuses_and_a_dead_ones_lock_is_taken_over(
+    built, spec4, toy_logs_dir, tmp_path
+):
     import shutil
 
     shutil.copytree(built.cache, tmp_path / Path(built.cache).name)
@@ -194,12 +227,16 @@ def test_a_second_builder_refuses_and_a_dead_ones_lock_is_taken_over(built, spec
     holder = subprocess.Popen(["sleep", "60"])
     try:
         lock.write_text(json.dumps({"host": socket.gethostname(), "pid": holder.pid}))
-        with pytest.raises(CacheError, match=f"another build of this cache is running .*pid {holder.pid}"):
+        with pytest.raises(
+            CacheError, match=f"another build of this cache is running .*pid {holder.pid}"
+        ):
             build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
     finally:
         holder.kill()
         holder.wait()
-    summary = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))  # stale now: taken over
+    summary = build_cache(
+        _request(spec4, toy_logs_dir, tmp_path, workers=1)
+    )  # stale now: taken over
     assert summary.skipped == 21 and not lock.exists()
 
 
@@ -214,7 +251,9 @@ def _stream_rows(cache, ranks, workers, epoch, seed=0):
         try:
             ds = StreamingRiskDataset(cache, fields=("command",), buffer_size=8, seed=seed)
             ds.set_epoch(epoch)
-            loader = torch.utils.data.DataLoader(ds, batch_size=5, num_workers=workers, collate_fn=collate)
+            loader = torch.utils.data.DataLoader(
+                ds, batch_size=5, num_workers=workers, collate_fn=collate
+            )
             seen.append([int(r) for b in loader for r in b["row"]])
         finally:
             del os.environ["RANK"], os.environ["WORLD_SIZE"]
@@ -237,16 +276,24 @@ def test_split_filter_and_batch_dequantization(built):
 
     from riskworld_model.data import RiskCacheDataset, StreamingRiskDataset, collate
 
-    ds = RiskCacheDataset(built.cache, fields=("risk_hist", "flow", "command", "ego_fut"), split="val")
+    ds = RiskCacheDataset(
+        built.cache, fields=("risk_hist", "flow", "command", "ego_fut"), split="val"
+    )
     assert len(ds) == 24
     batch = collate([ds[i] for i in range(4)])
     assert batch["risk_hist"].dtype == torch.uint8 and batch["flow"].dtype == torch.float16
     moved = batch.to("cpu")
-    np.testing.assert_allclose(moved["risk_hist"].numpy(), batch["risk_hist"].numpy() / 255.0, rtol=1e-6)
+    np.testing.assert_allclose(
+        moved["risk_hist"].numpy(), batch["risk_hist"].numpy() / 255.0, rtol=1e-6
+    )
     assert moved["flow"].dtype == torch.float32 and moved["command"].dtype == torch.int64
-    assert torch.equal(moved["flow"], batch["flow"].float()) and torch.equal(moved["command"], batch["command"].long())
+    assert torch.equal(moved["flow"], batch["flow"].float()) and torch.equal(
+        moved["command"], batch["command"].long()
+    )
     assert moved["ego_fut"].dtype == torch.float64
-    fast = ds.__getitems__([0, 3, 5])  # the DataLoader's batched path decodes straight into the batch
+    fast = ds.__getitems__(
+        [0, 3, 5]
+    )  # the DataLoader's batched path decodes straight into the batch
     slow = collate([ds[0], ds[3], ds[5]])
     assert set(fast.data) == set(slow.data) and collate(fast) is fast
     for name in slow.data:
@@ -266,4 +313,6 @@ def test_quantization_rounds_half_up_and_clips():
     np.testing.assert_array_equal(quantize(x, "uint8", 1 / 255), [0, 0, 1, 1, 2, 255, 255, 255])
     rng = np.random.default_rng(0).random((3, 7, 9)).astype(np.float32)
     assert np.abs(quantize(rng, "uint8", 1 / 255) / 255.0 - rng).max() <= 0.5 / 255 + 1e-7
-    np.testing.assert_array_equal(quantize(np.array([1.7, -2.2]), "float16", None), np.array([1.7, -2.2], np.float16))
+    np.testing.assert_array_equal(
+        quantize(np.array([1.7, -2.2]), "float16", None), np.array([1.7, -2.2], np.float16)
+    )

@@ -9,15 +9,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from shapely.geometry import Point, Polygon
 from shapely.ops import unary_union
 
 from riskprep.synthetic import SynthConfig, write_dataroot
-from riskprep.synthetic.config import LOCATIONS
+from riskprep.synthetic.config import LOCATIONS, SIM_DT
 from riskprep.synthetic.dataroot import generate
-from riskprep.synthetic.config import SIM_DT
-from riskprep.synthetic.scenario import EGO_CENTRE_AHEAD, EGO_SIZE, plan_index, scene_plans, simulate_scene
+from riskprep.synthetic.scenario import (
+    EGO_CENTRE_AHEAD,
+    EGO_SIZE,
+    plan_index,
+    scene_plans,
+    simulate_scene,
+)
 from riskprep.synthetic.tables import split_scene_names
 from riskprep.synthetic.town import build_town
 from riskprep.synthetic.traffic import MAX_DECEL
@@ -54,7 +58,9 @@ def _ego_poses(nusc, scene) -> tuple[np.ndarray, np.ndarray]:
     tok = scene["first_sample_token"]
     while tok:
         sample = nusc.get("sample", tok)
-        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        pose = nusc.get(
+            "ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"]
+        )
         poses.append([*pose["translation"][:2], _yaw(pose["rotation"])])
         ts.append(sample["timestamp"] * 1e-6)
         tok = sample["next"]
@@ -63,14 +69,24 @@ def _ego_poses(nusc, scene) -> tuple[np.ndarray, np.ndarray]:
 
 def _box(x: float, y: float, yaw: float, length: float, width: float) -> Polygon:
     c, s = math.cos(yaw), math.sin(yaw)
-    pts = [(x + c * u - s * v, y + s * u + c * v) for u, v in
-           ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))]
+    pts = [
+        (x + c * u - s * v, y + s * u + c * v)
+        for u, v in (
+            (length / 2, width / 2),
+            (-length / 2, width / 2),
+            (-length / 2, -width / 2),
+            (length / 2, -width / 2),
+        )
+    ]
     return Polygon(pts)
 
 
 def _tree(paths: list[Path]) -> dict[str, str]:
-    return {str(p.relative_to(paths[0])): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(paths[0].rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(paths[0])): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(paths[0].rglob("*"))
+        if p.is_file()
+    }
 
 
 # --------------------------------------------------------------------------- tables
@@ -93,7 +109,11 @@ def test_devkit_loads_the_tables(synth, nusc):
         starts.append(ts[0])
     assert len(set(starts)) == len(starts)
     for sd in nusc.sample_data:
-        assert sd["is_key_frame"] and sd["filename"].startswith("samples/LIDAR_TOP/") and sd["channel"] == "LIDAR_TOP"
+        assert (
+            sd["is_key_frame"]
+            and sd["filename"].startswith("samples/LIDAR_TOP/")
+            and sd["channel"] == "LIDAR_TOP"
+        )
         assert nusc.get("ego_pose", sd["ego_pose_token"])["translation"][2] == 0.0
     assert len({sd["ego_pose_token"] for sd in nusc.sample_data}) == len(nusc.sample_data)
     yaws = []
@@ -113,13 +133,19 @@ def test_scene_names_split_into_train_and_val(synth, nusc, tmp_path):
 
     splits = create_splits_scenes()
     names = [s["name"] for s in nusc.scene]
-    assert sum(n in splits["train"] for n in names) == 6 and sum(n in splits["val"] for n in names) == 2
+    assert (
+        sum(n in splits["train"] for n in names) == 6
+        and sum(n in splits["val"] for n in names) == 2
+    )
     assert synth[1]["splits"] == {"train": 6, "val": 2}
     mini = SynthConfig(scenes=3, version="v1.0-mini", density=0.1, seed=3)
     write_dataroot(tmp_path, mini)
     scenes = json.loads((tmp_path / "v1.0-mini" / "scene.json").read_text())
     names = [s["name"] for s in scenes]
-    assert sum(n in splits["mini_train"] for n in names) == 2 and sum(n in splits["mini_val"] for n in names) == 1
+    assert (
+        sum(n in splits["mini_train"] for n in names) == 2
+        and sum(n in splits["mini_val"] for n in names) == 1
+    )
     with pytest.raises(ValueError):
         SynthConfig(scenes=11, version="v1.0-mini")
 
@@ -138,7 +164,10 @@ def test_annotation_chains(nusc):
     per_scene = {}
     for inst in nusc.instance:
         if inst["nbr_annotations"] == 1:
-            sample = nusc.get("sample", nusc.get("sample_annotation", inst["first_annotation_token"])["sample_token"])
+            sample = nusc.get(
+                "sample",
+                nusc.get("sample_annotation", inst["first_annotation_token"])["sample_token"],
+            )
             per_scene[sample["scene_token"]] = True
     assert len(per_scene) == DEFAULT.scenes
 
@@ -153,7 +182,9 @@ def test_annotation_fields_are_plausible(nusc):
     dist = []
     for a in anns:
         sample = nusc.get("sample", a["sample_token"])
-        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        pose = nusc.get(
+            "ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"]
+        )
         dist.append(math.dist(a["translation"][:2], pose["translation"][:2]))
     dist = np.array(dist)
     assert dist.max() < DEFAULT.annotation_range_m + 3.0
@@ -162,8 +193,18 @@ def test_annotation_fields_are_plausible(nusc):
     assert {a["visibility_token"] for a in anns} == {"1", "2", "3", "4"}
     names = {a["name"] for a in nusc.attribute}
     used = {nusc.get("attribute", t)["name"] for a in anns for t in a["attribute_tokens"]}
-    assert {"vehicle.moving", "vehicle.parked", "vehicle.stopped", "pedestrian.moving", "pedestrian.standing",
-            "cycle.with_rider"} <= used <= names
+    assert (
+        {
+            "vehicle.moving",
+            "vehicle.parked",
+            "vehicle.stopped",
+            "pedestrian.moving",
+            "pedestrian.standing",
+            "cycle.with_rider",
+        }
+        <= used
+        <= names
+    )
     for a in anns:
         cat = a["category_name"]
         attrs = {nusc.get("attribute", t)["name"].split(".")[0] for t in a["attribute_tokens"]}
@@ -190,8 +231,12 @@ def test_box_velocity_nan_and_matches_simulation(nusc):
         if not (a["prev"] and a["next"]):
             continue
         t = nusc.get("sample", a["sample_token"])["timestamp"]
-        tp = nusc.get("sample", nusc.get("sample_annotation", a["prev"])["sample_token"])["timestamp"]
-        tn = nusc.get("sample", nusc.get("sample_annotation", a["next"])["sample_token"])["timestamp"]
+        tp = nusc.get("sample", nusc.get("sample_annotation", a["prev"])["sample_token"])[
+            "timestamp"
+        ]
+        tn = nusc.get("sample", nusc.get("sample_annotation", a["next"])["sample_token"])[
+            "timestamp"
+        ]
         if tn - tp > 3.0e6:
             assert np.all(np.isnan(v))
             gaps += 1
@@ -207,8 +252,20 @@ def test_box_velocity_nan_and_matches_simulation(nusc):
 
 
 def test_map_layers(synth, nmap):
-    for layer in ("drivable_area", "road_segment", "road_block", "lane", "lane_connector", "ped_crossing", "walkway",
-                  "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light"):
+    for layer in (
+        "drivable_area",
+        "road_segment",
+        "road_block",
+        "lane",
+        "lane_connector",
+        "ped_crossing",
+        "walkway",
+        "stop_line",
+        "carpark_area",
+        "road_divider",
+        "lane_divider",
+        "traffic_light",
+    ):
         assert len(getattr(nmap, layer)) > 0, layer
     inter = [r["is_intersection"] for r in nmap.road_segment]
     assert any(inter) and not all(inter)
@@ -221,20 +278,30 @@ def test_map_layers(synth, nmap):
             nmap.get("traffic_light", t)
     for rec in nmap.lane + nmap.lane_connector:
         assert rec["token"] in nmap.arcline_path_3 and rec["token"] in nmap.connectivity
-    holes = sum(len(nmap.get("polygon", p)["holes"]) for r in nmap.drivable_area for p in r["polygon_tokens"])
+    holes = sum(
+        len(nmap.get("polygon", p)["holes"])
+        for r in nmap.drivable_area
+        for p in r["polygon_tokens"]
+    )
     assert holes >= 1
     div = nmap.extract_line(nmap.road_divider[0]["line_token"])
     assert div.length > 50 and div.is_simple
     assert nmap.extract_polygon(nmap.lane[0]["polygon_token"]).is_valid
     x, y = np.array(div.coords).mean(axis=0)
-    recs = nmap.get_records_in_patch((x - 60, y - 60, x + 60, y + 60), nmap.non_geometric_layers, mode="intersect")
-    assert all(recs[k] for k in ("lane", "road_divider", "lane_divider", "walkway", "drivable_area"))
+    recs = nmap.get_records_in_patch(
+        (x - 60, y - 60, x + 60, y + 60), nmap.non_geometric_layers, mode="intersect"
+    )
+    assert all(
+        recs[k] for k in ("lane", "road_divider", "lane_divider", "walkway", "drivable_area")
+    )
     lane = nmap.get_closest_lane(x, y - 2.0)
     assert lane and nmap.get_outgoing_lane_ids(lane)
     assert any(nmap.get_next_roads(x, y - 2.0).values())
     assert len(nmap.discretize_centerlines(1.0)) == len(nmap.lane) + len(nmap.lane_connector)
     carparks = [nmap.extract_polygon(a["polygon_token"]) for a in nmap.carpark_area]
-    assert carparks and all(p.is_valid and p.area > 100.0 for p in carparks)  # two 5.5 m slot rows and an aisle
+    assert carparks and all(
+        p.is_valid and p.area > 100.0 for p in carparks
+    )  # two 5.5 m slot rows and an aisle
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     for loc in LOCATIONS:
@@ -243,8 +310,13 @@ def test_map_layers(synth, nmap):
 
 
 def test_two_lanes_each_way(nmap):
-    lanes = [(nmap.extract_polygon(r["polygon_token"]), nmap.arcline_path_3[r["token"]][0]["start_pose"][2])
-             for r in nmap.lane]
+    lanes = [
+        (
+            nmap.extract_polygon(r["polygon_token"]),
+            nmap.arcline_path_3[r["token"]][0]["start_pose"][2],
+        )
+        for r in nmap.lane
+    ]
     for rec in nmap.road_divider:
         line = nmap.extract_line(rec["line_token"])
         (x0, y0), (x1, y1) = line.coords[0], line.coords[-1]
@@ -264,12 +336,21 @@ def test_two_lanes_each_way(nmap):
 
 
 def test_ego_stays_on_drivable_area(nusc, nmap):
-    drivable = unary_union([nmap.extract_polygon(p) for r in nmap.drivable_area for p in r["polygon_tokens"]])
+    drivable = unary_union(
+        [nmap.extract_polygon(p) for r in nmap.drivable_area for p in r["polygon_tokens"]]
+    )
     for scene in nusc.scene:
         poses, _ = _ego_poses(nusc, scene)
         for x, y, yaw in poses:
-            assert drivable.contains(_box(x + EGO_CENTRE_AHEAD * math.cos(yaw), y + EGO_CENTRE_AHEAD * math.sin(yaw),
-                                          yaw, EGO_SIZE[1], EGO_SIZE[0]))
+            assert drivable.contains(
+                _box(
+                    x + EGO_CENTRE_AHEAD * math.cos(yaw),
+                    y + EGO_CENTRE_AHEAD * math.sin(yaw),
+                    yaw,
+                    EGO_SIZE[1],
+                    EGO_SIZE[0],
+                )
+            )
         x, y, yaw = poses[len(poses) // 2]
         mask = nmap.get_map_mask((x, y, 40, 40), math.degrees(yaw), ["drivable_area"], (80, 80))[0]
         assert mask[38:42, 38:42].all()
@@ -296,11 +377,18 @@ def test_ego_turns_and_stops(nusc):
 
 def test_no_ego_actor_overlap(nusc):
     for sample in nusc.sample:
-        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        pose = nusc.get(
+            "ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"]
+        )
         x, y, _ = pose["translation"]
         yaw = _yaw(pose["rotation"])
-        ego = _box(x + EGO_CENTRE_AHEAD * math.cos(yaw), y + EGO_CENTRE_AHEAD * math.sin(yaw), yaw, EGO_SIZE[1],
-                   EGO_SIZE[0])
+        ego = _box(
+            x + EGO_CENTRE_AHEAD * math.cos(yaw),
+            y + EGO_CENTRE_AHEAD * math.sin(yaw),
+            yaw,
+            EGO_SIZE[1],
+            EGO_SIZE[0],
+        )
         for tok in sample["anns"]:
             a = nusc.get("sample_annotation", tok)
             w, length, _ = a["size"]
@@ -324,12 +412,27 @@ def test_box_overlap_matches_shapely():
 def test_each_split_spreads_over_the_plans(nusc):
     # 6 train scenes take plans 0, 1, 2, 4, 5, 6 (j * 8 // 6); 2 val scenes plans 0 and 4
     assert [plan_index(0, j, 6) for j in range(6)] == [0, 1, 2, 4, 5, 6]
-    assert [plan_index(0, j, 12) for j in range(12)] == [0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3]  # cycles from 8 on
+    assert [plan_index(0, j, 12) for j in range(12)] == [
+        0,
+        1,
+        2,
+        3,
+        4,
+        5,
+        6,
+        7,
+        0,
+        1,
+        2,
+        3,
+    ]  # cycles from 8 on
     assert plan_index(3, 1, 2) == 7
     from nuscenes.utils.splits import create_splits_scenes
 
     val = set(create_splits_scenes()["val"])
-    val_plans = [s["description"].split("(")[1].split(")")[0] for s in nusc.scene if s["name"] in val]
+    val_plans = [
+        s["description"].split("(")[1].split(")")[0] for s in nusc.scene if s["name"] in val
+    ]
     assert val_plans == ["left on green", "jaywalker ahead"]
 
 
@@ -349,7 +452,11 @@ def test_risk_summary(synth):
     summary = synth[1]
     assert summary["cut_ins"] > 0 and summary["crossing_pedestrians"] > 0
     assert summary["dropped_overlapping_actors"] == 0
-    assert summary["ego"]["left_turns"] >= 1 and summary["ego"]["right_turns"] >= 1 and summary["ego"]["stops"] >= 1
+    assert (
+        summary["ego"]["left_turns"] >= 1
+        and summary["ego"]["right_turns"] >= 1
+        and summary["ego"]["stops"] >= 1
+    )
 
 
 def test_density_one_is_nuscenes_like(tmp_path):

@@ -35,7 +35,9 @@ def _model(cache) -> RiskWorld:
     return RiskWorld(RiskWorldConfig.from_spec(RiskCache(cache).spec, "tiny"))
 
 
-@pytest.mark.parametrize("stage", [*STAGES.values(), PRI_BCE_EVOLUTION], ids=[*STAGES, "evolution_pri_bce"])
+@pytest.mark.parametrize(
+    "stage", [*STAGES.values(), PRI_BCE_EVOLUTION], ids=[*STAGES, "evolution_pri_bce"]
+)
 def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache):
     model = _model(toy_cache)
     model.set_trainable(stage.trains)
@@ -53,14 +55,18 @@ def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache)
     assert losses[-1] < losses[0], losses
     changed = {n for n, p in model.named_parameters() if not torch.equal(p.detach(), before[n])}
     listed = {n for n, _ in model.named_parameters() if n.startswith(stage.trains)}
-    assert listed and changed == listed  # no frozen parameter moved, no listed one was left without a gradient
+    assert (
+        listed and changed == listed
+    )  # no frozen parameter moved, no listed one was left without a gradient
 
 
 def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
     model = _model(toy_cache)
     batch = _fixed_batch(toy_cache, STAGES["scorer"])
     named = list(model.named_parameters())
-    grads = torch.autograd.grad(model(batch)["csr_logits"].sum(), [p for _, p in named], allow_unused=True)
+    grads = torch.autograd.grad(
+        model(batch)["csr_logits"].sum(), [p for _, p in named], allow_unused=True
+    )
     reads = {n for (n, _), g in zip(named, grads) if g is not None and g.abs().sum() > 0}
     assert any(n.startswith("current.") for n in reads)  # CSR reads the predicted O_0
     order = list(STAGES)
@@ -68,11 +74,19 @@ def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
         table = stage_table(pri_bce)
         up_to = tuple(p for s in order[: order.index("scorer") + 1] for p in table[s].trains)
         assert all(n.startswith(up_to) for n in reads)
-        for later in order[order.index("scorer") + 1:]:
+        for later in order[order.index("scorer") + 1 :]:
             assert not [n for n in reads if n.startswith(table[later].trains)], later
     # the same, end to end through train(): CSR's parameters after the scorer stage are those of model.pt
-    common = dict(cache=toy_cache, out=str(tmp_path / "run"), steps=1, batch=4, workers=0, progress=False,
-                  resume=True, pri_bce=True)
+    common = dict(
+        cache=toy_cache,
+        out=str(tmp_path / "run"),
+        steps=1,
+        batch=4,
+        workers=0,
+        progress=False,
+        resume=True,
+        pri_bce=True,
+    )
     for stage in order[: order.index("scorer") + 1]:
         train(TrainConfig(stage=stage, **common))
     scored = read_checkpoint(tmp_path / "run" / "model.pt")["model"]
@@ -80,7 +94,9 @@ def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
     final = read_checkpoint(tmp_path / "run" / "model.pt")
     assert final["done"] == {s: 1 for s in order}
     assert all(torch.equal(final["model"][n], scored[n]) for n in reads)
-    assert not all(torch.equal(final["model"][n], scored[n]) for n in final["model"])  # later stages did train
+    assert not all(
+        torch.equal(final["model"][n], scored[n]) for n in final["model"]
+    )  # later stages did train
 
 
 def test_batches_do_not_depend_on_ranks_or_interruptions():
@@ -94,12 +110,15 @@ def test_batches_do_not_depend_on_ranks_or_interruptions():
     drawn = np.concatenate(list(StepBatches(pool, 16, 0, 3, 0, 200, 0, 1, weights)))
     assert 0.45 < np.mean(drawn < 5) < 0.55  # event-balanced: half of the batch in expectation
     odd = np.arange(1, 50, 2)  # a pool draws from its members only, by the same generator
-    assert list(StepBatches(odd, 8, 3, 1, 0, 6, 0, 1))[2] == [int(odd[i]) for i in
-                                                             np.random.default_rng([3, 1, 2]).choice(25, 8, replace=False)]
+    assert list(StepBatches(odd, 8, 3, 1, 0, 6, 0, 1))[2] == [
+        int(odd[i]) for i in np.random.default_rng([3, 1, 2]).choice(25, 8, replace=False)
+    ]
 
 
 def test_holdout_scenes_every_kth_in_order_of_appearance():
-    scenes = np.array(["s3", "s3", "s1", "s1", "s1", "s7", "s2", "s2", "s9"])  # appearance: s3 s1 s7 s2 s9
+    scenes = np.array(
+        ["s3", "s3", "s1", "s1", "s1", "s7", "s2", "s2", "s9"]
+    )  # appearance: s3 s1 s7 s2 s9
     np.testing.assert_array_equal(holdout_scenes(scenes, 2), [1, 1, 0, 0, 0, 1, 0, 0, 1])
     np.testing.assert_array_equal(holdout_scenes(scenes, 3), [1, 1, 0, 0, 0, 0, 1, 1, 0])
     assert not holdout_scenes(scenes, 0).any()
@@ -119,8 +138,17 @@ def test_with_a_holdout_only_calibration_sees_the_held_out_scenes(toy_cache, tmp
         return original(dataset, batch_sampler=batch_sampler, **kwargs)
 
     monkeypatch.setattr(train_module, "DataLoader", recording)
-    train(TrainConfig(cache=toy_cache, out=str(tmp_path / "run"), steps=1, batch=4, workers=0, progress=False,
-                      holdout_every=3))  # train scenes in order: train-0 (held out), train-1, train-2
+    train(
+        TrainConfig(
+            cache=toy_cache,
+            out=str(tmp_path / "run"),
+            steps=1,
+            batch=4,
+            workers=0,
+            progress=False,
+            holdout_every=3,
+        )
+    )  # train scenes in order: train-0 (held out), train-1, train-2
     seen = dict(zip(STAGES, calls, strict=True))
     assert seen["calibration"] == {"scene-train-0"}
     for stage in ("expert", "scorer", "evolution"):
@@ -144,9 +172,15 @@ def test_resume_continues_the_same_run(toy_cache, tmp_path):
     assert [l["step"] for l in lines] == [1, 2, 3, 4] and all(l["stage"] == "scorer" for l in lines)
     model, meta = load_model(tmp_path / "whole" / "model.pt")
     assert meta["done"] == {"scorer": 4} and not model.training
-    cache = RiskCache(toy_cache)  # the checkpoint names the cache it trained on, content version included
-    assert meta["cache"] == {"manifest_hash12": cache.manifest["hash12"], "codebook": cache.manifest["codebook"]["hash"],
-                             "content_version": CONTENT_VERSION, "extractor_version": EXTRACTOR_VERSION}
+    cache = RiskCache(
+        toy_cache
+    )  # the checkpoint names the cache it trained on, content version included
+    assert meta["cache"] == {
+        "manifest_hash12": cache.manifest["hash12"],
+        "codebook": cache.manifest["codebook"]["hash"],
+        "content_version": CONTENT_VERSION,
+        "extractor_version": EXTRACTOR_VERSION,
+    }
     again = train(TrainConfig(out=str(tmp_path / "split"), steps=4, resume=True, **common))
     assert again["stages"] == {}  # nothing left to do
 
@@ -156,9 +190,33 @@ def test_ddp_two_cpu_processes_on_gloo(toy_cache, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(port), "-m", "riskworld_model.cli", "train", "--cache", toy_cache, "--stage", "scorer",
-           "--steps", "3", "--batch", "4", "--workers", "0", "--out", str(tmp_path / "ddp"), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(port),
+        "-m",
+        "riskworld_model.cli",
+        "train",
+        "--cache",
+        toy_cache,
+        "--stage",
+        "scorer",
+        "--steps",
+        "3",
+        "--batch",
+        "4",
+        "--workers",
+        "0",
+        "--out",
+        str(tmp_path / "ddp"),
+        "--no-progress",
+    ]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr[-2000:]
     summaries = [json.loads(l) for l in out.stdout.splitlines() if l.startswith("{")]

@@ -16,11 +16,17 @@ ODD = Grid(-5.0, 5.0, -4.0, 8.0, 8, 20)  # non-square cells: 0.5 m across, 1.5 m
 
 def test_metres_to_normalized_hand_values():
     pts = torch.tensor([[-32.0, 40.0], [32.0, -24.0], [0.0, 8.0], [-31.75, 39.75], [16.0, 24.0]])
-    expected = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [-1 + 1 / 128, -1 + 1 / 128], [0.5, -0.5]])
+    expected = torch.tensor(
+        [[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [-1 + 1 / 128, -1 + 1 / 128], [0.5, -0.5]]
+    )
     torch.testing.assert_close(RISK.normalize(pts), expected, rtol=0, atol=1e-7)
     # a displacement of one cell: +x is +1/64 in u, +y (forward) is -1/64 in v (rows run rearward)
-    torch.testing.assert_close(RISK.normalize_displacement(torch.tensor([0.5, 0.5])), torch.tensor([1 / 64, -1 / 64]))
-    torch.testing.assert_close(ODD.normalize_displacement(torch.tensor([0.5, 1.5])), torch.tensor([0.1, -0.25]))
+    torch.testing.assert_close(
+        RISK.normalize_displacement(torch.tensor([0.5, 0.5])), torch.tensor([1 / 64, -1 / 64])
+    )
+    torch.testing.assert_close(
+        ODD.normalize_displacement(torch.tensor([0.5, 1.5])), torch.tensor([0.1, -0.25])
+    )
 
 
 def test_normalized_centres_are_the_metric_centres():
@@ -55,7 +61,9 @@ def _flow(grid: Grid, dx: float, dy: float) -> torch.Tensor:
 def test_one_cell_flow_moves_content_one_cell(grid, cells_x, cells_y, di, dj):
     """F = (res_x, 0) moves content one column right (+x); F = (0, res_y) one row up (forward, +y)."""
     i, j = 4, 7
-    out = backward_warp(_impulse(grid, i, j), _flow(grid, cells_x * grid.res_x, cells_y * grid.res_y), grid)
+    out = backward_warp(
+        _impulse(grid, i, j), _flow(grid, cells_x * grid.res_x, cells_y * grid.res_y), grid
+    )
     torch.testing.assert_close(out, _impulse(grid, i + di, j + dj), rtol=0, atol=1e-5)
 
 
@@ -65,38 +73,60 @@ def test_warp_samples_at_x_minus_flow():
     dx, dy = 0.3, -0.9
     out = backward_warp(centres, _flow(ODD, dx, dy), ODD)
     interior = (slice(None), slice(None), slice(1, -1), slice(1, -1))
-    torch.testing.assert_close(out[interior], (centres - torch.tensor([dx, dy]).view(1, 2, 1, 1))[interior], rtol=0, atol=1e-5)
+    torch.testing.assert_close(
+        out[interior],
+        (centres - torch.tensor([dx, dy]).view(1, 2, 1, 1))[interior],
+        rtol=0,
+        atol=1e-5,
+    )
 
 
 def test_half_cell_flow_is_bilinear_and_outside_is_empty():
     x = torch.rand(1, 1, ODD.height, ODD.width, generator=torch.Generator().manual_seed(1))
     out = backward_warp(x, _flow(ODD, ODD.res_x / 2, 0.0), ODD)
     torch.testing.assert_close(out[..., 1:], 0.5 * (x[..., 1:] + x[..., :-1]), rtol=0, atol=1e-6)
-    torch.testing.assert_close(out[..., 0], 0.5 * x[..., 0], rtol=0, atol=1e-6)  # half from outside (zero)
+    torch.testing.assert_close(
+        out[..., 0], 0.5 * x[..., 0], rtol=0, atol=1e-6
+    )  # half from outside (zero)
 
 
 def test_sample_points_reads_metric_locations():
     centres = RISK.centres().permute(2, 0, 1)[None]
     pts = torch.tensor([[[1.3, 2.7], [-10.0, 30.25], [5.5, -20.0]]])
     torch.testing.assert_close(sample_points(centres, RISK, pts), pts, rtol=0, atol=1e-5)
-    assert sample_points(centres, RISK, torch.tensor([[[100.0, 0.0]]])).abs().max() == 0  # outside reads zero
+    assert (
+        sample_points(centres, RISK, torch.tensor([[[100.0, 0.0]]])).abs().max() == 0
+    )  # outside reads zero
 
 
 def test_footprint_lattice_and_mask_hand_values():
     fp = Footprint(4.084, 1.85, 0.5)
-    ahead = torch.tensor([0.0, 0.0, math.pi / 2])  # heading +y (straight ahead in the planning frame)
+    ahead = torch.tensor(
+        [0.0, 0.0, math.pi / 2]
+    )  # heading +y (straight ahead in the planning frame)
     lattice = fp.lattice(ahead, 3, 3)  # rear to front, then right to left
     u = 0.5 + 4.084 * torch.tensor([-1 / 3, 0.0, 1 / 3])
     v = 1.85 * torch.tensor([-1 / 3, 0.0, 1 / 3])
     expected = torch.stack([(-v)[None].expand(3, 3), u[:, None].expand(3, 3)], -1).reshape(9, 2)
     torch.testing.assert_close(lattice, expected, rtol=0, atol=1e-5)
     assert fp.centres(ahead).tolist() == pytest.approx([0.0, 0.5], abs=1e-6)
-    east = torch.tensor([0.0, 0.0, 0.0])  # heading +x: footprint centre (0.5, 0), spans x in [-1.542, 2.542]
+    east = torch.tensor(
+        [0.0, 0.0, 0.0]
+    )  # heading +x: footprint centre (0.5, 0), spans x in [-1.542, 2.542]
     pts = torch.tensor([[2.5, 0.0], [2.6, 0.0], [0.5, 0.9], [0.5, 0.95], [-1.5, -0.9]])
     assert fp.contains(pts, east).tolist() == [True, False, True, False, True]
 
 
 def test_query_patch_is_a_raster_aligned_with_the_ego_frame():
     pts = query_patch(torch.tensor([10.0, 20.0]), 3, 1.0)
-    assert pts.tolist() == [[9.0, 21.0], [10.0, 21.0], [11.0, 21.0], [9.0, 20.0], [10.0, 20.0], [11.0, 20.0],
-                            [9.0, 19.0], [10.0, 19.0], [11.0, 19.0]]
+    assert pts.tolist() == [
+        [9.0, 21.0],
+        [10.0, 21.0],
+        [11.0, 21.0],
+        [9.0, 20.0],
+        [10.0, 20.0],
+        [11.0, 20.0],
+        [9.0, 19.0],
+        [10.0, 19.0],
+        [11.0, 19.0],
+    ]

@@ -11,8 +11,20 @@ from riskprep.raster.grid import valid_box
 
 
 @njit(cache=True, inline="always")
-def _separated(nx: float, ny: float, dx: float, dy: float, ca: float, sa: float, hla: float, hwa: float,
-               cb: float, sb: float, hlb: float, hwb: float) -> bool:
+def _separated(
+    nx: float,
+    ny: float,
+    dx: float,
+    dy: float,
+    ca: float,
+    sa: float,
+    hla: float,
+    hwa: float,
+    cb: float,
+    sb: float,
+    hlb: float,
+    hwb: float,
+) -> bool:
     """True if the axis n separates rectangles a and b (centre offset d = b - a)."""
     ra = hla * abs(ca * nx + sa * ny) + hwa * abs(-sa * nx + ca * ny)
     rb = hlb * abs(cb * nx + sb * ny) + hwb * abs(-sb * nx + cb * ny)
@@ -20,8 +32,18 @@ def _separated(nx: float, ny: float, dx: float, dy: float, ca: float, sa: float,
 
 
 @njit(cache=True)
-def rectangles_intersect(ax: float, ay: float, ayaw: float, al: float, aw: float,
-                         bx: float, by: float, byaw: float, bl: float, bw: float) -> bool:
+def rectangles_intersect(
+    ax: float,
+    ay: float,
+    ayaw: float,
+    al: float,
+    aw: float,
+    bx: float,
+    by: float,
+    byaw: float,
+    bl: float,
+    bw: float,
+) -> bool:
     """Whether two closed oriented rectangles (centre, yaw, length along yaw, width) intersect.
 
     Touching counts as intersecting. Metres and radians.
@@ -36,8 +58,15 @@ def rectangles_intersect(ax: float, ay: float, ayaw: float, al: float, aw: float
 
 
 @njit(cache=True)
-def footprint_collisions(xy: np.ndarray, yaw: np.ndarray, length: float, width: float, offset: float,
-                         boxes: np.ndarray, box_mask: np.ndarray) -> np.ndarray:
+def footprint_collisions(
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    length: float,
+    width: float,
+    offset: float,
+    boxes: np.ndarray,
+    box_mask: np.ndarray,
+) -> np.ndarray:
     """Collision of ego footprints along trajectories with object boxes at the same step.
 
     Args:
@@ -59,9 +88,18 @@ def footprint_collisions(xy: np.ndarray, yaw: np.ndarray, length: float, width: 
             if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(yaw[k, t])):
                 continue
             for n in range(boxes.shape[0]):
-                bx, by, byaw, bl, bw = boxes[n, t, 0], boxes[n, t, 1], boxes[n, t, 2], boxes[n, t, 3], boxes[n, t, 4]
-                if (box_mask[n, t] and valid_box(bx, by, byaw, bl, bw)
-                        and rectangles_intersect(cx, cy, yaw[k, t], length, width, bx, by, byaw, bl, bw)):
+                bx, by, byaw, bl, bw = (
+                    boxes[n, t, 0],
+                    boxes[n, t, 1],
+                    boxes[n, t, 2],
+                    boxes[n, t, 3],
+                    boxes[n, t, 4],
+                )
+                if (
+                    box_mask[n, t]
+                    and valid_box(bx, by, byaw, bl, bw)
+                    and rectangles_intersect(cx, cy, yaw[k, t], length, width, bx, by, byaw, bl, bw)
+                ):
                     out[k, t] = 1
                     break
     return out

@@ -48,9 +48,17 @@ def transport_targets(
     for n in range(boxes.shape[0]):
         if not valid_box(boxes[n, 0], boxes[n, 1], boxes[n, 2], boxes[n, 3], boxes[n, 4]):
             continue
-        cx, cy, yaw, hl, hw = boxes[n, 0], boxes[n, 1], boxes[n, 2], 0.5 * boxes[n, 3], 0.5 * boxes[n, 4]
+        cx, cy, yaw, hl, hw = (
+            boxes[n, 0],
+            boxes[n, 1],
+            boxes[n, 2],
+            0.5 * boxes[n, 3],
+            0.5 * boxes[n, 4],
+        )
         c, s = math.cos(yaw), math.sin(yaw)
-        present = math.isfinite(other[n, 0]) and math.isfinite(other[n, 1]) and math.isfinite(other[n, 2])
+        present = (
+            math.isfinite(other[n, 0]) and math.isfinite(other[n, 1]) and math.isfinite(other[n, 2])
+        )
         oc, os_ = (math.cos(other[n, 2]), math.sin(other[n, 2])) if present else (1.0, 0.0)
         ex, ey = abs(hl * c) + abs(hw * s), abs(hl * s) + abs(hw * c)
         r0, r1 = cell_span(row_of_y(cy + ey, y_max, res), row_of_y(cy - ey, y_max, res), h)

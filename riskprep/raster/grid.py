@@ -66,8 +66,13 @@ def cell_span(lo: float, hi: float, n: int) -> tuple[int, int]:
 @njit(cache=True, inline="always")
 def valid_box(x: float, y: float, yaw: float, length: float, width: float) -> bool:
     """Whether a box has a finite pose and finite sizes > 0; the kernels skip every other box."""
-    return (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)
-            and 0.0 < length < math.inf and 0.0 < width < math.inf)
+    return (
+        math.isfinite(x)
+        and math.isfinite(y)
+        and math.isfinite(yaw)
+        and 0.0 < length < math.inf
+        and 0.0 < width < math.inf
+    )
 
 
 @dataclass(frozen=True)
@@ -89,7 +94,7 @@ class RasterGrid:
     width: int
 
     @classmethod
-    def from_spec(cls, grid: GridSpec) -> "RasterGrid":
+    def from_spec(cls, grid: GridSpec) -> RasterGrid:
         return cls(grid.x_min, grid.y_max, grid.resolution, grid.height, grid.width)
 
     @property
@@ -113,4 +118,6 @@ class RasterGrid:
 
     def cell_of(self, x: float, y: float) -> tuple[int, int]:
         """(row, col) of the cell containing metric (x, y)."""
-        return int(math.floor((self.y_max - y) / self.res)), int(math.floor((x - self.x_min) / self.res))
+        return int(math.floor((self.y_max - y) / self.res)), int(
+            math.floor((x - self.x_min) / self.res)
+        )

@@ -17,7 +17,9 @@ from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y
 
 
 @njit(cache=True, inline="always")
-def point_segment_distance(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
+def point_segment_distance(
+    px: float, py: float, ax: float, ay: float, bx: float, by: float
+) -> float:
     """Euclidean distance from point p to segment [a, b] (a degenerate segment is a point)."""
     dx, dy = bx - ax, by - ay
     den = dx * dx + dy * dy
@@ -64,8 +66,16 @@ def polyline_distance(
             ax, ay, bx, by = xy[p, 0], xy[p, 1], xy[q, 0], xy[q, 1]
             if not _finite_segment(ax, ay, bx, by):
                 continue
-            r0, r1 = cell_span(row_of_y(max(ay, by) + radius, y_max, res), row_of_y(min(ay, by) - radius, y_max, res), h)
-            c0, c1 = cell_span(col_of_x(min(ax, bx) - radius, x_min, res), col_of_x(max(ax, bx) + radius, x_min, res), w)
+            r0, r1 = cell_span(
+                row_of_y(max(ay, by) + radius, y_max, res),
+                row_of_y(min(ay, by) - radius, y_max, res),
+                h,
+            )
+            c0, c1 = cell_span(
+                col_of_x(min(ax, bx) - radius, x_min, res),
+                col_of_x(max(ax, bx) + radius, x_min, res),
+                w,
+            )
             for i in range(r0, r1):
                 yc = cell_y(i, y_max, res)
                 for j in range(c0, c1):
@@ -101,8 +111,16 @@ def accumulate_tubes(
         ax, ay, bx, by = seg[n, 0], seg[n, 1], seg[n, 2], seg[n, 3]
         if not (_finite_segment(ax, ay, bx, by) and math.isfinite(peak[n])):
             continue
-        r0, r1 = cell_span(row_of_y(max(ay, by) + radius, y_max, res), row_of_y(min(ay, by) - radius, y_max, res), h)
-        c0, c1 = cell_span(col_of_x(min(ax, bx) - radius, x_min, res), col_of_x(max(ax, bx) + radius, x_min, res), w)
+        r0, r1 = cell_span(
+            row_of_y(max(ay, by) + radius, y_max, res),
+            row_of_y(min(ay, by) - radius, y_max, res),
+            h,
+        )
+        c0, c1 = cell_span(
+            col_of_x(min(ax, bx) - radius, x_min, res),
+            col_of_x(max(ax, bx) + radius, x_min, res),
+            w,
+        )
         for i in range(r0, r1):
             yc = cell_y(i, y_max, res)
             for j in range(c0, c1):

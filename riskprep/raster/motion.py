@@ -54,8 +54,14 @@ def accumulate_motion(
     t2 = truncation * truncation
     for n in range(cx.shape[0]):
         ax, ay = sx[n], sy[n]
-        if not (valid_box(cx[n], cy[n], yaw[n], ax, ay) and _usable_extent(ax) and _usable_extent(ay)
-                and math.isfinite(amplitude[n]) and math.isfinite(direction[n]) and math.isfinite(offroad[n])):
+        if not (
+            valid_box(cx[n], cy[n], yaw[n], ax, ay)
+            and _usable_extent(ax)
+            and _usable_extent(ay)
+            and math.isfinite(amplitude[n])
+            and math.isfinite(direction[n])
+            and math.isfinite(offroad[n])
+        ):
             continue
         c, s = math.cos(yaw[n]), math.sin(yaw[n])
         ex = truncation * math.sqrt((ax * c) ** 2 + (ay * s) ** 2)
@@ -75,7 +81,9 @@ def accumulate_motion(
                 continue
             root = math.sqrt(disc)
             lo, hi = (-qb - root) / (2.0 * qa), (-qb + root) / (2.0 * qa)
-            j0, j1 = cell_span(col_of_x(cx[n] + lo, x_min, res), col_of_x(cx[n] + hi, x_min, res), w)
+            j0, j1 = cell_span(
+                col_of_x(cx[n] + lo, x_min, res), col_of_x(cx[n] + hi, x_min, res), w
+            )
             for j in range(max(j0, c0), min(j1, c1)):
                 dx = cell_x(j, x_min, res) - cx[n]
                 u = dx * c + dy * s

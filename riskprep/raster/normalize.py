@@ -74,7 +74,9 @@ def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
         count[b + 1] += 1
     for b in range(BUCKETS):
         count[b + 1] += count[b]  # count[b] = number of values in buckets < b
-    target = np.searchsorted(count, ks, side="right") - 1  # bucket of each k: count[b] <= k < count[b + 1]
+    target = (
+        np.searchsorted(count, ks, side="right") - 1
+    )  # bucket of each k: count[b] <= k < count[b + 1]
     wanted = np.full(BUCKETS, -1, dtype=np.int64)
     start = np.zeros(ks.shape[0] + 1, dtype=np.int64)
     slots = 0
@@ -94,12 +96,14 @@ def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
     for j in range(ks.shape[0]):
         b = target[j]
         w = wanted[b]
-        out[j] = _kth(members[start[w]:start[w + 1]].copy(), ks[j] - count[b])
+        out[j] = _kth(members[start[w] : start[w + 1]].copy(), ks[j] - count[b])
     return out
 
 
 @njit(cache=True)
-def _linear_percentiles(values: np.ndarray, zeros: int, q_low: float, q_high: float) -> tuple[float, float]:
+def _linear_percentiles(
+    values: np.ndarray, zeros: int, q_low: float, q_high: float
+) -> tuple[float, float]:
     """numpy's linear percentiles q_low <= q_high of ``zeros`` zeros together with the 1-D
     ``values`` (all > 0 when ``zeros`` > 0: the zeros are then the smallest values)."""
     total = values.shape[0] + zeros
@@ -110,7 +114,9 @@ def _linear_percentiles(values: np.ndarray, zeros: int, q_low: float, q_high: fl
     above = ks >= zeros
     if above.any():
         stats[above] = _order_stats(values, ks[above] - zeros)
-    return stats[0] + (pos_lo - k_lo) * (stats[1] - stats[0]), stats[2] + (pos_hi - k_hi) * (stats[3] - stats[2])
+    return stats[0] + (pos_lo - k_lo) * (stats[1] - stats[0]), stats[2] + (pos_hi - k_hi) * (
+        stats[3] - stats[2]
+    )
 
 
 @njit(cache=True)
@@ -127,7 +133,12 @@ def percentile(values: np.ndarray, q: float) -> float:
 
 
 def normalize_field(
-    field: np.ndarray, q_low: float, q_high: float, log_scale: float, degenerate: float, support_only: bool
+    field: np.ndarray,
+    q_low: float,
+    q_high: float,
+    log_scale: float,
+    degenerate: float,
+    support_only: bool,
 ) -> np.ndarray:
     """N(field): ``g = log1p(max(field, 0) / log_scale)``, 5th-95th percentile scaling, clip to [0, 1].
 
@@ -143,15 +154,19 @@ def normalize_field(
         InputError: unless ``0 <= q_low <= q_high <= 100`` and ``log_scale > 0``.
     """
     if not (0.0 <= q_low <= q_high <= 100.0 and log_scale > 0.0):
-        raise InputError(f"normalization needs 0 <= q_low <= q_high <= 100 and log_scale > 0, "
-                         f"got q_low={q_low}, q_high={q_high}, log_scale={log_scale}")
+        raise InputError(
+            f"normalization needs 0 <= q_low <= q_high <= 100 and log_scale > 0, "
+            f"got q_low={q_low}, q_high={q_high}, log_scale={log_scale}"
+        )
     with np.errstate(invalid="ignore", divide="ignore"):  # negative cells: see _scale_log
         g = np.log1p(np.ravel(field) * (1.0 / log_scale))  # numpy's vectorized log1p
     return _scale_log(g, q_low, q_high, degenerate, support_only).reshape(np.shape(field))
 
 
 @njit(cache=True)
-def _scale_log(g: np.ndarray, q_low: float, q_high: float, degenerate: float, support_only: bool) -> np.ndarray:
+def _scale_log(
+    g: np.ndarray, q_low: float, q_high: float, degenerate: float, support_only: bool
+) -> np.ndarray:
     """Percentile scaling of a log-compressed field g (1-D) to float32 [0, 1].
 
     Cells with g <= 0 or NaN (a raw value <= 0) count as 0, which is ``max(field, 0)``, and so do

@@ -64,7 +64,9 @@ def closest_approach(
             clearance = max(math.sqrt(dx * dx + dy * dy) - ra[a] - rb[b], 0.0)
             if clearance > max_clearance:
                 continue
-            weight = math.sqrt(wa[a] * wb[b]) * math.exp(-clearance * clearance / (2.0 * clearance_scale**2))
+            weight = math.sqrt(wa[a] * wb[b]) * math.exp(
+                -clearance * clearance / (2.0 * clearance_scale**2)
+            )
             weight *= math.exp(-t / time_scale) * (1.0 - math.exp(-math.sqrt(ww) / speed_scale))
             if not 0.0 < weight < math.inf:  # NaN too
                 continue

@@ -19,9 +19,10 @@ frame, NaN where unknown (a single annotation, or a gap longer than the devkit a
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -216,18 +217,31 @@ def write_logs(
         if stale.exists():
             stale.unlink()
         for name, schema in TABLES.items():
-            pq.write_table(pa.Table.from_pydict(tables[name], schema=schema), out / f"{name}.parquet")
+            pq.write_table(
+                pa.Table.from_pydict(tables[name], schema=schema), out / f"{name}.parquet"
+            )
         for location, columns in sorted(maps.items()):
             table = pa.Table.from_pydict(columns, schema=MAP_SCHEMA)
             pq.write_table(table, out / "maps" / f"{location}.parquet")
         tmp = out / "logs.json.tmp"
-        tmp.write_text(json.dumps({"schema_version": LOGS_SCHEMA_VERSION, "extractor_version": EXTRACTOR_VERSION,
-                                   **meta}, indent=2) + "\n")
+        tmp.write_text(
+            json.dumps(
+                {
+                    "schema_version": LOGS_SCHEMA_VERSION,
+                    "extractor_version": EXTRACTOR_VERSION,
+                    **meta,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
         tmp.replace(out / "logs.json")
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
-        raise LogsError(f"{out}: could not write the canonical logs{where}: {exc.strerror or exc}; "
-                        "the folder holds no finished logs") from exc
+        raise LogsError(
+            f"{out}: could not write the canonical logs{where}: {exc.strerror or exc}; "
+            "the folder holds no finished logs"
+        ) from exc
 
 
 def _vec(table: pa.Table, name: str, width: int) -> np.ndarray:
@@ -254,7 +268,9 @@ def _check_schema(path: Path, table: pa.Table, schema: pa.Schema) -> None:
     names = table.schema.names
     for want in schema:
         if want.name not in names:
-            raise LogsError(f"{path}: column '{want.name}' is missing (see riskprep.sources.base.TABLES)")
+            raise LogsError(
+                f"{path}: column '{want.name}' is missing (see riskprep.sources.base.TABLES)"
+            )
         got = table.schema.field(want.name).type
         if got != want.type:
             raise LogsError(f"{path}: column '{want.name}' has type {got}, expected {want.type}")
@@ -271,7 +287,9 @@ def _raise(path: Path, table: pa.Table, rows: np.ndarray, what: str) -> None:
     tokens = table.column("token").take(pa.array(rows[:5])).to_pylist()
     first = ", ".join(t if t is not None else f"row {r}" for t, r in zip(tokens, rows))
     more = ", ..." if len(rows) > 5 else ""
-    raise LogsError(f"{path}: {what} ({len(rows)} row(s), token(s) {first}{more}); extract the logs again")
+    raise LogsError(
+        f"{path}: {what} ({len(rows)} row(s), token(s) {first}{more}); extract the logs again"
+    )
 
 
 def _bad_quat(q: np.ndarray) -> np.ndarray:
@@ -343,8 +361,12 @@ class CanonicalLogs:
                 raise LogsError(f"{path}: missing canonical table")
             try:
                 table = pq.read_table(path)
-            except pa.ArrowException as exc:  # truncated, not parquet, or unreadable (a null fixed-size list)
-                raise LogsError(f"{path}: not a readable parquet table ({exc}); extract the logs again") from exc
+            except (
+                pa.ArrowException
+            ) as exc:  # truncated, not parquet, or unreadable (a null fixed-size list)
+                raise LogsError(
+                    f"{path}: not a readable parquet table ({exc}); extract the logs again"
+                ) from exc
             _check_schema(path, table, schema)
             tables[name] = table
         self.scenes: pa.Table = tables["scenes"]
@@ -360,7 +382,9 @@ class CanonicalLogs:
         s = self.samples
         self.sample_tokens = _str(s, "token")
         self.sample_row = dict(zip(self.sample_tokens, range(len(self.sample_tokens))))
-        self.sample_scene = _codes(s.column("scene_token"), self.scenes.column("token")).astype(np.int32)
+        self.sample_scene = _codes(s.column("scene_token"), self.scenes.column("token")).astype(
+            np.int32
+        )
         self.sample_index = s.column("index").to_numpy().astype(np.int32)
         self.timestamps = s.column("timestamp").to_numpy().astype(np.int64)
         self.ego_t = _vec(s, "ego_translation", 3)
@@ -403,29 +427,65 @@ class CanonicalLogs:
         yield "scenes", _repeated(self.scenes.column("token")), "duplicated token"
         yield "samples", _repeated(self.samples.column("token")), "duplicated token"
         yield "samples", self.sample_scene < 0, "scene_token not in scenes.parquet"
-        for col, v in (("ego_translation", self.ego_t), ("ego_rotation", self.ego_q),
-                       ("lidar_translation", self.lidar_t), ("lidar_rotation", self.lidar_q)):
+        for col, v in (
+            ("ego_translation", self.ego_t),
+            ("ego_rotation", self.ego_q),
+            ("lidar_translation", self.lidar_t),
+            ("lidar_rotation", self.lidar_q),
+        ):
             yield "samples", ~np.isfinite(v), f"non-finite {col}"
         for col, q in (("ego_rotation", self.ego_q), ("lidar_rotation", self.lidar_q)):
             yield "samples", _bad_quat(q), f"{col} not a unit quaternion"
         scene, rows = self.sample_scene, np.arange(len(self.sample_scene))
         same = scene[1:] == scene[:-1]  # row i + 1 continues the scene of row i
-        yield "samples", np.r_[False, scene[1:] < scene[:-1]], "samples not in scene order (scenes.parquet order)"
-        yield "samples", np.r_[False, same & (np.diff(self.timestamps) <= 0)], "timestamp not after the previous one"
-        start = np.maximum.accumulate(np.where(np.r_[True, ~same][: len(rows)], rows, 0))  # first row of the scene
-        yield "samples", self.sample_index != rows - start, "index not the position in its scene (0..n-1)"
-        for col, link, want in (("prev", self.prev_row, np.where(start < rows, rows - 1, -1)),
-                                ("next", self.next_row, np.where(np.r_[same, False][: len(rows)], rows + 1, -1))):
+        yield (
+            "samples",
+            np.r_[False, scene[1:] < scene[:-1]],
+            "samples not in scene order (scenes.parquet order)",
+        )
+        yield (
+            "samples",
+            np.r_[False, same & (np.diff(self.timestamps) <= 0)],
+            "timestamp not after the previous one",
+        )
+        start = np.maximum.accumulate(
+            np.where(np.r_[True, ~same][: len(rows)], rows, 0)
+        )  # first row of the scene
+        yield (
+            "samples",
+            self.sample_index != rows - start,
+            "index not the position in its scene (0..n-1)",
+        )
+        for col, link, want in (
+            ("prev", self.prev_row, np.where(start < rows, rows - 1, -1)),
+            ("next", self.next_row, np.where(np.r_[same, False][: len(rows)], rows + 1, -1)),
+        ):
             named = pc.not_equal(self.samples.column(col), "").to_numpy(zero_copy_only=False)
-            yield "samples", (link != want) | ((want < 0) & named), f"{col} not the adjacent keyframe of its scene"
+            yield (
+                "samples",
+                (link != want) | ((want < 0) & named),
+                f"{col} not the adjacent keyframe of its scene",
+            )
         yield "boxes", _repeated(self.boxes.column("token")), "duplicated token"
         yield "boxes", self._box_row < 0, "sample_token not in samples.parquet"
         yield "boxes", np.r_[False, np.diff(self._box_row) < 0], "boxes not in sample order"
         yield "boxes", self.box_group < 0, f"group not one of {', '.join(GROUPS)}"
-        yield "boxes", self.box_category < 0, "category not in riskprep.sources.base.CATEGORY_GROUPS"
+        yield (
+            "boxes",
+            self.box_category < 0,
+            "category not in riskprep.sources.base.CATEGORY_GROUPS",
+        )
         group_of = np.array([GROUPS.index(CATEGORY_GROUPS[c]) for c in CATEGORIES], dtype=np.int8)
-        yield "boxes", group_of[self.box_category] != self.box_group, "group not the one of its category"
-        for col, v in (("translation", self.box_xyz), ("size", self.box_wlh), ("rotation", self.box_q)):
+        yield (
+            "boxes",
+            group_of[self.box_category] != self.box_group,
+            "group not the one of its category",
+        )
+        for col, v in (
+            ("translation", self.box_xyz),
+            ("size", self.box_wlh),
+            ("rotation", self.box_q),
+        ):
             yield "boxes", ~np.isfinite(v), f"non-finite {col}"
         yield "boxes", ~(self.box_wlh > 0), "size not positive"
         yield "boxes", _bad_quat(self.box_q), "rotation not a unit quaternion"
@@ -458,7 +518,6 @@ class CanonicalLogs:
     def sample_location(self, row: int) -> str:
         """Location of the sample at table row ``row``."""
         return self.samples.column("location")[row].as_py()
-
 
 
 def open_logs(path: str | Path) -> CanonicalLogs:

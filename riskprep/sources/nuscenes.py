@@ -38,7 +38,13 @@ import numpy as np
 from tqdm import tqdm
 
 from riskprep.errors import DatarootError
-from riskprep.sources.base import CATEGORY_GROUPS, ExtractSummary, Skip, is_unit_quaternion, write_logs
+from riskprep.sources.base import (
+    CATEGORY_GROUPS,
+    ExtractSummary,
+    Skip,
+    is_unit_quaternion,
+    write_logs,
+)
 from riskprep.spec import LINE_LAYERS, POLYGON_LAYERS
 from riskprep.versions import sources_digest
 
@@ -59,7 +65,12 @@ REQUIRED_TABLES = (
 )
 """The 13 JSON tables nuscenes-devkit 1.2.0 requires in ``<dataroot>/<version>/``."""
 
-MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+MAP_LOCATIONS = (
+    "singapore-onenorth",
+    "singapore-hollandvillage",
+    "singapore-queenstown",
+    "boston-seaport",
+)
 
 SPLIT_NAMES = {
     "mini": {"mini_train": "train", "mini_val": "val"},
@@ -73,7 +84,9 @@ def check_dataroot(dataroot: Path, version: str) -> None:
     """Raise `DatarootError` naming the first missing folder or table."""
     folder = dataroot / version
     if not folder.is_dir():
-        raise DatarootError(f"{folder}: version folder not found (dataroot {dataroot}, version {version})")
+        raise DatarootError(
+            f"{folder}: version folder not found (dataroot {dataroot}, version {version})"
+        )
     for table in REQUIRED_TABLES:
         path = folder / f"{table}.json"
         if not path.exists():
@@ -124,7 +137,9 @@ class NuScenesSource:
         scene_cols: dict[str, list[Any]] = {k: [] for k in _SCENE_COLS}
         sample_cols: dict[str, list[Any]] = {k: [] for k in _SAMPLE_COLS}
         box_cols: dict[str, list[Any]] = {k: [] for k in _BOX_COLS}
-        visibility_level = {v["token"]: int(v["token"]) for v in nusc.visibility if v["token"].isdigit()}
+        visibility_level = {
+            v["token"]: int(v["token"]) for v in nusc.visibility if v["token"].isdigit()
+        }
 
         scenes = sorted(nusc.scene, key=lambda s: s["name"])
         locations_needed: dict[str, list[str]] = {}
@@ -173,7 +188,9 @@ class NuScenesSource:
 
         maps = {}
         for location in sorted(locations_needed):
-            maps[location] = _map_columns(self.dataroot, location, locations_needed[location], skips)
+            maps[location] = _map_columns(
+                self.dataroot, location, locations_needed[location], skips
+            )
 
         counts = {
             "scenes": len(scene_cols["token"]),
@@ -194,7 +211,9 @@ class NuScenesSource:
             "skip_counts": summary.skip_counts(),
             "skips": [s.__dict__ for s in skips],
         }
-        write_logs(out, {"scenes": scene_cols, "samples": sample_cols, "boxes": box_cols}, maps, meta)
+        write_logs(
+            out, {"scenes": scene_cols, "samples": sample_cols, "boxes": box_cols}, maps, meta
+        )
         summary.seconds = time.perf_counter() - t0
         summary.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         return summary
@@ -261,7 +280,9 @@ def _lookup(nusc: Any, table: str, token: str) -> dict[str, Any] | None:
         return None
 
 
-def _sample_chain(nusc: Any, scene: dict[str, Any], skips: list[Skip]) -> list[dict[str, Any]] | None:
+def _sample_chain(
+    nusc: Any, scene: dict[str, Any], skips: list[Skip]
+) -> list[dict[str, Any]] | None:
     """The scene's samples in time order, or None (and a skip) if the prev/next chain is broken."""
 
     def broken(detail: str) -> None:
@@ -287,8 +308,10 @@ def _sample_chain(nusc: Any, scene: dict[str, Any], skips: list[Skip]) -> list[d
             return None
         prev, token = token, sample["next"]
     if len(chain) != scene["nbr_samples"] or chain[-1]["token"] != scene["last_sample_token"]:
-        broken(f"chain of {len(chain)} samples ends at {chain[-1]['token'] if chain else '-'}, "
-               f"scene says {scene['nbr_samples']} ending at {scene['last_sample_token']}")
+        broken(
+            f"chain of {len(chain)} samples ends at {chain[-1]['token'] if chain else '-'}, "
+            f"scene says {scene['nbr_samples']} ending at {scene['last_sample_token']}"
+        )
         return None
     return chain
 
@@ -305,12 +328,32 @@ def _sample_poses(
         cal = _lookup(nusc, "calibrated_sensor", sd["calibrated_sensor_token"]) if sd else None
         ok = pose is not None and cal is not None
         if ok:
-            values = [*pose["translation"], *pose["rotation"], *cal["translation"], *cal["rotation"]]
-            ok = (len(values) == 14 and _finite(values) and is_unit_quaternion(pose["rotation"])
-                  and is_unit_quaternion(cal["rotation"]))
+            values = [
+                *pose["translation"],
+                *pose["rotation"],
+                *cal["translation"],
+                *cal["rotation"],
+            ]
+            ok = (
+                len(values) == 14
+                and _finite(values)
+                and is_unit_quaternion(pose["rotation"])
+                and is_unit_quaternion(cal["rotation"])
+            )
         if not ok:
-            what = "LIDAR_TOP sample_data" if sd is None else "a finite ego pose and calibration with unit quaternions"
-            skips.append(Skip("scene", scene["name"], "no_lidar_pose", f"sample {sample['token']} has no {what}"))
+            what = (
+                "LIDAR_TOP sample_data"
+                if sd is None
+                else "a finite ego pose and calibration with unit quaternions"
+            )
+            skips.append(
+                Skip(
+                    "scene",
+                    scene["name"],
+                    "no_lidar_pose",
+                    f"sample {sample['token']} has no {what}",
+                )
+            )
             return None
         poses.append(
             {
@@ -324,7 +367,9 @@ def _sample_poses(
     return poses
 
 
-def _box_row(nusc: Any, token: str, visibility_level: dict[str, int], skips: list[Skip]) -> dict[str, Any] | None:
+def _box_row(
+    nusc: Any, token: str, visibility_level: dict[str, int], skips: list[Skip]
+) -> dict[str, Any] | None:
     ann = nusc.get("sample_annotation", token)
     size, trans, rot = ann["size"], ann["translation"], ann["rotation"]
     category = ann["category_name"]
@@ -338,11 +383,21 @@ def _box_row(nusc: Any, token: str, visibility_level: dict[str, int], skips: lis
     if group is None:
         skips.append(Skip("annotation", token, "unknown_category", category))
         return None
-    links_ok = all(not t or _lookup(nusc, "sample_annotation", t) is not None for t in (ann["prev"], ann["next"]))
+    links_ok = all(
+        not t or _lookup(nusc, "sample_annotation", t) is not None
+        for t in (ann["prev"], ann["next"])
+    )
     if links_ok:
         velocity = [float(v) for v in nusc.box_velocity(token)]
     else:
-        skips.append(Skip("velocity", token, "broken_annotation_chain", f"prev {ann['prev']!r} next {ann['next']!r}"))
+        skips.append(
+            Skip(
+                "velocity",
+                token,
+                "broken_annotation_chain",
+                f"prev {ann['prev']!r} next {ann['next']!r}",
+            )
+        )
         velocity = [math.nan] * 3
     return {
         "token": token,
@@ -367,7 +422,9 @@ def _rings_of(polygon: Any) -> list[list[float]]:
     return [np.asarray(r.coords, dtype=np.float64)[:, :2].reshape(-1).tolist() for r in rings]
 
 
-def _map_columns(dataroot: Path, location: str, scenes: list[str], skips: list[Skip]) -> dict[str, list[Any]]:
+def _map_columns(
+    dataroot: Path, location: str, scenes: list[str], skips: list[Skip]
+) -> dict[str, list[Any]]:
     """Polygons (with holes) and polylines of one location, plus road edges.
 
     Road edges are the boundary of the union of the drivable-area polygons (invalid polygons are
@@ -378,9 +435,13 @@ def _map_columns(dataroot: Path, location: str, scenes: list[str], skips: list[S
 
     path = dataroot / "maps" / "expansion" / f"{location}.json"
     if location not in MAP_LOCATIONS:
-        raise DatarootError(f"location '{location}' (scenes {', '.join(scenes)}) is not a nuScenes map")
+        raise DatarootError(
+            f"location '{location}' (scenes {', '.join(scenes)}) is not a nuScenes map"
+        )
     if not path.exists():
-        raise DatarootError(f"{path}: map expansion file missing (needed by scenes {', '.join(scenes)})")
+        raise DatarootError(
+            f"{path}: map expansion file missing (needed by scenes {', '.join(scenes)})"
+        )
     nmap = NuScenesMap(dataroot=str(dataroot), map_name=location)
     cols: dict[str, list[Any]] = {"layer": [], "token": [], "rings": []}
 
@@ -392,11 +453,15 @@ def _map_columns(dataroot: Path, location: str, scenes: list[str], skips: list[S
     drivable = []
     for layer in POLYGON_LAYERS:
         for record in getattr(nmap, layer):
-            tokens = record["polygon_tokens"] if layer == "drivable_area" else [record["polygon_token"]]
+            tokens = (
+                record["polygon_tokens"] if layer == "drivable_area" else [record["polygon_token"]]
+            )
             for ptoken in tokens:
                 polygon = nmap.extract_polygon(ptoken)
                 if polygon.is_empty:
-                    skips.append(Skip("map_polygon", f"{location}:{ptoken}", "empty_polygon", layer))
+                    skips.append(
+                        Skip("map_polygon", f"{location}:{ptoken}", "empty_polygon", layer)
+                    )
                     continue
                 add(layer, ptoken, _rings_of(polygon))
                 if layer == "drivable_area":
@@ -412,6 +477,8 @@ def _map_columns(dataroot: Path, location: str, scenes: list[str], skips: list[S
         boundary = shapely.unary_union(drivable).boundary
         parts = getattr(boundary, "geoms", [boundary])
         for i, part in enumerate(parts):
-            add("road_edge", f"road_edge-{i}", [np.asarray(part.coords)[:, :2].reshape(-1).tolist()])
+            add(
+                "road_edge", f"road_edge-{i}", [np.asarray(part.coords)[:, :2].reshape(-1).tolist()]
+            )
     assert set(cols["layer"]) <= set(POLYGON_LAYERS) | set(LINE_LAYERS)
     return cols

@@ -37,7 +37,9 @@ TRUCK = ActorClass("vehicle.truck", (2.50, 6.90, 2.85), (9.0, 12.0), 1.0, 2.0, 1
 BUS = ActorClass("vehicle.bus.rigid", (2.95, 11.20, 3.50), (8.5, 11.0), 0.9, 1.8, 1.8)
 MOTORCYCLE = ActorClass("vehicle.motorcycle", (0.77, 2.11, 1.47), (11.5, 14.5), 2.2, 3.0, 1.1)
 POLICE = ActorClass("vehicle.emergency.police", (2.00, 5.00, 1.90), (11.0, 14.0), 1.8, 2.8, 1.2)
-AMBULANCE = ActorClass("vehicle.emergency.ambulance", (2.30, 6.30, 2.60), (11.0, 14.0), 1.4, 2.5, 1.4)
+AMBULANCE = ActorClass(
+    "vehicle.emergency.ambulance", (2.30, 6.30, 2.60), (11.0, 14.0), 1.4, 2.5, 1.4
+)
 BICYCLE = ActorClass("vehicle.bicycle", (0.60, 1.70, 1.28), (3.5, 6.0), 0.8, 1.5, 1.5)
 CONSTRUCTION = ActorClass("vehicle.construction", (2.45, 6.40, 3.20))
 ADULT = ActorClass("human.pedestrian.adult", (0.67, 0.73, 1.76), (1.0, 1.6))
@@ -52,12 +54,22 @@ CONE = ActorClass("movable_object.trafficcone", (0.41, 0.41, 1.07))
 PUSHABLE = ActorClass("movable_object.pushable_pullable", (0.62, 0.70, 1.10))
 
 TRAFFIC_MIX: tuple[tuple[ActorClass, float], ...] = (
-    (CAR, 0.83), (TRUCK, 0.07), (BUS, 0.03), (MOTORCYCLE, 0.05), (POLICE, 0.015), (AMBULANCE, 0.005),
+    (CAR, 0.83),
+    (TRUCK, 0.07),
+    (BUS, 0.03),
+    (MOTORCYCLE, 0.05),
+    (POLICE, 0.015),
+    (AMBULANCE, 0.005),
 )
 """Moving traffic (the ego's cut-in vehicles are cars or motorcycles)."""
 PARKED_MIX: tuple[tuple[ActorClass, float], ...] = ((CAR, 0.93), (TRUCK, 0.05), (POLICE, 0.02))
 WALKER_MIX: tuple[tuple[ActorClass, float], ...] = (
-    (ADULT, 0.89), (CHILD, 0.05), (STROLLER, 0.015), (WHEELCHAIR, 0.01), (SCOOTER, 0.02), (POLICE_OFFICER, 0.015),
+    (ADULT, 0.89),
+    (CHILD, 0.05),
+    (STROLLER, 0.015),
+    (WHEELCHAIR, 0.01),
+    (SCOOTER, 0.02),
+    (POLICE_OFFICER, 0.015),
 )
 
 CYCLE_CATEGORIES = ("vehicle.bicycle", "vehicle.motorcycle")

@@ -71,11 +71,19 @@ class SceneAnnotations:
 
 
 def _interp(a: np.ndarray, i0: np.ndarray, f: np.ndarray) -> np.ndarray:
-    return a[i0] + f[:, None] * (a[i0 + 1] - a[i0]) if a.ndim == 2 else a[i0] + f * (a[i0 + 1] - a[i0])
+    return (
+        a[i0] + f[:, None] * (a[i0 + 1] - a[i0]) if a.ndim == 2 else a[i0] + f * (a[i0 + 1] - a[i0])
+    )
 
 
-def visible_fraction(origin: np.ndarray, centre: np.ndarray, length: np.ndarray, width: np.ndarray,
-                     yaw: np.ndarray, occluder: np.ndarray) -> np.ndarray:
+def visible_fraction(
+    origin: np.ndarray,
+    centre: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    yaw: np.ndarray,
+    occluder: np.ndarray,
+) -> np.ndarray:
     """(N,) share of each box's angular extent seen from ``origin`` (2,) not hidden behind a
     closer box flagged in ``occluder`` (N,) bool; boxes are (N, 2) centres, sizes and yaws."""
     n = len(centre)
@@ -87,7 +95,9 @@ def visible_fraction(origin: np.ndarray, centre: np.ndarray, length: np.ndarray,
     bearing = np.arctan2(rel[:, 1], rel[:, 0])
     off = wrap_angle(np.arctan2(corners[..., 1], corners[..., 0]) - bearing[:, None])
     lo, hi = off.min(axis=1), off.max(axis=1)
-    rays = bearing[:, None] + lo[:, None] + (hi - lo)[:, None] * (np.arange(RAYS) + 0.5) / RAYS  # (N, R)
+    rays = (
+        bearing[:, None] + lo[:, None] + (hi - lo)[:, None] * (np.arange(RAYS) + 0.5) / RAYS
+    )  # (N, R)
     rel_rays = wrap_angle(rays[None] - bearing[:, None, None])  # (occluder, target, ray)
     inside = (rel_rays >= lo[:, None, None]) & (rel_rays <= hi[:, None, None])
     closer = (dist[:, None] < dist[None, :] - 0.5) & occluder[:, None]
@@ -95,8 +105,13 @@ def visible_fraction(origin: np.ndarray, centre: np.ndarray, length: np.ndarray,
     return 1.0 - hidden.mean(axis=1)
 
 
-def annotate_scene(tracks: SceneTracks, times: np.ndarray, lidar_offset: np.ndarray, range_m: float,
-                   rng: np.random.Generator) -> SceneAnnotations:
+def annotate_scene(
+    tracks: SceneTracks,
+    times: np.ndarray,
+    lidar_offset: np.ndarray,
+    range_m: float,
+    rng: np.random.Generator,
+) -> SceneAnnotations:
     """Annotations at keyframe ``times`` (s from the scene start) of one simulated scene.
 
     ``lidar_offset`` is the lidar's (x, y) in the ego frame (from the calibration), m."""
@@ -129,12 +144,20 @@ def annotate_scene(tracks: SceneTracks, times: np.ndarray, lidar_offset: np.ndar
         if not len(cand):
             continue
         centre = np.stack([x[k, cand], y[k, cand]], -1)
-        frac = visible_fraction(lidar[k], centre, sizes[cand, 1], sizes[cand, 0], yaw[k, cand], occluder[cand])
+        frac = visible_fraction(
+            lidar[k], centre, sizes[cand, 1], sizes[cand, 0], yaw[k, cand], occluder[cand]
+        )
         bearing = np.arctan2(centre[:, 1] - lidar[k, 1], centre[:, 0] - lidar[k, 0])
         phi = yaw[k, cand] - bearing
-        face = sizes[cand, 2] * (sizes[cand, 1] * np.abs(np.sin(phi)) + sizes[cand, 0] * np.abs(np.cos(phi)))
+        face = sizes[cand, 2] * (
+            sizes[cand, 1] * np.abs(np.sin(phi)) + sizes[cand, 0] * np.abs(np.cos(phi))
+        )
         noise = np.exp(rng.normal(0.0, 0.25, size=len(cand)))
-        n_pts = np.where(frac < 0.05, 0, np.round(POINT_DENSITY * face / np.maximum(d[cand], 2.0) ** 2 * frac * noise))
+        n_pts = np.where(
+            frac < 0.05,
+            0,
+            np.round(POINT_DENSITY * face / np.maximum(d[cand], 2.0) ** 2 * frac * noise),
+        )
         dist[k, cand], vis[k, cand], pts[k, cand] = d[cand], frac, n_pts.astype(np.int64)
         keep[k, cand] = (n_pts > 0) | (d[cand] <= ZERO_POINT_RANGE)
     forced_single = _ensure_single(keep, dist, tracks.kinds)
@@ -150,17 +173,32 @@ def annotate_scene(tracks: SceneTracks, times: np.ndarray, lidar_offset: np.ndar
     cats = [tracks.categories[a] for a in act]
     kinds = [tracks.kinds[a] for a in act]
     moving_vehicle = np.array([k == "vehicle" for k in kinds]) & (spd > 0.3)
-    radar = np.where(moving_vehicle, np.minimum(np.round(np.sqrt(pts[kf, act]) * 0.4) + 1, 30),
-                     np.where(np.array([k in ("vehicle", "parked") for k in kinds]),
-                              np.round(np.sqrt(pts[kf, act]) * 0.2), 0)).astype(np.int64)
+    radar = np.where(
+        moving_vehicle,
+        np.minimum(np.round(np.sqrt(pts[kf, act]) * 0.4) + 1, 30),
+        np.where(
+            np.array([k in ("vehicle", "parked") for k in kinds]),
+            np.round(np.sqrt(pts[kf, act]) * 0.2),
+            0,
+        ),
+    ).astype(np.int64)
     return SceneAnnotations(
-        ego_pose=pose, ego_speed=espd, keyframe=kf, actor=act,
-        centre=np.stack([x[kf, act], y[kf, act], sizes[act, 2] / 2], -1), size=sizes[act], yaw=yaw[kf, act],
+        ego_pose=pose,
+        ego_speed=espd,
+        keyframe=kf,
+        actor=act,
+        centre=np.stack([x[kf, act], y[kf, act], sizes[act, 2] / 2], -1),
+        size=sizes[act],
+        yaw=yaw[kf, act],
         velocity=np.stack([spd * np.cos(yaw[kf, act]), spd * np.sin(yaw[kf, act])], -1),
-        lidar_pts=pts[kf, act], radar_pts=radar, visibility=visibility,
+        lidar_pts=pts[kf, act],
+        radar_pts=radar,
+        visibility=visibility,
         attributes=tuple(_attributes(cat, kind, v) for cat, kind, v in zip(cats, kinds, spd)),
-        distance=d, crossing=on_road[kf, act] & np.array([k == "pedestrian" for k in kinds], dtype=bool),
-        forced_single=forced_single, forced_gap=forced_gap,
+        distance=d,
+        crossing=on_road[kf, act] & np.array([k == "pedestrian" for k in kinds], dtype=bool),
+        forced_single=forced_single,
+        forced_gap=forced_gap,
     )
 
 
@@ -209,5 +247,5 @@ def _ensure_gap(keep: np.ndarray, dist: np.ndarray, kinds: tuple[str, ...]) -> b
         return False
     idx = np.nonzero(keep[:, best])[0]
     start = idx[0] + (len(idx) - GAP_KEYFRAMES) // 2
-    keep[start:min(start + GAP_KEYFRAMES, n_k), best] = False
+    keep[start : min(start + GAP_KEYFRAMES, n_k), best] = False
     return True

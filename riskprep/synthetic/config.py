@@ -6,7 +6,12 @@ from dataclasses import dataclass
 
 from riskprep.errors import InputError
 
-LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+LOCATIONS = (
+    "singapore-onenorth",
+    "singapore-hollandvillage",
+    "singapore-queenstown",
+    "boston-seaport",
+)
 """The four nuScenes map names; nuscenes-devkit accepts no other."""
 
 VERSIONS = ("v1.0-trainval", "v1.0-mini")
@@ -76,4 +81,6 @@ class SynthConfig:
         if not 120.0 <= self.arm_m <= 400.0:
             raise InputError(f"arm_m must be in [120, 400] m, got {self.arm_m}")
         if not 20.0 <= self.annotation_range_m <= 150.0:
-            raise InputError(f"annotation_range_m must be in [20, 150] m, got {self.annotation_range_m}")
+            raise InputError(
+                f"annotation_range_m must be in [20, 150] m, got {self.annotation_range_m}"
+            )

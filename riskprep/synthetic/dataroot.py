@@ -28,10 +28,17 @@ from .mapexp import stub_map, town_map
 from .scenario import PLANS, scene_plans, simulate_scene
 from .standard import attribute_records, category_records, visibility_records
 from .tables import (
-    LIDAR_SENSOR_TOKEN, SCENE_GAP_S, SCENES_PER_LOG, Tables, keyframe_timestamps, lidar_calibration, split_scene_names,
+    LIDAR_SENSOR_TOKEN,
+    SCENE_GAP_S,
+    SCENES_PER_LOG,
+    Tables,
+    keyframe_timestamps,
+    lidar_calibration,
+    split_scene_names,
 )
 from .tokens import token
 from .town import build_town
+
 
 def _dumps(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
@@ -49,7 +56,9 @@ def _write_map(path: Path, obj: dict) -> None:
         if isinstance(val, list) and val and isinstance(val[0], dict):
             body = "[\n" + ",\n".join(_dumps(r) for r in val) + "\n]"
         elif isinstance(val, dict) and val:
-            body = "{\n" + ",\n".join(f"{json.dumps(k)}:{_dumps(val[k])}" for k in sorted(val)) + "\n}"
+            body = (
+                "{\n" + ",\n".join(f"{json.dumps(k)}:{_dumps(val[k])}" for k in sorted(val)) + "\n}"
+            )
         else:
             body = _dumps(val)
         parts.append(f"{json.dumps(key)}:{body}")
@@ -58,12 +67,22 @@ def _write_map(path: Path, obj: dict) -> None:
 
 def _png(width: int = 1, height: int = 1, value: int = 128) -> bytes:
     """A valid 8-bit greyscale PNG filled with ``value``."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
 
     raw = b"".join(b"\x00" + bytes([value]) * width for _ in range(height))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(raw, 9))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _ego_manoeuvres(pose: np.ndarray, times_s: np.ndarray) -> dict[str, float | bool]:
@@ -71,9 +90,16 @@ def _ego_manoeuvres(pose: np.ndarray, times_s: np.ndarray) -> dict[str, float | 
     turn = float(np.degrees(np.unwrap(pose[:, 2])[-1] - pose[0, 2]))
     speed = np.hypot(*np.diff(pose[:, :2], axis=0).T) / np.diff(times_s)
     dv = speed[4:] - speed[:-4]  # over 2 s
-    return {"turn_deg": turn, "left": turn > 45, "right": turn < -45, "stop": bool(speed.min() < 0.3),
-            "speed_up": bool(dv.max() > 2.0), "slow_down": bool(dv.min() < -2.0),
-            "max_speed": float(speed.max()), "mean_speed": float(speed.mean())}
+    return {
+        "turn_deg": turn,
+        "left": turn > 45,
+        "right": turn < -45,
+        "stop": bool(speed.min() < 0.3),
+        "speed_up": bool(dv.max() > 2.0),
+        "slow_down": bool(dv.min() < -2.0),
+        "max_speed": float(speed.max()),
+        "mean_speed": float(speed.mean()),
+    }
 
 
 def _count(n: int, noun: str) -> str:
@@ -117,18 +143,32 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
         calibration = lidar_calibration(rng)
         tracks = simulate_scene(town, config, i, plans_of[i])
         times_s = (np.array(timestamps) - timestamps[0]) * 1e-6
-        ann = annotate_scene(tracks, times_s, np.array(calibration[0][:2]), config.annotation_range_m,
-                             np.random.default_rng([config.seed, i, 15485863]))
+        ann = annotate_scene(
+            tracks,
+            times_s,
+            np.array(calibration[0][:2]),
+            config.annotation_range_m,
+            np.random.default_rng([config.seed, i, 15485863]),
+        )
         facts = _ego_manoeuvres(ann.ego_pose, times_s)
         n_cross = len({int(a) for a in ann.actor[ann.crossing]})
-        description = (f"Synthetic town ({tracks.plan.name.replace('_', ' ')}): ego "
-                       f"{'turns left' if facts['left'] else 'turns right' if facts['right'] else 'goes straight'}"
-                       f"{', stops' if facts['stop'] else ''}; {_count(len(tracks.cut_ins), 'cut-in')}, "
-                       f"{_count(n_cross, 'pedestrian')} crossing")
+        description = (
+            f"Synthetic town ({tracks.plan.name.replace('_', ' ')}): ego "
+            f"{'turns left' if facts['left'] else 'turns right' if facts['right'] else 'goes straight'}"
+            f"{', stops' if facts['stop'] else ''}; {_count(len(tracks.cut_ins), 'cut-in')}, "
+            f"{_count(n_cross, 'pedestrian')} crossing"
+        )
         tables.add_scene(config, i, name, description, log, timestamps, calibration, ann, tracks)
-        stats.update(cut_ins=len(tracks.cut_ins), crossing_pedestrians=n_cross, lane_changes=tracks.lane_changes,
-                     dropped=tracks.dropped, forced_single=int(ann.forced_single), forced_gap=int(ann.forced_gap),
-                     zero_lidar=int((ann.lidar_pts == 0).sum()), **{split: 1})
+        stats.update(
+            cut_ins=len(tracks.cut_ins),
+            crossing_pedestrians=n_cross,
+            lane_changes=tracks.lane_changes,
+            dropped=tracks.dropped,
+            forced_single=int(ann.forced_single),
+            forced_gap=int(ann.forced_gap),
+            zero_lidar=int((ann.lidar_pts == 0).sum()),
+            **{split: 1},
+        )
         within50.append(np.bincount(ann.keyframe[ann.distance <= 50.0], minlength=len(timestamps)))
         categories.update(tracks.categories[a] for a in np.unique(ann.actor))
         ego_facts.append(facts)
@@ -139,35 +179,50 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
     counts = {k: len(v) for k, v in rows.items()}
     counts.update(attribute=8, category=23, visibility=4, sensor=1, map=len(LOCATIONS))
     summary = {
-        "version": config.version, "location": config.location, "seed": config.seed, "density": config.density,
-        "blocks": list(config.blocks), "scenes": config.scenes,
+        "version": config.version,
+        "location": config.location,
+        "seed": config.seed,
+        "density": config.density,
+        "blocks": list(config.blocks),
+        "scenes": config.scenes,
         "splits": {"train": stats["train"], "val": stats["val"]},
         "counts": dict(sorted(counts.items())),
-        "cut_ins": stats["cut_ins"], "cut_ins_per_scene": round(stats["cut_ins"] / config.scenes, 2),
+        "cut_ins": stats["cut_ins"],
+        "cut_ins_per_scene": round(stats["cut_ins"] / config.scenes, 2),
         "crossing_pedestrians": stats["crossing_pedestrians"],
         "mean_actors_within_50m": round(float(np.mean(np.concatenate(within50))), 2),
-        "single_annotation_instances": sum(1 for r in rows["instance"] if r["nbr_annotations"] == 1),
+        "single_annotation_instances": sum(
+            1 for r in rows["instance"] if r["nbr_annotations"] == 1
+        ),
         "nan_velocity_annotations": _nan_velocity(rows),
         "zero_lidar_annotations": stats["zero_lidar"],
         "lane_changes": stats["lane_changes"],
         "dropped_overlapping_actors": stats["dropped"],
         "ego": {
-            "left_turns": sum(f["left"] for f in ego_facts), "right_turns": sum(f["right"] for f in ego_facts),
+            "left_turns": sum(f["left"] for f in ego_facts),
+            "right_turns": sum(f["right"] for f in ego_facts),
             "straight": sum(not (f["left"] or f["right"]) for f in ego_facts),
-            "stops": sum(f["stop"] for f in ego_facts), "speed_ups": sum(f["speed_up"] for f in ego_facts),
+            "stops": sum(f["stop"] for f in ego_facts),
+            "speed_ups": sum(f["speed_up"] for f in ego_facts),
             "slow_downs": sum(f["slow_down"] for f in ego_facts),
             "max_speed_mps": round(max(f["max_speed"] for f in ego_facts), 2),
             "mean_speed_mps": round(float(np.mean([f["mean_speed"] for f in ego_facts])), 2),
         },
         "plans": {p.name: plans[p.name] for p in PLANS if plans[p.name]},
         "instances_per_category": dict(sorted(categories.items())),
-        "map": {k: len(v) for k, v in sorted(town_obj.items()) if isinstance(v, (list, dict)) and k != "canvas_edge"},
+        "map": {
+            k: len(v)
+            for k, v in sorted(town_obj.items())
+            if isinstance(v, (list, dict)) and k != "canvas_edge"
+        },
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return tables, town_obj, summary
 
 
-def write_dataroot(out: str | Path, config: SynthConfig = SynthConfig(), progress: bool = False) -> dict:
+def write_dataroot(
+    out: str | Path, config: SynthConfig = SynthConfig(), progress: bool = False
+) -> dict:
     """Write the dataroot into ``out`` (created; files of an earlier run are overwritten).
 
     Returns the summary: table counts, scenes per split, cut-ins, crossing pedestrians, the mean
@@ -183,18 +238,28 @@ def write_dataroot(out: str | Path, config: SynthConfig = SynthConfig(), progres
     map_rows = []
     for loc in LOCATIONS:
         tok = token("riskworld-synth", "map", loc)
-        map_rows.append({"category": "semantic_prior", "filename": f"maps/{tok}.png",
-                         "log_tokens": [r["token"] for r in rows["log"] if r["location"] == loc], "token": tok})
+        map_rows.append(
+            {
+                "category": "semantic_prior",
+                "filename": f"maps/{tok}.png",
+                "log_tokens": [r["token"] for r in rows["log"] if r["location"] == loc],
+                "token": tok,
+            }
+        )
         (out / "maps" / f"{tok}.png").write_bytes(_png())
         _write_map(expansion / f"{loc}.json", town_obj if loc == config.location else stub_map(loc))
     fixed = {
-        "attribute": attribute_records(), "category": category_records(), "visibility": visibility_records(),
-        "sensor": [{"channel": "LIDAR_TOP", "modality": "lidar", "token": LIDAR_SENSOR_TOKEN}], "map": map_rows,
+        "attribute": attribute_records(),
+        "category": category_records(),
+        "visibility": visibility_records(),
+        "sensor": [{"channel": "LIDAR_TOP", "modality": "lidar", "token": LIDAR_SENSOR_TOKEN}],
+        "map": map_rows,
     }
     for name, records in {**rows, **fixed}.items():
         _write_table(version_dir / f"{name}.json", records)
     summary["dataroot"] = str(out)
     summary["bytes"] = sum(p.stat().st_size for p in out.rglob("*.json")) + sum(
-        p.stat().st_size for p in (out / "maps").glob("*.png"))
+        p.stat().st_size for p in (out / "maps").glob("*.png")
+    )
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     return summary

@@ -62,7 +62,7 @@ class WalkerTracks:
     road_u: np.ndarray
     road_du: np.ndarray
 
-    def subset(self, keep: np.ndarray) -> "WalkerTracks":
+    def subset(self, keep: np.ndarray) -> WalkerTracks:
         """The walkers selected by ``keep`` (P,) bool."""
         return WalkerTracks(**{f: getattr(self, f)[:, keep] for f in self.__dataclass_fields__})
 
@@ -82,11 +82,18 @@ def _next_walk_start(offset: float, t: float) -> float:
 
 
 def simulate_walkers(
-    town: Town, walkers: list[Walker], offsets: np.ndarray, rng: np.random.Generator, times: np.ndarray
+    town: Town,
+    walkers: list[Walker],
+    offsets: np.ndarray,
+    rng: np.random.Generator,
+    times: np.ndarray,
 ) -> WalkerTracks:
     """Trajectories of ``walkers`` at ``times`` (s); ``offsets`` are the signal offsets (s)."""
     n_t, n_p = len(times), len(walkers)
-    out = {k: np.full((n_t, n_p), np.nan) for k in ("x", "y", "yaw", "speed", "road_s", "road_u", "road_du")}
+    out = {
+        k: np.full((n_t, n_p), np.nan)
+        for k in ("x", "y", "yaw", "speed", "road_s", "road_u", "road_du")
+    }
     road = np.full((n_t, n_p), -1, dtype=np.int64)
     incident: dict[int, list[tuple[int, bool]]] = {}
     for e in town.walk_edges:
@@ -106,7 +113,9 @@ def simulate_walkers(
             if e.kind == "crosswalk":
                 leg = Walker(edge, forward, s, max(w.speed, signals.CROSSING_SPEED), w.offset)
             # before a crosswalk walkers queue at the curb, a little apart
-            short = float(rng.uniform(0.3, 2.5)) if town.walk_edges[nxt[0]].kind == "crosswalk" else 0.0
+            short = (
+                float(rng.uniform(0.3, 2.5)) if town.walk_edges[nxt[0]].kind == "crosswalk" else 0.0
+            )
             end = max(cum[-1] - short, s)
             t1 = t + (end - s) / leg.speed if leg.speed > 0 else math.inf
             _fill(out, road, town, p, times, t, t1, s, leg, pts, cum, e)
@@ -115,7 +124,20 @@ def simulate_walkers(
             t = t1
             if short:  # wait for the walk signal, then step up to the crosswalk
                 t_go = _next_walk_start(float(offsets[town.walk_edges[nxt[0]].intersection]), t)
-                _fill(out, road, town, p, times, t, t_go, end, Walker(edge, forward, end, 0.0, w.offset), pts, cum, e)
+                _fill(
+                    out,
+                    road,
+                    town,
+                    p,
+                    times,
+                    t,
+                    t_go,
+                    end,
+                    Walker(edge, forward, end, 0.0, w.offset),
+                    pts,
+                    cum,
+                    e,
+                )
                 t1 = t_go + (cum[-1] - end) / leg.speed
                 _fill(out, road, town, p, times, t_go, t1, end, leg, pts, cum, e)
                 t = t1
@@ -130,7 +152,9 @@ def separated(tracks: WalkerTracks, radius: np.ndarray) -> np.ndarray:
     their circumscribed ``radius``, m): walkers do not avoid each other, so the ones that would
     walk through another are left out, those who cross a road last."""
     n = tracks.x.shape[1]
-    stride = 10  # candidate pairs from every 10th step; within one such interval nobody walks further
+    stride = (
+        10  # candidate pairs from every 10th step; within one such interval nobody walks further
+    )
     v_max = float(np.max(np.nan_to_num(tracks.speed), initial=0.0))
     reach = radius[:, None] + radius[None, :] + 2 * v_max * stride * SIM_DT
     near = np.zeros((n, n), dtype=bool)
@@ -149,8 +173,13 @@ def separated(tracks: WalkerTracks, radius: np.ndarray) -> np.ndarray:
     return keep
 
 
-def _choose(town: Town, incident: dict[int, list[tuple[int, bool]]], edge: int, forward: bool,
-            rng: np.random.Generator) -> tuple[int, bool]:
+def _choose(
+    town: Town,
+    incident: dict[int, list[tuple[int, bool]]],
+    edge: int,
+    forward: bool,
+    rng: np.random.Generator,
+) -> tuple[int, bool]:
     """The walk edge (and direction) taken at the end of ``edge``: not straight back unless it
     is a dead end."""
     e = town.walk_edges[edge]
@@ -160,8 +189,20 @@ def _choose(town: Town, incident: dict[int, list[tuple[int, bool]]], edge: int, 
     return options[int(rng.choice(len(options), p=weights / weights.sum()))]
 
 
-def _fill(out: dict, road: np.ndarray, town: Town, p: int, times: np.ndarray, t0: float, t1: float, s0: float,
-          w: Walker, pts: np.ndarray, cum: np.ndarray, edge) -> None:
+def _fill(
+    out: dict,
+    road: np.ndarray,
+    town: Town,
+    p: int,
+    times: np.ndarray,
+    t0: float,
+    t1: float,
+    s0: float,
+    w: Walker,
+    pts: np.ndarray,
+    cum: np.ndarray,
+    edge,
+) -> None:
     """Write walker ``p``'s states for ``t0 <= times < t1`` on one edge."""
     idx = np.nonzero((times >= t0) & (times < t1))[0]
     if not len(idx):

@@ -19,9 +19,8 @@ bicycles, pedestrians on walkways and crosswalks, and jaywalkers. ``density`` sc
 
 from __future__ import annotations
 
-from collections import Counter
-
 import math
+from collections import Counter
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -33,7 +32,17 @@ from . import signals
 from .config import SIM_DT, SIM_STEPS, SynthConfig
 from .pedestrians import Walker, WalkerTracks, separated, simulate_walkers
 from .town import (
-    BOX, CURB, CURB_SLOT_M, LANE_EDGE, PARKING_LINE, STOP_LINE, WALK_LINE, Town, allowed_moves, move_heading, path_pose,
+    BOX,
+    CURB,
+    CURB_SLOT_M,
+    LANE_EDGE,
+    PARKING_LINE,
+    STOP_LINE,
+    WALK_LINE,
+    Town,
+    allowed_moves,
+    move_heading,
+    path_pose,
 )
 from .traffic import MOVE_WEIGHTS, Jaywalker, TrafficSim, TrafficTracks, Vehicle
 
@@ -143,7 +152,9 @@ class _Static:
 class _Builder:
     """Places the actors of one scene and runs the simulations."""
 
-    def __init__(self, town: Town, config: SynthConfig, plan: Plan, rng: np.random.Generator) -> None:
+    def __init__(
+        self, town: Town, config: SynthConfig, plan: Plan, rng: np.random.Generator
+    ) -> None:
         self.town, self.rng = town, rng
         self.density = config.density
         self.plan = plan
@@ -167,7 +178,10 @@ class _Builder:
                 length += cur.length + 2 * BOX
                 if cur.nodes[1] < 0:
                     break
-                nxt = [t.exits[(cur.nodes[1], move_heading(cur.heading, m))] for m in allowed_moves(plan.lane)]
+                nxt = [
+                    t.exits[(cur.nodes[1], move_heading(cur.heading, m))]
+                    for m in allowed_moves(plan.lane)
+                ]
                 route.append(max(nxt, key=lambda li: (t.links[li].nodes[1] >= 0, -nxt.index(li))))
             if length >= ROUTE_M:
                 inner = lk.nodes[0] >= 0
@@ -209,14 +223,28 @@ class _Builder:
         return out
 
     # --------------------------------------------------------------------------- vehicles
-    def vehicle(self, cls: A.ActorClass, path: int, s: float, v: float, route: tuple[int, ...], **kw) -> Vehicle:
+    def vehicle(
+        self, cls: A.ActorClass, path: int, s: float, v: float, route: tuple[int, ...], **kw
+    ) -> Vehicle:
         size = A.instance_size(cls, self.rng)
         lo, hi = cls.speed
-        return Vehicle(cls=cls, size=size, path=path, s=s, v=v, route=route, v_des=float(self.rng.uniform(lo, hi)),
-                       accel=cls.accel * float(self.rng.uniform(0.85, 1.15)), decel=cls.decel,
-                       headway=cls.headway * float(self.rng.uniform(0.85, 1.2)), **kw)
+        return Vehicle(
+            cls=cls,
+            size=size,
+            path=path,
+            s=s,
+            v=v,
+            route=route,
+            v_des=float(self.rng.uniform(lo, hi)),
+            accel=cls.accel * float(self.rng.uniform(0.85, 1.15)),
+            decel=cls.decel,
+            headway=cls.headway * float(self.rng.uniform(0.85, 1.2)),
+            **kw,
+        )
 
-    def first_move(self, link: int, lane: int, near_end: bool, merge: bool = False) -> tuple[int, ...]:
+    def first_move(
+        self, link: int, lane: int, near_end: bool, merge: bool = False
+    ) -> tuple[int, ...]:
         """The link to take at the end of ``link``: a movement allowed from ``lane`` when close to
         the intersection, the turn that needs the *other* lane when ``merge`` (forcing a lane
         change), else any."""
@@ -231,13 +259,24 @@ class _Builder:
         move = moves[int(self.rng.choice(len(moves), p=w / w.sum()))]
         return (self.town.exits[(lk.nodes[1], move_heading(lk.heading, move))],)
 
-    def fill_lane(self, sim: TrafficSim, link: int, lane: int, blocked: list[tuple[float, float]],
-                  t0_state: int, cut_in_p: float) -> None:
+    def fill_lane(
+        self,
+        sim: TrafficSim,
+        link: int,
+        lane: int,
+        blocked: list[tuple[float, float]],
+        t0_state: int,
+        cut_in_p: float,
+    ) -> None:
         """A queue (at a red light) and free-flow vehicles on one lane, clear of ``blocked`` (s ranges)."""
         lk = self.town.links[link]
         path = lk.lanes[lane]
         s = lk.length - (STOP_LINE[0] - BOX) if lk.nodes[1] >= 0 else lk.length
-        queue = int(self.rng.poisson(2.5 * self.density)) if t0_state != signals.GO and lk.nodes[1] >= 0 else 0
+        queue = (
+            int(self.rng.poisson(2.5 * self.density))
+            if t0_state != signals.GO and lk.nodes[1] >= 0
+            else 0
+        )
         k = 0
         while s > 3.0:
             cls = A.pick(A.TRAFFIC_MIX, self.rng)
@@ -264,7 +303,9 @@ class _Builder:
         p = self.town.paths[path]
         cls = A.pick(A.TRAFFIC_MIX, self.rng)
         half = cls.size[1] / 2 * 1.08
-        return self.vehicle(cls, path, half + 0.5, min(cls.speed[0], 8.0), self.first_move(p.link, p.lane, False))
+        return self.vehicle(
+            cls, path, half + 0.5, min(cls.speed[0], 8.0), self.first_move(p.link, p.lane, False)
+        )
 
     # --------------------------------------------------------------------------- scene
     def build(self) -> SceneTracks:
@@ -280,7 +321,9 @@ class _Builder:
 
         walkers = self.walkers(pts, node)
         walker_tracks = simulate_walkers(t, [w for w, _ in walkers], offsets, rng, self.times)
-        keep = separated(walker_tracks, np.array([math.hypot(*cls.size[:2]) / 2 * 1.08 for _, cls in walkers]))
+        keep = separated(
+            walker_tracks, np.array([math.hypot(*cls.size[:2]) / 2 * 1.08 for _, cls in walkers])
+        )
         walkers = [w for w, k in zip(walkers, keep) if k]
         walker_tracks = walker_tracks.subset(keep)
         sim = TrafficSim(t, offsets, walker_tracks, self.times, rng)
@@ -292,14 +335,29 @@ class _Builder:
         else:
             ego_s = stop_s - plan.queue * (car_len + 2.5) - 1.0 - EGO_SIZE[1] / 2
         ego_path = lk.lanes[lane]
-        ego = Vehicle(cls=A.CAR, size=EGO_SIZE, path=ego_path, s=ego_s, v=plan.v0, route=tuple(route),
-                      v_des=float(rng.uniform(9.5, 11.0)), accel=1.6, decel=2.6, headway=1.4, jam_gap=2.5,
-                      lane_changes=False)
+        ego = Vehicle(
+            cls=A.CAR,
+            size=EGO_SIZE,
+            path=ego_path,
+            s=ego_s,
+            v=plan.v0,
+            route=tuple(route),
+            v_des=float(rng.uniform(9.5, 11.0)),
+            accel=1.6,
+            decel=2.6,
+            headway=1.4,
+            jam_gap=2.5,
+            lane_changes=False,
+        )
         sim.add(ego)
         front = stop_s - 1.0
         for _ in range(plan.queue):
             cls = A.CAR
-            sim.add(self.vehicle(cls, ego_path, front - car_len / 2, 0.0, self.first_move(link, lane, True)))
+            sim.add(
+                self.vehicle(
+                    cls, ego_path, front - car_len / 2, 0.0, self.first_move(link, lane, True)
+                )
+            )
             front -= car_len + 2.5
         side_lo, own_lo = self.cutters(sim, link, lane, ego_s, stop_s, route)
 
@@ -310,16 +368,28 @@ class _Builder:
         route_links = set(route)
         for li in active:
             to = t.links[li].nodes[1]
-            state = int(signals.vehicle_state(offsets[to], t.links[li].heading, 0.0)) if to >= 0 else signals.GO
+            state = (
+                int(signals.vehicle_state(offsets[to], t.links[li].heading, 0.0))
+                if to >= 0
+                else signals.GO
+            )
             for ln in (0, 1):
-                cut_p = min(0.9, 0.3 + 0.5 * dens) if (li in route_links and ln != lane and dens > 0) else 0.0
+                cut_p = (
+                    min(0.9, 0.3 + 0.5 * dens)
+                    if (li in route_links and ln != lane and dens > 0)
+                    else 0.0
+                )
                 self.fill_lane(sim, li, ln, blocked.get((li, ln), []), state, cut_p)
         for veh in specials:
             sim.add(veh)
         active_set = set(active)
         feeders = {lk2.nodes[1] for lk2 in t.links if lk2.index not in active_set}
-        entry = [(t.links[li].lanes[ln], ENTRY_RATE * dens) for li in active for ln in (0, 1)
-                 if t.links[li].nodes[0] < 0 or t.links[li].nodes[0] in feeders]
+        entry = [
+            (t.links[li].lanes[ln], ENTRY_RATE * dens)
+            for li in active
+            for ln in (0, 1)
+            if t.links[li].nodes[0] < 0 or t.links[li].nodes[0] in feeders
+        ]
         sim.set_spawns(entry, self.spawner)
         crossings: list[tuple[int, float]] = []
         if plan.jaywalker:
@@ -330,8 +400,9 @@ class _Builder:
         traffic = sim.run()
         return self.assemble(traffic, walkers, walker_tracks)
 
-    def cutters(self, sim: TrafficSim, link: int, lane: int, ego_s: float, stop_s: float, route: list[int]
-                ) -> tuple[float, float]:
+    def cutters(
+        self, sim: TrafficSim, link: int, lane: int, ego_s: float, stop_s: float, route: list[int]
+    ) -> tuple[float, float]:
         """Vehicles that cut in front of the ego (`TrafficSim._cut_ins`). The first ones start in
         the next lane level with the ego, a little faster, settle a few metres ahead of it, cut in
         one after the other and pull away. The last ones follow the ego in its own lane along its
@@ -346,11 +417,16 @@ class _Builder:
         side_lo, own_lo = ego_s - 12.0, rear - 15.0
         moving = plan.v0 > 0
         # (offset of the cutter's centre from the ego's, speed relative to the ego's, m and m/s)
-        slots = ((6.0, 1.0), (-5.0, 1.5), (-15.0, 2.0), (-25.0, 2.5), (-35.0, 3.0)) if moving else \
-            ((2.0, 0.0), (-6.0, 0.0), (-14.0, 0.0), (-22.0, 0.0))
-        n_follow = (1 if n < 5 else 2) if moving else min(n, 3)  # a standing queue leaves no room before the line
+        slots = (
+            ((6.0, 1.0), (-5.0, 1.5), (-15.0, 2.0), (-25.0, 2.5), (-35.0, 3.0))
+            if moving
+            else ((2.0, 0.0), (-6.0, 0.0), (-14.0, 0.0), (-22.0, 0.0))
+        )
+        n_follow = (
+            (1 if n < 5 else 2) if moving else min(n, 3)
+        )  # a standing queue leaves no room before the line
         straight = (self.town.exits[(lk.nodes[1], lk.heading)],)
-        for off, dv in slots[:n - n_follow]:
+        for off, dv in slots[: n - n_follow]:
             cls = A.CAR if rng.random() < 0.85 else A.MOTORCYCLE
             half = cls.size[1] / 2 * 1.08
             s_c = ego_s + off
@@ -371,8 +447,9 @@ class _Builder:
         own_lo = min(own_lo, back - 12.0)
         return side_lo, own_lo
 
-    def lane_specials(self, active: list[int], ego_link: int
-                      ) -> tuple[list[Vehicle], dict[tuple[int, int], list[tuple[float, float]]]]:
+    def lane_specials(
+        self, active: list[int], ego_link: int
+    ) -> tuple[list[Vehicle], dict[tuple[int, int], list[tuple[float, float]]]]:
         """Cyclists near the curb of lane 1 and perhaps a double-parked truck (a standing vehicle
         in lane 1 that traffic must pass), with the lane stretches they reserve."""
         t, rng = self.town, self.rng
@@ -384,10 +461,23 @@ class _Builder:
                 s = float(rng.uniform(5.0, lk.length - 30.0))
                 if li == ego_link:  # that link is the cut-in vehicles' stage
                     continue
-                out.append(self.vehicle(A.BICYCLE, lk.lanes[1], s, float(rng.uniform(3.5, 5.5)),
-                                        self.first_move(li, 1, True), bias=-0.8, lane_changes=False))
+                out.append(
+                    self.vehicle(
+                        A.BICYCLE,
+                        lk.lanes[1],
+                        s,
+                        float(rng.uniform(3.5, 5.5)),
+                        self.first_move(li, 1, True),
+                        bias=-0.8,
+                        lane_changes=False,
+                    )
+                )
                 blocked.setdefault((li, 1), []).append((s - 8.0, s + 8.0))
-        quiet = [li for li in active if li != ego_link and t.links[li].length > 80 and t.links[li].nodes[1] >= 0]
+        quiet = [
+            li
+            for li in active
+            if li != ego_link and t.links[li].length > 80 and t.links[li].nodes[1] >= 0
+        ]
         if quiet and rng.random() < 0.3 * self.density:
             li = quiet[int(rng.integers(len(quiet)))]
             lk = t.links[li]
@@ -398,7 +488,9 @@ class _Builder:
                 blocked.setdefault((li, 1), []).append((s - 12.0, s + 12.0))
         return out, blocked
 
-    def jaywalker_for_ego(self, sim: TrafficSim, link: int, lane: int, ego_s: float) -> tuple[int, float]:
+    def jaywalker_for_ego(
+        self, sim: TrafficSim, link: int, lane: int, ego_s: float
+    ) -> tuple[int, float]:
         """A pedestrian who steps out from the ego's right 48 m ahead when the ego approaches;
         returns (road, road_s) of the crossing."""
         lk = self.town.links[link]
@@ -407,8 +499,19 @@ class _Builder:
         road_s = s_cross if lk.forward else lk.length - s_cross
         u_from = sign * -(WALK_LINE - 0.5)  # from the ego's right-hand walkway
         cls = A.pick(A.WALKER_MIX[:2], self.rng)
-        sim.add_jaywalker(Jaywalker(cls, A.instance_size(cls, self.rng), lk.road, road_s, u_from, -u_from,
-                                    float(self.rng.uniform(1.3, 1.6)), ego_path=lk.lanes[lane], ego_s=s_cross))
+        sim.add_jaywalker(
+            Jaywalker(
+                cls,
+                A.instance_size(cls, self.rng),
+                lk.road,
+                road_s,
+                u_from,
+                -u_from,
+                float(self.rng.uniform(1.3, 1.6)),
+                ego_path=lk.lanes[lane],
+                ego_s=s_cross,
+            )
+        )
         return lk.road, road_s
 
     def random_jaywalker(self, sim: TrafficSim, active: list[int]) -> tuple[int, float]:
@@ -418,8 +521,18 @@ class _Builder:
         road_s = float(self.rng.uniform(25.0, road.length - 25.0))
         u_from = (WALK_LINE - 0.5) * (1 if self.rng.random() < 0.5 else -1)
         cls = A.pick(A.WALKER_MIX[:2], self.rng)
-        sim.add_jaywalker(Jaywalker(cls, A.instance_size(cls, self.rng), road.index, road_s, u_from, -u_from,
-                                    float(self.rng.uniform(1.2, 1.7)), t_start=float(self.rng.uniform(0.0, 15.0))))
+        sim.add_jaywalker(
+            Jaywalker(
+                cls,
+                A.instance_size(cls, self.rng),
+                road.index,
+                road_s,
+                u_from,
+                -u_from,
+                float(self.rng.uniform(1.2, 1.7)),
+                t_start=float(self.rng.uniform(0.0, 15.0)),
+            )
+        )
         return road.index, road_s
 
     # --------------------------------------------------------------------------- pedestrians
@@ -437,8 +550,19 @@ class _Builder:
                 for _ in range(int(rng.poisson(0.8 * self.density))):
                     cls = A.pick(A.WALKER_MIX, rng)
                     s = length - float(rng.uniform(1.0, 12.0))
-                    out.append((Walker(feeder.index, forward, s, float(rng.uniform(*cls.speed)),
-                                       -float(rng.uniform(0.25, 0.9)), then=cross.index), cls))
+                    out.append(
+                        (
+                            Walker(
+                                feeder.index,
+                                forward,
+                                s,
+                                float(rng.uniform(*cls.speed)),
+                                -float(rng.uniform(0.25, 0.9)),
+                                then=cross.index,
+                            ),
+                            cls,
+                        )
+                    )
         for e in edges:
             if e.kind != "sidewalk":
                 continue
@@ -451,19 +575,33 @@ class _Builder:
                 standing = rng.random() < 0.12
                 speed = 0.0 if standing else float(rng.uniform(*cls.speed))
                 # walkers keep right; people standing keep to the walkway's edges
-                offset = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.8, 1.0) if standing else -rng.uniform(0.25, 0.9))
-                start = Walker(e.index, bool(rng.random() < 0.5), float(rng.uniform(0, length)), speed, offset)
+                offset = float(
+                    rng.choice([-1.0, 1.0]) * rng.uniform(0.8, 1.0)
+                    if standing
+                    else -rng.uniform(0.25, 0.9)
+                )
+                start = Walker(
+                    e.index, bool(rng.random() < 0.5), float(rng.uniform(0, length)), speed, offset
+                )
                 out.append((start, cls))
         return out
 
     # --------------------------------------------------------------------------- parked and static
-    def parked(self, active: list[int], pts: np.ndarray, crossings: list[tuple[int, float]]) -> None:
+    def parked(
+        self, active: list[int], pts: np.ndarray, crossings: list[tuple[int, float]]
+    ) -> None:
         """Curbside cars and bicycle corrals (not at driveways, work zones or jaywalker
         crossings), work zones near the ego's start, and cars in the carparks near the route."""
         t, rng, dens = self.town, self.rng, self.density
         occupancy = min(0.85, 0.6 * dens)
-        near = [li for li in active
-                if np.hypot(*(pts[:30] - np.array(t.links[li].point(t.links[li].length / 2, 0.0))).T).min() < 60.0]
+        near = [
+            li
+            for li in active
+            if np.hypot(
+                *(pts[:30] - np.array(t.links[li].point(t.links[li].length / 2, 0.0))).T
+            ).min()
+            < 60.0
+        ]
         n_zones = min(len(near), int(rng.poisson(1.2 * dens)))
         zone_links = {near[int(j)] for j in rng.choice(len(near), size=n_zones, replace=False)}
         drive = {}
@@ -473,14 +611,19 @@ class _Builder:
             lk = t.links[li]
             lo = 8.0 if lk.nodes[0] >= 0 else 3.0
             hi = lk.length - 12.0 if lk.nodes[1] >= 0 else lk.length - 3.0
-            blocked = [float(np.dot(c - np.array(lk.origin), lk.point(1.0, 0.0) - np.array(lk.origin)))
-                       for c in drive.get(li, [])]
-            blocked += [rs if lk.forward else lk.length - rs for road, rs in crossings if road == lk.road]
+            blocked = [
+                float(np.dot(c - np.array(lk.origin), lk.point(1.0, 0.0) - np.array(lk.origin)))
+                for c in drive.get(li, [])
+            ]
+            blocked += [
+                rs if lk.forward else lk.length - rs for road, rs in crossings if road == lk.road
+            ]
             zone = (-1.0, -1.0)
             if li in zone_links and hi - lo > 30.0:
                 z0 = float(rng.uniform(lo, hi - 26.0))
                 zone = (z0, z0 + 24.0)
                 self.work_zone(lk, z0)
+
             def free(a: float, b: float) -> bool:  # the strip between s = a and b may be used
                 clear = all(abs(x - (a + b) / 2) > 3.0 + (b - a) / 2 for x in blocked)
                 return clear and (b < zone[0] - 1 or a > zone[1] + 1)
@@ -489,14 +632,25 @@ class _Builder:
             while s + CURB_SLOT_M <= hi:
                 centre = s + CURB_SLOT_M / 2
                 s += CURB_SLOT_M
-                if not free(centre - CURB_SLOT_M / 2, centre + CURB_SLOT_M / 2) or rng.random() >= occupancy:
+                if (
+                    not free(centre - CURB_SLOT_M / 2, centre + CURB_SLOT_M / 2)
+                    or rng.random() >= occupancy
+                ):
                     continue
                 if rng.random() < 0.06:  # a bicycle corral: bikes across the strip
                     n_bikes = int(rng.integers(2, 5))
                     for j in range(n_bikes):
                         x, y = lk.point(centre + 0.9 * (j - (n_bikes - 1) / 2), PARKING_LINE)
-                        self.statics.append(_Static(A.BICYCLE, A.instance_size(A.BICYCLE, rng), x, y,
-                                                    lk.yaw + math.pi / 2 + float(rng.normal(0, 0.04)), "parked"))
+                        self.statics.append(
+                            _Static(
+                                A.BICYCLE,
+                                A.instance_size(A.BICYCLE, rng),
+                                x,
+                                y,
+                                lk.yaw + math.pi / 2 + float(rng.normal(0, 0.04)),
+                                "parked",
+                            )
+                        )
                     continue
                 cls = A.pick(A.PARKED_MIX, rng)
                 w, length, h = A.instance_size(cls, rng)
@@ -507,7 +661,9 @@ class _Builder:
                     centre += CURB_SLOT_M / 2
                     s += CURB_SLOT_M
                 x, y = lk.point(centre, PARKING_LINE + float(rng.uniform(-0.1, 0.1)))
-                self.statics.append(_Static(cls, size, x, y, lk.yaw + float(rng.normal(0, 0.02)), "parked"))
+                self.statics.append(
+                    _Static(cls, size, x, y, lk.yaw + float(rng.normal(0, 0.02)), "parked")
+                )
         for park in t.carparks:
             if np.hypot(*(pts - park.outline.mean(axis=0)).T).min() > ACTIVE_RADIUS + 30.0:
                 continue
@@ -515,9 +671,16 @@ class _Builder:
             for x, y, yaw in park.slots:
                 if rng.random() < fill:
                     cls = A.pick(A.PARKED_MIX[:1] + A.PARKED_MIX[2:], rng)
-                    self.statics.append(_Static(cls, A.instance_size(cls, rng), float(x + rng.normal(0, 0.1)),
-                                                float(y + rng.normal(0, 0.15)), float(yaw + rng.normal(0, 0.03)),
-                                                "parked"))
+                    self.statics.append(
+                        _Static(
+                            cls,
+                            A.instance_size(cls, rng),
+                            float(x + rng.normal(0, 0.1)),
+                            float(y + rng.normal(0, 0.15)),
+                            float(yaw + rng.normal(0, 0.03)),
+                            "parked",
+                        )
+                    )
 
     def work_zone(self, lk, s0: float) -> None:
         """24 m of parking strip closed: a cone taper, barriers with a worker and a wheelbarrow
@@ -538,48 +701,89 @@ class _Builder:
         add(A.PUSHABLE, 11.0, -8.6, lk.yaw, "static")
 
     # --------------------------------------------------------------------------- output
-    def assemble(self, traffic: TrafficTracks, walkers: list[tuple[Walker, A.ActorClass]], wt: WalkerTracks
-                 ) -> SceneTracks:
+    def assemble(
+        self, traffic: TrafficTracks, walkers: list[tuple[Walker, A.ActorClass]], wt: WalkerTracks
+    ) -> SceneTracks:
         """All actors as `SceneTracks` columns (vehicles, walkers, jaywalkers, static objects),
         headings along the motion, actors touching the ego removed."""
         n_t = len(self.times)
-        ego = np.stack([traffic.x[:, 0], traffic.y[:, 0], traffic.yaw[:, 0], traffic.speed[:, 0]], -1)
+        ego = np.stack(
+            [traffic.x[:, 0], traffic.y[:, 0], traffic.yaw[:, 0], traffic.speed[:, 0]], -1
+        )
         cats, kinds, sizes, cols = [], [], [], []
         for i, veh in enumerate(traffic.vehicles[1:], start=1):
             cats.append(veh.cls.category), kinds.append("vehicle"), sizes.append(veh.size)
-            cols.append((traffic.x[:, i], traffic.y[:, i], traffic.yaw[:, i], traffic.speed[:, i], np.zeros(n_t, bool)))
+            cols.append(
+                (
+                    traffic.x[:, i],
+                    traffic.y[:, i],
+                    traffic.yaw[:, i],
+                    traffic.speed[:, i],
+                    np.zeros(n_t, bool),
+                )
+            )
         for p, (_, cls) in enumerate(walkers):
-            cats.append(cls.category), kinds.append("pedestrian"), sizes.append(A.instance_size(cls, self.rng))
+            (
+                cats.append(cls.category),
+                kinds.append("pedestrian"),
+                sizes.append(A.instance_size(cls, self.rng)),
+            )
             cols.append((wt.x[:, p], wt.y[:, p], wt.yaw[:, p], wt.speed[:, p], wt.road[:, p] >= 0))
         for j, jw in enumerate(traffic.jaywalkers):
             cats.append(jw.cls.category), kinds.append("pedestrian"), sizes.append(jw.size)
-            cols.append((traffic.jay_x[:, j], traffic.jay_y[:, j], traffic.jay_yaw[:, j], traffic.jay_speed[:, j],
-                         traffic.jay_on_road[:, j]))
+            cols.append(
+                (
+                    traffic.jay_x[:, j],
+                    traffic.jay_y[:, j],
+                    traffic.jay_yaw[:, j],
+                    traffic.jay_speed[:, j],
+                    traffic.jay_on_road[:, j],
+                )
+            )
         for st in self.statics:
             cats.append(st.cls.category), sizes.append(st.size)
             kinds.append("pedestrian" if st.kind == "static_ped" else st.kind)
-            cols.append((np.full(n_t, st.x), np.full(n_t, st.y), np.full(n_t, st.yaw), np.zeros(n_t),
-                         np.zeros(n_t, bool)))
+            cols.append(
+                (
+                    np.full(n_t, st.x),
+                    np.full(n_t, st.y),
+                    np.full(n_t, st.yaw),
+                    np.zeros(n_t),
+                    np.zeros(n_t, bool),
+                )
+            )
         if cols:
             x, y, yaw, speed, on_road = (np.stack([c[j] for c in cols], -1) for j in range(5))
         else:
             x, y, yaw, speed, on_road = (np.zeros((n_t, 0)),) * 5
         yaw = _motion_yaw(x, y, yaw, speed, np.array([k == "vehicle" for k in kinds], dtype=bool))
-        ego[:, 2] = _motion_yaw(ego[:, :1], ego[:, 1:2], ego[:, 2:3], ego[:, 3:4], np.ones(1, bool))[:, 0]
+        ego[:, 2] = _motion_yaw(
+            ego[:, :1], ego[:, 1:2], ego[:, 2:3], ego[:, 3:4], np.ones(1, bool)
+        )[:, 0]
         sizes = np.array(sizes, dtype=np.float64).reshape(-1, 3)
         bad = _touching_ego(ego, x, y, yaw, sizes)
         keep = ~bad
         return SceneTracks(
-            plan=self.plan, times=self.times, ego=ego,
-            categories=tuple(c for c, k in zip(cats, keep) if k), kinds=tuple(c for c, k in zip(kinds, keep) if k),
-            sizes=sizes[keep], x=x[:, keep], y=y[:, keep], yaw=yaw[:, keep], speed=speed[:, keep],
+            plan=self.plan,
+            times=self.times,
+            ego=ego,
+            categories=tuple(c for c, k in zip(cats, keep) if k),
+            kinds=tuple(c for c, k in zip(kinds, keep) if k),
+            sizes=sizes[keep],
+            x=x[:, keep],
+            y=y[:, keep],
+            yaw=yaw[:, keep],
+            speed=speed[:, keep],
             on_road=on_road[:, keep].astype(bool),
-            cut_ins=tuple((tm, gap) for tm, _, gap in traffic.cut_ins), lane_changes=traffic.lane_changes,
+            cut_ins=tuple((tm, gap) for tm, _, gap in traffic.cut_ins),
+            lane_changes=traffic.lane_changes,
             dropped=int(bad.sum()),
         )
 
 
-def _motion_yaw(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, speed: np.ndarray, moving: np.ndarray) -> np.ndarray:
+def _motion_yaw(
+    x: np.ndarray, y: np.ndarray, yaw: np.ndarray, speed: np.ndarray, moving: np.ndarray
+) -> np.ndarray:
     """Headings along the direction of motion for columns flagged ``moving`` where they move
     faster than 1 m/s (central differences); elsewhere the given ``yaw``."""
     out = yaw.copy()
@@ -593,7 +797,9 @@ def _motion_yaw(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, speed: np.ndarray
     return out
 
 
-def _touching_ego(ego: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+def _touching_ego(
+    ego: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, sizes: np.ndarray
+) -> np.ndarray:
     """(N,) actors whose box overlaps the ego's at any step (separating-axis test)."""
     bad = np.zeros(x.shape[1], dtype=bool)
     if not x.shape[1]:
@@ -605,7 +811,9 @@ def _touching_ego(ego: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray
             continue
         idx = np.nonzero(near)[0]
         e = box_corners_xy(ego[k, None, :2], EGO_SIZE[1], EGO_SIZE[0], ego[k, 2:3])[0]
-        b = box_corners_xy(np.stack([x[k, idx], y[k, idx]], -1), sizes[idx, 1], sizes[idx, 0], yaw[k, idx])
+        b = box_corners_xy(
+            np.stack([x[k, idx], y[k, idx]], -1), sizes[idx, 1], sizes[idx, 0], yaw[k, idx]
+        )
         bad[idx[boxes_overlap(e, b)]] = True
     return bad
 
@@ -614,7 +822,9 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Whether rectangle ``a`` (4, 2) overlaps each rectangle of ``b`` (N, 4, 2) (touching counts)."""
     out = np.ones(len(b), dtype=bool)
     for poly_axes in (a[None], b):
-        edges = np.diff(np.concatenate([poly_axes, poly_axes[:, :1]], axis=1), axis=1)[:, :2]  # 2 axes per box
+        edges = np.diff(np.concatenate([poly_axes, poly_axes[:, :1]], axis=1), axis=1)[
+            :, :2
+        ]  # 2 axes per box
         axes = np.stack([-edges[..., 1], edges[..., 0]], -1)
         axes = np.broadcast_to(axes, (len(b), 2, 2))
         pa = np.einsum("nkd,md->nkm", axes, a)  # (N, 2, 4)

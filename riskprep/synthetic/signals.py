@@ -47,7 +47,11 @@ def cycle_time(offset: np.ndarray | float, t: float) -> np.ndarray:
 def vehicle_state(offset: np.ndarray | float, heading: np.ndarray | int, t: float) -> np.ndarray:
     """`GO` / `CAUTION` / `STOP` for traffic arriving with ``heading`` (0..3) at time ``t``."""
     tau = cycle_time(offset, t) - np.asarray(heading) * APPROACH
-    return np.where((tau >= 0) & (tau < GREEN), GO, np.where((tau >= GREEN) & (tau < GREEN + AMBER), CAUTION, STOP))
+    return np.where(
+        (tau >= 0) & (tau < GREEN),
+        GO,
+        np.where((tau >= GREEN) & (tau < GREEN + AMBER), CAUTION, STOP),
+    )
 
 
 def pedestrians_walk(offset: np.ndarray | float, t: float) -> np.ndarray:

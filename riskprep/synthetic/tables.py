@@ -47,8 +47,12 @@ def quaternion_zyx(yaw: float, pitch: float, roll: float) -> list[float]:
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy]
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
 
 
 def split_scene_names(config: SynthConfig) -> list[tuple[str, str]]:
@@ -58,7 +62,9 @@ def split_scene_names(config: SynthConfig) -> list[tuple[str, str]]:
 
     lists = create_splits_scenes()
     mini = config.version == "v1.0-mini"
-    train, val = (lists["mini_train"], lists["mini_val"]) if mini else (lists["train"], lists["val"])
+    train, val = (
+        (lists["mini_train"], lists["mini_val"]) if mini else (lists["train"], lists["val"])
+    )
     n = config.scenes
     n_val = int(round(n * config.val_fraction))
     if n >= 2:
@@ -77,8 +83,21 @@ def split_scene_names(config: SynthConfig) -> list[tuple[str, str]]:
 class Tables:
     """Records of the 13 tables (lists of dicts, in file order) plus per-scene facts."""
 
-    rows: dict[str, list[dict]] = field(default_factory=lambda: {k: [] for k in (
-        "calibrated_sensor", "ego_pose", "instance", "log", "sample", "sample_annotation", "sample_data", "scene")})
+    rows: dict[str, list[dict]] = field(
+        default_factory=lambda: {
+            k: []
+            for k in (
+                "calibrated_sensor",
+                "ego_pose",
+                "instance",
+                "log",
+                "sample",
+                "sample_annotation",
+                "sample_data",
+                "scene",
+            )
+        }
+    )
     velocity: dict[str, tuple[float, float]] = field(default_factory=dict)
     """Simulated velocity (vx, vy) m/s of every sample annotation, by token (not written)."""
 
@@ -89,40 +108,96 @@ class Tables:
         local = datetime.fromtimestamp(start_s, timezone(timedelta(hours=utc_h)))
         logfile = f"{vehicle}-{local:%Y-%m-%d-%H-%M-%S}{utc_h * 100:+05d}"
         tok = token(_ns(config), "log", index)
-        self.rows["log"].append({"date_captured": f"{local:%Y-%m-%d}", "location": config.location,
-                                 "logfile": logfile, "token": tok, "vehicle": vehicle})
+        self.rows["log"].append(
+            {
+                "date_captured": f"{local:%Y-%m-%d}",
+                "location": config.location,
+                "logfile": logfile,
+                "token": tok,
+                "vehicle": vehicle,
+            }
+        )
         return tok, start_s * 1_000_000, logfile
 
-    def add_scene(self, config: SynthConfig, index: int, name: str, description: str, log: tuple[str, int, str],
-                  timestamps: list[int], calibration: tuple[list[float], list[float]], ann: SceneAnnotations,
-                  tracks: SceneTracks) -> None:
+    def add_scene(
+        self,
+        config: SynthConfig,
+        index: int,
+        name: str,
+        description: str,
+        log: tuple[str, int, str],
+        timestamps: list[int],
+        calibration: tuple[list[float], list[float]],
+        ann: SceneAnnotations,
+        tracks: SceneTracks,
+    ) -> None:
         ns = _ns(config)
         log_tok, _, logfile = log
         scene_tok = token(ns, "scene", index)
         samples = [token(ns, "sample", index, k) for k in range(KEYFRAMES)]
         lidar = [token(ns, "lidar", index, k) for k in range(KEYFRAMES)]
         calib_tok = token(ns, "calibrated_sensor", index)
-        self.rows["calibrated_sensor"].append({"camera_intrinsic": [], "rotation": calibration[1],
-                                               "sensor_token": LIDAR_SENSOR_TOKEN, "token": calib_tok,
-                                               "translation": calibration[0]})
-        self.rows["scene"].append({"description": description, "first_sample_token": samples[0],
-                                   "last_sample_token": samples[-1], "log_token": log_tok, "name": name,
-                                   "nbr_samples": KEYFRAMES, "token": scene_tok})
+        self.rows["calibrated_sensor"].append(
+            {
+                "camera_intrinsic": [],
+                "rotation": calibration[1],
+                "sensor_token": LIDAR_SENSOR_TOKEN,
+                "token": calib_tok,
+                "translation": calibration[0],
+            }
+        )
+        self.rows["scene"].append(
+            {
+                "description": description,
+                "first_sample_token": samples[0],
+                "last_sample_token": samples[-1],
+                "log_token": log_tok,
+                "name": name,
+                "nbr_samples": KEYFRAMES,
+                "token": scene_tok,
+            }
+        )
         for k, ts in enumerate(timestamps):
             prev, nxt = (samples[k - 1] if k else ""), (samples[k + 1] if k + 1 < KEYFRAMES else "")
-            self.rows["sample"].append({"next": nxt, "prev": prev, "scene_token": scene_tok, "timestamp": ts,
-                                        "token": samples[k]})
+            self.rows["sample"].append(
+                {
+                    "next": nxt,
+                    "prev": prev,
+                    "scene_token": scene_tok,
+                    "timestamp": ts,
+                    "token": samples[k],
+                }
+            )
             pose_tok = token(ns, "ego_pose", index, k)
             x, y, yaw = (float(v) for v in ann.ego_pose[k])
-            self.rows["ego_pose"].append({"rotation": yaw_quaternion(round(yaw, 9)), "timestamp": ts,
-                                          "token": pose_tok, "translation": [round(x, 4), round(y, 4), 0.0]})
-            self.rows["sample_data"].append({
-                "calibrated_sensor_token": calib_tok, "ego_pose_token": pose_tok, "fileformat": "pcd",
-                "filename": f"samples/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin", "height": 0,
-                "is_key_frame": True, "next": lidar[k + 1] if k + 1 < KEYFRAMES else "",
-                "prev": lidar[k - 1] if k else "", "sample_token": samples[k], "timestamp": ts, "token": lidar[k],
-                "width": 0})
-        tokens = [token(ns, "sample_annotation", index, int(a), int(k)) for k, a in zip(ann.keyframe, ann.actor)]
+            self.rows["ego_pose"].append(
+                {
+                    "rotation": yaw_quaternion(round(yaw, 9)),
+                    "timestamp": ts,
+                    "token": pose_tok,
+                    "translation": [round(x, 4), round(y, 4), 0.0],
+                }
+            )
+            self.rows["sample_data"].append(
+                {
+                    "calibrated_sensor_token": calib_tok,
+                    "ego_pose_token": pose_tok,
+                    "fileformat": "pcd",
+                    "filename": f"samples/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin",
+                    "height": 0,
+                    "is_key_frame": True,
+                    "next": lidar[k + 1] if k + 1 < KEYFRAMES else "",
+                    "prev": lidar[k - 1] if k else "",
+                    "sample_token": samples[k],
+                    "timestamp": ts,
+                    "token": lidar[k],
+                    "width": 0,
+                }
+            )
+        tokens = [
+            token(ns, "sample_annotation", index, int(a), int(k))
+            for k, a in zip(ann.keyframe, ann.actor)
+        ]
         by_actor: dict[int, list[int]] = {}
         for j, a in enumerate(ann.actor):
             by_actor.setdefault(int(a), []).append(j)
@@ -130,20 +205,33 @@ class Tables:
         for a, js in by_actor.items():
             for p, q in zip(js[:-1], js[1:]):
                 next_of[p], prev_of[q] = tokens[q], tokens[p]
-            self.rows["instance"].append({
-                "category_token": CATEGORY_TOKEN[tracks.categories[a]], "first_annotation_token": tokens[js[0]],
-                "last_annotation_token": tokens[js[-1]], "nbr_annotations": len(js),
-                "token": token(ns, "instance", index, a)})
+            self.rows["instance"].append(
+                {
+                    "category_token": CATEGORY_TOKEN[tracks.categories[a]],
+                    "first_annotation_token": tokens[js[0]],
+                    "last_annotation_token": tokens[js[-1]],
+                    "nbr_annotations": len(js),
+                    "token": token(ns, "instance", index, a),
+                }
+            )
         for j, tok in enumerate(tokens):
             cx, cy, cz = (round(float(v), 3) for v in ann.centre[j])
-            self.rows["sample_annotation"].append({
-                "attribute_tokens": [ATTRIBUTE_TOKEN[n] for n in ann.attributes[j]],
-                "instance_token": token(ns, "instance", index, int(ann.actor[j])),
-                "next": next_of.get(j, ""), "num_lidar_pts": int(ann.lidar_pts[j]),
-                "num_radar_pts": int(ann.radar_pts[j]), "prev": prev_of.get(j, ""),
-                "rotation": yaw_quaternion(round(float(ann.yaw[j]), 9)), "sample_token": samples[int(ann.keyframe[j])],
-                "size": [round(float(v), 3) for v in ann.size[j]], "token": tok, "translation": [cx, cy, cz],
-                "visibility_token": str(ann.visibility[j])})
+            self.rows["sample_annotation"].append(
+                {
+                    "attribute_tokens": [ATTRIBUTE_TOKEN[n] for n in ann.attributes[j]],
+                    "instance_token": token(ns, "instance", index, int(ann.actor[j])),
+                    "next": next_of.get(j, ""),
+                    "num_lidar_pts": int(ann.lidar_pts[j]),
+                    "num_radar_pts": int(ann.radar_pts[j]),
+                    "prev": prev_of.get(j, ""),
+                    "rotation": yaw_quaternion(round(float(ann.yaw[j]), 9)),
+                    "sample_token": samples[int(ann.keyframe[j])],
+                    "size": [round(float(v), 3) for v in ann.size[j]],
+                    "token": tok,
+                    "translation": [cx, cy, cz],
+                    "visibility_token": str(ann.visibility[j]),
+                }
+            )
             self.velocity[tok] = (float(ann.velocity[j, 0]), float(ann.velocity[j, 1]))
 
 
@@ -156,8 +244,11 @@ def keyframe_timestamps(start_us: int, rng: np.random.Generator) -> list[int]:
 
 def lidar_calibration(rng: np.random.Generator) -> tuple[list[float], list[float]]:
     """(translation m, rotation [w, x, y, z]) of one scene's LIDAR_TOP: -90 deg yaw, perturbed."""
-    t = [round(LIDAR_TRANSLATION[0] + float(rng.normal(0, 0.003)), 6), round(float(rng.normal(0, 0.002)), 6),
-         round(LIDAR_TRANSLATION[2] + float(rng.normal(0, 0.004)), 6)]
+    t = [
+        round(LIDAR_TRANSLATION[0] + float(rng.normal(0, 0.003)), 6),
+        round(float(rng.normal(0, 0.002)), 6),
+        round(LIDAR_TRANSLATION[2] + float(rng.normal(0, 0.004)), 6),
+    ]
     yaw = math.radians(-90.0 + float(rng.uniform(-0.6, 0.6)))
     pitch, roll = (math.radians(float(v)) for v in rng.uniform(-0.3, 0.3, size=2))
     return t, quaternion_zyx(yaw, pitch, roll)

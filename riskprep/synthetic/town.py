@@ -240,7 +240,11 @@ class Town:
 
 
 def path_pose(
-    start: np.ndarray, yaw0: np.ndarray, curvature: np.ndarray, s: np.ndarray, offset: np.ndarray | float = 0.0
+    start: np.ndarray,
+    yaw0: np.ndarray,
+    curvature: np.ndarray,
+    s: np.ndarray,
+    offset: np.ndarray | float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on constant-curvature paths: x, y (m) and yaw (rad) at arc length ``s`` (m) and
     left-normal ``offset`` (m). All arguments broadcast; ``start`` is (..., 2)."""
@@ -259,7 +263,9 @@ def build_town(config: SynthConfig) -> Town:
     cols, rows = config.blocks
     spacing, arm = config.block_m, config.arm_m
     x0 = MAP_MARGIN + arm + BOX
-    centres = np.array([(x0 + i * spacing, x0 + j * spacing) for j in range(rows) for i in range(cols)])
+    centres = np.array(
+        [(x0 + i * spacing, x0 + j * spacing) for j in range(rows) for i in range(cols)]
+    )
     node_of = {(i, j): j * cols + i for j in range(rows) for i in range(cols)}
     extent = (2 * x0 + (cols - 1) * spacing, 2 * x0 + (rows - 1) * spacing)
 
@@ -299,11 +305,15 @@ def build_town(config: SynthConfig) -> Town:
     )
 
 
-def _roads(centres: np.ndarray, node_of: dict, cols: int, rows: int, spacing: float, arm: float) -> list[Road]:
+def _roads(
+    centres: np.ndarray, node_of: dict, cols: int, rows: int, spacing: float, arm: float
+) -> list[Road]:
     roads: list[Road] = []
 
     def add(heading: int, start: tuple[float, float], length: float, a: int, b: int) -> None:
-        roads.append(Road(len(roads), heading, (float(start[0]), float(start[1])), float(length), (a, b)))
+        roads.append(
+            Road(len(roads), heading, (float(start[0]), float(start[1])), float(length), (a, b))
+        )
 
     inner = spacing - 2 * BOX
     for j in range(rows):
@@ -341,13 +351,24 @@ def move_heading(heading: int, move: str) -> int:
     return (heading + _MOVES[move]) % 4
 
 
-def _paths(links: list[Link], centres: np.ndarray) -> tuple[tuple[Path, ...], dict[tuple[int, int], int]]:
+def _paths(
+    links: list[Link], centres: np.ndarray
+) -> tuple[tuple[Path, ...], dict[tuple[int, int], int]]:
     specs: list[dict] = []
     for lk in links:
         for lane in (0, 1):
             specs.append(
-                dict(link=lk.index, lane=lane, node=lk.nodes[1], turn="", start=lk.point(0.0, lane_offset(lane)),
-                     yaw0=lk.yaw, curvature=0.0, length=lk.length, speed_limit=math.inf)
+                dict(
+                    link=lk.index,
+                    lane=lane,
+                    node=lk.nodes[1],
+                    turn="",
+                    start=lk.point(0.0, lane_offset(lane)),
+                    yaw0=lk.yaw,
+                    curvature=0.0,
+                    length=lk.length,
+                    speed_limit=math.inf,
+                )
             )
     exits = {(lk.nodes[0], lk.heading): lk for lk in links if lk.nodes[0] >= 0}
     connectors: dict[tuple[int, int], int] = {}
@@ -370,8 +391,17 @@ def _paths(links: list[Link], centres: np.ndarray) -> tuple[tuple[Path, ...], di
                 limit = math.sqrt(TURN_LATERAL_ACC / abs(curvature)) if curvature else math.inf
                 index = len(specs)
                 specs.append(
-                    dict(link=-1, lane=lane, node=node, turn=move, start=lk.point(lk.length, off), yaw0=lk.yaw,
-                         curvature=curvature, length=length, speed_limit=limit)
+                    dict(
+                        link=-1,
+                        lane=lane,
+                        node=node,
+                        turn=move,
+                        start=lk.point(lk.length, off),
+                        yaw0=lk.yaw,
+                        curvature=curvature,
+                        length=length,
+                        speed_limit=limit,
+                    )
                 )
                 connectors[(src, out.index)] = index
                 edges += [(src, index), (index, out.lanes[lane])]
@@ -381,9 +411,13 @@ def _paths(links: list[Link], centres: np.ndarray) -> tuple[tuple[Path, ...], di
         succ[a].append(b)
         pred[b].append(a)
     paths = tuple(
-        Path(index=i, successors=tuple(succ[i]), predecessors=tuple(pred[i]),
-             start=(float(sp["start"][0]), float(sp["start"][1])),
-             **{k: v for k, v in sp.items() if k != "start"})
+        Path(
+            index=i,
+            successors=tuple(succ[i]),
+            predecessors=tuple(pred[i]),
+            start=(float(sp["start"][0]), float(sp["start"][1])),
+            **{k: v for k, v in sp.items() if k != "start"},
+        )
         for i, sp in enumerate(specs)
     )
     return paths, connectors
@@ -410,7 +444,15 @@ def _walk_graph(
 
     edges: list[WalkEdge] = []
 
-    def edge(a: int, b: int, pts: np.ndarray, kind: str, road: int = -1, road_s: float = 0.0, inter: int = -1) -> None:
+    def edge(
+        a: int,
+        b: int,
+        pts: np.ndarray,
+        kind: str,
+        road: int = -1,
+        road_s: float = 0.0,
+        inter: int = -1,
+    ) -> None:
         edges.append(WalkEdge(len(edges), (a, b), np.round(pts, 6), kind, road, road_s, inter))
 
     road_at = {}
@@ -444,7 +486,9 @@ def _walk_graph(
                     ends.append(at(inter, h % 4, side if end == 0 else -side))
                 else:
                     s = 0.0 if end == 0 else r.length
-                    ends.append(node(("edge", r.index, end, side), start + s * u + side * WALK_LINE * n))
+                    ends.append(
+                        node(("edge", r.index, end, side), start + s * u + side * WALK_LINE * n)
+                    )
             edge(ends[0], ends[1], np.array([nodes[ends[0]], nodes[ends[1]]]), "sidewalk")
     return np.array(nodes), tuple(edges)
 
@@ -466,13 +510,23 @@ def _carparks(
             half = min(30.0, spacing / 2 - BOX - 10.0)
             y0, y1 = y_road + WALK_OUTER, y_road + WALK_OUTER + CARPARK_DEPTH
             outline = np.array([(cx - half, y0), (cx + half, y0), (cx + half, y1), (cx - half, y1)])
-            driveway = np.array([(cx - 3.5, y_road + CURB), (cx + 3.5, y_road + CURB), (cx + 3.5, y0), (cx - 3.5, y0)])
+            driveway = np.array(
+                [
+                    (cx - 3.5, y_road + CURB),
+                    (cx + 3.5, y_road + CURB),
+                    (cx + 3.5, y0),
+                    (cx - 3.5, y0),
+                ]
+            )
             n_slots = int((2 * half - 1.0) // SLOT_WIDTH)
             xs = cx - (n_slots - 1) * SLOT_WIDTH / 2 + SLOT_WIDTH * np.arange(n_slots)
             front = xs[np.abs(xs - cx) > 4.5]
             slots = np.concatenate(  # nose-in from the central aisle
                 [
-                    np.stack([front, np.full_like(front, y0 + 2.75), np.full_like(front, -math.pi / 2)], -1),
+                    np.stack(
+                        [front, np.full_like(front, y0 + 2.75), np.full_like(front, -math.pi / 2)],
+                        -1,
+                    ),
                     np.stack([xs, np.full_like(xs, y1 - 2.75), np.full_like(xs, math.pi / 2)], -1),
                 ]
             )

@@ -42,7 +42,17 @@ from . import signals
 from .actors import ActorClass
 from .pedestrians import WalkerTracks
 from .town import (
-    BOX, CROSSWALK, CURB, HEADINGS, LANE_WIDTH, STOP_LINE, Town, allowed_moves, lane_offset, move_heading, path_pose,
+    BOX,
+    CROSSWALK,
+    CURB,
+    HEADINGS,
+    LANE_WIDTH,
+    STOP_LINE,
+    Town,
+    allowed_moves,
+    lane_offset,
+    move_heading,
+    path_pose,
 )
 
 LOOKAHEAD = 80.0
@@ -180,8 +190,16 @@ def _lane_change_time(v: float, shortest: float, max_slip_deg: float) -> float:
     return max(shortest, 1.5 * LANE_WIDTH / (max(v, 1.0) * math.tan(math.radians(max_slip_deg))))
 
 
-def _acc_model(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, vl: np.ndarray, a: np.ndarray, b: np.ndarray,
-               headway: np.ndarray, jam: np.ndarray) -> np.ndarray:
+def _acc_model(
+    v: np.ndarray,
+    v0: np.ndarray,
+    gap: np.ndarray,
+    vl: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    headway: np.ndarray,
+    jam: np.ndarray,
+) -> np.ndarray:
     """Acceleration (m/s^2) of the ACC model of Kesting & Treiber (IDM blended with the
     constant-acceleration heuristic, leader acceleration taken as 0, coolness 0.99): like IDM,
     but a vehicle cutting in close ahead yet pulling away causes moderate braking, not panic."""
@@ -226,25 +244,49 @@ _BOOL_COLUMNS = {"alive": bool, "can_lc": bool, "cut_in": bool}
 class TrafficSim:
     """Simulates vehicles and jaywalkers on ``town`` at ``times`` (uniform steps, s)."""
 
-    def __init__(self, town: Town, offsets: np.ndarray, walkers: WalkerTracks, times: np.ndarray,
-                 rng: np.random.Generator) -> None:
-        self.town, self.offsets, self.walkers, self.times, self.rng = town, offsets, walkers, times, rng
+    def __init__(
+        self,
+        town: Town,
+        offsets: np.ndarray,
+        walkers: WalkerTracks,
+        times: np.ndarray,
+        rng: np.random.Generator,
+    ) -> None:
+        self.town, self.offsets, self.walkers, self.times, self.rng = (
+            town,
+            offsets,
+            walkers,
+            times,
+            rng,
+        )
         self.dt = float(times[1] - times[0])
         g = town.path_arrays()
         self.p_start, self.p_yaw0, self.p_curv, self.p_len, self.p_limit = (
-            g["start"], g["yaw0"], g["curvature"], g["length"], g["speed_limit"])
+            g["start"],
+            g["yaw0"],
+            g["curvature"],
+            g["length"],
+            g["speed_limit"],
+        )
         paths = town.paths
         self.p_link = np.array([p.link for p in paths])
         self.p_lane = np.array([p.lane for p in paths])
         self.p_offset = np.array([lane_offset(int(p.lane)) for p in paths], dtype=np.float64)
         self.p_node = np.array([p.node for p in paths])
-        self.p_heading = np.array([town.links[p.link].heading if p.link >= 0 else -1 for p in paths])
+        self.p_heading = np.array(
+            [town.links[p.link].heading if p.link >= 0 else -1 for p in paths]
+        )
         self.p_conn = self.p_link < 0
-        self.p_exit = np.array([p.successors[0] if p.link < 0 and p.successors else -1 for p in paths])
+        self.p_exit = np.array(
+            [p.successors[0] if p.link < 0 and p.successors else -1 for p in paths]
+        )
         approach = (self.p_link >= 0) & (self.p_node >= 0)
         self.p_stop = np.where(approach, self.p_len - (STOP_LINE[0] - BOX), np.inf)
-        self.siblings = {p.index: tuple(q for q in paths[p.predecessors[0]].successors if q != p.index)
-                         for p in paths if p.link < 0}
+        self.siblings = {
+            p.index: tuple(q for q in paths[p.predecessors[0]].successors if q != p.index)
+            for p in paths
+            if p.link < 0
+        }
         self.vehicles: list[Vehicle] = []
         self.routes: list[list[int]] = []
         self.jaywalkers: list[Jaywalker] = []
@@ -265,14 +307,34 @@ class TrafficSim:
         self.vehicles.append(veh)
         self.routes.append([] if veh.size[1] > STRAIGHT_ONLY_M else list(veh.route))
         length = veh.size[1]
-        row = dict(alive=True, path=veh.path, s=veh.s, v=veh.v, half=length / 2, v_des=veh.v_des, accel=veh.accel,
-                   decel=veh.decel, headway=veh.headway, jam=veh.jam_gap, bias=veh.bias,
-                   can_lc=veh.lane_changes and length <= STRAIGHT_ONLY_M,
-                   cut_in=veh.cut_in, lat=0.0, lc_src=-1, lc_off0=0.0, lc_t=1.0, lc_dur=1.0, nxt=-1, nxt2=-1)
+        row = dict(
+            alive=True,
+            path=veh.path,
+            s=veh.s,
+            v=veh.v,
+            half=length / 2,
+            v_des=veh.v_des,
+            accel=veh.accel,
+            decel=veh.decel,
+            headway=veh.headway,
+            jam=veh.jam_gap,
+            bias=veh.bias,
+            can_lc=veh.lane_changes and length <= STRAIGHT_ONLY_M,
+            cut_in=veh.cut_in,
+            lat=0.0,
+            lc_src=-1,
+            lc_off0=0.0,
+            lc_t=1.0,
+            lc_dur=1.0,
+            nxt=-1,
+            nxt2=-1,
+        )
         for k, val in row.items():
             col = self._cols.get(k)
             if col is None:
-                col = np.zeros(16, dtype=_BOOL_COLUMNS.get(k, np.int64 if k in _INT_COLUMNS else np.float64))
+                col = np.zeros(
+                    16, dtype=_BOOL_COLUMNS.get(k, np.int64 if k in _INT_COLUMNS else np.float64)
+                )
             elif i >= len(col):
                 col = np.concatenate([col, np.zeros(len(col), dtype=col.dtype)])
             col[i] = val
@@ -283,7 +345,9 @@ class TrafficSim:
     def add_jaywalker(self, jw: Jaywalker) -> None:
         self.jaywalkers.append(jw)
 
-    def set_spawns(self, spawns: list[tuple[int, float]], spawner: Callable[[int], Vehicle | None]) -> None:
+    def set_spawns(
+        self, spawns: list[tuple[int, float]], spawner: Callable[[int], Vehicle | None]
+    ) -> None:
         """Entry paths with arrival rates (vehicles/s) and a callable ``path -> Vehicle | None``."""
         self.spawns, self.spawner = spawns, spawner
 
@@ -326,7 +390,11 @@ class TrafficSim:
             return (c, self.town.paths[c].successors[0]) if c >= 0 else (-1, -1)
         exit_lane = path.successors[0]
         self._extend(i)
-        nxt2 = self.town.connectors.get((exit_lane, r[0]), -1) if r and self.p_node[exit_lane] >= 0 else -1
+        nxt2 = (
+            self.town.connectors.get((exit_lane, r[0]), -1)
+            if r and self.p_node[exit_lane] >= 0
+            else -1
+        )
         return exit_lane, nxt2
 
     def _replan_straight(self, i: int) -> None:
@@ -355,10 +423,19 @@ class TrafficSim:
             for c, val in enumerate(vals):
                 out[c, k, ids] = val
         return TrafficTracks(
-            x=out[0], y=out[1], yaw=out[2], speed=out[3], vehicles=tuple(self.vehicles),
-            jay_x=jay[0], jay_y=jay[1], jay_yaw=jay[2], jay_speed=jay[3], jay_on_road=jay_road,
+            x=out[0],
+            y=out[1],
+            yaw=out[2],
+            speed=out[3],
+            vehicles=tuple(self.vehicles),
+            jay_x=jay[0],
+            jay_y=jay[1],
+            jay_yaw=jay[2],
+            jay_speed=jay[3],
+            jay_on_road=jay_road,
             jaywalkers=tuple(self.jaywalkers),
-            cut_ins=tuple(self.cut_ins), lane_changes=self.lane_changes,
+            cut_ins=tuple(self.cut_ins),
+            lane_changes=self.lane_changes,
         )
 
     def _positions(self) -> tuple[np.ndarray, ...]:
@@ -393,13 +470,23 @@ class TrafficSim:
                     go = c["path"][0] == jw.ego_path and 0 < gap < v * v / (2 * 3.0) + 2.0 * v + 6.0
                 else:
                     go = t >= jw.t_start
-                self._jay_started[j] = go and self._clear(jw, u, direction, 2.0) and self._can_yield(jw, u, direction)
-            moving = (self._jay_started[j] and direction * (jw.u_to - u) > 0 and self._clear(jw, u, direction, 0.3)
-                      and self._can_yield(jw, u, direction))
+                self._jay_started[j] = (
+                    go and self._clear(jw, u, direction, 2.0) and self._can_yield(jw, u, direction)
+                )
+            moving = (
+                self._jay_started[j]
+                and direction * (jw.u_to - u) > 0
+                and self._clear(jw, u, direction, 0.3)
+                and self._can_yield(jw, u, direction)
+            )
             r = self.town.roads[jw.road]
             ux, uy = HEADINGS[r.heading]
-            out[:, j] = (r.start[0] + jw.road_s * ux - u * uy, r.start[1] + jw.road_s * uy + u * ux,
-                         r.heading * math.pi / 2 + direction * math.pi / 2, jw.speed if moving else 0.0)
+            out[:, j] = (
+                r.start[0] + jw.road_s * ux - u * uy,
+                r.start[1] + jw.road_s * uy + u * ux,
+                r.heading * math.pi / 2 + direction * math.pi / 2,
+                jw.speed if moving else 0.0,
+            )
             on_road[j] = abs(u) < CURB
             if on_road[j] and self._jay_started[j]:
                 self._jay_now.append((jw.road, jw.road_s, u, direction * jw.speed))
@@ -412,9 +499,14 @@ class TrafficSim:
         positions (m) and the along-lane position of the jaywalker's line on their lane (m)."""
         c = self._cols
         n = len(self.vehicles)
-        ids = np.nonzero(c["alive"][:n] & (self.p_link[c["path"][:n]] // 2 == jw.road)
-                         & ~self.p_conn[c["path"][:n]])[0]
-        sign = np.where(self.p_link[c["path"][ids]] % 2 == 0, 1.0, -1.0)  # forward link of the road or not
+        ids = np.nonzero(
+            c["alive"][:n]
+            & (self.p_link[c["path"][:n]] // 2 == jw.road)
+            & ~self.p_conn[c["path"][:n]]
+        )[0]
+        sign = np.where(
+            self.p_link[c["path"][ids]] % 2 == 0, 1.0, -1.0
+        )  # forward link of the road or not
         s_cross = np.where(sign > 0, jw.road_s, self.town.roads[jw.road].length - jw.road_s)
         centre = sign * (self.p_offset[c["path"][ids]] + c["bias"][ids] + c["lat"][ids])
         return ids, centre, s_cross
@@ -428,7 +520,9 @@ class TrafficSim:
             return True
         c = self._cols
         d = direction * (centre - u)
-        reach = 2.5 * jw.speed + jw.speed * self.dt  # the corridor ahead of the walker after this step
+        reach = (
+            2.5 * jw.speed + jw.speed * self.dt
+        )  # the corridor ahead of the walker after this step
         blocked = np.abs(d) < PED_CORRIDOR + np.where(d > 0, reach, 0.0)
         to_line = s_cross - (c["s"][ids] + c["half"][ids]) - (0.5 + PED_MARGIN)
         v = c["v"][ids]
@@ -462,12 +556,20 @@ class TrafficSim:
             for q in self.siblings[int(c["path"][i])]:
                 extra.append((q, c["s"][i], c["half"][i], c["v"][i]))
         w = self.walkers
-        peds = [(w.road[k, p], w.road_s[k, p], w.road_u[k, p], w.road_du[k, p]) for p in np.nonzero(w.road[k] >= 0)[0]]
+        peds = [
+            (w.road[k, p], w.road_s[k, p], w.road_u[k, p], w.road_du[k, p])
+            for p in np.nonzero(w.road[k] >= 0)[0]
+        ]
         for road, road_s, u, du in peds + self._jay_now:
             extra += self._ped_entries(int(road), float(road_s), float(u), float(du))
         if extra:
             ex = np.array(extra, dtype=np.float64)
-            path.append(ex[:, 0].astype(np.int64)), s.append(ex[:, 1]), half.append(ex[:, 2]), v.append(ex[:, 3])
+            (
+                path.append(ex[:, 0].astype(np.int64)),
+                s.append(ex[:, 1]),
+                half.append(ex[:, 2]),
+                v.append(ex[:, 3]),
+            )
         cat = [np.concatenate(a) for a in (path, s, half, v)]
         cat.append(np.arange(len(cat[0])) < len(ids) + len(ghosts))
         order = np.lexsort((cat[1], cat[0]))
@@ -475,9 +577,17 @@ class TrafficSim:
         rank[order] = np.arange(len(order))
         ent = _Entries(*(a[order] for a in cat))
         n = len(ids)
-        return ent, rank[:n], np.stack([rank[n:n + len(ghosts)], ghosts]) if len(ghosts) else np.zeros((2, 0), np.int64)
+        return (
+            ent,
+            rank[:n],
+            np.stack([rank[n : n + len(ghosts)], ghosts])
+            if len(ghosts)
+            else np.zeros((2, 0), np.int64),
+        )
 
-    def _ped_entries(self, road: int, road_s: float, u: float, du: float) -> list[tuple[int, float, float, float]]:
+    def _ped_entries(
+        self, road: int, road_s: float, u: float, du: float
+    ) -> list[tuple[int, float, float, float]]:
         """Entries of a pedestrian on ``road`` on the lanes it blocks (canonical coordinates)."""
         r = self.town.roads[road]
         out = []
@@ -490,8 +600,9 @@ class TrafficSim:
                     out.append((self.town.links[link].lanes[lane], s_lane, 0.5 + PED_MARGIN, 0.0))
         return out
 
-    def _leaders(self, ids: np.ndarray, ent: _Entries, rank: np.ndarray, ghost: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def _leaders(
+        self, ids: np.ndarray, ent: _Entries, rank: np.ndarray, ghost: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Bumper gap (m) to, and speed (m/s) of, each vehicle's leader (inf / v_des when free)."""
         c = self._cols
         m = len(ent.path)
@@ -522,7 +633,9 @@ class TrafficSim:
             gr, owner = ghost
             gnr, gok = same_path_leader(gr, ent.path[gr])
             pos = np.searchsorted(ids, owner)
-            g_gap = np.where(gok, ent.s[gnr] - ent.half[gnr] - (c["s"][owner] + c["half"][owner]), np.inf)
+            g_gap = np.where(
+                gok, ent.s[gnr] - ent.half[gnr] - (c["s"][owner] + c["half"][owner]), np.inf
+            )
             better = g_gap < gap[pos]
             gap[pos[better]] = g_gap[better]
             vl[pos[better]] = ent.v[gnr[better]]
@@ -555,9 +668,20 @@ class TrafficSim:
         can_stop = v[on] ** 2 / (2 * AMBER_DECEL) < d[on] + 1.0
         f, found = ent.first(c["nxt2"][ids][on])
         room = 2 * h[on] + 3.0 + (CROSSWALK[1] - BOX)  # clear of the exit crosswalk
-        blocked = found & ent.vehicle[f] & (ent.v[f] < 2.0) & (ent.s[f] - ent.half[f] < room) & (d[on] < 25.0)
+        blocked = (
+            found
+            & ent.vehicle[f]
+            & (ent.v[f] < 2.0)
+            & (ent.s[f] - ent.half[f] < room)
+            & (d[on] < 25.0)
+        )
         merging = self._merge_conflicts(c["nxt"][ids][on])
-        must = (state == signals.STOP) | ((state == signals.CAUTION) & can_stop) | blocked | (merging & can_stop)
+        must = (
+            (state == signals.STOP)
+            | ((state == signals.CAUTION) & can_stop)
+            | blocked
+            | (merging & can_stop)
+        )
         out[np.nonzero(on)[0][must]] = np.maximum(d[on][must], 0.05)
         return out
 
@@ -567,7 +691,9 @@ class TrafficSim:
         c = self._cols
         n = len(self.vehicles)
         held = np.unique(c["path"][:n][c["alive"][:n] & self.p_conn[c["path"][:n]]])
-        per_exit = np.bincount(self.p_exit[held], minlength=len(self.p_exit))  # held connectors per exit lane
+        per_exit = np.bincount(
+            self.p_exit[held], minlength=len(self.p_exit)
+        )  # held connectors per exit lane
         others = per_exit[self.p_exit[np.maximum(connectors, 0)]] - np.isin(connectors, held)
         return (connectors >= 0) & self.p_conn[np.maximum(connectors, 0)] & (others > 0)
 
@@ -579,7 +705,7 @@ class TrafficSim:
         gap, vl = self._leaders(ids, ent, rank, ghost)
         stop_gap = self._signal_gaps(ids, t, ent)
         v_now = c["v"][ids]
-        late = c["cut_in"][ids] & (stop_gap > np.maximum(35.0, v_now ** 2 / (2 * AMBER_DECEL) + 10.0))
+        late = c["cut_in"][ids] & (stop_gap > np.maximum(35.0, v_now**2 / (2 * AMBER_DECEL) + 10.0))
         stop_gap = np.where(late, np.inf, stop_gap)  # cutters drive on and brake late
         red = stop_gap < gap
         gap = np.where(red, stop_gap, gap)
@@ -590,8 +716,10 @@ class TrafficSim:
         rem = self.p_len[p] - s - c["half"][ids]
         nxt = c["nxt"][ids]
         lim_next = np.where(nxt >= 0, self.p_limit[np.maximum(nxt, 0)], np.inf)
-        v0 = np.minimum(np.minimum(c["v_des"][ids], self.p_limit[p]),
-                        np.sqrt(lim_next ** 2 + 2 * TURN_APPROACH_DECEL * np.maximum(rem, 0.0)))
+        v0 = np.minimum(
+            np.minimum(c["v_des"][ids], self.p_limit[p]),
+            np.sqrt(lim_next**2 + 2 * TURN_APPROACH_DECEL * np.maximum(rem, 0.0)),
+        )
         track = self._tracking(ids)
         v0 = np.where(np.isfinite(track), 1e3, v0)  # a tracking cutter's speed is set by the ego's
         acc = np.minimum(np.clip(_acc_model(v, v0, gap, vl, a, b, T, s0), -MAX_DECEL, a), track)
@@ -612,7 +740,7 @@ class TrafficSim:
         c["lc_src"][done], c["lat"][done] = -1, 0.0
         going = lc[c["lc_t"][lc] < c["lc_dur"][lc]]
         x = c["lc_t"][going] / c["lc_dur"][going]
-        c["lat"][going] = c["lc_off0"][going] * (1 - (3 * x * x - 2 * x ** 3))
+        c["lat"][going] = c["lc_off0"][going] * (1 - (3 * x * x - 2 * x**3))
 
         for i in ids[c["s"][ids] > self.p_len[c["path"][ids]]]:
             self._advance(int(i))
@@ -632,7 +760,9 @@ class TrafficSim:
                 return
             if not self.p_conn[c["path"][i]]:
                 self.routes[i].pop(0)
-            c["lc_src"][i] = -1  # a lane change still under way finishes on the next path, without ghost
+            c["lc_src"][
+                i
+            ] = -1  # a lane change still under way finishes on the next path, without ghost
             c["path"][i] = n
             c["nxt"][i], c["nxt2"][i] = self._successors(i)
 
@@ -656,7 +786,7 @@ class TrafficSim:
         back, ahead = ent.around(target, s)
         lead_gap = ent.s[ahead] - ent.half[ahead] - (s + h) if ahead >= 0 else np.inf
         closing = max(0.0, v - ent.v[ahead]) if ahead >= 0 else 0.0
-        if lead_gap < max(3.0, 0.4 * v) + closing ** 2 / (2 * LC_SAFE_DECEL):
+        if lead_gap < max(3.0, 0.4 * v) + closing**2 / (2 * LC_SAFE_DECEL):
             return False, lead_gap
         if back >= 0:
             vf = ent.v[back]
@@ -683,7 +813,10 @@ class TrafficSim:
             if mandatory and c["cut_in"][i]:
                 continue  # a cutter waits for its chance next to the ego (`_cut_ins`) or goes straight
             duration = _lane_change_time(c["v"][i], LANE_CHANGE_S, MAX_SLIP_DEG[0])
-            if rem < max(30.0, c["v"][i] * duration + 10.0) or c["s"][i] - c["half"][i] < LC_START_CLEAR:
+            if (
+                rem < max(30.0, c["v"][i] * duration + 10.0)
+                or c["s"][i] - c["half"][i] < LC_START_CLEAR
+            ):
                 continue  # near the link's start, followers still on a connector are not seen
             if not mandatory:
                 _, ahead = ent.around(p, c["s"][i] + 1e-6)
@@ -691,7 +824,11 @@ class TrafficSim:
                     continue
                 gap = ent.s[ahead] - ent.half[ahead] - (c["s"][i] + c["half"][i])
                 slow = ent.v[ahead] < c["v_des"][i] - 2.5
-                next_ok = self.town.connectors.get((target, self.routes[i][0]), -1) >= 0 if self.routes[i] else True
+                next_ok = (
+                    self.town.connectors.get((target, self.routes[i][0]), -1) >= 0
+                    if self.routes[i]
+                    else True
+                )
                 if not (gap < 40.0 and slow and next_ok and rem > 50.0):
                     continue
             ok, lead_gap = self._gap_ok(ent, i, target, bool(mandatory))
@@ -744,10 +881,14 @@ class TrafficSim:
                 if c["s"][i] < c["s"][0] and rem > 45.0 and vi > 2.0:
                     side = self.town.links[self.p_link[ego_p]].lanes[1 - self.p_lane[ego_p]]
                     if self._gap_ok(ent, i, side, False)[0]:
-                        self._start_lane_change(i, side, _lane_change_time(vi, LANE_CHANGE_S, MAX_SLIP_DEG[0]), t)
+                        self._start_lane_change(
+                            i, side, _lane_change_time(vi, LANE_CHANGE_S, MAX_SLIP_DEG[0]), t
+                        )
                 continue
             gap = c["s"][i] - c["half"][i] - ego_front
-            if not (CUT_IN_GAP[0] <= gap <= CUT_IN_GAP[1] and vi > 2.0 and gap >= CUT_IN_TTC * (ve - vi)):
+            if not (
+                CUT_IN_GAP[0] <= gap <= CUT_IN_GAP[1] and vi > 2.0 and gap >= CUT_IN_TTC * (ve - vi)
+            ):
                 continue
             duration = _lane_change_time(vi, CUT_IN_S, MAX_SLIP_DEG[1])
             if rem < max(12.0, 0.5 * vi * duration) or t - self._last_cut_in < CUT_IN_SPACING:
@@ -757,7 +898,10 @@ class TrafficSim:
             back, ahead = ent.around(ego_p, c["s"][i])
             if ahead >= 0 and ent.s[ahead] - ent.half[ahead] - (c["s"][i] + c["half"][i]) < 5.0:
                 continue
-            if back >= 0 and (c["s"][i] - c["half"][i]) - (ent.s[back] + ent.half[back]) < CUT_IN_GAP[0]:
+            if (
+                back >= 0
+                and (c["s"][i] - c["half"][i]) - (ent.s[back] + ent.half[back]) < CUT_IN_GAP[0]
+            ):
                 continue
             c["cut_in"][i] = False
             c["v_des"][i] = max(c["v_des"][i], 13.5)  # then pulls away
@@ -768,7 +912,9 @@ class TrafficSim:
         if not self.spawns:
             return
         c = self._cols
-        hits = np.nonzero(self.rng.random(len(self.spawns)) < np.array([r for _, r in self.spawns]) * self.dt)[0]
+        hits = np.nonzero(
+            self.rng.random(len(self.spawns)) < np.array([r for _, r in self.spawns]) * self.dt
+        )[0]
         for j in hits:
             path = self.spawns[j][0]
             f, found = ent.first(np.array([path]))
@@ -776,8 +922,12 @@ class TrafficSim:
                 continue
             x, y, _ = path_pose(self.p_start[path], self.p_yaw0[path], self.p_curv[path], 0.0)
             if c["alive"][0]:
-                ex, ey, _ = path_pose(self.p_start[c["path"][0]], self.p_yaw0[c["path"][0]],
-                                      self.p_curv[c["path"][0]], c["s"][0])
+                ex, ey, _ = path_pose(
+                    self.p_start[c["path"][0]],
+                    self.p_yaw0[c["path"][0]],
+                    self.p_curv[c["path"][0]],
+                    c["s"][0],
+                )
                 if math.hypot(float(x - ex), float(y - ey)) < 85.0:
                     continue
             veh = self.spawner(path)
