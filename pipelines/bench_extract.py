@@ -31,8 +31,11 @@ EXTRACT = """
 import json, sys, time
 from riskprep.sources.nuscenes import NuScenesSource
 t0 = time.perf_counter()
-s = NuScenesSource(sys.argv[1], sys.argv[2]).extract(__import__("pathlib").Path(sys.argv[3]), progress=False)
-print(json.dumps({"wall_s": time.perf_counter() - t0, "counts": s.counts, "peak_rss_mb": s.peak_rss_mb}))
+s = NuScenesSource(sys.argv[1], sys.argv[2]).extract(
+    __import__("pathlib").Path(sys.argv[3]), progress=False
+)
+print(json.dumps({"wall_s": time.perf_counter() - t0, "counts": s.counts,
+                  "peak_rss_mb": s.peak_rss_mb}))
 """
 
 

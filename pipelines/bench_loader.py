@@ -108,7 +108,8 @@ def main() -> None:
                 capture_output=True,
                 text=True,
             )
-            cache = next(json.loads(l) for l in out.stdout.splitlines() if '"build"' in l)["cache"]
+            build = next(line for line in out.stdout.splitlines() if '"build"' in line)
+            cache = json.loads(build)["cache"]
         for fields_name, fields in (("network_inputs", INPUTS), ("all_arrays", None)):
             for name, kind in (
                 ("map_style", RiskCacheDataset),
@@ -118,9 +119,8 @@ def main() -> None:
                     _time_loader(kind(cache, fields=fields), args.workers, args.batch)
                     for _ in range(args.repeats)
                 ]
-                best = sorted(runs, key=lambda r: r["samples_per_s"])[
-                    len(runs) // 2
-                ]  # the median pass
+                # the median pass
+                best = sorted(runs, key=lambda r: r["samples_per_s"])[len(runs) // 2]
                 print(
                     json.dumps(
                         {

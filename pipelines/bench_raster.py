@@ -87,7 +87,9 @@ def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
     )
     for g in (0, 1, 2):
         mask = np.zeros((grid.height, grid.width), np.uint8)
-        polys = [np.round(p).astype(np.int32) for p, k in zip(px, actors.group) if k == g]
+        polys = [
+            np.round(p).astype(np.int32) for p, k in zip(px, actors.group, strict=True) if k == g
+        ]
         if polys:
             cv2.fillPoly(mask, polys, 1)
 

@@ -117,20 +117,20 @@ class BuildSummary:
     seconds: float
     bytes: int
     per_split: dict[str, int] = field(default_factory=dict)
-    unit_seconds: float = (
-        0.0  # the parallel stage alone (work units), without start-up and the final writes
-    )
+    # the parallel stage alone (work units), without start-up and the final writes
+    unit_seconds: float = 0.0
 
     def format(self) -> str:
-        built_samples = (
-            self.samples * self.built / max(self.shards, 1)
-        )  # shards are equal but the last
+        # shards are equal but the last
+        built_samples = self.samples * self.built / max(self.shards, 1)
         rate = built_samples / max(self.unit_seconds, 1e-9) if self.built else 0.0
         return (
             f"cache: {self.cache}\n"
-            f"samples: {self.samples} ({', '.join(f'{k}={v}' for k, v in self.per_split.items())}), "
+            f"samples: {self.samples} "
+            f"({', '.join(f'{k}={v}' for k, v in self.per_split.items())}), "
             f"shards: {self.shards} (built {self.built}, already done {self.skipped})\n"
-            f"time: {self.seconds:.1f} s ({rate:.1f} samples/s in the work units), size: {self.bytes / 2**20:.1f} MiB "
+            f"time: {self.seconds:.1f} s ({rate:.1f} samples/s in the work units), "
+            f"size: {self.bytes / 2**20:.1f} MiB "
             f"({self.bytes / max(self.samples, 1) / 1024:.1f} KiB per sample)"
         )
 
@@ -159,7 +159,8 @@ def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
 
 
 def compute_sample(labeller: Labeller, row: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Every stored array of the sample at logs row ``row`` (storage dtypes) and its index fields."""
+    """Every stored array of the sample at logs row ``row`` (storage dtypes) and its index
+    fields."""
     ctx = labeller.rasterizer.context(row)
     values = {**labeller.rasterizer.sample(row, ctx), **labeller.label(ctx)}
     arrays = {
@@ -266,9 +267,10 @@ SOURCES = join(UNITS, "sources.json")
 def check_sources(
     fs, root: str, units: list[Unit], done: dict[int, dict[str, Any]], spec: CacheSpec
 ) -> str | None:
-    """After an edit of riskprep's sources, rebuild the first finished unit and the one with the most
-    actors in memory and compare their bytes with the recorded ones, so that a content change without a bump of
-    `CONTENT_VERSION` never resumes into the old bytes. Returns what was checked, None if nothing.
+    """After an edit of riskprep's sources, rebuild the first finished unit and the one with the
+    most actors in memory and compare their bytes with the recorded ones, so that a content change
+    without a bump of `CONTENT_VERSION` never resumes into the old bytes. Returns what was checked,
+    None if nothing.
 
     Raises:
         CacheError: naming the shard and the arrays whose bytes the edited code changes.
@@ -278,9 +280,8 @@ def check_sources(
     known |= {r.get("sources") for r in done.values()}
     if not done or current in known:
         return None
-    busiest = max(
-        sorted(done), key=lambda k: sum(done[k]["meta"]["n_actors"])
-    )  # the most actors: the most fields
+    # the most actors: the most fields
+    busiest = max(sorted(done), key=lambda k: sum(done[k]["meta"]["n_actors"]))
     checked = sorted({min(done), busiest})
     for k in checked:
         files = shard_files(spec, k, compute_unit(units[k])[0])
@@ -291,15 +292,17 @@ def check_sources(
         ]
         if changed:
             raise CacheError(
-                f"{root}: riskprep's sources changed since this cache was built (sources {current}, "
-                f"built by {', '.join(sorted(str(s) for s in known))}) and now build other bytes for "
+                f"{root}: riskprep's sources changed since this cache was built "
+                f"(sources {current}, built by {', '.join(sorted(str(s) for s in known))}) "
+                "and now build other bytes for "
                 f"shard {k} ({', '.join(changed)}): bump CONTENT_VERSION in riskprep/versions.py "
                 f"(the build then goes to a new folder), or remove {root} and rebuild"
             )
     with writing(f"{root}: {SOURCES}"):
         write_json_atomic(fs, path, sorted(s for s in known | {current} if s))
     return (
-        f"sources changed since this cache was built: shards {', '.join(map(str, checked))} rebuilt in memory "
+        f"sources changed since this cache was built: shards {', '.join(map(str, checked))} "
+        "rebuilt in memory "
         "give the recorded bytes; resuming"
     )
 
@@ -317,7 +320,8 @@ def _finished(fs, root: str, unit: Unit) -> dict[str, Any] | None:
     if built != VERSIONS:
         raise CacheError(
             f"{path}: shard {unit.shard} was built by content version {built['content_version']}, "
-            f"extractor version {built['extractor_version']}; this riskprep is {VERSIONS['content_version']}, "
+            f"extractor version {built['extractor_version']}; "
+            f"this riskprep is {VERSIONS['content_version']}, "
             f"{VERSIONS['extractor_version']}; rebuild: remove {root} and rerun riskprep build"
         )
     if record.get("rows") != [unit.start, unit.start + len(unit.rows)]:
@@ -363,8 +367,9 @@ def _ensure_logs(req: BuildRequest) -> Path:
         if meta.get("extractor_sources") != sources_digest("sources"):
             print(
                 f"riskprep build: warning: {logs_dir} was extracted by other extractor sources "
-                f"({meta.get('extractor_sources')}, now {sources_digest('sources')}); if the edit changes what the "
-                f"extractor writes, bump EXTRACTOR_VERSION in riskprep/versions.py, or extract again: riskprep "
+                f"({meta.get('extractor_sources')}, now {sources_digest('sources')}); "
+                "if the edit changes what the extractor writes, "
+                "bump EXTRACTOR_VERSION in riskprep/versions.py, or extract again: riskprep "
                 f"extract --dataroot {req.dataroot} --version {req.version} --out {logs_dir}",
                 file=sys.stderr,
             )
@@ -372,14 +377,16 @@ def _ensure_logs(req: BuildRequest) -> Path:
 
 
 def _codebook(req: BuildRequest, fs, root: str, logs, spec: CacheSpec) -> Codebook:
-    """The cache's codebook: the one it was started with, else ``req.codebook``, else fitted on train."""
+    """The cache's codebook: the one it was started with, else ``req.codebook``, else fitted on
+    train."""
     path = join(root, CODEBOOK)
     given = load_codebook(req.codebook) if req.codebook else None
     if fs.exists(path):
         existing = loads_codebook(fs.cat_file(path).decode(), path)
         if given is not None and existing.hash != given.hash:
             raise CacheError(
-                f"{path}: the cache was started with codebook {existing.hash[:12]}, not {given.hash[:12]}"
+                f"{path}: the cache was started with codebook {existing.hash[:12]}, "
+                f"not {given.hash[:12]}"
             )
         return existing
     codebook = given or fit_codebook(logs, spec)
@@ -488,9 +495,8 @@ def build_cache(req: BuildRequest) -> BuildSummary:
             print(checked)
         with writing(f"{cache_url}: manifest"):
             if fs.exists(join(root, MANIFEST)):
-                fs.rm(
-                    join(root, MANIFEST)
-                )  # the cache is being (re)built: not readable until the end
+                # the cache is being (re)built: not readable until the end
+                fs.rm(join(root, MANIFEST))
         todo = [u for u in units if u.shard not in done]
         t_units = time.perf_counter()
         with tqdm(

@@ -133,7 +133,10 @@ def _run_render(args: argparse.Namespace) -> int:
             cache.spec,
         )
         c = cache.columns
-        title = f"{c['token'][args.index]}  {c['scene'][args.index]} #{c['index_in_scene'][args.index]}  (row {args.index})"
+        title = (
+            f"{c['token'][args.index]}  {c['scene'][args.index]} "
+            f"#{c['index_in_scene'][args.index]}  (row {args.index})"
+        )
     elif args.logs and args.sample:
         from riskprep.fields import rasterize_sample
         from riskprep.sources import open_logs
@@ -250,7 +253,8 @@ def _run_codebook(args: argparse.Namespace) -> int:
     codebook = fit_codebook(open_logs(args.logs), spec)
     print(
         f"codebook {codebook.hash[:12]}: {codebook.n_train} train futures, "
-        f"{codebook.prototypes.shape[0]} speed bins x 3 commands x {codebook.prototypes.shape[2]} prototypes"
+        f"{codebook.prototypes.shape[0]} speed bins x 3 commands x "
+        f"{codebook.prototypes.shape[2]} prototypes"
     )
     print(save_codebook(codebook, args.out))
     print(render_codebook(codebook, spec, args.out.with_suffix(".png")))

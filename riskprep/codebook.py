@@ -37,7 +37,8 @@ CODEBOOK_SCHEMA = 1
 
 
 def speed_bin(edges: np.ndarray, speed: float) -> int:
-    """Index of the speed bin (lower ``edges``, m/s) holding ``speed``; clipped to the first and last."""
+    """Index of the speed bin (lower ``edges``, m/s) holding ``speed``, clipped to the first and
+    the last."""
     return int(np.clip(np.searchsorted(edges, speed, side="right") - 1, 0, len(edges) - 1))
 
 
@@ -82,7 +83,8 @@ class TrainFutures:
 
 
 def train_futures(logs: CanonicalLogs, spec: CacheSpec) -> TrainFutures:
-    """Residuals against the constant-speed straight reference of every train sample with a full future."""
+    """Residuals against the constant-speed straight reference of every train sample with a
+    full future."""
     edges = np.asarray(spec.codebook.speed_bins)
     steps, dt = spec.time.future, spec.time.keyframe_interval
     split = logs.samples.column("split").to_pylist()
@@ -107,7 +109,7 @@ def train_futures(logs: CanonicalLogs, spec: CacheSpec) -> TrainFutures:
 
 
 def _merge_bins(counts: list[int], min_group: int) -> list[list[int]]:
-    """Consecutive speed bins merged until every group holds >= min_group futures (see module doc)."""
+    """Consecutive speed bins merged until every group holds >= min_group futures (module doc)."""
     groups = [[b] for b in range(len(counts))]
     size = [counts[b] for b in range(len(counts))]
     while len(groups) > 1 and min(size) < min_group:
@@ -135,9 +137,8 @@ def _kmeans(x: np.ndarray, k: int, seed: int) -> np.ndarray:
     # One thread: the OpenMP reductions of a multi-threaded fit need not add up in the same order
     # twice, and the codebook (hence every candidate) must be byte-identical from build to build.
     with warnings.catch_warnings(), threadpool_limits(1):
-        warnings.simplefilter(
-            "ignore", ConvergenceWarning
-        )  # fewer distinct futures than k: repeats are fine
+        # fewer distinct futures than k: repeats are fine
+        warnings.simplefilter("ignore", ConvergenceWarning)
         km = KMeans(n_clusters=k, n_init=10, random_state=seed).fit(x)
     sizes = np.bincount(km.labels_, minlength=k)
     order = np.lexsort((np.arange(k), -sizes))
@@ -155,8 +156,8 @@ def fit_codebook(logs: CanonicalLogs, spec: CacheSpec) -> Codebook:
     n_bins, p, steps = len(cb.speed_bins), cb.prototypes, spec.time.future
     if len(data.residuals) < p:
         raise CodebookError(
-            f"codebook: the train split of {logs.root} has {len(data.residuals)} samples with a complete "
-            f"future; at least codebook.prototypes = {p} are needed"
+            f"codebook: the train split of {logs.root} has {len(data.residuals)} samples "
+            f"with a complete future; at least codebook.prototypes = {p} are needed"
         )
     flat = data.residuals.reshape(len(data.residuals), -1)
     protos = np.zeros((n_bins, 3, p, steps, 2))
@@ -261,7 +262,7 @@ def load_codebook(path: str | Path) -> Codebook:
 
 
 def render_codebook(codebook: Codebook, spec: CacheSpec, path: str | Path) -> Path:
-    """PNG: one panel per (speed bin, command) with the group's candidate paths at the bin's lower speed."""
+    """PNG: one panel per (speed bin, command), its candidate paths at the bin's lower speed."""
     import matplotlib
 
     matplotlib.use("Agg")

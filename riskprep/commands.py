@@ -60,8 +60,9 @@ def run(prog: str, description: str, commands: dict[str, Command], argv: list[st
     except KeyboardInterrupt as exc:
         name = "terminated" if isinstance(exc, Terminated) else "interrupted"
         print(
-            f"{prog} {args.command}: {name}; stopped cleanly (a rerun of riskprep build, or riskworld train "
-            "--resume, continues from the finished work)",
+            f"{prog} {args.command}: {name}; stopped cleanly "
+            "(a rerun of riskprep build, or riskworld train --resume, "
+            "continues from the finished work)",
             file=sys.stderr,
         )
         return 143 if isinstance(exc, Terminated) else 130

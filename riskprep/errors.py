@@ -64,7 +64,7 @@ class CacheError(RiskprepError, RuntimeError):
 
 
 class PredictionError(RiskprepError, ValueError):
-    """Predictions do not match the cache (missing or unknown tokens, wrong shape, non-finite values)."""
+    """Predictions do not match the cache (missing or unknown tokens, wrong shape, non-finite)."""
 
 
 class CheckpointError(RiskprepError, RuntimeError):

@@ -15,11 +15,11 @@ file is not parquet, or the first offending tokens and their count.
 
 ``vad`` (the protocol behind the VAD / SparseDrive / DiffusionDrive tables), ported to its integer
 arithmetic: obstacles are the *current* keyframe's boxes with lidar points > 0, centre strictly
-inside x in (-15, 15), y in (-30, 30), and a category among the human and vehicle classes that
-VAD keeps (chosen by category **name**: VAD's indices assume the 32-class lidarseg table), moved
-along their GT future (size of the current box), filled with ``cv2.fillPoly`` on a 200 x 200, 0.5 m
-raster at ``col = round((x + 50) / 0.5)``, ``row = round((50 - y) / 0.5)`` (numpy's round-half-even);
-the ego is VAD's 32-cell axis-aligned footprint at ``row = int(200 - (y / 0.5 + r))``,
+inside x in (-15, 15), y in (-30, 30), and a category among the human and vehicle classes that VAD
+keeps (chosen by category **name**: VAD's indices assume the 32-class lidarseg table), moved along
+their GT future (size of the current box), filled with ``cv2.fillPoly`` on a 200 x 200, 0.5 m raster
+at ``col = round((x + 50) / 0.5)``, ``row = round((50 - y) / 0.5)`` (numpy's round-half-even); the
+ego is VAD's 32-cell axis-aligned footprint at ``row = int(200 - (y / 0.5 + r))``,
 ``col = int(x / 0.5 + c)``, clipped to the grid; a step counts if the prediction hits and the GT
 does not (``obj_box_col``); per sample the mean over steps up to 1 / 2 / 3 s, then the mean over
 samples with a complete future. L2 is the mean over steps up to each horizon.
@@ -34,7 +34,8 @@ trajectory moves less than 0.5 m); the same masking and aggregation as ``vad``.
 bicycle) annotated at each future keyframe, no lidar-point filter, rasterized on UniAD's grid
 (``col = round((x + 50) / 0.5)``, ``row = round((y + 50) / 0.5)``); the ego footprint at
 ``row = int(y / 0.5 + r)``, ``col = int(x / 0.5 + c)``; the value *at* 1 / 2 / 3 s (steps 2, 4, 6),
-averaged over *all* samples with the GT mask (missing future steps count 0 for L2 and never collide).
+averaged over *all* samples with the GT mask (missing future steps count 0 for L2 and never
+collide).
 
 Differences from the original code bases, all immaterial on nuScenes: keyframe-aligned future
 boxes (VAD walks annotation ``next`` links, which skip a keyframe where an instance has a gap);
@@ -100,7 +101,8 @@ UNIAD_CLASSES = frozenset(
         "vehicle.bicycle",
     }
 )
-"""UniAD's occupancy vehicle classes (car, truck, construction_vehicle, bus, trailer, motorcycle, bicycle)."""
+"""UniAD's occupancy vehicle classes (car, truck, construction_vehicle, bus, trailer,
+motorcycle, bicycle)."""
 
 
 @dataclass(frozen=True)
@@ -148,7 +150,8 @@ def load_eval_set(cache: RiskCache, split: str | None = "val") -> EvalSet:
 SHOWN = 5
 """How many offending tokens an error message lists."""
 MAX_ABS = 1e5
-"""The largest coordinate (m) a waypoint may have; beyond, the rasters' integer cells and L2 overflow."""
+"""The largest coordinate (m) a waypoint may have; beyond, the rasters' integer cells and L2
+would overflow."""
 
 
 def _listing(items: Sequence[str]) -> str:
@@ -223,7 +226,10 @@ def _table_predictions(table: pa.Table, source: str) -> dict[str, np.ndarray]:
     uniq, first, counts = np.unique(tokens, return_index=True, return_counts=True)
     dup = np.argsort(first[counts > 1])
     if len(dup):
-        items = [f"{t} ({c} rows)" for t, c in zip(uniq[counts > 1][dup], counts[counts > 1][dup])]
+        items = [
+            f"{t} ({c} rows)"
+            for t, c in zip(uniq[counts > 1][dup], counts[counts > 1][dup], strict=True)
+        ]
         raise PredictionError(
             f"{source}: {len(items)} duplicated sample_token(s): {_listing(items)}"
         )
@@ -260,11 +266,12 @@ def _table_predictions(table: pa.Table, source: str) -> dict[str, np.ndarray]:
             raise PredictionError(
                 f"{source}: {len(rows)} sample(s) where {what}: {_listing(items)}"
             )
-    return dict(zip(tokens.tolist(), flat.reshape(len(tokens), STEPS, 2)))
+    return dict(zip(tokens.tolist(), flat.reshape(len(tokens), STEPS, 2), strict=True))
 
 
 def read_predictions(path: str | Path) -> dict[str, np.ndarray]:
-    """``sample_token -> (6, 2)`` float64 from a predictions parquet file (see the module docstring).
+    """``sample_token -> (6, 2)`` float64 from a predictions parquet file (see the module
+    docstring).
 
     Raises:
         PredictionError: not a parquet file, a missing or mistyped column, or a row that breaks a
@@ -348,7 +355,8 @@ def _align(
     unknown = sorted(t for t in predictions if t not in known)
     if unknown:
         raise PredictionError(
-            f"{source}: {len(unknown)} prediction(s) for samples not in {where}: {_listing(unknown)}"
+            f"{source}: {len(unknown)} prediction(s) for samples not in {where}: "
+            f"{_listing(unknown)}"
         )
     rows = scored_rows(es, protocol)
     covered = np.array([es.tokens[r] in predictions for r in rows], dtype=bool)
@@ -380,7 +388,8 @@ def footprint_cells() -> tuple[np.ndarray, np.ndarray]:
 
     The rectangle (length 4.084 forward, centre 0.5 m ahead; width 1.85) in bin-centre index space
     ``(m - (-49.75)) / 0.5`` spans forward [96.42, 104.58] and lateral [97.65, 101.35]; the integer
-    points inside (what ``skimage.draw.polygon`` returns for it) are forward 97..104, lateral 98..101.
+    points inside (what ``skimage.draw.polygon`` returns for it) are forward 97..104, lateral
+    98..101.
     """
     fwd = (
         (-EGO_LENGTH / 2 + EGO_OFFSET - FIRST_BIN) / RES,
@@ -409,7 +418,8 @@ def _fill(raster: np.ndarray, corners: np.ndarray, flip_y: bool) -> None:
 
 
 def _raster_hits(raster: np.ndarray, xy: np.ndarray, vad: bool) -> np.ndarray:
-    """(6,) whether the footprint at each waypoint touches an occupied cell of ``raster`` (6, 200, 200)."""
+    """(6,) whether the footprint at each waypoint touches an occupied cell of ``raster``
+    (6, 200, 200)."""
     r, c = footprint_cells()
     fr = xy[:, 1:2] / RES + r  # forward index
     rows = (GRID - fr if vad else fr).astype(np.int32)
@@ -448,9 +458,8 @@ def _uniad_obstacles(es: EvalSet, i: int) -> np.ndarray:
     vehicles = np.isin(es.names[i], list(UNIAD_CLASSES))
     for t in range(1, STEPS + 1):
         if not es.mask[i, t - 1]:
-            raster[t - 1] = (
-                1  # UniAD fills missing future frames with 255: the GT always "collides"
-            )
+            # UniAD fills missing future frames with 255: the GT always "collides"
+            raster[t - 1] = 1
             continue
         for k in np.flatnonzero(vehicles & m[:, t]):
             _fill(raster[t - 1], _corners(*b[k, t, :5]), flip_y=False)
@@ -564,7 +573,8 @@ def evaluate_predictions(
     split: str | None = "val",
     allow_missing: bool = False,
 ) -> dict[str, Any]:
-    """Score a predictions dict or parquet file against a cache's ``split`` (None: all) under ``protocol``.
+    """Score a predictions dict or parquet file against a cache's ``split`` (None: all) under
+    ``protocol``.
 
     Returns `score`'s dict plus ``n_protocol`` (samples the protocol scores in the split; equal to
     ``n_samples`` unless ``allow_missing``) and ``n_ignored`` (predictions for samples of the split

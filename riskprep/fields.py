@@ -1,4 +1,4 @@
-"""DRF channel composition and normalization N (paper sec. III-B, the README's DRF channels section).
+"""DRF channel composition and normalization N (paper sec. III-B, README's DRF channels section).
 
 Per history frame tau, in the *current* sample's planning frame:
 
@@ -49,7 +49,8 @@ DYNAMIC = (VEHICLE, PEDESTRIAN, CYCLIST)
 
 
 def in_groups(group: np.ndarray, groups: tuple[int, ...]) -> np.ndarray:
-    """Boolean mask of the group codes in ``groups`` (a lookup table: np.isin is slow on small arrays)."""
+    """Boolean mask of the group codes in ``groups`` (a lookup table: np.isin is slow on small
+    arrays)."""
     table = np.zeros(len(GROUPS), dtype=bool)
     table[list(groups)] = True
     return table[group]
@@ -57,7 +58,8 @@ def in_groups(group: np.ndarray, groups: tuple[int, ...]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class EgoPose:
-    """The ego at one keyframe for the TTC field: lidar-origin position, heading, velocity (m, rad, m/s)."""
+    """The ego at one keyframe for the TTC field: lidar-origin position, heading, velocity
+    (m, rad, m/s)."""
 
     xy: np.ndarray
     yaw: float
@@ -73,7 +75,8 @@ def _clean_velocity(v: np.ndarray) -> np.ndarray:
 
 
 def static_map_raw(maps: MapRaster, spec: CacheSpec) -> np.ndarray:
-    """Raw static-map risk of the map alone (H, W) float64: non-drivable penalty + proximity potentials."""
+    """Raw static-map risk of the map alone (H, W) float64: non-drivable penalty + proximity
+    potentials."""
     st = spec.static
     out = st.nondrivable * (1.0 - maps.layer("drivable_area").astype(np.float64))
     for layer in ("road_edge", "road_divider", "lane_divider", "ped_crossing"):
@@ -332,7 +335,7 @@ def frame_channels(
 
 
 def history_rows(logs: CanonicalLogs, row: int, length: int) -> np.ndarray:
-    """Rows of the ``length`` keyframes ending at ``row``, oldest first; missing ones repeat the earliest."""
+    """Rows of the ``length`` keyframes ending at ``row``, oldest first (missing: the earliest)."""
     rows = [row]
     for _ in range(length - 1):
         prev = logs.prev_row[rows[0]]
@@ -365,7 +368,8 @@ class FieldRasterizer:
     def frames(
         self, rows: np.ndarray, ego: EgoStates, channels: tuple[str, ...], ctx: SampleContext
     ) -> np.ndarray:
-        """Channels for keyframes ``rows`` in the planning frame of ``ctx``: (len(rows), C, H, W) float32."""
+        """Channels for keyframes ``rows`` in the planning frame of ``ctx``:
+        (len(rows), C, H, W) float32."""
         out = np.empty(
             (len(rows), len(channels), self.grid.height, self.grid.width), dtype=np.float32
         )

@@ -35,7 +35,7 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def yaw_of(r: np.ndarray) -> np.ndarray:
-    """Yaw (radians, CCW from +x) of rotation matrices (..., 3, 3): the heading of the rotated x axis."""
+    """Yaw (rad, CCW from +x) of rotation matrices (..., 3, 3): heading of the rotated x axis."""
     return np.arctan2(r[..., 1, 0], r[..., 0, 0])
 
 
@@ -77,7 +77,8 @@ class Frame:
 
     def axis_yaws(self, axes: np.ndarray) -> np.ndarray:
         """Yaw in this frame of global heading axes (..., 3) (the first column of an orientation's
-        rotation matrix): the same value as `yaws` of that orientation, without building matrices."""
+        rotation matrix): the same value as `yaws` of that orientation, without building
+        matrices."""
         r = self.rotation
         return np.arctan2(axes @ r[1], axes @ r[0])
 
@@ -102,7 +103,7 @@ def sensor_frame(
 
 
 def lidar_origin_global(ego_t: np.ndarray, ego_q: np.ndarray, cal_t: np.ndarray) -> np.ndarray:
-    """Global position (..., 3) of the lidar origin: ``t_ego + R_ego @ t_cal`` (broadcasts over rows)."""
+    """Global position (..., 3) of the lidar origin: ``t_ego + R_ego @ t_cal`` (broadcasts)."""
     r = quat_to_matrix(ego_q)
     return np.asarray(ego_t, np.float64) + np.einsum(
         "...ij,...j->...i", r, np.asarray(cal_t, np.float64)

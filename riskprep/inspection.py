@@ -12,7 +12,8 @@ from riskprep.store import RiskCache, join
 
 
 def inspect_cache(path: str) -> dict[str, Any]:
-    """Counts, channels, array dtypes and stored bytes per sample, per-split and per-command stats, skips."""
+    """Counts, channels, array dtypes and stored bytes per sample, per-split and per-command
+    stats, skips."""
     cache = RiskCache(path)
     m, c, n = cache.manifest, cache.columns, len(cache)
     per_array: dict[str, int] = {}
@@ -70,7 +71,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"{'; STALE: this riskprep builds other bytes, rebuild it' if r['stale'] else ''})",
         f"samples {r['samples']} in {r['shards']} shards of {r['shard_size']}; "
         f"{r['bytes_per_sample'] / 1024:.1f} KiB per sample stored",
-        f"source {r['source']['dataroot']} {r['source']['version']} (devkit {r['source']['devkit_version']}); "
+        f"source {r['source']['dataroot']} {r['source']['version']} "
+        f"(devkit {r['source']['devkit_version']}); "
         f"codebook {r['codebook']['hash'][:12]} ({r['codebook']['n_train']} train futures)",
         "risk channels: " + ", ".join(r["channels"]["risk"]),
         "map layers:    " + ", ".join(r["channels"]["map"]),
@@ -79,7 +81,8 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     for name, a in r["arrays"].items():
         lines.append(
-            f"{name:16s} {str(tuple(a['shape'])):22s} {a['dtype']:8s} {a['bytes_per_sample'] / 1024:10.2f}"
+            f"{name:16s} {str(tuple(a['shape'])):22s} {a['dtype']:8s} "
+            f"{a['bytes_per_sample'] / 1024:10.2f}"
         )
     for split, s in r["splits"].items():
         cmd = ", ".join(f"{k} {v}" for k, v in s["commands"].items())
@@ -90,6 +93,7 @@ def format_report(r: dict[str, Any]) -> str:
         )
     skips = ", ".join(f"{k}={v}" for k, v in r["skip_counts"].items()) or "none"
     lines.append(
-        f"skipped in extraction: {skips}; object boxes beyond actors.max_boxes: {r['boxes_dropped']}"
+        f"skipped in extraction: {skips}; "
+        f"object boxes beyond actors.max_boxes: {r['boxes_dropped']}"
     )
     return "\n".join(lines)

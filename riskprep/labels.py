@@ -65,9 +65,8 @@ from riskprep.trajectory import command_of, path_headings, prefix_errors, refere
 def ego_history(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) -> np.ndarray:
     """(T_h, 6) float32 ego history, oldest first (see the module docstring)."""
     rows = history_rows(logs, row, spec.time.history)
-    first = (
-        int(np.sum(rows == rows[0])) - 1
-    )  # index of the earliest real keyframe (padding repeats it)
+    # index of the earliest real keyframe (padding repeats it)
+    first = int(np.sum(rows == rows[0])) - 1
     states = ego_states(logs, rows, frame)
     known = np.flatnonzero(np.isfinite(states.velocity[:, 0]))
     v_ref = states.velocity[known[0]] if len(known) else np.zeros(2)  # earliest known velocity
@@ -102,9 +101,8 @@ def _actor_features(
     keep = in_groups(now.group, DYNAMIC) & (dist <= spec.actors.radius)
     chosen = now.instance[keep][np.lexsort((now.instance[keep], dist[keep]))[:a_max]]
     rows = history_rows(logs, ctx.row, th)
-    onehot = np.zeros(
-        (len(ACTOR_FEATURES) - 8, 4), dtype=np.float32
-    )  # group code -> one-hot columns
+    # group code -> one-hot columns
+    onehot = np.zeros((len(ACTOR_FEATURES) - 8, 4), dtype=np.float32)
     onehot[0, VEHICLE], onehot[1, PEDESTRIAN], onehot[2, CYCLIST] = 1.0, 1.0, 1.0
     for k, r in enumerate(rows):
         if k + 1 < th and r == rows[k + 1]:
@@ -131,7 +129,8 @@ def _actor_features(
 
 
 def _object_boxes(logs: CanonicalLogs, rows: np.ndarray, ctx: SampleContext):
-    """All objects at keyframes ``rows`` (t = 0..T): (N, T+1, 5) boxes, mask, category, lidar points."""
+    """All objects at keyframes ``rows`` (t = 0..T): (N, T+1, 5) boxes, mask, category, lidar
+    points."""
     per_t = [ctx.actors(logs, int(r)) if r >= 0 else None for r in rows]
     instances = np.unique(np.concatenate([st.instance for st in per_t if st is not None]))
     n, t_n = len(instances), len(rows)

@@ -3,9 +3,9 @@
 `MapIndex` packs every layer of one location (canonical logs, global metres) into flat vertex
 arrays with ring/polygon offsets and an STRtree over the geometries' bounding boxes, so that a
 query costs O(log n + hits) however large the map is. `rasterize_map` transforms the hits into the
-planning frame and draws the nine binary layers of the README's DRF channels section (polygon layers by the exact
-cell-centre rule, line layers as cells whose centre lies within ``map.line_half_width`` of a line)
-plus the truncated distance fields the static-map risk needs.
+planning frame and draws the nine binary layers of the README's DRF channels section (polygon
+layers by the exact cell-centre rule, line layers as cells whose centre lies within
+``map.line_half_width`` of a line) plus the truncated distance fields the static-map risk needs.
 """
 
 from __future__ import annotations
@@ -135,7 +135,7 @@ class MapIndex:
         rings = table.column("rings").to_pylist()
         geoms, codes = [], []
         for code, layer in enumerate(MAP_LAYERS):
-            for lay, r in zip(layers, rings):
+            for lay, r in zip(layers, rings, strict=True):
                 if lay != layer:
                     continue
                 if layer in LINE_LAYERS:
@@ -150,8 +150,8 @@ class MapIndex:
         self.layer_code = np.asarray(codes, dtype=np.int64)
         p = self.packed
         v0, v1 = p.ring_start[p.poly_start[:-1]], p.ring_start[p.poly_start[1:]]
-        lo = np.array([p.xy[a:b].min(0) for a, b in zip(v0, v1)]).reshape(-1, 2)
-        hi = np.array([p.xy[a:b].max(0) for a, b in zip(v0, v1)]).reshape(-1, 2)
+        lo = np.array([p.xy[a:b].min(0) for a, b in zip(v0, v1, strict=True)]).reshape(-1, 2)
+        hi = np.array([p.xy[a:b].max(0) for a, b in zip(v0, v1, strict=True)]).reshape(-1, 2)
         self._tree = shapely.STRtree(shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]))
 
     def query(self, bounds: tuple[float, float, float, float]) -> tuple[PackedGeometry, np.ndarray]:
@@ -209,9 +209,8 @@ def rasterize_map(index: MapIndex, frame: Frame, grid: RasterGrid, spec: CacheSp
     layers = np.zeros((len(MAP_LAYERS), h, w), dtype=np.uint8)
     distance: dict[str, np.ndarray] = {}
     for k, layer in enumerate(MAP_LAYERS):
-        polys = geom.poly_start[
-            offsets[k] : offsets[k + 1] + 1
-        ]  # absolute ring offsets of this layer
+        # absolute ring offsets of this layer
+        polys = geom.poly_start[offsets[k] : offsets[k + 1] + 1]
         if layer in POLYGON_LAYERS:
             fill_polygons(layers[k], geom.xy, geom.ring_start, polys, 1, x_min, y_max, res)
         if layer in LINE_LAYERS or layer in DISTANCE_LAYERS:
@@ -235,13 +234,13 @@ def rasterize_map(index: MapIndex, frame: Frame, grid: RasterGrid, spec: CacheSp
 
 
 def devkit_patch(frame: Frame, grid: RasterGrid) -> tuple[tuple[float, float, float, float], float]:
-    """``(patch_box, patch_angle_deg)`` for nuscenes-devkit's ``NuScenesMap.get_map_mask`` that covers
-    our grid around ``frame`` with ``canvas_size = (H, W)``: its rows then run along +y (reverse them
-    for our row order) and its columns along +x.
+    """``(patch_box, patch_angle_deg)`` for nuscenes-devkit's ``NuScenesMap.get_map_mask`` that
+    covers our grid around ``frame`` with ``canvas_size = (H, W)``: its rows then run along +y
+    (reverse them for our row order) and its columns along +x.
 
-    cv2 puts a pixel's centre at the integer coordinate, so the devkit's pixel k stands for the patch
-    coordinate k * res where our cell k stands for (k + 0.5) * res; the patch centre is shifted by
-    half a cell along both axes so that both sample the same points.
+    cv2 puts a pixel's centre at the integer coordinate, so the devkit's pixel k stands for the
+    patch coordinate k * res where our cell k stands for (k + 0.5) * res; the patch centre is
+    shifted by half a cell along both axes so that both sample the same points.
     """
     a = frame.rotation[:2, :2]  # ground points: local = a @ global + t
     inv = np.linalg.inv(a)

@@ -11,7 +11,8 @@ from riskprep.spec import CacheSpec
 
 
 def axes_grid(n: int, cols: int, size: float):
-    """(pyplot, figure, the first n axes) of a grid with ``cols`` columns, spare axes hidden (Agg backend)."""
+    """(pyplot, figure, the first n axes) of a grid with ``cols`` columns, spare axes hidden
+    (Agg backend)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -52,7 +53,7 @@ def render_channels(
     images = list(risk) + list(layers.astype(np.float32))
     plt, fig, axes = axes_grid(len(images), cols=4, size=3.2)
     mappable = None
-    for ax, name, img in zip(axes, names, images):
+    for ax, name, img in zip(axes, names, images, strict=True):
         mappable = ax.imshow(
             img,
             extent=extent,

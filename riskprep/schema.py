@@ -29,13 +29,15 @@ ACTOR_FEATURES = (
 """Feature order of ``actors`` (planning frame; velocities in m/s, 0 where unknown)."""
 
 EGO_FEATURES = ("x", "y", "cos", "sin", "vx", "vy")
-"""Feature order of ``ego_hist``: lidar-origin position, heading and velocity from pose differences."""
+"""Feature order of ``ego_hist``: lidar-origin position, heading and velocity from pose
+differences."""
 
 BOX_FEATURES = ("x", "y", "yaw", "length", "width", "num_lidar_pts")
 """Feature order of ``fut_boxes`` (planning frame; yaw CCW from +x)."""
 
 COMMANDS = ("right", "left", "straight")
-"""Command indices (VAD): x of the last valid GT waypoint >= +2 m right, <= -2 m left, else straight."""
+"""Command indices (VAD): x of the last valid GT waypoint >= +2 m right, <= -2 m left,
+else straight."""
 
 
 QUANTIZED = {"risk_hist": 1.0 / 255.0, "risk_fut": 1.0 / 255.0}
@@ -81,7 +83,8 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
             (t, 3),
             "float64",
             None,
-            "GT lidar-origin future x, y (m), yaw (rad); repeats the last valid step past the scene end",
+            "GT lidar-origin future x, y (m), yaw (rad); "
+            "repeats the last valid step past the scene end",
         ),
         "ego_fut_mask": ArraySpec((t,), "uint8", None, "1 where the future keyframe exists"),
         "command": ArraySpec(
@@ -134,7 +137,8 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
             (t, 2, h, w),
             "float16",
             None,
-            "backward displacement (dx, dy) in metres of cells occupied at t by an instance present at t-1",
+            "backward displacement (dx, dy) in metres of cells occupied at t "
+            "by an instance present at t-1",
         ),
         "flow_mask": ArraySpec((t, h, w), "uint8", None, "1 where flow is defined"),
         "source": ArraySpec(

@@ -48,7 +48,8 @@ RISK_CHANNELS = (
     "ttc",
     "aggregate",
 )
-"""Every DRF channel the rasterizer can produce, in canonical order (the README's DRF channels section)."""
+"""Every DRF channel the rasterizer can produce, in canonical order (the README's DRF
+channels section)."""
 
 MAP_LAYERS = (
     "drivable_area",
@@ -126,7 +127,8 @@ class GridSpec:
 
 @dataclass(frozen=True)
 class TimeSpec:
-    """History and future lengths in keyframes (nuScenes keyframes at ~2 Hz; nothing is interpolated).
+    """History and future lengths in keyframes (nuScenes keyframes at ~2 Hz; nothing is
+    interpolated).
 
     Attributes:
         history: T_h, observed keyframes including the current one (oldest first). Default 4
@@ -294,7 +296,8 @@ class PairSpec:
     ``c > max_clearance`` or farther apart than ``max_distance`` now are ignored. The potential is a
     Gaussian tube of width ``sigma`` around the segment between the two extrapolated positions at
     t*, cut at ``truncation * sigma``, with peak
-    ``sqrt(A_i A_j) * exp(-c^2 / (2 clearance_scale^2)) * exp(-t* / time_scale) * (1 - exp(-|w| / speed_scale))``.
+    ``sqrt(A_i A_j) * exp(-c^2 / (2 clearance_scale^2)) * exp(-t* / time_scale)``
+    ``* (1 - exp(-|w| / speed_scale))``.
     The last factor (not spelled out in the paper) gives a pair without relative motion, such as
     two parked cars, no interaction potential; their presence is in the occupancy channel.
 
@@ -420,7 +423,11 @@ class CodebookSpec:
 
     def validate(self, where: str) -> None:
         edges = self.speed_bins
-        if len(edges) < 1 or any(b <= a for a, b in zip(edges, edges[1:])) or edges[0] != 0.0:
+        if (
+            len(edges) < 1
+            or any(b <= a for a, b in zip(edges, edges[1:], strict=False))
+            or edges[0] != 0.0
+        ):
             raise SpecError(f"{where}: codebook.speed_bins must start at 0 and ascend, got {edges}")
         if self.min_group < self.prototypes:
             raise SpecError(
@@ -632,9 +639,8 @@ def _convert(tp: Any, value: Any, where: str, key: str) -> Any:
         kind, accepted = ("a number", (int, float)) if tp is float else ("an integer", int)
         if isinstance(value, bool) or not isinstance(value, accepted):
             raise SpecError(f"{where}: key '{key}' must be {kind}, got {value!r}")
-        bits = (
-            63 if tp is int else 53
-        )  # TOML integers are 64-bit (tomllib reads any); floats are exact to 2**53
+        # TOML integers are 64-bit (tomllib reads any); floats are exact to 2**53
+        bits = 63 if tp is int else 53
         if isinstance(value, int) and not -(2**bits) <= value < 2**bits:
             raise SpecError(f"{where}: key '{key}' must be {kind} within +-2**{bits}, got {value}")
         return tp(value)

@@ -50,7 +50,8 @@ class ActorStates:
 
 
 def instance_slots(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each instance id in ``values``: its position in ``keys`` (unique ids) and whether it is there."""
+    """For each instance id in ``values``: its position in ``keys`` (unique ids) and whether it
+    is there."""
     if len(keys) == 0:
         return np.zeros(len(values), dtype=np.int64), np.zeros(len(values), dtype=bool)
     order = np.argsort(keys)
@@ -65,7 +66,7 @@ def planning_frame(logs: CanonicalLogs, row: int) -> Frame:
 
 @lru_cache(maxsize=4)
 def past_box_velocity(logs: CanonicalLogs) -> np.ndarray:
-    """(M, 3) global velocity of every box from its annotation at the previous keyframe, NaN if none."""
+    """(M, 3) global velocity of every box from its annotation at the previous keyframe, or NaN."""
     n_inst = int(logs.box_instance.max()) + 1 if len(logs.box_instance) else 1
     box_row = np.repeat(np.arange(len(logs.sample_tokens)), logs.box_end - logs.box_start)
     keys = box_row * n_inst + logs.box_instance

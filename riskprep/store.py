@@ -1,4 +1,4 @@
-"""The risk cache on disk (the README's risk-cache section): zarr v3 shards, parquet index, manifest.
+"""The risk cache on disk (README's risk-cache section): zarr v3 shards, parquet index, manifest.
 
 ::
 
@@ -16,17 +16,17 @@ The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...). Rea
 only numpy, pyarrow, zarr (for its store metadata) and numcodecs; no devkit, numba or torch.
 
 Shard files do not go through zarr's array API: a shard file is the concatenation of its chunks
-(bytes codec + zstd + crc32c) followed by the shard index (offset, nbytes as little-endian uint64 per chunk,
-then a crc32c), zarr v3's ``sharding_indexed`` layout. `encode_shard` writes exactly that (zarr
-creates the metadata and reads the files like its own; a test checks it), and `ShardReader`
+(bytes codec + zstd + crc32c) followed by the shard index (offset, nbytes as little-endian uint64
+per chunk, then a crc32c), zarr v3's ``sharding_indexed`` layout. `encode_shard` writes exactly that
+(zarr creates the metadata and reads the files like its own; a test checks it), and `ShardReader`
 reads and caches a shard's index once and then fetches and decodes single chunks: both are several
 times faster than zarr's per-call machinery (``zarr.Array.__setitem__`` / ``__getitem__``).
 
 Integrity: every read is checked. A shard's index carries a crc32c and so does each chunk (of its
 compressed bytes, zarr's ``crc32c`` codec), so a truncated file or any flipped byte makes the read
 raise `CacheError` naming the file, never return other numbers (without the chunk checksum, 98% of
-single-bit flips in a zstd frame decode silently to different values). Opening a cache checks the manifest's own
-digest and the sha256 of the index; `RiskCache.verify` rechecks every file.
+single-bit flips in a zstd frame decode silently to different values). Opening a cache checks the
+manifest's own digest and the sha256 of the index; `RiskCache.verify` rechecks every file.
 """
 
 from __future__ import annotations
@@ -263,7 +263,8 @@ class ShardReader:
         """(S, 2) uint64 (offset, nbytes) of the shard's chunks; EMPTY marks unwritten chunks.
 
         Raises:
-            CacheError: naming the shard file if it is missing, too short or its index checksum fails.
+            CacheError: naming the shard file if it is missing, too short or its index checksum
+                fails.
         """
         key = (name, shard)
         if key not in self._index:
@@ -279,7 +280,8 @@ class ShardReader:
         return self._index[key]
 
     def _parse_index(self, name: str, shard: int, raw: bytes, size: int) -> np.ndarray:
-        """The checked (S, 2) index from the last ``16 S + 4`` bytes ``raw`` of a ``size``-byte shard file."""
+        """The checked (S, 2) index from the last ``16 S + 4`` bytes ``raw`` of a ``size``-byte
+        shard file."""
         n = self.shard_size
         path = self.path(name, shard)
         if len(raw) != 16 * n + 4 or crc32c(raw[:-4]) != raw[-4:]:
@@ -328,7 +330,7 @@ class ShardReader:
         return os.pread(fd, stop - start, start)
 
     def read(self, name: str, row: int, out: np.ndarray | None = None) -> np.ndarray:
-        """One sample of one array: freshly decoded (read-only), or decoded into ``out`` if given."""
+        """One sample of one array: freshly decoded (read-only), or into ``out`` if given."""
         shard, k = divmod(row, self.shard_size)
         offset, nbytes = self.shard_index(name, shard)[k]
         a = self.arrays[name]
@@ -342,7 +344,8 @@ class ShardReader:
         )
 
     def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
-        """The first ``count`` samples of a shard, from one read of the whole file: (count, *shape)."""
+        """The first ``count`` samples of a shard, from one read of the whole file:
+        (count, *shape)."""
         fs, _ = self.fs
         path = self.path(name, shard)
         try:
@@ -420,7 +423,8 @@ class BuildLock:
                     continue
                 raise CacheError(
                     f"{self.path}: another build of this cache is running "
-                    f"(host {holder.get('host') if holder else '?'}, pid {holder.get('pid') if holder else '?'}); "
+                    f"(host {holder.get('host') if holder else '?'}, "
+                    f"pid {holder.get('pid') if holder else '?'}); "
                     f"wait for it or remove the lock file if it is stale"
                 ) from None
         raise CacheError(f"{self.path}: could not take the build lock")
@@ -500,9 +504,9 @@ class RiskCache:
 
     Opening validates the manifest (`read_manifest`; the spec hash recomputed from the stored spec;
     hash12 from the spec hash and the content versions) and the sha256 of the index. A cache of
-    another content version opens (`stale` says so): its arrays keep their meaning. ``cache[i]`` returns a dict of numpy arrays of sample
-    i in storage dtypes (quantized fields stay uint8; `riskprep.schema.ArraySpec.scale` says how to
-    dequantize).
+    another content version opens (`stale` says so): its arrays keep their meaning. ``cache[i]``
+    returns a dict of numpy arrays of sample i in storage dtypes (quantized fields stay uint8;
+    `riskprep.schema.ArraySpec.scale` says how to dequantize).
 
     Args:
         path: the cache folder (local path or fsspec URL).
@@ -561,7 +565,7 @@ class RiskCache:
 
     @property
     def stale(self) -> bool:
-        """True when this riskprep would build other bytes (another content or extractor version)."""
+        """True when this riskprep would build other bytes (other content or extractor version)."""
         return (self.content_version, self.extractor_version) != (
             CONTENT_VERSION,
             EXTRACTOR_VERSION,
@@ -577,14 +581,14 @@ class RiskCache:
 
     def read_into(self, rows: np.ndarray, out: dict[str, np.ndarray]) -> None:
         """Decode samples ``rows`` straight into ``out[name][i]`` (C-contiguous (len(rows), *shape)
-        arrays of the storage dtypes, e.g. views of pinned or shared-memory tensors): no extra copy."""
+        arrays of the storage dtypes, e.g. views of pinned or shared-memory tensors): no extra
+        copy."""
         for i, row in enumerate(rows):
             if not 0 <= row < len(self):
                 raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
             for name in out:
-                self.reader.read(
-                    name, int(row), out[name][i : i + 1]
-                )  # a view, also for 0-d samples
+                # a view, also for 0-d samples
+                self.reader.read(name, int(row), out[name][i : i + 1])
 
     @cached_property
     def columns(self) -> dict[str, np.ndarray]:
@@ -644,7 +648,8 @@ class RiskCache:
         return np.flatnonzero(keep).astype(np.int64)
 
     def verify(self) -> None:
-        """Recheck the sha256 of every file (index, codebook, zarr metadata, shards) against the manifest.
+        """Recheck the sha256 of every file (index, codebook, zarr metadata, shards) against the
+        manifest.
 
         Raises:
             CacheError: naming the first file that is missing or differs.

@@ -11,8 +11,8 @@ dynamic actors (vehicles, pedestrians, cyclists):
   t-1 (the instance appears, or comes from outside the grid);
 - ``sink`` (T, H, W): cells occupied at t-1 whose occupant is gone at t (disappears or leaves the
   grid), at their t-1 location, which a zero-flow warp leaves in place;
-- ``risk_fut`` (T, C_f, H, W): the DRF channels ``channels.risk_future`` at t = 1..T, with the GT ego
-  future as the ego of the TTC field.
+- ``risk_fut`` (T, C_f, H, W): the DRF channels ``channels.risk_future`` at t = 1..T, with the GT
+  ego future as the ego of the TTC field.
 
 Future keyframes past the end of the scene are all zero (``ego_fut_mask`` marks them).
 """
@@ -122,6 +122,7 @@ def world_targets(
 
 
 def _ego_velocity(ego: EgoFuture, k: int, spec: CacheSpec) -> np.ndarray:
-    """GT ego velocity at future step k from the previous future waypoint (the origin before step 0)."""
+    """GT ego velocity at future step k from the previous future waypoint (the origin before
+    step 0)."""
     prev = ego.xy[k - 1] if k > 0 else np.zeros(2)
     return (ego.xy[k] - prev) / spec.time.keyframe_interval

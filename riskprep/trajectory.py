@@ -1,4 +1,4 @@
-"""Trajectory geometry shared by the codebook, the labels and the evaluator (planning frame, metres)."""
+"""Trajectory geometry shared by the codebook, the labels and the evaluator (planning frame, m)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,13 @@ import numpy as np
 
 RIGHT, LEFT, STRAIGHT = 0, 1, 2
 COMMAND_THRESHOLD = 2.0
-"""Metres: lateral x of the last valid GT waypoint >= +2 is right, <= -2 left, else straight (VAD)."""
+"""Metres: lateral x of the last valid GT waypoint >= +2 is right, <= -2 left, else straight
+(VAD)."""
 
 
 def command_of(future_xy: np.ndarray, mask: np.ndarray) -> int:
-    """VAD navigation command of a GT future (T, 2) with validity mask (T,); straight if no valid step."""
+    """VAD navigation command of a GT future (T, 2) with validity mask (T,); straight if no
+    valid step."""
     valid = np.flatnonzero(mask)
     if len(valid) == 0:
         return STRAIGHT
@@ -23,19 +25,19 @@ def command_of(future_xy: np.ndarray, mask: np.ndarray) -> int:
 
 
 def reference_path(speed: float, heading: float, steps: int, dt: float) -> np.ndarray:
-    """(steps, 2): straight line from the origin at constant ``speed`` (m/s) along ``heading`` (rad)."""
+    """(steps, 2): straight line from the origin at constant ``speed`` (m/s) along ``heading``
+    (rad)."""
     t = dt * np.arange(1, steps + 1)
     return np.stack([speed * t * np.cos(heading), speed * t * np.sin(heading)], axis=-1)
 
 
 def _central_steps(xy: np.ndarray) -> np.ndarray:
-    """(..., T, 2) displacements from waypoint t-1 to waypoint t+1 of paths (..., T, 2) that start at
-    the origin (waypoint 0); backward at the last step."""
+    """(..., T, 2) displacements from waypoint t-1 to waypoint t+1 of paths (..., T, 2) that start
+    at the origin (waypoint 0); backward at the last step."""
     xy = np.asarray(xy, dtype=np.float64)
     pts = np.concatenate([np.zeros(xy.shape[:-2] + (1, 2)), xy], axis=-2)  # (..., T+1, 2)
-    nxt = np.concatenate(
-        [pts[..., 2:, :], pts[..., -1:, :]], axis=-2
-    )  # waypoint t+1 (the last repeats)
+    # waypoint t+1 (the last repeats)
+    nxt = np.concatenate([pts[..., 2:, :], pts[..., -1:, :]], axis=-2)
     return nxt - pts[..., :-1, :]
 
 
@@ -47,9 +49,9 @@ def central_headings(xy: np.ndarray) -> np.ndarray:
 
 
 def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.ndarray:
-    """`central_headings` of paths (..., T, 2) starting at the origin with heading ``initial``, except
-    that where the central displacement is shorter than ``min_step`` metres (standing still) the
-    previous heading is kept."""
+    """`central_headings` of paths (..., T, 2) starting at the origin with heading ``initial``,
+    except that where the central displacement is shorter than ``min_step`` metres (standing still)
+    the previous heading is kept."""
     d = _central_steps(xy)
     moving = np.linalg.norm(d, axis=-1) >= min_step
     heading = np.arctan2(d[..., 1], d[..., 0])
@@ -64,7 +66,8 @@ def path_headings(xy: np.ndarray, initial: float, min_step: float = 0.1) -> np.n
 def prefix_errors(
     pred_xy: np.ndarray, gt_xy: np.ndarray, mask: np.ndarray, horizons: tuple[int, ...]
 ) -> np.ndarray:
-    """Mean L2 (m) over the valid steps up to each horizon (in steps): (..., T, 2) -> (..., len(horizons)).
+    """Mean L2 (m) over the valid steps up to each horizon (in steps):
+    (..., T, 2) -> (..., len(horizons)).
 
     A horizon without a valid step gives 0 (the mask of the GT future tells such samples apart).
     """

@@ -19,9 +19,9 @@ every table of the real mini logs, per version, and fails when the bytes change 
 stays.
 
 Which code built a cache is recorded too (`sources_digest`, in every unit record and the manifest):
-a resume after any edit of the sources first rebuilds two finished units in memory (the first, the busiest) and refuses
-when their bytes differ, so a forgotten bump is caught at build time as well, not only by the
-golden test.
+a resume after any edit of the sources first rebuilds two finished units in memory (the first, the
+busiest) and refuses when their bytes differ, so a forgotten bump is caught at build time as well,
+not only by the golden test.
 
 The cache key ``hash12`` (`cache_key`) covers the spec, `SCHEMA_VERSION`, `CONTENT_VERSION` and
 `EXTRACTOR_VERSION`: a build after a content change goes to a new folder instead of resuming into
@@ -55,7 +55,7 @@ def cache_key(
     content_version: int = CONTENT_VERSION,
     extractor_version: int = EXTRACTOR_VERSION,
 ) -> str:
-    """``hash12``: the first 12 hex digits of the sha256 of the spec hash and the content versions."""
+    """``hash12``: the first 12 hex digits of the sha256 of the spec hash and content versions."""
     payload = json.dumps(
         {
             "spec_hash": spec_hash,

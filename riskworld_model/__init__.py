@@ -1,3 +1,4 @@
-"""riskworld_model: torch datasets over risk caches, the RiskWorld network, training and evaluation."""
+"""riskworld_model: torch datasets over risk caches, the RiskWorld network, training and
+evaluation."""
 
 __version__ = "0.1.0"

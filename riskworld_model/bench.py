@@ -21,6 +21,7 @@ import platform
 import statistics
 import time
 from collections.abc import Callable, Iterator
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -71,8 +72,8 @@ def time_candidate_counts(
     with torch.inference_mode():
         for round_ in range(warmup + iters):
             for k, batch in inputs.items():
-                w = _timed(lambda: model.predict_world(batch), device)
-                f = _timed(lambda: model(batch), device)
+                w = _timed(partial(model.predict_world, batch), device)
+                f = _timed(partial(model, batch), device)
                 if round_ >= warmup:
                     world[k].append(w)
                     forward[k].append(f)

@@ -1,4 +1,5 @@
-"""Checkpoints: plain dicts of tensors and JSON-compatible values, loaded with ``weights_only=True``.
+"""Checkpoints: plain dicts of tensors and JSON-compatible values, loaded with
+``weights_only=True``.
 
 A checkpoint (``torch.save`` of a dict) holds:
 

@@ -36,7 +36,8 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
         "--spec",
         type=Path,
         default=None,
-        help="cache spec TOML giving the data geometry (default: the paper defaults, cache_specs/nuscenes_drf.toml)",
+        help="cache spec TOML giving the data geometry "
+        "(default: the paper defaults, cache_specs/nuscenes_drf.toml)",
     )
     p.add_argument(
         "--size",
@@ -92,7 +93,8 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         "--stage",
         choices=(*STAGES, "all"),
         default="all",
-        help="training stage (paper sec. III-E, riskworld_model/stages.py); all runs them in order (default all)",
+        help="training stage (paper sec. III-E, riskworld_model/stages.py); "
+        "all runs them in order (default all)",
     )
     p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, metrics.jsonl")
     p.add_argument("--steps", type=int, default=200, help="optimizer steps per stage (default 200)")
@@ -119,13 +121,15 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--pri-bce",
         action="store_true",
-        help="also train PRI in the evolution stage with a BCE of p^F (not in the paper; default off)",
+        help="also train PRI in the evolution stage with a BCE of p^F "
+        "(not in the paper; default off)",
     )
     p.add_argument(
         "--holdout-every",
         type=int,
         default=0,
-        help="keep every k-th train scene for the calibration stage only (not in the paper; default 0: off)",
+        help="keep every k-th train scene for the calibration stage only "
+        "(not in the paper; default 0: off)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
@@ -206,7 +210,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
         "--seed",
         type=int,
         default=0,
-        help="seed of the history and cross-scene feature shuffles and of the bootstrap (default 0)",
+        help="seed of the history and cross-scene feature shuffles and of the bootstrap "
+        "(default 0)",
     )
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
@@ -245,7 +250,8 @@ def _add_repro(p: argparse.ArgumentParser) -> None:
         "--profile",
         choices=sorted(PROFILES),
         default="cpu",
-        help="cpu: tiny model, 48-scene town, 3 seeds, ~45 min on 2 cores; gpu: paper size (default cpu)",
+        help="cpu: tiny model, 48-scene town, 3 seeds, ~45 min on 2 cores; "
+        "gpu: paper size (default cpu)",
     )
     p.add_argument(
         "--out",
@@ -309,7 +315,8 @@ COMMANDS: dict[str, Command] = {
         _run_eval,
     ),
     "repro": (
-        "the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, the paper's orderings",
+        "the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, "
+        "the paper's orderings",
         _add_repro,
         _run_repro,
     ),

@@ -15,8 +15,10 @@
 Grids (all in the planning frame, x right, y forward, metres; the README's Frames section):
 
 * the **risk grid** ``H x W`` of ``risk_hist``, ``map_layers`` and the targets;
-* the **token grid** of RiskExpert, the risk extent at stride ``token_stride = 2**(len(encoder_widths)-1)``;
-* the **feature grid**, the risk extent at stride ``feature_stride``, where RiskExpert emits its features;
+* the **token grid** of RiskExpert, the risk extent at stride
+  ``token_stride = 2**(len(encoder_widths)-1)``;
+* the **feature grid**, the risk extent at stride ``feature_stride``, where RiskExpert emits its
+  features;
 * the **world grid** of W0, the forecast and the occupancy / flow / source / sink outputs: the
   feature grid with ``visual = "none"``, the visual grid (``visual_extent``, ``visual_shape``) with
   ``visual = "precomputed"``.
@@ -166,7 +168,8 @@ class RiskWorldConfig:
         stride = self.token_stride
         if self.grid_height % stride or self.grid_width % stride:
             raise InputError(
-                f"grid {self.grid_height}x{self.grid_width} is not divisible by the token stride {stride}"
+                f"grid {self.grid_height}x{self.grid_width} is not divisible by the token stride "
+                f"{stride}"
             )
         if (
             self.feature_stride < 1
@@ -174,7 +177,8 @@ class RiskWorldConfig:
             or self.feature_stride > stride
         ):
             raise InputError(
-                f"feature_stride must be a power of two <= token stride {stride}, got {self.feature_stride}"
+                f"feature_stride must be a power of two <= token stride {stride}, "
+                f"got {self.feature_stride}"
             )
         for name, width in (
             ("encoder_widths[-1]", self.token_width),
@@ -182,7 +186,8 @@ class RiskWorldConfig:
         ):
             if width % self.attention_heads:
                 raise InputError(
-                    f"{name} ({width}) must be divisible by attention_heads ({self.attention_heads})"
+                    f"{name} ({width}) must be divisible by attention_heads "
+                    f"({self.attention_heads})"
                 )
         if self.visual not in VISUAL_MODES:
             raise InputError(f"visual must be one of {VISUAL_MODES}, got {self.visual!r}")
@@ -200,7 +205,8 @@ class RiskWorldConfig:
             raise InputError("bridge_scale must be >= 0, flow_scale and correction_scale > 0")
         if max(self.prefix_steps) > self.future or min(self.prefix_steps) < 1:
             raise InputError(
-                f"prefix_horizons {self.prefix_horizons} do not fit {self.future} steps of {self.keyframe_interval} s"
+                f"prefix_horizons {self.prefix_horizons} do not fit {self.future} steps of "
+                f"{self.keyframe_interval} s"
             )
         n = len(self.prefix_horizons)
         if (
@@ -209,13 +215,15 @@ class RiskWorldConfig:
             or len(self.error_prefix_weights) != n
         ):
             raise InputError(
-                "risk_thresholds needs one value per prefix plus the tail; the prefix weights one per prefix"
+                "risk_thresholds needs one value per prefix plus the tail; "
+                "the prefix weights one per prefix"
             )
         if self.query_patch % 2 == 0:
             raise InputError(f"query_patch must be odd, got {self.query_patch}")
         if (self.query_patch // 2) * self.query_spacing < self.footprint.half_diagonal:
             raise InputError(
-                "the query patch does not cover the ego footprint; raise query_patch or query_spacing"
+                "the query patch does not cover the ego footprint; "
+                "raise query_patch or query_spacing"
             )
 
     @classmethod
@@ -333,7 +341,8 @@ SIZES: dict[str, dict[str, Any]] = {
 
 
 def spec_geometry(spec: CacheSpec) -> dict[str, Any]:
-    """The `RiskWorldConfig` fields that a cache spec fixes (grid, time, channels, candidates, ego)."""
+    """The `RiskWorldConfig` fields that a cache spec fixes (grid, time, channels, candidates,
+    ego)."""
     risk = spec.channels.risk
     return dict(
         grid_height=spec.grid.height,

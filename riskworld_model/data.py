@@ -38,7 +38,8 @@ def _rows(
 
 
 class RiskCacheDataset(Dataset):
-    """Map-style dataset of one cache: item i is a dict of numpy arrays (storage dtypes) plus ``row``.
+    """Map-style dataset of one cache: item i is a dict of numpy arrays (storage dtypes) plus
+    ``row``.
 
     Args:
         path: cache folder (local path or fsspec URL).
@@ -180,8 +181,8 @@ class Batch:
 
     def to(self, device: torch.device | str, non_blocking: bool = True) -> Batch:
         """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale; other uint8
-        (binary layers, masks) and float16 -> float32; ``command``, ``row`` and int16 codes -> int64;
-        float32 and float64 (the GT path) keep their dtype."""
+        (binary layers, masks) and float16 -> float32; ``command``, ``row`` and int16 codes ->
+        int64; float32 and float64 (the GT path) keep their dtype."""
         out = {}
         for name, t in self.data.items():
             t = t.to(device, non_blocking=non_blocking)

@@ -174,11 +174,13 @@ class Inference:
 
 
 def permute_history(inputs: dict[str, Tensor], order: Tensor) -> dict[str, Tensor]:
-    """Inputs with the earlier history frames of sample b reordered by ``order[b]``, the current frame kept.
+    """Inputs with the earlier history frames of sample b reordered by ``order[b]``, the current
+    frame kept.
 
     Args:
         inputs: network inputs (B first); the `HISTORY_AXES` inputs are permuted.
-        order: (B, T_h - 1) long, a permutation of 0..T_h-2 per sample (new frame i = old ``order[b, i]``).
+        order: (B, T_h - 1) long, a permutation of 0..T_h-2 per sample (new frame i = old
+            ``order[b, i]``).
     """
     b = torch.arange(order.shape[0], device=order.device)[:, None]
     n = order.shape[1]
@@ -190,7 +192,8 @@ def permute_history(inputs: dict[str, Tensor], order: Tensor) -> dict[str, Tenso
 
 
 def derangements(n: int, frames: int, seed: int) -> np.ndarray:
-    """(n, frames) int64: one seeded permutation of 0..frames-1 per sample with no frame in place."""
+    """(n, frames) int64: one seeded permutation of 0..frames-1 per sample with no frame in
+    place."""
     if frames < 2:
         raise InputError(f"shuffling the history needs >= 2 earlier frames, got {frames}")
     rng = np.random.default_rng(seed)
@@ -234,9 +237,8 @@ def cross_scene_donors(scenes: np.ndarray, seed: int) -> np.ndarray:
             f"one holds {m}"
         )
     rng = np.random.default_rng(seed)
-    ring = np.lexsort(
-        (rng.random(n), rng.permutation(len(counts))[inverse])
-    )  # ring position -> sample
+    # ring position -> sample
+    ring = np.lexsort((rng.random(n), rng.permutation(len(counts))[inverse]))
     donors = np.empty(n, dtype=np.int64)
     donors[ring] = ring[(np.arange(n) + m) % n]
     return donors
@@ -357,8 +359,8 @@ class RankedCells:
 def incoming_cells(
     result: Inference, keep: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Labels (n,) bool, scores (n,) float32 and sample indices (n,) of the incoming cells of ``keep``
-    (positions into ``result``): unoccupied at t = 0, positive if occupied at t = T."""
+    """Labels (n,) bool, scores (n,) float32 and sample indices (n,) of the incoming cells of
+    ``keep`` (positions into ``result``): unoccupied at t = 0, positive if occupied at t = T."""
     first, last, pred = result.gt_first[keep], result.gt_last[keep], result.pred_last[keep]
     incoming = ~first
     sample = np.broadcast_to(np.arange(len(keep))[:, None, None], first.shape)
@@ -425,15 +427,16 @@ def _share(flags: np.ndarray) -> float | None:
 
 
 def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
-    """Why PRI did or did not replace the CSR anchor in a pass (shares are of all samples unless named).
+    """Why PRI did or did not replace the CSR anchor in a pass (shares are of all samples unless
+    named).
 
     ``triggered``: the trigger rule fired; ``replaced``: it fired and some alternative was eligible
     (the selection then differs from the anchor); ``anchor_corrected``: b > 0 at some anchor step;
     ``anchor_increase_mean`` / ``_max``: max_j (r^F - r^C) of the anchor over the samples, to set
-    against the margin eta; ``anchor_collides``: the anchor's GT collision label is set at some step,
-    and ``triggered_when_colliding`` the trigger share among those samples; ``rho`` the mean rho^F
-    and rho^C of the anchor over its labelled steps that collide and those that do not (PRI can
-    only raise the risk where the forecast occupancy exceeds the persistence one).
+    against the margin eta; ``anchor_collides``: the anchor's GT collision label is set at some
+    step, and ``triggered_when_colliding`` the trigger share among those samples; ``rho`` the mean
+    rho^F and rho^C of the anchor over its labelled steps that collide and those that do not (PRI
+    can only raise the risk where the forecast occupancy exceeds the persistence one).
     """
     hit = r.anchor_collides.any(1)
     increase = r.anchor_increase.max(1)
@@ -571,7 +574,8 @@ class _Passes:
         return self._runs[key]
 
     def row(self, variant: str, risk_features: str = "normal") -> dict[str, Any]:
-        """The scores of a pass's selection, plus the share of samples where it differs from the anchor."""
+        """The scores of a pass's selection, plus the share of samples where it differs from the
+        anchor."""
         if (variant, risk_features) not in self._rows:
             r = self.run(variant, risk_features)
             self._rows[variant, risk_features] = {
@@ -583,7 +587,8 @@ class _Passes:
         return self._rows[variant, risk_features]
 
     def selections(self) -> dict[str, np.ndarray]:
-        """``pass_name`` -> (N, T, 2) selected paths of every scored pass, then ``bcs`` and ``oracle``."""
+        """``pass_name`` -> (N, T, 2) selected paths of every scored pass, then ``bcs`` and
+        ``oracle``."""
         paths = {
             pass_name(v, rf): self.run(v, rf).paths(self.run(v, rf).selected)
             for v, rf in self._rows
@@ -595,10 +600,11 @@ class _Passes:
 def write_prediction_files(
     selections: dict[str, np.ndarray], tokens: np.ndarray, out: Path
 ) -> list[Path]:
-    """One predictions parquet per selection, ``out/<name>.parquet`` (`riskprep.evaluate` format)."""
+    """One predictions parquet per selection, ``out/<name>.parquet`` (`riskprep.evaluate`
+    format)."""
     out.mkdir(parents=True, exist_ok=True)
     return [
-        write_predictions(out / f"{name}.parquet", dict(zip(tokens.tolist(), paths)))
+        write_predictions(out / f"{name}.parquet", dict(zip(tokens.tolist(), paths, strict=True)))
         for name, paths in selections.items()
     ]
 
@@ -662,7 +668,8 @@ def cache_warnings(cache: RiskCache, ckpt: dict[str, Any]) -> list[str]:
     if cache.stale:
         out.append(
             f"{cache.url} was built by content version {cache.content_version}, extractor version "
-            f"{cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, {EXTRACTOR_VERSION}"
+            f"{cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, "
+            f"{EXTRACTOR_VERSION}"
         )
     return out
 
@@ -825,14 +832,15 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                 [m["variant"], m["risk_features"], _f(m["params"] / 1e6, 3), _f(m["fps"], 1)]
                 + _metrics(m)
             ],
-            f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; FPS at batch 1 over "
-            f"{m['fps_samples']} samples on {m['device']} ({m['device_name']})",
+            f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; "
+            f"FPS at batch 1 over {m['fps_samples']} samples on {m['device']} ({m['device_name']})",
         ),
         (
             "Reference: the cache's candidate set",
             ["selection"] + METRIC_HEADER,
             [[name] + _metrics(r) for name, r in report["references"].items()],
-            "oracle: the candidate with the lowest GT 3 s error; bcs: the BCS choice of the main pass",
+            "oracle: the candidate with the lowest GT 3 s error; "
+            "bcs: the BCS choice of the main pass",
         ),
     ]
     if "risk_features" in report:
@@ -846,10 +854,10 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                     else [r["risk_features"], "n/a", "n/a", "n/a"]
                     for r in report["risk_features"]
                 ],
-                "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample from another "
-                "scene (seeded cross-scene permutation); the weights, candidates, command and ego context, and "
-                "CSR's direct read of the current occupancy channel stay the sample's own; replaced: share of "
-                "samples where PRI replaced the anchor"
+                "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample "
+                "from another scene (seeded cross-scene permutation); the weights, candidates, "
+                "command and ego context, and CSR's direct read of the current occupancy channel "
+                "stay the sample's own; replaced: share of samples where PRI replaced the anchor"
                 + "".join(
                     f"; {r['risk_features']}: {r['unavailable']}"
                     for r in report["risk_features"]
@@ -865,8 +873,8 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                 "Table III: does each stage help? BCS choice, CSR anchor, No-Transport, Full",
                 ["selection", "CSR", "PRI", "FT"] + METRIC_HEADER + ["replaced"],
                 [[name, *ABLATION_MARKS[name]] + _metrics(r) + [_f(rep)] for name, r, rep in rows],
-                "one checkpoint, one sample set; replaced: share of samples where the selection is not the "
-                "CSR anchor",
+                "one checkpoint, one sample set; replaced: share of samples where the selection "
+                "is not the CSR anchor",
             )
         )
         tables.append(_pri_table(report["pri"]))
@@ -889,9 +897,9 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                 "Candidate-count scalability (batch 1)",
                 ["K", "forward ms", "world ms"],
                 [[str(r["K"]), _f(r["forward_ms"], 2), _f(r["world_ms"], 2)] for r in s["rows"]],
-                f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: forward x{_f(s['forward_ratio'])}, "
-                f"world x{_f(s['world_ratio'])}; medians of {s['iters']} calls on {s['device']} "
-                f"({s['device_name']})",
+                f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: "
+                f"forward x{_f(s['forward_ratio'])}, world x{_f(s['world_ratio'])}; "
+                f"medians of {s['iters']} calls on {s['device']} ({s['device_name']})",
             )
         )
     return tables
@@ -923,8 +931,8 @@ def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]
         "PRI diagnostics (main pass)",
         ["quantity", "value"],
         rows,
-        f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its forecast occupancy "
-        "rho^F exceeds the persistence rho^C",
+        f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its "
+        "forecast occupancy rho^F exceeds the persistence rho^C",
     )
 
 
@@ -932,8 +940,8 @@ def _identity_lines(report: dict[str, Any]) -> list[str]:
     c, k = report["cache"], report["checkpoint"]
     return [
         f"command: {report['command']} (seed {report['seed']})",
-        f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), split {c['split']} "
-        f"({c['n_split_samples']} samples)",
+        f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), "
+        f"split {c['split']} ({c['n_split_samples']} samples)",
         f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
         f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
         f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
@@ -945,16 +953,17 @@ def format_report(report: dict[str, Any]) -> str:
     """Human-readable text tables of a report (like `riskprep.evaluate.format_result`)."""
     blocks = ["\n".join(_identity_lines(report))]
     for title, header, rows, note in _tables(report):
-        widths = [max(len(x) for x in col) for col in zip(header, *rows)]
+        widths = [max(len(x) for x in col) for col in zip(header, *rows, strict=True)]
         lines = [title] + [
-            "  ".join(x.rjust(w) for x, w in zip(r, widths)) for r in [header, *rows]
+            "  ".join(x.rjust(w) for x, w in zip(r, widths, strict=True)) for r in [header, *rows]
         ]
         blocks.append("\n".join(lines + ([note] if note else [])))
     return "\n\n".join(blocks)
 
 
 def format_markdown(report: dict[str, Any]) -> str:
-    """report.md: the identity, markdown tables mirroring Tables I-III and the other experiments, figures."""
+    """report.md: the identity, markdown tables mirroring Tables I-III and the other experiments,
+    figures."""
     parts = ["# RiskWorld evaluation", "\n".join(f"- {line}" for line in _identity_lines(report))]
     for title, header, rows, note in _tables(report):
         table = [f"| {' | '.join(header)} |", f"|{'|'.join('---' for _ in header)}|"]

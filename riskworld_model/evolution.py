@@ -82,13 +82,15 @@ class CurrentState(nn.Module):
         self.occupancy = nn.Conv2d(s, 1, 3, padding=1)
 
     def forward(self, world: Tensor) -> tuple[Tensor, Tensor]:
-        """W0 (B, world_width, H_w, W_w) -> S_0 (B, S, H_w, W_w) and the O_0 logits (B, H_w, W_w) float32."""
+        """W0 (B, world_width, H_w, W_w) -> S_0 (B, S, H_w, W_w) and the O_0 logits (B, H_w, W_w)
+        float32."""
         scene = self.scene(world)
         return scene, self.occupancy(scene)[:, 0].float()
 
 
 class OccupancyEvolution(nn.Module):
-    """The shared rollout: W0 and the current state (S_0, O_0) -> {(O_t, S_t)}_{t=0..T}, F_t, B_t, D_t."""
+    """The shared rollout: W0 and the current state (S_0, O_0) -> {(O_t, S_t)}_{t=0..T}, F_t, B_t,
+    D_t."""
 
     def __init__(self, config: RiskWorldConfig) -> None:
         super().__init__()
@@ -103,7 +105,8 @@ class OccupancyEvolution(nn.Module):
         self.sink = nn.Conv2d(s, 1, 3, padding=1)
 
     def displacement(self, motion: Tensor) -> Tensor:
-        """F_t = s_F tanh(f_F(m_{t-1})): (B, 2, H_w, W_w) backward displacement (dx, dy) in metres."""
+        """F_t = s_F tanh(f_F(m_{t-1})): (B, 2, H_w, W_w) backward displacement (dx, dy) in
+        metres."""
         return self.config.flow_scale * torch.tanh(self.flow(motion).float())
 
     def shared_transport(
@@ -171,9 +174,9 @@ class OccupancyEvolution(nn.Module):
             zero_flow: force F_t = 0 (the No-Transport ablation).
 
         Returns:
-            ``occ`` (B, T+1, H_w, W_w) O_0..O_T in [0, 1] (O_0 unclipped), ``scene`` (B, T+1, S, H_w, W_w) S_0..S_T, ``flow`` (B, T, 2, H_w, W_w)
-            F_1..F_T in metres, ``source_logits`` and ``sink_logits`` (B, T, H_w, W_w) B_1..B_T,
-            D_1..D_T.
+            ``occ`` (B, T+1, H_w, W_w) O_0..O_T in [0, 1] (O_0 unclipped), ``scene``
+            (B, T+1, S, H_w, W_w) S_0..S_T, ``flow`` (B, T, 2, H_w, W_w) F_1..F_T in metres,
+            ``source_logits`` and ``sink_logits`` (B, T, H_w, W_w) B_1..B_T, D_1..D_T.
         """
         context = scene + self.context(world)  # C = m_0
         occ0 = torch.sigmoid(occ0_logits)
@@ -194,6 +197,6 @@ class OccupancyEvolution(nn.Module):
             occ_moved, motion_moved, scene = self.shared_transport(occ, motion, scene, flow)
             motion = self.motion_recurrence(context, occ_moved, occ0, motion_moved, step)
             occ, source, sink = self.occupancy_correction(occ_moved, motion)
-            for key, value in zip(out, (occ, scene, flow, source, sink)):
+            for key, value in zip(out, (occ, scene, flow, source, sink), strict=True):
                 out[key].append(value)
         return {key: torch.stack(values, dim=1) for key, values in out.items()}

@@ -82,7 +82,8 @@ class RiskVisualFusion(nn.Module):
         expected = (cfg.visual_channels, *cfg.visual_shape)
         if tuple(visual.shape[1:]) != expected:
             raise ValueError(
-                f"inputs['visual'] has shape {tuple(visual.shape)}, expected (B, {', '.join(map(str, expected))})"
+                f"inputs['visual'] has shape {tuple(visual.shape)}, "
+                f"expected (B, {', '.join(map(str, expected))})"
             )
         r, coverage = resample(risk, cfg.feature_grid, cfg.world_grid)
         v = self.visual_proj(visual.to(r.dtype))

@@ -1,8 +1,8 @@
 """BEV grid geometry in torch: metres <-> normalized grid coordinates, sampling, the ego footprint.
 
-The torch counterpart of `riskprep.raster.grid` (the README's Frames section). A field ``[..., H, W]`` covers
-``x in [x_min, x_max)`` and ``y in [y_min, y_max)`` of the planning frame (x right, y forward,
-metres); row 0 is the far-forward edge and cell (i, j) has its centre at
+The torch counterpart of `riskprep.raster.grid` (the README's Frames section). A field
+``[..., H, W]`` covers ``x in [x_min, x_max)`` and ``y in [y_min, y_max)`` of the planning frame
+(x right, y forward, metres); row 0 is the far-forward edge and cell (i, j) has its centre at
 ``x = x_min + (j + 0.5) * res_x``, ``y = y_max - (i + 0.5) * res_y``.
 
 ``torch.nn.functional.grid_sample`` with ``align_corners=False`` addresses the same cells: the
@@ -75,7 +75,8 @@ class Grid:
         return torch.stack([u, v], dim=-1)
 
     def normalize_displacement(self, dxy: Tensor) -> Tensor:
-        """Metric displacements (..., 2) as (dx, dy) -> normalized displacements (..., 2) as (du, dv)."""
+        """Metric displacements (..., 2) as (dx, dy) -> normalized displacements (..., 2) as
+        (du, dv)."""
         du = 2.0 * dxy[..., 0] / (self.x_max - self.x_min)
         dv = -2.0 * dxy[..., 1] / (self.y_max - self.y_min)
         return torch.stack([du, dv], dim=-1)
@@ -152,7 +153,8 @@ def resample(x: Tensor, src: Grid, dst: Grid) -> tuple[Tensor, Tensor]:
 
     Returns:
         (B, C, H_dst, W_dst) resampled fields (zero outside ``src``) and the coverage mask
-        (1, 1, H_dst, W_dst) in the dtype of ``x``: 1 where the ``dst`` cell centre lies inside ``src``.
+        (1, 1, H_dst, W_dst) in the dtype of ``x``: 1 where the ``dst`` cell centre lies inside
+        ``src``.
     """
     centres = dst.centres(x.device)
     uv = src.normalize(centres)[None].expand(x.shape[0], -1, -1, -1)
@@ -216,7 +218,8 @@ class Footprint:
         return torch.stack([x, y], dim=-1)
 
     def contains(self, points: Tensor, poses: Tensor) -> Tensor:
-        """Whether metric points (..., P, 2) lie inside the footprints of poses (..., 3): bool (..., P)."""
+        """Whether metric points (..., P, 2) lie inside the footprints of poses (..., 3): bool
+        (..., P)."""
         centre = self.centres(poses)[..., None, :]
         c, s = torch.cos(poses[..., 2:3]), torch.sin(poses[..., 2:3])
         d = points - centre

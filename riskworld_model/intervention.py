@@ -177,7 +177,8 @@ def constrained_replacement(
     anchor: Tensor,
     config: RiskWorldConfig,
 ) -> dict[str, Tensor]:
-    """Select: the eligible candidate of least J_k (on r^F) if intervention triggers, else the anchor.
+    """Select: the eligible candidate of least J_k (on r^F) if intervention triggers, else the
+    anchor.
 
     Returns:
         ``selected`` (B,) long, ``triggered`` (B,) bool, ``eligible`` (B, K) bool and
@@ -197,8 +198,8 @@ def constrained_replacement(
 
 
 class EvidenceEncoder(nn.Module):
-    """Shared evidence encoder: a query patch of [O, S, footprint mask] plus the candidate's pose and
-    step -> E (d). The same conditioning is used for the forecast and the persistence query.
+    """Shared evidence encoder: a query patch of [O, S, footprint mask] plus the candidate's pose
+    and step -> E (d). The same conditioning is used for the forecast and the persistence query.
 
     Each patch point is embedded on its own, then the patch is flattened in raster order (so the
     layout relative to the footprint is kept) and projected: two matrix products per query, which
@@ -249,9 +250,8 @@ class IncomingRiskBridge(nn.Module):
         super().__init__()
         self.temporal = nn.GRU(config.evidence_width + 1, config.bridge_width, batch_first=True)
         self.head = nn.Linear(config.bridge_width, 1)
-        nn.init.constant_(
-            self.head.bias, BRIDGE_INIT_Z
-        )  # draws no random number: other weights unchanged
+        # draws no random number: other weights unchanged
+        nn.init.constant_(self.head.bias, BRIDGE_INIT_Z)
 
     def forward(self, delta_evidence: Tensor, delta_rho: Tensor) -> Tensor:
         """Contrasts (B, K, T, d) and (B, K, T) -> z (B, K, T)."""

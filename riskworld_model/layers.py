@@ -60,7 +60,8 @@ STATE_SCALE = {
 
 
 def state_scale(names: tuple[str, ...]) -> Tensor:
-    """Per-feature input scale (F,) for features named as in ``riskprep.schema`` (1 where unlisted)."""
+    """Per-feature input scale (F,) for features named as in ``riskprep.schema`` (1 where
+    unlisted)."""
     return torch.tensor([STATE_SCALE.get(n, 1.0) for n in names])
 
 

@@ -43,7 +43,8 @@ class CalibrationWeights:
         false_safe: a colliding candidate whose largest risk component is below this is penalized
             by the shortfall. Default 0.2.
         error_window: metres; a pair (k, BCS choice) is compared only if k's GT 3 s error is
-            within this of the BCS choice's (annotated errors select training pairs only). Default 0.5.
+            within this of the BCS choice's (annotated errors select training pairs only).
+            Default 0.5.
     """
 
     focal: float = 1.0
@@ -59,7 +60,7 @@ class CalibrationWeights:
 def _logged(parts: dict[str, Tensor]) -> dict[str, float]:
     """The components as floats, with one device-to-host copy for all of them."""
     values = torch.stack([v.detach().float() for v in parts.values()]).tolist()
-    return dict(zip(parts, values))
+    return dict(zip(parts, values, strict=True))
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
@@ -89,7 +90,8 @@ def _bce_prob(p: Tensor, y: Tensor) -> Tensor:
 
 
 def _balanced_bce(logits: Tensor, y: Tensor, mask: Tensor) -> Tensor:
-    """Mean of the positive-cell and negative-cell BCE means (rare events weigh as much as the rest)."""
+    """Mean of the positive-cell and negative-cell BCE means (rare events weigh as much as the
+    rest)."""
     loss = F.binary_cross_entropy_with_logits(logits, y, reduction="none")
     mask = mask.to(loss.dtype).expand_as(loss)
     pos, neg = mask * y, mask * (1 - y)
@@ -111,7 +113,8 @@ def _horizon_mask(batch, config: RiskWorldConfig) -> Tensor:
 def expert_loss(
     out: dict[str, Tensor], batch, config: RiskWorldConfig
 ) -> tuple[Tensor, dict[str, float]]:
-    """RiskExpert pretraining: BCE of ``risk_fut_logits`` on ``risk_fut`` at existing future steps."""
+    """RiskExpert pretraining: BCE of ``risk_fut_logits`` on ``risk_fut`` at existing future
+    steps."""
     loss = F.binary_cross_entropy_with_logits(
         out["risk_fut_logits"], batch["risk_fut"], reduction="none"
     )
@@ -166,7 +169,8 @@ def _evolution_parts(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> 
 def evolution_loss(
     out: dict[str, Tensor], batch, config: RiskWorldConfig
 ) -> tuple[Tensor, dict[str, float]]:
-    """Occupancy evolution (the paper's terms): O_t BCE, masked flow smooth-L1, balanced source/sink BCE."""
+    """Occupancy evolution (the paper's terms): O_t BCE, masked flow smooth-L1, balanced
+    source/sink BCE."""
     parts = _evolution_parts(out, batch, config)
     return sum(parts.values()), _logged(parts)
 
@@ -174,8 +178,9 @@ def evolution_loss(
 def evolution_pri_loss(
     out: dict[str, Tensor], batch, config: RiskWorldConfig
 ) -> tuple[Tensor, dict[str, float]]:
-    """`evolution_loss` plus BCE of p^F on the collision labels, whose gradient trains PRI's evidence
-    encoder and bridge and reaches the evolution module through the contrasts (not in the paper)."""
+    """`evolution_loss` plus BCE of p^F on the collision labels, whose gradient trains PRI's
+    evidence encoder and bridge and reaches the evolution module through the contrasts (not in the
+    paper)."""
     pri = masked_mean(
         _bce_prob(out["p_future"], batch["cand_coll"].float()), collision_label_mask(batch)
     )
@@ -184,7 +189,8 @@ def evolution_pri_loss(
 
 
 def _hinge_pairs(r: Tensor, worse: Tensor, better: Tensor, margin: float) -> Tensor:
-    """Mean over pairs (i worse, j better) within a sample of max(0, margin - (r_i - r_j)): (B, K) inputs."""
+    """Mean over pairs (i worse, j better) within a sample of max(0, margin - (r_i - r_j)): (B, K)
+    inputs."""
     diff = r[:, :, None] - r[:, None, :]  # r_i - r_j
     pairs = worse[:, :, None] & better[:, None, :]
     return masked_mean(F.relu(margin - diff), pairs)
@@ -207,7 +213,8 @@ def calibration_loss(
       a collision-free one, by ``margin``), false-safe penalty (a colliding candidate whose largest
       risk component is below ``false_safe``), prefix and late-horizon hazard of the BCS-selected
       candidate (BCE of its risk components on its any-collision labels), and pairwise comparisons
-      against it (within ``error_window`` of its GT error, the safer candidate should carry less risk).
+      against it (within ``error_window`` of its GT error, the safer candidate should carry less
+      risk).
     * <b^2>: the mean squared correction over valid candidate steps.
     """
     p, y = out["p_future"], batch["cand_coll"].float()

@@ -1,4 +1,5 @@
-"""RiskWorld: the full network, wiring RiskExpert, fusion, BCS / CSR, evolution and PRI (paper sec. III).
+"""RiskWorld: the full network, wiring RiskExpert, fusion, BCS / CSR, evolution and PRI (paper
+sec. III).
 
 ``RiskWorld(config)(inputs, variant, risk_features)`` takes a batch of dequantized cache arrays
 (`riskprep.schema`, with a leading batch axis B, float on the device):
@@ -99,7 +100,8 @@ class RiskWorld(nn.Module):
         unknown = [p for p in prefixes if p and p.rstrip(".") not in known]
         if not prefixes or unknown:
             raise ValueError(
-                f"{unknown[0] if unknown else 'no prefix'!r} names no module or parameter of the model"
+                f"{unknown[0] if unknown else 'no prefix'!r} names no module "
+                "or parameter of the model"
             )
         for name, param in self.named_parameters():
             param.requires_grad_(name.startswith(tuple(prefixes)))
@@ -121,9 +123,12 @@ class RiskWorld(nn.Module):
             if key not in inputs:
                 raise ValueError(f"inputs[{key!r}] is missing")
             got = tuple(inputs[key].shape)
-            if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
+            if len(got) != len(shape) or any(
+                s is not None and s != g for s, g in zip(shape, got, strict=True)
+            ):
                 raise ValueError(
-                    f"inputs[{key!r}] has shape {got}, expected {tuple('*' if s is None else s for s in shape)}"
+                    f"inputs[{key!r}] has shape {got}, "
+                    f"expected {tuple('*' if s is None else s for s in shape)}"
                 )
         if inputs["actors"].shape[:3] != inputs["actors_mask"].shape:
             raise ValueError("inputs['actors'] and inputs['actors_mask'] disagree on (B, A, T_h)")
@@ -168,7 +173,8 @@ class RiskWorld(nn.Module):
         donor: dict[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """The shared world prediction (RiskExpert + fusion + current state + evolution), once per
-        sample, for all K (``donor`` as in `current_world`). Returns the world keys of the module docstring."""
+        sample, for all K (``donor`` as in `current_world`). Returns the world keys of the module
+        docstring."""
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         out = self.current_world(inputs, risk_features, donor)
@@ -186,7 +192,8 @@ class RiskWorld(nn.Module):
         donor: dict[str, Tensor] | None = None,
         until: str = "selection",
     ) -> dict[str, Tensor]:
-        """Score, forecast, correct and select (see the module docstring; ``donor`` as in `current_world`).
+        """Score, forecast, correct and select (see the module docstring; ``donor`` as in
+        `current_world`).
 
         ``until`` stops early for training stages that need less (`riskworld_model.stages`):
         ``"reconstruction"`` returns only ``risk_fut_logits``; ``"scores"`` the current world and
@@ -265,7 +272,8 @@ def synthetic_inputs(
     seed: int = 0,
     device: str | torch.device = "cpu",
 ) -> dict[str, Tensor]:
-    """Random inputs with the shapes and value ranges of a dequantized cache batch (tests, benchmarks).
+    """Random inputs with the shapes and value ranges of a dequantized cache batch (tests,
+    benchmarks).
 
     Risk fields are uniform in [0, 1] quantized to 1/255, map layers binary, actors scattered over
     the grid with random headings and speeds (the last quarter absent), the ego driving forward at a

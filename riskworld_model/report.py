@@ -82,12 +82,13 @@ def _save(plt, fig, out: Path) -> Path:
 
 
 def plan_figure(samples: list[FigureSample], spec: CacheSpec, out: str | Path) -> Path:
-    """Candidates, the selected one, the CSR anchor and GT over map and occupancy, one panel per sample."""
+    """Candidates, the selected one, the CSR anchor and GT over map and occupancy, one panel per
+    sample."""
     plt, fig, axes = axes_grid(len(samples), cols=min(3, len(samples)), size=4.2)
     drivable = (
         spec.channels.map.index("drivable_area") if "drivable_area" in spec.channels.map else None
     )
-    for ax, s in zip(axes, samples):
+    for ax, s in zip(axes, samples, strict=True):
         occupied = s.occupancy[0] > 0
         background = (
             0.25 * s.layers[drivable].astype(np.float32)
@@ -118,8 +119,8 @@ def plan_figure(samples: list[FigureSample], spec: CacheSpec, out: str | Path) -
 
 
 def evolution_figure(sample: FigureSample, world: Grid, spec: CacheSpec, out: str | Path) -> Path:
-    """The predicted occupancy O_1..O_T on the world grid with the GT outlined and the planned path, one
-    panel per step."""
+    """The predicted occupancy O_1..O_T on the world grid with the GT outlined and the planned path,
+    one panel per step."""
     steps = sample.predicted.shape[0] - 1
     plt, fig, axes = axes_grid(steps, cols=min(3, steps), size=3.4)
     path = sample.candidates[sample.selected]
@@ -160,7 +161,8 @@ def evolution_figure(sample: FigureSample, world: Grid, spec: CacheSpec, out: st
 def write_figures(
     samples: list[FigureSample], world: Grid, spec: CacheSpec, out_dir: str | Path
 ) -> list[Path]:
-    """The risk channels and the occupancy evolution of the first sample, the plans of all of them."""
+    """The risk channels and the occupancy evolution of the first sample, the plans of all of
+    them."""
     out_dir = Path(out_dir)
     first = samples[0]
     return [

@@ -76,9 +76,9 @@ class Profile:
 
 
 PROFILES: dict[str, Profile] = {
-    # 48 scenes at nuScenes-like density (about 40 annotated actors within 50 m, a cut-in per scene):
-    # 36 train scenes (27 fit the network, 9 calibrate the bridge) and 12 val scenes over every
-    # plan (turns, queues, jaywalkers, cut-ins); about 45 minutes on 2 CPU cores in all.
+    # 48 scenes at nuScenes-like density (about 40 annotated actors within 50 m, a cut-in per
+    # scene): 36 train scenes (27 fit the network, 9 calibrate the bridge) and 12 val scenes over
+    # every plan (turns, queues, jaywalkers, cut-ins); about 45 minutes on 2 CPU cores in all.
     "cpu": Profile(
         "cpu",
         scenes=48,
@@ -153,7 +153,8 @@ def paired_bootstrap_ci(
 def rescore(
     cache: str, preds: Path, names: tuple[str, ...], protocol: str
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """name -> (n, 3) L2 and collision shares per sample of ``preds/<name>.parquet`` on the val split."""
+    """name -> (n, 3) L2 and collision shares per sample of ``preds/<name>.parquet`` on the val
+    split."""
     es = load_eval_set(RiskCache(cache), "val")
     out = {}
     for name in names:
@@ -253,7 +254,8 @@ def _seed_dir(seed: int, pri_bce: bool) -> str:
 def _train_and_eval(
     profile: Profile, cache: str, seed: int, out: Path, device: str, pri_bce: bool
 ) -> dict[str, Any]:
-    """Train every stage of one seed (resumable) and evaluate it with the ablations and predictions."""
+    """Train every stage of one seed (resumable) and evaluate it with the ablations and
+    predictions."""
     from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint
     from riskworld_model.train import TrainConfig, train
 
@@ -298,7 +300,8 @@ def run_repro(
     device: str = "cpu",
     pri_bce: bool = False,
 ) -> dict[str, Any]:
-    """The whole benchmark (see the module docstring); writes ``report/repro.md`` and ``report/repro.json``."""
+    """The whole benchmark (see the module docstring); writes ``report/repro.md`` and
+    ``report/repro.json``."""
     t0 = time.perf_counter()
     cache = _prepare(profile, out, root)
     names = tuple(dict.fromkeys((*ROWS, *FEATURE_ROWS.values())))
@@ -350,27 +353,32 @@ def _table(rows: dict[str, dict[str, Any]], label: str) -> str:
 
 
 def format_repro(result: dict[str, Any]) -> str:
-    """repro.md: settings, pooled and per-seed Tables III and II, the CIs, PRI's share, the checks."""
+    """repro.md: settings, pooled and per-seed Tables III and II, the CIs, PRI's share, the
+    checks."""
     s, pooled = result["settings"], result["pooled"]
     steps = ", ".join(f"{name} {n}" for name, n in s["steps"])
     parts = [
         f"# RiskWorld reproduction benchmark, profile {result['profile']}",
-        f"- town: {s['scenes']} synthetic scenes, density {s['density']}, blocks {s['blocks'][0]}x{s['blocks'][1]}, "
+        f"- town: {s['scenes']} synthetic scenes, density {s['density']}, "
+        f"blocks {s['blocks'][0]}x{s['blocks'][1]}, "
         f"seed {s['town_seed']}; spec {s['spec']}; cache {s['cache']}\n"
         f"- model {s['size']}, steps per stage: {steps}; lr {s['lr']}, batch {s['batch']}, seeds "
-        f"{', '.join(map(str, s['seeds']))}; p^F BCE in the evolution stage: {'on' if s['pri_bce'] else 'off'}; "
+        f"{', '.join(map(str, s['seeds']))}; "
+        f"p^F BCE in the evolution stage: {'on' if s['pri_bce'] else 'off'}; "
         + (
-            f"bridge calibrated on every {s['holdout_every']}th train scene, held out of the other stages; "
+            f"bridge calibrated on every {s['holdout_every']}th train scene, "
+            "held out of the other stages; "
             if s["holdout_every"]
             else "every stage on the whole train split; "
         )
         + f"device {s['device']}\n"
-        f"- protocol {s['protocol']} on the val split; L2 in m, CR in %; every row rescored from the predictions "
-        f"files under {s['out']}/seed-*/preds\n- constants: {s['constants']}\n- wall time {result['seconds']:.0f} s",
+        f"- protocol {s['protocol']} on the val split; L2 in m, CR in %; "
+        "every row rescored from the predictions "
+        f"files under {s['out']}/seed-*/preds\n- constants: {s['constants']}\n"
+        f"- wall time {result['seconds']:.0f} s",
         "## Table III, pooled over seeds\n\n"
         + _table(pooled["rows"], "selection")
-        + "\n\nPRI replaced the CSR "
-        "anchor on "
+        + "\n\nPRI replaced the CSR anchor on "
         + ", ".join(f"{100 * r['replaced']['full']:.1f} %" for r in result["seeds"].values())
         + " of the val samples (seeds "
         + ", ".join(result["seeds"])
@@ -389,8 +397,9 @@ def format_repro(result: dict[str, Any]) -> str:
     parts.append(
         "## Paired bootstrap over samples, pooled over seeds\n\n"
         + "\n".join(ci_lines)
-        + f"\n\n{first['draws']} draws of the {first['n_samples']} val samples (the same draw for every "
-        "seed and both rows); collision-rate differences in percentage points"
+        + f"\n\n{first['draws']} draws of the {first['n_samples']} val samples "
+        "(the same draw for every seed and both rows); "
+        "collision-rate differences in percentage points"
     )
     for seed, r in result["seeds"].items():
         pri = r["pri"]
@@ -400,8 +409,9 @@ def format_repro(result: dict[str, Any]) -> str:
             + "\n\n"
             + _table(r["risk_features"], "risk features")
             + "\n\n"
-            f"PRI replaced the anchor on {100 * r['replaced']['full']:.1f} % of samples; trigger fired on "
-            f"{100 * pri['triggered']:.1f} %, an alternative was eligible on {100 * pri['alternative']:.1f} %; "
+            f"PRI replaced the anchor on {100 * r['replaced']['full']:.1f} % of samples; "
+            f"trigger fired on {100 * pri['triggered']:.1f} %, "
+            f"an alternative was eligible on {100 * pri['alternative']:.1f} %; "
             f"the anchor collides (GT labels) on {100 * pri['anchor_collides']:.1f} %"
         )
     checks = [f"- [{'x' if result['checks'][name] else ' '}] {text}" for name, text in CHECKS]

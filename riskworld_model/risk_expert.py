@@ -44,7 +44,7 @@ class ConvEncoder(nn.Module):
         self.stem = ConvBlock(c_in, widths[0])
         self.stages = nn.ModuleList(
             nn.Sequential(ConvBlock(a, b, stride=2), ResidualBlock(b))
-            for a, b in zip(widths, widths[1:])
+            for a, b in zip(widths, widths[1:], strict=False)
         )
 
     def forward(self, x: Tensor) -> list[Tensor]:
@@ -55,7 +55,8 @@ class ConvEncoder(nn.Module):
 
 
 def fourier_positions(grid: Grid, frequencies: int) -> Tensor:
-    """Sin/cos features of the normalized cell centres: (H * W, 4 * frequencies) float32, rows first.
+    """Sin/cos features of the normalized cell centres: (H * W, 4 * frequencies) float32, rows
+    first.
 
     Computed in float64 with numpy: a constant buffer whose value does not depend on torch's CPU
     kernels (we saw torch's float32 sin of this buffer differ by 1e-4 between two builds in one
@@ -68,7 +69,8 @@ def fourier_positions(grid: Grid, frequencies: int) -> Tensor:
 
 
 class TemporalAttention(nn.Module):
-    """Self-attention over the T_h frames at each location: (B * N, T_h, D) -> (B * N, D), the current frame."""
+    """Self-attention over the T_h frames at each location: (B * N, T_h, D) -> (B * N, D), the
+    current frame."""
 
     def __init__(self, width: int, heads: int, layers: int, frames: int) -> None:
         super().__init__()
@@ -127,7 +129,8 @@ class AgentContext(nn.Module):
     def forward(
         self, tokens: Tensor, actors: Tensor, actors_mask: Tensor, ego_hist: Tensor
     ) -> Tensor:
-        """Risk tokens (B, N, D); actors (B, A, T_h, F) and mask (B, A, T_h); ego (B, T_h, 6) -> (B, N, D)."""
+        """Risk tokens (B, N, D); actors (B, A, T_h, F) and mask (B, A, T_h); ego (B, T_h, 6) ->
+        (B, N, D)."""
         b, a, th, _ = actors.shape
         mask = actors_mask.to(actors.dtype)[..., None]
         actor_in = torch.cat([actors * self.actor_scale * mask, mask], dim=-1).reshape(
@@ -146,7 +149,8 @@ class AgentContext(nn.Module):
 
 
 class RiskExpert(nn.Module):
-    """Risk history and scene context -> risk features R (B, world_width, H_f, W_f) on the feature grid."""
+    """Risk history and scene context -> risk features R (B, world_width, H_f, W_f) on the feature
+    grid."""
 
     def __init__(self, config: RiskWorldConfig) -> None:
         super().__init__()

@@ -20,7 +20,8 @@ from riskworld_model.layers import mlp, pose_features, state_scale
 
 
 class BaseCandidateScorer(nn.Module):
-    """BCS: per-candidate, per-step collision logits c^B and prefix errors from W0 at the footprints.
+    """BCS: per-candidate, per-step collision logits c^B and prefix errors from W0 at the
+    footprints.
 
     A step token joins the W0 samples of the footprint lattice (kept in lattice order, so front and
     rear stay apart), the pose, a step embedding, and a per-sample context of the command and the

@@ -1,4 +1,5 @@
-"""The training stages (paper sec. III-E) as one table: what each trains, on which loss, from which arrays.
+"""The training stages (paper sec. III-E) as one table: what each trains, on which loss, from
+which arrays.
 
 The paper: "The training of RiskWorld starts from pretraining RiskExpert through future risk-field
 reconstruction. Training then proceeds to risk-visual fusion and current-world scoring, followed
@@ -6,16 +7,16 @@ by occupancy evolution. [...] During final calibration, the representation, evol
 evidence encoders, and current-world scorer are frozen. [...] only the incoming-risk bridge is
 optimized."
 
-=============  ==========================================  ==========================================
-stage          trains (parameter-name prefixes)            loss (`riskworld_model.losses`)
-=============  ==========================================  ==========================================
-expert         ``risk_expert.``                            future risk-field reconstruction
-scorer         ``fusion.``, ``bcs.``, ``csr.``,            BCS / CSR collision BCE and prefix-error
-               ``current.``                                smooth-L1, O_0 BCE on ``occ[0]``
-evolution      ``evolution.``                              O_t BCE, masked flow, source/sink BCE
-calibration    ``intervention.bridge.``                    L_cal, event-balanced batches (held-out
-                                                           scenes with ``holdout_every``)
-=============  ==========================================  ==========================================
+=============  ====================================  ==========================================
+stage          trains (parameter-name prefixes)      loss (`riskworld_model.losses`)
+=============  ====================================  ==========================================
+expert         ``risk_expert.``                      future risk-field reconstruction
+scorer         ``fusion.``, ``bcs.``, ``csr.``,      BCS / CSR collision BCE and prefix-error
+               ``current.``                          smooth-L1, O_0 BCE on ``occ[0]``
+evolution      ``evolution.``                        O_t BCE, masked flow, source/sink BCE
+calibration    ``intervention.bridge.``              L_cal, event-balanced batches (held-out
+                                                     scenes with ``holdout_every``)
+=============  ====================================  ==========================================
 
 **Where the current state trains (our reading).** CSR rescores with current-state evidence, the
 predicted current occupancy O_0 = sigma(f_O(S_0)), S_0 = f_scene(W0) (`evolution.CurrentState`,
@@ -67,7 +68,8 @@ class Stage:
         trains: prefixes of the names of the parameters that train; every other one is frozen.
         loss: ``(forward output, batch, config) -> (total, logged components)``.
         reads: cache arrays the loss reads besides `INPUTS`.
-        until: how far the forward runs (`riskworld_model.model.OUTPUTS`): no further than the loss needs.
+        until: how far the forward runs (`riskworld_model.model.OUTPUTS`): no further than the loss
+            needs.
         balanced: draw event-balanced batches (samples with a collision label make half of each).
         heldout: with ``holdout_every`` (`riskworld_model.train.TrainConfig`), train on the held-out
             scenes of the train split only; the other stages then never see them.

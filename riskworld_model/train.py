@@ -74,9 +74,9 @@ class TrainConfig:
             not in the paper). Default False.
         holdout_every: hold every k-th scene of the train split out of the stages that fit the
             network; the stages marked ``heldout`` (calibration) train on those scenes only, so
-            the bridge learns from the scorer's errors on scenes it has not fitted (`holdout_scenes`;
-            not in the paper, which does not say on which data the bridge is calibrated). 0 (the
-            default): every stage trains on the whole train split.
+            the bridge learns from the scorer's errors on scenes it has not fitted
+            (`holdout_scenes`; not in the paper, which does not say on which data the bridge is
+            calibrated). 0 (the default): every stage trains on the whole train split.
     """
 
     cache: str
@@ -144,8 +144,8 @@ class StepBatches(Sampler[list[int]]):
 
 
 def holdout_scenes(scenes: np.ndarray, every: int) -> np.ndarray:
-    """(N,) bool: the rows of every ``every``-th scene, counted in order of first appearance from the
-    first; all False when ``every`` is 0."""
+    """(N,) bool: the rows of every ``every``-th scene, counted in order of first appearance from
+    the first; all False when ``every`` is 0."""
     if every < 0:
         raise InputError(f"holdout_every must be >= 0, got {every}")
     if every == 0:
@@ -205,7 +205,8 @@ def _check(cfg: TrainConfig) -> None:
         math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0
     ):
         raise InputError(
-            f"--lr must be a finite number > 0 and weight decay >= 0, got {cfg.lr}, {cfg.weight_decay}"
+            f"--lr must be a finite number > 0 and weight decay >= 0, "
+            f"got {cfg.lr}, {cfg.weight_decay}"
         )
 
 
@@ -227,9 +228,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     identity = cache_identity(cache)
     if cache.stale and rank == 0:
         print(
-            f"riskworld train: warning: {cfg.cache} was built by content version {cache.content_version}, "
-            f"extractor version {cache.extractor_version}; this riskprep builds {CONTENT_VERSION}, "
-            f"{EXTRACTOR_VERSION} (rebuild it for the current features)",
+            f"riskworld train: warning: {cfg.cache} was built by content version "
+            f"{cache.content_version}, extractor version {cache.extractor_version}; "
+            f"this riskprep builds {CONTENT_VERSION}, {EXTRACTOR_VERSION} "
+            "(rebuild it for the current features)",
             file=sys.stderr,
         )
     if ckpt is not None and ckpt["cache"] != identity:

@@ -1,4 +1,5 @@
-"""Visual frontends: ``none`` (risk only) or ``precomputed`` per-sample BEV features from a zarr folder.
+"""Visual frontends: ``none`` (risk only) or ``precomputed`` per-sample BEV features from a zarr
+folder.
 
 A precomputed store (for example GeoBEV exports) is a zarr v3 group holding one array per sample,
 named by the sample token, of shape (C_v, H_v, W_v). The group attributes describe the grid:
@@ -7,10 +8,11 @@ named by the sample token, of shape (C_v, H_v, W_v). The group attributes descri
   LIDAR_TOP frame, x right, y forward), metres;
 * ``shape``: [C_v, H_v, W_v].
 
-The arrays follow the raster convention of the README's Frames section (row 0 at the far-forward edge ``y_max``,
-column 0 at ``x_min``); an exporter whose BEV rows run rearward-to-forward flips them before
-writing. The network reads the features batched as ``inputs["visual"]`` (B, C_v, H_v, W_v) float;
-`PrecomputedBEV.config_overrides` gives the config fields that describe the grid.
+The arrays follow the raster convention of the README's Frames section (row 0 at the far-forward
+edge ``y_max``, column 0 at ``x_min``); an exporter whose BEV rows run rearward-to-forward flips
+them before writing. The network reads the features batched as ``inputs["visual"]``
+(B, C_v, H_v, W_v) float; `PrecomputedBEV.config_overrides` gives the config fields that describe
+the grid.
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ class PrecomputedBEV:
             c, h, w = (int(v) for v in attrs["shape"])
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(
-                f"{self.path}: attributes need extent [x_min, x_max, y_min, y_max] and shape [C, H, W]"
+                f"{self.path}: attributes need extent [x_min, x_max, y_min, y_max] "
+                "and shape [C, H, W]"
             ) from exc
         if x1 <= x0 or y1 <= y0 or min(c, h, w) < 1:
             raise InputError(
@@ -64,7 +67,8 @@ class PrecomputedBEV:
         return Grid(*self.extent, self.shape[1], self.shape[2])
 
     def config_overrides(self) -> dict[str, Any]:
-        """The `RiskWorldConfig` fields of this store, for ``RiskWorldConfig.from_spec(..., **overrides)``."""
+        """The `RiskWorldConfig` fields of this store, for
+        ``RiskWorldConfig.from_spec(..., **overrides)``."""
         c, h, w = self.shape
         return dict(
             visual="precomputed", visual_channels=c, visual_extent=self.extent, visual_shape=(h, w)

@@ -11,7 +11,8 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL_MINI = Path(
     os.environ.get("RISKWORLD_REAL_MINI", ROOT / "tests" / "data" / "nuscenes_mini_real")
 )
-"""Real nuScenes v1.0-mini scenes (its README says what is exact); ``RISKWORLD_REAL_MINI`` overrides."""
+"""Real nuScenes v1.0-mini scenes (its README says what is exact); ``RISKWORLD_REAL_MINI``
+overrides."""
 SPECS = ROOT / "cache_specs"
 
 

@@ -1,5 +1,5 @@
-"""The console-script scaffolding: JSON lines of parallel processes stay whole; expected errors print one
-line, bugs keep their traceback."""
+"""The console-script scaffolding: JSON lines of parallel processes stay whole; expected errors
+print one line, bugs keep their traceback."""
 
 import json
 import os
@@ -75,7 +75,8 @@ def test_a_dataloader_worker_error_prints_the_workers_own_message(capsys):
 
     wrapped = CacheError(
         "Caught CacheError in DataLoader worker process 0.\nOriginal Traceback (most recent call "
-        'last):\n  File "x.py", line 1, in f\nriskprep.errors.CacheError: /c: shard 2 is corrupted\n'
+        'last):\n  File "x.py", line 1, in f\n'
+        "riskprep.errors.CacheError: /c: shard 2 is corrupted\n"
     )
     assert run("tool", "", _commands(wrapped), ["go"]) == 1
     assert capsys.readouterr().err == "tool go: error: /c: shard 2 is corrupted\n"

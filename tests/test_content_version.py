@@ -65,15 +65,16 @@ def logs_digests(logs_dir: Path) -> dict[str, str]:
 def _check(kind: str, version_name: str, version: int, digests: dict[str, str]) -> None:
     golden = json.loads(GOLDEN.read_text())[kind]
     assert golden["version"] == version, (
-        f"{version_name} is {version} but the golden {kind} digests are of version {golden['version']}: "
-        f"record the new ones with `{RECORD}`"
+        f"{version_name} is {version} but the golden {kind} digests are of version "
+        f"{golden['version']}: record the new ones with `{RECORD}`"
     )
     changed = sorted(
         k for k in set(golden["sha256"]) | set(digests) if golden["sha256"].get(k) != digests.get(k)
     )
     assert not changed, (
-        f"the bytes of {', '.join(changed)} changed but {version_name} is still {version}: bump {version_name} in "
-        f"riskprep/versions.py in this change (a build of this code is another cache) and record the digests with "
+        f"the bytes of {', '.join(changed)} changed but {version_name} is still {version}: "
+        f"bump {version_name} in riskprep/versions.py in this change "
+        "(a build of this code is another cache) and record the digests with "
         f"`{RECORD}` (if you changed tests/toylogs.py instead, record them without a bump)"
     )
 
@@ -110,9 +111,8 @@ def test_a_resume_after_a_source_edit_checks_two_units_and_refuses_other_bytes(
     name = Path(built.cache).name
     shutil.copytree(built.cache, tmp_path / name)
     original = json.loads((tmp_path / name / "units" / "0.json").read_text())["sources"]
-    monkeypatch.setattr(
-        build, "sources_digest", lambda folder="": "refactor0000"
-    )  # an edit that keeps the bytes
+    # an edit that keeps the bytes
+    monkeypatch.setattr(build, "sources_digest", lambda folder="": "refactor0000")
     resumed = build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert resumed.skipped == 21 and shard_digests(resumed.cache) == shard_digests(built.cache)
     assert json.loads((tmp_path / name / "units" / "sources.json").read_text()) == sorted(
@@ -191,7 +191,8 @@ def test_a_cache_of_another_content_version_opens_stale_and_evaluation_warns(bui
 
 
 def _record() -> None:
-    """Rebuild the toy cache and extract the real mini logs in a temporary folder; write the golden."""
+    """Rebuild the toy cache and extract the real mini logs in a temporary folder; write the
+    golden."""
     import tempfile
 
     from conftest import REAL_MINI, SPECS
@@ -213,7 +214,8 @@ def _record() -> None:
     GOLDEN.parent.mkdir(exist_ok=True)
     GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")
     print(
-        f"recorded {GOLDEN}: content version {CONTENT_VERSION}, extractor version {EXTRACTOR_VERSION}"
+        f"recorded {GOLDEN}: content version {CONTENT_VERSION}, "
+        f"extractor version {EXTRACTOR_VERSION}"
     )
 
 
@@ -222,7 +224,8 @@ if __name__ == "__main__":
 
 
 def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
-    """numba checks only a kernel's own file: an edit to an inlined helper must not reuse old code."""
+    """numba checks only a kernel's own file: an edit to an inlined helper must not reuse old
+    code."""
     import os
     import subprocess
 
@@ -234,7 +237,8 @@ def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
     )
     code = (
         "import os, subprocess, sys, riskprep; print(os.environ['NUMBA_CACHE_DIR']); "
-        "print(subprocess.run([sys.executable, '-c', 'import os, riskprep; print(os.environ[\"NUMBA_CACHE_DIR\"])'], "
+        "print(subprocess.run([sys.executable, '-c', "
+        "'import os, riskprep; print(os.environ[\"NUMBA_CACHE_DIR\"])'], "
         "capture_output=True, text=True).stdout.strip())"
     )
 

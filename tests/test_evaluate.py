@@ -1,4 +1,5 @@
-"""Planning metrics on hand-built cases whose values are computed by hand from each protocol's rules."""
+"""Planning metrics on hand-built cases whose values are computed by hand from each protocol's
+rules."""
 
 from __future__ import annotations
 
@@ -47,8 +48,9 @@ def test_footprint_is_the_32_cells_of_vad():
 
 
 def test_known_collision_by_hand():
-    # A parked car over x in [-1, 1], y in [8, 12]: VAD fills rows round((50-y)/0.5) = 76..84, cols 98..102.
-    # The straight footprint at y covers rows 96-2y..103-2y, cols 98..101: it hits at y = 6, 8, 10, 12.
+    # A parked car over x in [-1, 1], y in [8, 12]: VAD fills rows round((50-y)/0.5) = 76..84,
+    # cols 98..102. The straight footprint at y covers rows 96-2y..103-2y, cols 98..101: it hits
+    # at y = 6, 8, 10, 12.
     es = _set([("vehicle.car", 5, _still(0.0, 10.0), 4.0, 2.0)])
     pred = STRAIGHT[None]
     r = score(es, pred, "vad")
@@ -59,10 +61,12 @@ def test_known_collision_by_hand():
         and r["CR"]["3s"] == pytest.approx(400 / 6)
     )
     assert r["L2"] == pytest.approx({"1s": 4.0, "2s": 4.0, "3s": 4.0, "avg": 4.0})
-    # polygons: footprint centre y + 0.5, half length 2.042 -> overlaps [8, 12] for y in [5.458, 13.542]
+    # polygons: footprint centre y + 0.5, half length 2.042 -> overlaps [8, 12] for
+    # y in [5.458, 13.542]
     sd = score(es, pred, "sparsedrive")
     assert sd["CR"]["2s"] == pytest.approx(50.0) and sd["CR"]["3s"] == pytest.approx(400 / 6)
-    # UniAD: the value at steps 2 / 4 / 6 (y = 4, 8, 12): row int(2y + r) spans 2y+97..2y+104 vs 116..124
+    # UniAD: the value at steps 2 / 4 / 6 (y = 4, 8, 12): row int(2y + r) spans 2y+97..2y+104
+    # vs 116..124
     un = score(es, pred, "uniad")
     assert un["CR"] == pytest.approx({"1s": 0.0, "2s": 100.0, "3s": 100.0, "avg": 200 / 3})
     for protocol in ("vad", "sparsedrive", "uniad"):
@@ -73,9 +77,9 @@ def test_known_collision_by_hand():
 
 
 def test_a_step_where_the_gt_collides_is_not_counted():
-    # A car at x in [-5, -3], y in [6, 10] fills rows 80..88, cols 90..94. The GT footprint at x = -4
-    # (cols 90..93, rows 96-2y..103-2y) meets it at y = 4, 6, 8, 10 (steps 2..5); the straight
-    # prediction meets the parked car at steps 3..6, so only step 6 counts.
+    # A car at x in [-5, -3], y in [6, 10] fills rows 80..88, cols 90..94. The GT footprint at
+    # x = -4 (cols 90..93, rows 96-2y..103-2y) meets it at y = 4, 6, 8, 10 (steps 2..5); the
+    # straight prediction meets the parked car at steps 3..6, so only step 6 counts.
     gt_hit = ("vehicle.car", 5, _still(-4.0, 8.0), 4.0, 2.0)
     es = _set([("vehicle.car", 5, _still(0.0, 10.0), 4.0, 2.0), gt_hit])
     r = score(es, STRAIGHT[None], "vad")
@@ -93,28 +97,27 @@ def test_a_step_where_the_gt_collides_is_not_counted():
         ]
     )
     r = score(only_early, STRAIGHT[None], "vad")
-    assert r["CR"]["3s"] == pytest.approx(
-        100 * 3 / 6
-    )  # the GT meets that car only at step 3: 4, 5, 6 count
+    # the GT meets that car only at step 3: 4, 5, 6 count
+    assert r["CR"]["3s"] == pytest.approx(100 * 3 / 6)
 
 
 def test_boundary_cells_clip_to_the_grid_border():
-    # VAD clamps footprint cells that leave the grid to its border instead of dropping them, so a
-    # prediction far ahead "hits" whatever occupies row 0 (y = 50); an object filling row 1 does not.
+    # VAD clamps footprint cells that leave the grid to its border instead of dropping them, so
+    # a prediction far ahead "hits" whatever occupies row 0 (y = 50); an object filling row 1
+    # does not.
     far = np.stack([np.zeros(6), np.full(6, 120.0)], -1)
-    top = _set(
-        [("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)]
-    )  # rows round((50-y)/0.5) ~ 39..41
+    # rows round((50-y)/0.5) ~ 39..41
+    top = _set([("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)])
     assert score(top, far[None], "vad")["CR"]["avg"] == 0.0
     border = _set([("vehicle.car", 5, _still(0.0, 29.9, 0.0), 2.0, 1.0)], gt=LEFT4)
-    border.boxes[0, 0, 1:, 1] = (
-        49.9  # moved to the top edge after t = 0 (its t = 0 box passes the range filter)
-    )
+    # moved to the top edge after t = 0 (its t = 0 box passes the range filter)
+    border.boxes[0, 0, 1:, 1] = 49.9
     assert score(border, far[None], "vad")["CR"]["1s"] == 100.0
-    # Round half to even (numpy, as VAD): a box whose left edge is x = -1.75 has its corner at column
-    # round((x + 50) / 0.5) = round(96.5) = 96 (half-up would give 97). A prediction along x = -2.5
-    # covers columns int(-5 + c) = 93..96, so it hits under VAD's rounding; 1 cm further right (96.52
-    # -> 97) it misses. The box spans y in [9.5, 10.5] (rows 79..81), met at y = 8, 10, 12.
+    # Round half to even (numpy, as VAD): a box whose left edge is x = -1.75 has its corner at
+    # column round((x + 50) / 0.5) = round(96.5) = 96 (half-up would give 97). A prediction along
+    # x = -2.5 covers columns int(-5 + c) = 93..96, so it hits under VAD's rounding; 1 cm further
+    # right (96.52 -> 97) it misses. The box spans y in [9.5, 10.5] (rows 79..81), met at
+    # y = 8, 10, 12.
     path = STRAIGHT + [-2.5, 0.0]
     for left, hits in ((-1.75, True), (-1.74, False)):
         box = _set([("vehicle.car", 5, _still(left + 0.5, 10.0, 0.0), 1.0, 1.0)])
@@ -165,9 +168,8 @@ def test_the_three_protocols_disagree_where_their_rules_differ():
 def test_sparsedrive_heading_rule():
     np.testing.assert_allclose(sparsedrive_headings(STRAIGHT), math.pi / 2)
     still = np.tile([[0.1, 0.1]], (6, 1))
-    np.testing.assert_allclose(
-        sparsedrive_headings(still), math.pi / 2
-    )  # moves < 0.5 m: heading +y
+    # moves < 0.5 m: heading +y
+    np.testing.assert_allclose(sparsedrive_headings(still), math.pi / 2)
     turn = np.stack([np.arange(1, 7) * 1.0, np.zeros(6)], -1)
     np.testing.assert_allclose(sparsedrive_headings(turn), 0.0, atol=1e-12)
 
@@ -230,7 +232,7 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     )
     cache = next(p for p in out.iterdir() if p.name.startswith("mini-"))
     es = load_eval_set(RiskCache(cache), split="train")
-    write_predictions(tmp_path / "gt.parquet", dict(zip(es.tokens, es.gt)))
+    write_predictions(tmp_path / "gt.parquet", dict(zip(es.tokens, es.gt, strict=True)))
     capsys.readouterr()
     assert (
         main(
@@ -252,15 +254,15 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     result = json.loads(capsys.readouterr().out)
     assert set(result) == {"protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR"}
     assert result["protocol"] == "vad" and result["n_samples"] == result["n_protocol"] == 275
-    assert (
-        result["n_ignored"] == 323 - 275
-    )  # samples without a complete future: VAD does not score them
+    # samples without a complete future: VAD does not score them
+    assert result["n_ignored"] == 323 - 275
     assert (
         result["L2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0} and result["CR"]["avg"] == 0.0
     )
+    # 1 m to the right
     write_predictions(
-        tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0]))
-    )  # 1 m to the right
+        tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0], strict=True))
+    )
     assert (
         main(
             [
@@ -281,7 +283,7 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     right = json.loads(capsys.readouterr().out)
     assert right["L2"] == pytest.approx({"1s": 1.0, "2s": 1.0, "3s": 1.0, "avg": 1.0})
     full = es.mask.all(axis=1)
-    short = {t: g for t, g in zip(es.tokens, es.gt) if t != es.tokens[full][-1]}
+    short = {t: g for t, g in zip(es.tokens, es.gt, strict=True) if t != es.tokens[full][-1]}
     write_predictions(tmp_path / "short.parquet", short)
     with pytest.raises(
         PredictionError, match=f"no prediction for 1 of the 275 samples .*: {es.tokens[full][-1]} "

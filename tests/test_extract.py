@@ -55,7 +55,7 @@ def test_splits_and_scene_order(pair):
     version = logs.meta["version"]
     names = logs.scenes.column("name").to_pylist()
     assert names == sorted(names)
-    for name, split in zip(names, logs.scenes.column("split").to_pylist()):
+    for name, split in zip(names, logs.scenes.column("split").to_pylist(), strict=True):
         expected = {
             "v1.0-mini": {"train": "mini_train", "val": "mini_val"},
             "v1.0-trainval": {"train": "train", "val": "val"},
@@ -87,7 +87,9 @@ def test_boxes_in_lidar_frame_equal_get_sample_data(pair):
         _, boxes, _ = nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
         frame = sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
         sl = slice(logs.box_start[row], logs.box_end[row])
-        ours = dict(zip(logs.boxes.column("token").to_pylist()[sl], range(sl.start, sl.stop)))
+        ours = dict(
+            zip(logs.boxes.column("token").to_pylist()[sl], range(sl.start, sl.stop), strict=True)
+        )
         assert set(ours) == {b.token for b in boxes}
         for box in boxes:
             i = ours[box.token]
@@ -162,7 +164,7 @@ def test_future_lidar_origins_match_devkit_transforms(pair):
 def test_groups_follow_documented_mapping(real_logs):
     categories = real_logs.boxes.column("category").to_pylist()
     groups = [GROUPS[g] for g in real_logs.box_group]
-    assert all(CATEGORY_GROUPS[c] == g for c, g in zip(categories, groups))
+    assert all(CATEGORY_GROUPS[c] == g for c, g in zip(categories, groups, strict=True))
     assert set(groups) == {"vehicle", "pedestrian", "cyclist", "static"}
 
 
@@ -181,7 +183,7 @@ def test_map_geometry_matches_devkit_records(real_logs, real_mini):
         assert layers.count("drivable_area") == sum(
             len(r["polygon_tokens"]) for r in nmap.drivable_area
         )
-        for layer, token, rr in zip(layers, tokens, rings):
+        for layer, token, rr in zip(layers, tokens, rings, strict=True):
             if layer == "drivable_area":
                 poly = shapely.Polygon(
                     np.reshape(rr[0], (-1, 2)), [np.reshape(h, (-1, 2)) for h in rr[1:]]
@@ -189,8 +191,8 @@ def test_map_geometry_matches_devkit_records(real_logs, real_mini):
                 assert math.isclose(poly.area, nmap.extract_polygon(token).area, rel_tol=1e-9)
         edges = [
             shapely.LineString(np.reshape(r[0], (-1, 2)))
-            for r, l in zip(rings, layers)
-            if l == "road_edge"
+            for r, layer in zip(rings, layers, strict=True)
+            if layer == "road_edge"
         ]
         union = shapely.unary_union(
             [
@@ -202,7 +204,7 @@ def test_map_geometry_matches_devkit_records(real_logs, real_mini):
         assert math.isclose(sum(e.length for e in edges), union.boundary.length, rel_tol=1e-9)
 
 
-# ----------------------------------------------------------------------------------------- bad input
+# ---------------------------------------------------------------------------------------- bad input
 
 
 @pytest.fixture()

@@ -62,7 +62,8 @@ def _one_error_line(proc: subprocess.CompletedProcess, *needles: str) -> str:
 
 
 def _mount_tmpfs(path: Path, size: str, *options: str) -> bool:
-    """Mount a tmpfs of ``size`` at ``path``; False where this user may not mount (or has no mount)."""
+    """Mount a tmpfs of ``size`` at ``path``; False where this user may not mount (or has no
+    mount)."""
     path.mkdir(parents=True, exist_ok=True)
     if shutil.which("mount") is None:
         return False
@@ -123,9 +124,8 @@ def test_disk_full_names_the_shard_records_nothing_partial_and_a_rerun_resumes(
     disk = tmp_path / "disk"
     name = Path(built.cache).name
     with _tmpfs(disk, "600k") as mounted:
-        if (
-            not mounted
-        ):  # no mount rights: one shard file is a link to /dev/full, which fails every write
+        # no mount rights: one shard file is a link to /dev/full, which fails every write
+        if not mounted:
             victim = disk / name / "arrays.zarr" / "occ" / "c" / "5" / "0" / "0" / "0"
             victim.parent.mkdir(parents=True)
             victim.symlink_to("/dev/full")
@@ -167,7 +167,9 @@ def test_read_only_or_unusable_output_root_is_one_line(spec4, toy_logs_dir, tmp_
         elif os.geteuid() != 0:
             ro.chmod(0o555)
             reason = "Permission denied"
-        else:  # root without mount rights: permissions do not stop root, a regular file in the path does
+        else:
+            # root without mount rights: permissions do not stop root, a regular file in the path
+            # does
             ro.rmdir()
             ro.write_text("not a folder")
             reason = "Not a directory"
@@ -186,9 +188,8 @@ def test_read_only_or_unusable_output_root_is_one_line(spec4, toy_logs_dir, tmp_
         with pytest.raises(
             LogsError, match=f"{ro / 'logs'}: could not write the canonical logs .*{reason}"
         ):
-            write_toy_logs(
-                ro / "logs", default_scenes()
-            )  # what `riskprep extract` writes, through write_logs
+            # what `riskprep extract` writes, through write_logs
+            write_toy_logs(ro / "logs", default_scenes())
     a_file = tmp_path / "a_file"
     a_file.write_text("not a folder")
     proc = _cli(
@@ -387,9 +388,8 @@ def test_index_manifest_and_metadata_corruption_is_named(built, tmp_path):
     index.write_bytes(good)
     manifest = copy / "manifest.json"
     text = manifest.read_text()
-    manifest.write_text(
-        text.replace('"full_future": ', '"full_future": 1')
-    )  # a plausible hand edit
+    # a plausible hand edit
+    manifest.write_text(text.replace('"full_future": ', '"full_future": 1'))
     with pytest.raises(CacheError, match="manifest.json: edited or corrupted"):
         RiskCache(copy)
     manifest.write_text(text[: len(text) // 2])  # torn
@@ -462,9 +462,8 @@ def test_checkpoints_of_another_model_are_named(tiny_ckpt, toy_cache, tmp_path):
     from riskworld_model.model import RiskWorld
 
     ckpt = torch.load(tiny_ckpt, weights_only=True)
-    paper_grid = RiskWorldConfig.from_spec(
-        CacheSpec(), "tiny"
-    )  # a 128 x 128 grid; the toy cache has 64 x 64
+    # a 128 x 128 grid; the toy cache has 64 x 64
+    paper_grid = RiskWorldConfig.from_spec(CacheSpec(), "tiny")
     other = tmp_path / "paper_grid.pt"
     save_checkpoint(
         other,

@@ -44,11 +44,8 @@ from riskprep.states import actor_states, planning_frame
 
 SPEC = load_spec(SPECS / "nuscenes_drf.toml")
 GRID = RasterGrid.from_spec(SPEC.grid)
-WIDE_LAYERS = (
-    "drivable_area",
-    "lane",
-    "carpark_area",
-)  # shapes >= ~7 cells deep: IoU >= 0.90 reachable
+# shapes >= ~7 cells deep: IoU >= 0.90 reachable
+WIDE_LAYERS = ("drivable_area", "lane", "carpark_area")
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -80,7 +77,7 @@ class _Oracle:
             table = self.logs.map_table(location)
             geoms = []
             for lay, rings in zip(
-                table.column("layer").to_pylist(), table.column("rings").to_pylist()
+                table.column("layer").to_pylist(), table.column("rings").to_pylist(), strict=True
             ):
                 if lay == layer:
                     pts = [np.reshape(r, (-1, 2)) for r in rings]
@@ -93,7 +90,8 @@ class _Oracle:
         return self.cache[(location, layer)]
 
     def layer(self, row, frame, layer):
-        """(H, W) bool of the cell centres of our grid in ``layer`` (lines: within the half width)."""
+        """(H, W) bool of the cell centres of our grid in ``layer`` (lines: within the half
+        width)."""
         x, y = GRID.centers()
         a, b = frame.rotation[:2, :2], frame.translation[:2]  # local = a @ g + b on the ground
         g = (np.stack([x.ravel(), y.ravel()], 1) - b) @ np.linalg.inv(a).T
@@ -137,7 +135,8 @@ def test_map_layers_match_cell_centre_oracle(logs):
 
 @pytest.fixture()
 def devkit_line_patch(monkeypatch):
-    """Work around the devkit's Shapely-2 crash on MultiLineString dividers (draw each part as it does)."""
+    """Work around the devkit's Shapely-2 crash on MultiLineString dividers (draw each part as it
+    does)."""
     import cv2
     from nuscenes.map_expansion.map_api import NuScenesMapExplorer
 
@@ -171,9 +170,8 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
         masks = maps[loc].get_map_mask(
             patch, angle, devkit_layers, canvas_size=(GRID.height, GRID.width)
         )
-        devkit = {
-            m: masks[k][::-1] > 0 for k, m in enumerate(devkit_layers)
-        }  # devkit row 0 = rear edge
+        # devkit row 0 = rear edge
+        devkit = {m: masks[k][::-1] > 0 for k, m in enumerate(devkit_layers)}
         drv = devkit["drivable_area"]
         edge = drv ^ np.roll(drv, 1, 0) | drv ^ np.roll(drv, 1, 1)
         edge[0, :] = edge[:, 0] = False
@@ -192,13 +190,13 @@ def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
                 precision = (a & _dilate(_dilate(b))).sum() / a.sum()
                 stats[layer].append((min(recall, precision), None))
     assert sum(len(v) for v in stats.values()) >= 20
-    if (
-        logs.meta["version"] == "v1.0-trainval"
-    ):  # the synthetic town holds every layer: none goes unchecked
+    # the synthetic town holds every layer: none goes unchecked
+    if logs.meta["version"] == "v1.0-trainval":
         assert all(stats[m] for m in MAP_LAYERS), {m: len(v) for m, v in stats.items()}
     for layer, values in stats.items():
         if not values:
-            continue  # absent from the real mini maps' sampled patches (both sides agree: asserted above)
+            # absent from the real mini maps' sampled patches (both sides agree: asserted above)
+            continue
         bound = 0.95 if layer in POLYGON_LAYERS else 0.90
         assert min(v[0] for v in values) >= bound, (layer, values)
         if layer in WIDE_LAYERS:
@@ -240,11 +238,8 @@ def test_frame_offsets_of_placed_actors(real_logs_dir):
     i, j = logs.box_start[row], logs.box_start[row] + 1
     for k, local in ((i, (0.0, 10.0)), (j, (4.0, 0.0))):
         logs.box_xyz[k] = inv.points(np.array([local[0], local[1], 0.0]))
-        logs.box_wlh[k] = (
-            1.0,
-            1.0,
-            1.5,
-        )  # 1 m boxes on a cell corner cover the 2 x 2 cells around it
+        # 1 m boxes on a cell corner cover the 2 x 2 cells around it
+        logs.box_wlh[k] = (1.0, 1.0, 1.5)
         logs.box_group[k] = VEHICLE
     actors = actor_states(logs, row, frame)
     np.testing.assert_allclose(actors.xy[:2], [[0.0, 10.0], [4.0, 0.0]], atol=1e-9)
@@ -256,7 +251,7 @@ def test_frame_offsets_of_placed_actors(real_logs_dir):
     )
     expected = {(ego_r - 20 + di, ego_c + dj) for di in (0, -1) for dj in (0, -1)}
     expected |= {(ego_r + di, ego_c + 8 + dj) for di in (0, -1) for dj in (0, -1)}
-    assert set(zip(*np.nonzero(occ))) == expected
+    assert set(zip(*np.nonzero(occ), strict=True)) == expected
 
 
 def test_nan_velocity_is_a_standing_actor_and_never_nan(logs):

@@ -1,4 +1,5 @@
-"""Risk-visual fusion (eq:visual_risk_residual, eq:risk_visual_fusion) and the precomputed BEV store."""
+"""Risk-visual fusion (eq:visual_risk_residual, eq:risk_visual_fusion) and the precomputed BEV
+store."""
 
 from __future__ import annotations
 
@@ -15,9 +16,8 @@ from riskworld_model.grid import resample
 from riskworld_model.model import RiskWorld, synthetic_inputs
 from riskworld_model.visual import PrecomputedBEV, write_precomputed
 
-SPEC = CacheSpec(
-    grid=GridSpec(resolution=1.0, x_min=-16.0, x_max=16.0, y_min=-12.0, y_max=20.0)
-)  # 32 x 32
+# 32 x 32
+SPEC = CacheSpec(grid=GridSpec(resolution=1.0, x_min=-16.0, x_max=16.0, y_min=-12.0, y_max=20.0))
 BASE = RiskWorldConfig.from_spec(SPEC, "tiny")  # feature grid 16 x 16 at 2 m
 
 
@@ -101,9 +101,8 @@ def test_model_runs_on_a_larger_visual_grid():
         16,
     )
     m = out["coverage"][0, 0]
-    assert (
-        m[:, 0].max() == 0 and m[:, -1].max() == 0 and m[8, 8] == 1
-    )  # columns at x = -18.75 and 18.75 m lie outside
+    # columns at x = -18.75 and 18.75 m lie outside
+    assert m[:, 0].max() == 0 and m[:, -1].max() == 0 and m[8, 8] == 1
     with pytest.raises(ValueError, match="visual"):
         model(synthetic_inputs(BASE, batch=2, candidates=3))
 

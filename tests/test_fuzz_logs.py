@@ -1,4 +1,5 @@
-"""Corrupted canonical logs: `open_logs` raises a `LogsError` naming the file and the first bad token."""
+"""Corrupted canonical logs: `open_logs` raises a `LogsError` naming the file and the first bad
+token."""
 
 from __future__ import annotations
 
@@ -163,7 +164,8 @@ def boxes_out_of_order(tables, draw):
 
 
 def null_value(tables, draw):
-    """A null scalar (a null vector cannot be read back at all: `test_unreadable_table_names_the_file`)."""
+    """A null scalar (a null vector cannot be read back at all:
+    `test_unreadable_table_names_the_file`)."""
     name = draw(st.sampled_from(list(TABLES)))
     scalars = [
         f.name
@@ -237,7 +239,8 @@ def test_corruption_is_a_named_logs_error(toy_tables, toy_logs_dir, corrupt, dat
 @settings(max_examples=20, deadline=None, derandomize=True)
 @given(data=st.data())
 def test_legal_values_open(toy_tables, toy_logs_dir, data):
-    """NaN (unknown) velocities and quaternions within rounding of unit length are not corruption."""
+    """NaN (unknown) velocities and quaternions within rounding of unit length are not
+    corruption."""
     b = toy_tables["boxes"]
     j = _row(data.draw, b)
     rotation = [
@@ -279,7 +282,8 @@ def test_message_lists_five_tokens_and_the_count(toy_tables, toy_logs_dir):
 
 @pytest.mark.parametrize("damage", ["truncated", "null_vector"])
 def test_unreadable_table_names_the_file(toy_tables, toy_logs_dir, tmp_path, damage):
-    """pyarrow cannot read a null fixed-size list back, nor a truncated file: the error names the file."""
+    """pyarrow cannot read a null fixed-size list back, nor a truncated file: the error names the
+    file."""
     tables = dict(toy_tables)
     if damage == "null_vector":
         tables["samples"] = _set(tables["samples"], "ego_translation", 3, None)

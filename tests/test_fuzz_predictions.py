@@ -27,6 +27,7 @@ from riskprep.store import RiskCache
 
 PROTOCOLS = ("vad", "sparsedrive", "uniad")
 GHOSTS = [f"ghost-s{k:03d}" for k in range(20)]  # tokens of no cache at all
+STRING, TRAJ = pa.string(), pa.list_(pa.float64())  # the default column types of `write`
 FUZZ = settings(max_examples=60, deadline=None, derandomize=True)
 
 
@@ -53,7 +54,7 @@ def world(toy_cache, tmp_path_factory):
 def scored_tokens(es, protocol: str) -> list[str]:
     """The tokens the protocol scores, by its own rule (module docstring), not by `scored_rows`."""
     full = es.mask.all(axis=1)
-    return [t for t, f in zip(es.tokens.tolist(), full) if f or protocol == "uniad"]
+    return [t for t, f in zip(es.tokens.tolist(), full, strict=True) if f or protocol == "uniad"]
 
 
 def named(message: str, world) -> set[str]:
@@ -71,8 +72,8 @@ def write(
     name: str,
     tokens,
     trajs,
-    tok_type=pa.string(),
-    traj_type=pa.list_(pa.float64()),
+    tok_type=STRING,
+    traj_type=TRAJ,
     row_group_size=None,
     extra=False,
 ):
@@ -196,7 +197,8 @@ def test_corrupted_tables_name_an_offending_token_and_valid_ones_score_the_refer
         assert r["n_protocol"] == r["n_samples"] and r["n_ignored"] == len(rows) - r["n_samples"]
 
 
-RETYPES = {  # how the column is rewritten -> the column the error must name and the type it must show
+# how the column is rewritten -> the column the error must name and the type it must show
+RETYPES = {
     "traj as strings": (lambda t, x: (t, pa.array([json.dumps(v) for v in x])), "traj", "string"),
     "traj as lists of strings": (
         lambda t, x: (t, pa.array([[str(u) for u in v] for v in x])),
@@ -239,9 +241,11 @@ def test_a_mistyped_column_is_named_with_its_type(world, kind, protocol, n):
 @FUZZ
 @given(st.data())
 def test_damaged_bytes_give_a_prediction_error_or_a_result(world, data):
-    """Truncated files always fail; flipped bytes fail or score (parquet has no checksum by default)."""
+    """Truncated files always fail; flipped bytes fail or score (parquet has no checksum by
+    default)."""
     path = write_predictions(
-        world["dir"] / "clean.parquet", dict(zip(world["es"].tokens.tolist(), world["pred"]))
+        world["dir"] / "clean.parquet",
+        dict(zip(world["es"].tokens.tolist(), world["pred"], strict=True)),
     )
     raw = bytearray(path.read_bytes())
     truncate = data.draw(st.booleans())
@@ -297,10 +301,10 @@ def test_vad_accepts_exactly_the_samples_it_scores(world):
     full = es.mask.all(axis=1)
     assert 0 < full.sum() < len(full)  # val holds samples without a complete future
     everything = write_predictions(
-        world["dir"] / "all.parquet", dict(zip(es.tokens.tolist(), pred))
+        world["dir"] / "all.parquet", dict(zip(es.tokens.tolist(), pred, strict=True))
     )
     only_full = write_predictions(
-        world["dir"] / "full.parquet", dict(zip(es.tokens[full].tolist(), pred[full]))
+        world["dir"] / "full.parquet", dict(zip(es.tokens[full].tolist(), pred[full], strict=True))
     )
     for protocol in ("vad", "sparsedrive"):
         a = evaluate_predictions(world["cache"], everything, protocol)
@@ -323,7 +327,7 @@ def test_allow_missing_scores_exactly_the_covered_samples(world, protocol):
     covered = scored[1::2]  # the others have no prediction; this half holds the colliding samples
     path = write_predictions(
         world["dir"] / "some.parquet",
-        {t: p for t, p in zip(es.tokens.tolist(), pred) if t in covered},
+        {t: p for t, p in zip(es.tokens.tolist(), pred, strict=True) if t in covered},
     )
     with pytest.raises(PredictionError) as err:
         evaluate_predictions(world["cache"], path, protocol)
@@ -334,9 +338,8 @@ def test_allow_missing_scores_exactly_the_covered_samples(world, protocol):
     )
     r = evaluate_predictions(world["cache"], path, protocol, allow_missing=True)
     assert (r["n_samples"], r["n_protocol"], r["n_ignored"]) == (len(covered), len(scored), 0)
-    keep, l2, col = sample_scores(
-        es, pred, protocol
-    )  # every sample, then restricted to the covered ones
+    # every sample, then restricted to the covered ones
+    keep, l2, col = sample_scores(es, pred, protocol)
     sel = np.isin(es.tokens[keep], covered)
     assert r["CR"]["avg"] > 0
     for i, h in enumerate(("1s", "2s", "3s")):
@@ -348,7 +351,8 @@ def test_allow_missing_still_needs_one_scored_sample(world):
     es = world["es"]
     short = ~es.mask.all(axis=1)
     path = write_predictions(
-        world["dir"] / "unscored.parquet", dict(zip(es.tokens[short].tolist(), es.gt[short]))
+        world["dir"] / "unscored.parquet",
+        dict(zip(es.tokens[short].tolist(), es.gt[short], strict=True)),
     )
     with pytest.raises(
         PredictionError, match=f"no prediction for any of the {(~short).sum()} samples"
@@ -371,7 +375,8 @@ def test_cli_prints_one_line_and_exits_1_on_a_bad_file(world, capsys):
     assert err.startswith("riskprep eval-plan: error: ") and f"NaN or inf: {es.tokens[3]}\n" in err
     full = es.mask.all(axis=1)
     some = write_predictions(
-        world["dir"] / "cli_some.parquet", dict(zip(es.tokens[full][:4], world["pred"][full][:4]))
+        world["dir"] / "cli_some.parquet",
+        dict(zip(es.tokens[full][:4], world["pred"][full][:4], strict=True)),
     )
     assert main([*args, "--pred", str(some), "--allow-missing", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
@@ -394,12 +399,14 @@ def test_messages_count_the_offenders_and_list_the_first_five(world):
     ):
         evaluate_predictions(world["cache"], dup, "vad")
     ghosts = write_predictions(
-        world["dir"] / "ghosts.parquet", {**dict(zip(tokens, pred)), **{g: pred[0] for g in GHOSTS}}
+        world["dir"] / "ghosts.parquet",
+        {**dict(zip(tokens, pred, strict=True)), **{g: pred[0] for g in GHOSTS}},
     )
     with pytest.raises(
         PredictionError,
         match=re.escape(
-            f": 20 prediction(s) for samples not in split 'val': {', '.join(GHOSTS[:5])} and 15 more"
+            f": 20 prediction(s) for samples not in split 'val': "
+            f"{', '.join(GHOSTS[:5])} and 15 more"
         ),
     ):
         evaluate_predictions(world["cache"], ghosts, "uniad")
@@ -407,7 +414,7 @@ def test_messages_count_the_offenders_and_list_the_first_five(world):
 
 def test_a_predictions_dict_follows_the_rules_of_a_file(world):
     es, pred = world["es"], world["pred"]
-    good = dict(zip(es.tokens.tolist(), pred))
+    good = dict(zip(es.tokens.tolist(), pred, strict=True))
     assert metrics(evaluate_predictions(world["cache"], good, "uniad")) == metrics(
         world["ref"]["uniad"]
     )

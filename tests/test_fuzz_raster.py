@@ -54,9 +54,8 @@ EGO = (4.0, 1.9, 1.2)  # length, width, offset
 # ------------------------------------------------------------------------------------ strategies
 
 NONFINITE = st.sampled_from([math.nan, math.inf, -math.inf])
-LATTICE = st.integers(-160, 200).map(
-    lambda k: k * 0.25
-)  # cell centres and edges: exact boundary cases
+# cell centres and edges: exact boundary cases
+LATTICE = st.integers(-160, 200).map(lambda k: k * 0.25)
 
 
 def coords(far: float) -> st.SearchStrategy[float]:
@@ -64,9 +63,8 @@ def coords(far: float) -> st.SearchStrategy[float]:
     return st.one_of(st.floats(-60, 60), LATTICE, st.floats(-far, far))
 
 
-SIZE = st.one_of(
-    st.floats(1e-9, 1e-3), st.floats(0.1, 20), st.floats(1e3, 1e12)
-)  # tiny, usual, huge
+# tiny, usual, huge
+SIZE = st.one_of(st.floats(1e-9, 1e-3), st.floats(0.1, 20), st.floats(1e3, 1e12))
 BAD_SIZE = st.one_of(st.floats(-20, 0), NONFINITE)  # zero, negative, non-finite
 YAW = st.one_of(st.floats(-10, 10), st.integers(-8, 8).map(lambda k: k * math.pi / 4))
 UNIT = st.floats(0, 1)
@@ -105,9 +103,8 @@ BOXES = rows(
 
 @FUZZ
 @given(boxes=BOXES)
-@example(
-    boxes=np.array([[0.25, 0.25, 0.0, 2.0, 0.0, 1.0]])
-)  # zero length on a cell centre painted a line
+# zero length on a cell centre painted a line
+@example(boxes=np.array([[0.25, 0.25, 0.0, 2.0, 0.0, 1.0]]))
 @example(boxes=np.array([[0.0, 0.0, 2.0, 2.0, 0.0, math.inf]]))  # an infinite value was painted
 @example(boxes=np.array([[0.0, 0.0, 1e12, 1e12, 0.7, 1.0], [0.0, 0.0, 2.0, 2.0, math.nan, 1.0]]))
 def test_fill_boxes_skips_invalid_and_matches_numpy(boxes):
@@ -123,7 +120,8 @@ POLY_COORD = coords(1e6)
 
 @st.composite
 def star_ring(draw) -> np.ndarray:
-    """A simple ring: 3-12 vertices at increasing angles around a centre (collinear ones allowed)."""
+    """A simple ring: 3-12 vertices at increasing angles around a centre (collinear ones
+    allowed)."""
     k = draw(st.integers(3, 12))
     cx, cy, radius = draw(POLY_COORD), draw(POLY_COORD), draw(st.floats(0.3, 40))
     factor = np.array(draw(st.lists(st.floats(0.2, 1.0), min_size=k, max_size=k)))
@@ -135,7 +133,8 @@ def star_ring(draw) -> np.ndarray:
 
 @st.composite
 def lattice_ring(draw) -> np.ndarray:
-    """0-8 vertices on the cell lattice: empty, single-point, collinear, duplicated, self-intersecting."""
+    """0-8 vertices on the cell lattice: empty, single-point, collinear, duplicated,
+    self-intersecting."""
     pts = draw(st.lists(st.tuples(LATTICE, LATTICE), max_size=8))
     return np.array(pts, dtype=np.float64).reshape(-1, 2)
 
@@ -238,12 +237,10 @@ SQUARE = np.array([[-20.0, -15.0], [20.0, -15.0], [20.0, 25.0], [-20.0, 25.0]])
 @FUZZ
 @given(polygons=st.lists(POLYGON, max_size=4))
 @example(polygons=[[BOWTIE]])
-@example(
-    polygons=[[SQUARE, np.zeros((0, 2)), np.array([[0.25, 0.25]]), SQUARE * 0.5]]
-)  # empty, 1-point ring
-@example(
-    polygons=[[SQUARE + [[0.0, 0.0], [math.nan, 0.0], [0.0, 0.0], [0.0, 0.0]]], [BOWTIE]]
-)  # wrote out of bounds
+# empty, 1-point ring
+@example(polygons=[[SQUARE, np.zeros((0, 2)), np.array([[0.25, 0.25]]), SQUARE * 0.5]])
+# wrote out of bounds
+@example(polygons=[[SQUARE + [[0.0, 0.0], [math.nan, 0.0], [0.0, 0.0], [0.0, 0.0]]], [BOWTIE]])
 @example(polygons=[[SQUARE * 1e6, SQUARE * 0.25]])  # far outside the grid, covering it
 def test_fill_polygons_even_odd_matches_oracles(polygons):
     assert_fill_matches(polygons)
@@ -299,9 +296,8 @@ TUBES = rows(
 
 @FUZZ
 @given(tubes=TUBES)
-@example(
-    tubes=np.array([[0.0, 0.0, 1.0, 1.0, math.nan], [2.0, 2.0, 2.0, 2.0, 0.5]])
-)  # NaN peak painted NaN
+# NaN peak painted NaN
+@example(tubes=np.array([[0.0, 0.0, 1.0, 1.0, math.nan], [2.0, 2.0, 2.0, 2.0, 0.5]]))
 def test_accumulate_tubes_skips_invalid_and_matches_numpy(tubes):
     sigma, truncation = TUBE
     out = np.zeros(SHAPE)
@@ -317,9 +313,8 @@ def test_accumulate_tubes_skips_invalid_and_matches_numpy(tubes):
 
 # ---------------------------------------------------------------- motion, flow, collisions, pairs
 
-EXTENT = st.one_of(
-    st.floats(1e-3, 50), st.sampled_from([1e-200, 1e200])
-)  # the last two: squares under/overflow
+# the last two: squares under/overflow
+EXTENT = st.one_of(st.floats(1e-3, 50), st.sampled_from([1e-200, 1e200]))
 MOTION_ROWS = rows(
     [coords(1e6), coords(1e6), YAW, EXTENT, EXTENT, UNIT, st.floats(-0.9, 0.9), UNIT],
     {
@@ -345,9 +340,8 @@ def motion_field(actors: np.ndarray) -> np.ndarray:
 @FUZZ
 @given(actors=MOTION_ROWS)
 @example(actors=np.array([[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 1.0]]))  # sx = 0: ZeroDivisionError
-@example(
-    actors=np.array([[0.0, 0.0, 0.0, 1e200, 1.0, 1.0, 0.0, 1.0]])
-)  # sx^2 overflows: ZeroDivisionError
+# sx^2 overflows: ZeroDivisionError
+@example(actors=np.array([[0.0, 0.0, 0.0, 1e200, 1.0, 1.0, 0.0, 1.0]]))
 def test_accumulate_motion_skips_invalid_actors(actors):
     """Hostile actors add nothing: the field equals the one of the usable actors alone (the values
     of usable actors are checked against numpy in test_raster_kernels)."""
@@ -361,16 +355,8 @@ def test_accumulate_motion_skips_invalid_actors(actors):
 
 
 FLOW_BOXES = rows(
-    [
-        coords(1e3),
-        coords(1e3),
-        YAW,
-        SIZE,
-        SIZE,
-        coords(1e3),
-        coords(1e3),
-        YAW,
-    ],  # box, other x y yaw
+    # box, other x y yaw
+    [coords(1e3), coords(1e3), YAW, SIZE, SIZE, coords(1e3), coords(1e3), YAW],
     {
         0: NONFINITE,
         1: NONFINITE,
@@ -403,9 +389,8 @@ def box_union(b: np.ndarray) -> np.ndarray:
 
 @FUZZ
 @given(boxes=FLOW_BOXES, backward=st.booleans())
-@example(
-    boxes=np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, math.nan, 0.0]]), backward=True
-)  # NaN flow written
+# NaN flow written
+@example(boxes=np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.0, math.nan, 0.0]]), backward=True)
 def test_transport_targets_skip_invalid_boxes(boxes, backward):
     """Invalid boxes are skipped and a partly non-finite match is an absent instance; every cell
     of a valid box gets flow (matched, backward) or an event (absent)."""
@@ -414,7 +399,7 @@ def test_transport_targets_skip_invalid_boxes(boxes, backward):
     flow, mask, events = flow_targets(boxes, backward)
     clean = boxes[valid].copy()
     clean[~matched[valid], 5:] = math.nan  # the documented "absent" row
-    for got, want in zip((flow, mask, events), flow_targets(clean, backward)):
+    for got, want in zip((flow, mask, events), flow_targets(clean, backward), strict=True):
         np.testing.assert_array_equal(got, want)
     assert np.isfinite(flow).all() and not flow[:, mask == 0].any()
     assert not (events & ~box_union(boxes[valid])).any()
@@ -474,6 +459,7 @@ def test_footprint_collisions_match_shapely(waypoints, boxes):
             assert got[0, t] == 0  # within 1e-6 m of touching either answer is right
 
 
+# the reference's math.sqrt refuses w < 0
 PAIR_ROWS = rows(
     [coords(40), coords(40), st.floats(-8, 8), st.floats(-8, 8), st.floats(0, 2), st.floats(0, 1)],
     {
@@ -485,15 +471,16 @@ PAIR_ROWS = rows(
         5: st.sampled_from([math.nan, math.inf]),
     },
     12,
-)  # the reference's math.sqrt refuses w < 0
+)
 
 
 @FUZZ
 @given(actors=PAIR_ROWS, upper=st.booleans())
+# a NaN radius kept the pair with a NaN peak
 @example(
     actors=np.array([[0.0, 0.0, 1.0, 0.0, math.nan, 1.0], [0.0, 5.0, 0.0, 0.0, 1.0, 1.0]]),
     upper=True,
-)  # a NaN radius kept the pair with a NaN peak
+)
 def test_closest_approach_drops_non_finite_pairs(actors, upper):
     """Rows are (x, y, vx, vy, half width, class weight); the reference keeps the pairs whose
     peak is finite and > 0."""
@@ -522,12 +509,10 @@ CELL_VALUE = st.one_of(
     q=st.tuples(st.floats(0, 100), st.floats(0, 100)),
     support_only=st.booleans(),
 )
-@example(
-    cells=[1e-308, 2.3e-308] + [0.0] * 46, q=(5.0, 95.0), support_only=True
-)  # subnormal range: out of bounds
-@example(
-    cells=[math.inf, 1.0, 2.0] + [0.0] * 45, q=(5.0, 95.0), support_only=False
-)  # +inf: out of bounds
+# subnormal range: out of bounds
+@example(cells=[1e-308, 2.3e-308] + [0.0] * 46, q=(5.0, 95.0), support_only=True)
+# +inf: out of bounds
+@example(cells=[math.inf, 1.0, 2.0] + [0.0] * 45, q=(5.0, 95.0), support_only=False)
 def test_normalize_field_counts_non_finite_as_zero(cells, q, support_only):
     field = np.array(cells).reshape(6, 8)
     lo, hi = sorted(q)
@@ -557,9 +542,8 @@ def test_percentile_matches_numpy_on_any_finite_values(values, q):
 @pytest.mark.parametrize(
     "call",
     [
-        lambda: normalize_field(
-            np.ones((2, 2)), 5.0, 150.0, 1.0, 1e-6, True
-        ),  # wrote out of bounds
+        # wrote out of bounds
+        lambda: normalize_field(np.ones((2, 2)), 5.0, 150.0, 1.0, 1e-6, True),
         lambda: normalize_field(np.ones((2, 2)), 95.0, 5.0, 1.0, 1e-6, True),
         lambda: normalize_field(np.ones((2, 2)), 5.0, 95.0, 0.0, 1e-6, True),  # ZeroDivisionError
     ],
@@ -588,13 +572,8 @@ def test_percentile_rejects_invalid_input(values, q):
 
 HUGE = [1e300, -1e300, 1.7e308, -1.7e308, 1e19, -1e19]
 BAD = [math.nan, math.inf, -math.inf, 0.0, -1.0, 5e-324, *HUGE]  # coordinates and sizes
-BAD_VALUE = [
-    math.nan,
-    math.inf,
-    -math.inf,
-    0.0,
-    -1.0,
-]  # amplitudes, peaks (huge ones overflow, as they may)
+# amplitudes, peaks (huge ones overflow, as they may)
+BAD_VALUE = [math.nan, math.inf, -math.inf, 0.0, -1.0]
 
 
 def hostile_batch() -> dict[str, np.ndarray]:
@@ -603,7 +582,8 @@ def hostile_batch() -> dict[str, np.ndarray]:
     good = np.array([1.0, 2.0, 0.3, 4.0, 2.0, 0.5, 0.2, 0.7])
 
     def spoil(n_cols: int, n_values: int = 0) -> np.ndarray:
-        """One row per (column, bad value), then a valid row; the last ``n_values`` columns are values."""
+        """One row per (column, bad value), then a valid row; the last ``n_values`` columns are
+        values."""
         bad = [(c, v) for c in range(n_cols) for v in (BAD if c < n_cols - n_values else BAD_VALUE)]
         out = np.tile(good[:n_cols], (len(bad) + 1, 1))
         for k, (c, v) in enumerate(bad):
@@ -648,7 +628,9 @@ def hostile_batch() -> dict[str, np.ndarray]:
         *PAIRS,
     )[1]
     for backward in (True, False):
-        for name, a in zip(("flow", "flow mask", "events"), flow_targets(spoil(8), backward)):
+        for name, a in zip(
+            ("flow", "flow mask", "events"), flow_targets(spoil(8), backward), strict=True
+        ):
             res[f"{name} {backward}"] = a
     way, b = spoil(3), spoil(5)
     res["collisions"] = footprint_collisions(
@@ -678,22 +660,18 @@ def hostile_batch() -> dict[str, np.ndarray]:
 def test_hostile_batch_outputs_are_sane():
     """What the batch leaves: painted values only, no NaN, finite fields, masks of 0/1."""
     res = hostile_batch()
-    assert set(np.unique(res["boxes"])) <= {
-        0.0,
-        0.5,
-    }  # the one valid value: nothing else was painted
+    # the one valid value: nothing else was painted
+    assert set(np.unique(res["boxes"])) <= {0.0, 0.5}
     x, y = _centers()
-    np.testing.assert_array_equal(
-        res["polygon 1e19"], ~((np.abs(x) < 10) & (np.abs(y) < 10))
-    )  # was left empty
+    # was left empty
+    np.testing.assert_array_equal(res["polygon 1e19"], ~((np.abs(x) < 10) & (np.abs(y) < 10)))
     for closed in (False, True):
         d = res[f"distance {closed}"]
         assert np.all(np.isinf(d) | ((d >= 0) & (d < 3.0))) and np.isfinite(d).any()
     for name in ("motion", "tubes", "pair peaks"):
         assert np.isfinite(res[name]).all(), name
-    assert not np.isnan(
-        res["flow True"]
-    ).any()  # a match at 1e300 m is an infinite float32 flow, not NaN
+    # a match at 1e300 m is an infinite float32 flow, not NaN
+    assert not np.isnan(res["flow True"]).any()
     for name in ("flow mask True", "events True", "events False", "collisions"):
         assert set(np.unique(res[name])) <= {0, 1}, name
     assert res["motion"].any() and res["tubes"].any() and res["events True"].any()
@@ -730,8 +708,9 @@ test_fuzz_raster.hostile_batch()
 
 def test_no_kernel_writes_out_of_bounds(tmp_path):
     """The hostile batch under numba bounds checking in a subprocess: an out-of-bounds index raises
-    IndexError and fails it. Its JIT cache is a folder of its own that only ever holds bounds-checked
-    code (the usual one holds unchecked code), keyed by the sources like the usual one."""
+    IndexError and fails it. Its JIT cache is a folder of its own that only ever holds
+    bounds-checked code (the usual one holds unchecked code), keyed by the sources like the usual
+    one."""
     folder = (
         Path(os.environ["NUMBA_CACHE_DIR"]) / "boundscheck"
         if "NUMBA_CACHE_DIR" in os.environ

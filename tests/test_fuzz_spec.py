@@ -1,4 +1,5 @@
-"""Nonsense spec values: `load_spec` accepts a spec or raises a `SpecError` naming the file and the key."""
+"""Nonsense spec values: `load_spec` accepts a spec or raises a `SpecError` naming the file and the
+key."""
 
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ def _toml(v) -> str:
 
 
 def _mutate(data: dict, key: str, value) -> dict:
-    """A deep copy of ``data`` with ``key`` (dotted, maybe ending in ``[i]``) set to ``value`` or deleted."""
+    """A deep copy of ``data`` with ``key`` (dotted, maybe ending in ``[i]``) set to ``value`` or
+    deleted."""
     out = json.loads(json.dumps(data))
     *path, last = key.split(".")
     node = out
@@ -65,7 +67,8 @@ def _mutate(data: dict, key: str, value) -> dict:
 
 
 def _names(msg: str, key: str) -> bool:
-    """Whether ``msg`` names ``key`` (or the list holding the item ``key``) as a whole dotted key."""
+    """Whether ``msg`` names ``key`` (or the list holding the item ``key``) as a whole dotted
+    key."""
     return re.search(rf"(?<![\w.]){re.escape(key.split('[')[0])}(?!\w)", msg) is not None
 
 
@@ -98,15 +101,13 @@ SCALARS = st.sampled_from(
 NUMBERS = st.one_of(SCALARS, st.integers(-(10**6), 10**6), st.floats())
 OTHERS = st.one_of(
     st.just(DELETE),
-    st.text(
-        st.characters(exclude_categories=["Cs"]), max_size=4
-    ),  # TOML strings hold no lone surrogates
+    # TOML strings hold no lone surrogates
+    st.text(st.characters(exclude_categories=["Cs"]), max_size=4),
     st.lists(st.one_of(SCALARS, st.floats(-20, 20)), max_size=4),
     st.dictionaries(st.sampled_from(["a", "sigma"]), SCALARS, max_size=2),
 )
-VALUES = st.sampled_from([NUMBERS, NUMBERS, OTHERS]).flatmap(
-    lambda s: s
-)  # most keys are numeric ranges
+# most keys are numeric ranges
+VALUES = st.sampled_from([NUMBERS, NUMBERS, OTHERS]).flatmap(lambda s: s)
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
-"""PRI's equations on hand-built tensors: correction, risk summaries, trigger, eligibility, selection."""
+"""PRI's equations on hand-built tensors: correction, risk summaries, trigger, eligibility,
+selection."""
 
 from __future__ import annotations
 
@@ -21,9 +22,8 @@ from riskworld_model.intervention import (
     selection_objective,
 )
 
-CFG = RiskWorldConfig.from_spec(
-    CacheSpec(), "tiny"
-)  # eta 0.02, tau (0.1, 0.15, 0.2, 0.25), slacks 0.15 / 0.3 m
+# eta 0.02, tau (0.1, 0.15, 0.2, 0.25), slacks 0.15 / 0.3 m
+CFG = RiskWorldConfig.from_spec(CacheSpec(), "tiny")
 
 
 def test_correction_hand_value():
@@ -59,9 +59,8 @@ def test_risk_summary_hand_values():
     p = torch.tensor([[[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]]])
     r = planning_risk_summary(p, (2, 4, 6))
     torch.testing.assert_close(r, torch.tensor([[[0.15, 0.25, 0.35, 1 - 0.5 * 0.4]]]))
-    y = torch.tensor(
-        [[[0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]]
-    )  # step labels
+    # step labels
+    y = torch.tensor([[[0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]])
     labels = planning_risk_summary(y, (2, 4, 6), "max")
     torch.testing.assert_close(labels, torch.tensor([[[1.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]]]))
     with pytest.raises(ValueError, match="reduce"):
@@ -124,9 +123,8 @@ def test_eligibility_hand_built():
 def test_selection_replaces_with_least_objective_eligible():
     r_f, errors = _case()
     r_c = r_f.clone()
-    r_c[0, 0] = torch.tensor(
-        [0.40, 0.40, 0.40, 0.40]
-    )  # the anchor's future risk exceeds CSR's by 0.1 > eta
+    # the anchor's future risk exceeds CSR's by 0.1 > eta
+    r_c[0, 0] = torch.tensor([0.40, 0.40, 0.40, 0.40])
     b = torch.zeros(1, 7, 6)
     b[0, 0, 3] = 0.7
     out = constrained_replacement(r_f, r_c, errors, b, torch.tensor([0]), CFG)
@@ -169,7 +167,6 @@ def test_trigger_threshold_crossing():
     anchor = torch.tensor([0, 0])
     b = torch.ones(2, 1, 6)
     r_c = torch.tensor([[[0.09, 0.0, 0.0, 0.0]], [[0.11, 0.0, 0.0, 0.0]]])
-    r_f = torch.tensor(
-        [[[0.105, 0.0, 0.0, 0.0]], [[0.125, 0.0, 0.0, 0.0]]]
-    )  # +0.015 < eta; only row 0 crosses tau_1 = 0.1
+    # +0.015 < eta; only row 0 crosses tau_1 = 0.1
+    r_f = torch.tensor([[[0.105, 0.0, 0.0, 0.0]], [[0.125, 0.0, 0.0, 0.0]]])
     assert intervention_trigger(r_f, r_c, b, anchor, CFG).tolist() == [True, False]

@@ -68,12 +68,10 @@ def test_headings_of_a_circular_arc():
     theta = step * np.arange(1, 7)
     xy = np.stack([r - r * np.cos(theta), r * np.sin(theta)], -1)  # a right turn from heading +y
     heading = path_headings(xy, math.pi / 2)
-    np.testing.assert_allclose(
-        heading[:5], math.pi / 2 - theta[:5], atol=1e-12
-    )  # central chords = tangents
-    np.testing.assert_allclose(
-        heading[5], math.pi / 2 - 5.5 * step, atol=1e-12
-    )  # last: backward chord
+    # central chords = tangents
+    np.testing.assert_allclose(heading[:5], math.pi / 2 - theta[:5], atol=1e-12)
+    # last: backward chord
+    np.testing.assert_allclose(heading[5], math.pi / 2 - 5.5 * step, atol=1e-12)
 
 
 def test_command_rule_and_prefix_errors_by_hand():
@@ -133,7 +131,8 @@ def test_rectangle_intersection_agrees_with_shapely_on_random_pairs():
 
 
 def test_footprint_is_offset_and_rotated_with_the_heading():
-    # a 1 x 1 box centred 3.0 m ahead: the footprint (centre 0.5 m ahead, half length 2.042) reaches 2.542
+    # a 1 x 1 box centred 3.0 m ahead: the footprint (centre 0.5 m ahead, half length 2.042)
+    # reaches 2.542
     boxes = np.array([[[0.0, 3.0, 0.0, 1.0, 1.0]]])
     on = np.ones((1, 1), np.uint8)
     hit = footprint_collisions(
@@ -196,9 +195,8 @@ def test_collision_labels_against_a_parked_car(toy):
     # The footprint [y - 1.542, y + 2.542] overlaps it for y in [5.458, 13.542].
     for k in range(10):
         np.testing.assert_array_equal(out["cand_coll"][k], [0, 1, 0, 0, 0, 0])
-    np.testing.assert_array_equal(
-        out["cand_coll"][10], [0, 0, 1, 1, 1, 0]
-    )  # half speed: y = 2.5 .. 15
+    # half speed: y = 2.5 .. 15
+    np.testing.assert_array_equal(out["cand_coll"][10], [0, 0, 1, 1, 1, 0])
     np.testing.assert_array_equal(out["cand_coll"][11], 0)  # standing still
     np.testing.assert_allclose(
         out["cand_err"][11],
@@ -208,10 +206,10 @@ def test_collision_labels_against_a_parked_car(toy):
 
 
 def _cells(mask):
-    return set(zip(*np.nonzero(mask)))
+    return set(zip(*np.nonzero(mask), strict=True))
 
 
-def _footprint(logs, x, y, yaw=math.pi / 2, l=4.0, w=2.0):
+def _footprint(logs, x, y, yaw=math.pi / 2, length=4.0, w=2.0):
     from riskprep.raster.boxes import fill_boxes
     from riskprep.raster.grid import RasterGrid
 
@@ -221,7 +219,7 @@ def _footprint(logs, x, y, yaw=math.pi / 2, l=4.0, w=2.0):
         out,
         np.array([x]),
         np.array([y]),
-        np.array([l]),
+        np.array([length]),
         np.array([w]),
         np.array([yaw]),
         np.ones(1),
@@ -237,9 +235,8 @@ def test_sources_and_sinks_of_entering_leaving_and_appearing_actors(toy):
     src, snk = out["source"][0], out["sink"][0]
     appears, enters = _footprint(toy, 10, 10), _footprint(toy, 20, -20)
     vanishes, leaves = _footprint(toy, -10, 5), _footprint(toy, 0, 37)
-    assert _cells(src) == _cells(appears) | _cells(
-        enters
-    )  # every entering cell comes from outside the grid
+    # every entering cell comes from outside the grid
+    assert _cells(src) == _cells(appears) | _cells(enters)
     assert _cells(snk) == _cells(vanishes) | _cells(leaves)
     assert (
         not (src & ~out["occ"][1].astype(bool)).any()
@@ -252,9 +249,8 @@ def test_sources_and_sinks_of_entering_leaving_and_appearing_actors(toy):
     # step 2: nothing appears; the cars annotated only up to t = 1 vanish where they were at t = 1
     assert not out["source"][1].any()
     assert _cells(out["sink"][1]) == _cells(appears) | _cells(enters)
-    assert (
-        out["flow_mask"][1].sum() == 2 * _footprint(toy, 0, 0).sum()
-    )  # the two movers keep flowing
+    # the two movers keep flowing
+    assert out["flow_mask"][1].sum() == 2 * _footprint(toy, 0, 0).sum()
 
 
 def _warp(prev, flow, mask, grid):
@@ -263,10 +259,8 @@ def _warp(prev, flow, mask, grid):
     rows, cols = np.nonzero(mask)
     x = grid.x_min + (cols + 0.5) * grid.res - flow[0, rows, cols]
     y = grid.y_max - (rows + 0.5) * grid.res - flow[1, rows, cols]
-    fc, fr = (
-        (x - grid.x_min) / grid.res - 0.5,
-        (grid.y_max - y) / grid.res - 0.5,
-    )  # continuous cell index
+    # continuous cell index
+    fc, fr = (x - grid.x_min) / grid.res - 0.5, (grid.y_max - y) / grid.res - 0.5
     c0, r0 = np.floor(fc).astype(int), np.floor(fr).astype(int)
     out = np.zeros(prev.shape)
     for dr in (0, 1):
@@ -280,8 +274,9 @@ def _warp(prev, flow, mask, grid):
 
 @pytest.mark.parametrize("which", ["toy", "real"])
 def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
-    """Rigid toy motion must warp exactly; real boxes change size and jitter in yaw between keyframes,
-    so there the bound is lower (bilinear warp thresholded at 0.5, IoU over the flow-masked cells)."""
+    """Rigid toy motion must warp exactly; real boxes change size and jitter in yaw between
+    keyframes, so there the bound is lower (bilinear warp thresholded at 0.5, IoU over the
+    flow-masked cells)."""
     from riskprep.raster.grid import RasterGrid
 
     cases, bound, min_cells = [], (0.95 if which == "toy" else 0.85), (8 if which == "toy" else 20)
@@ -352,9 +347,8 @@ def test_label_sample_names_shapes_and_dtypes_follow_the_schema(real_logs):
             assert np.shape(arr) == arrays[name].shape, name
             assert np.can_cast(np.asarray(arr).dtype, np.float64), name
             got, spec = np.asarray(arr), arrays[name]
-            if (
-                spec.scale is not None or np.dtype(spec.dtype).kind == "f"
-            ):  # quantized later, or floats
+            # quantized later, or floats
+            if spec.scale is not None or np.dtype(spec.dtype).kind == "f":
                 assert got.dtype.kind == "f", name
             elif name == "command":
                 assert got.dtype.kind in "iu" and int(got) in (0, 1, 2), name

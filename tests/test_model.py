@@ -36,7 +36,8 @@ WORLD_KEYS = (
 def build(
     seed: int = 0, config: RiskWorldConfig = CFG, bridge_bias: float | None = 3.0
 ) -> RiskWorld:
-    """A model with seeded weights; a positive bridge bias makes gamma > 0 so corrections can fire."""
+    """A model with seeded weights; a positive bridge bias makes gamma > 0 so corrections can
+    fire."""
     torch.manual_seed(seed)
     model = RiskWorld(config)
     if bridge_bias is not None:
@@ -147,7 +148,8 @@ def test_p_future_never_below_p_csr(seed, bias, beta):
 
 
 def test_correction_fires_where_occupancy_rises(full):
-    """The property above is not vacuous: with gamma > 0 some corrections are positive, all on d rho > 0."""
+    """The property above is not vacuous: with gamma > 0 some corrections are positive, all on
+    d rho > 0."""
     b = full["correction"]
     assert (b > 0).any()
     assert (full["delta_rho"][b > 0] > 0).all() and (full["gain"][b > 0] > 0).all()
@@ -231,12 +233,10 @@ def test_no_transport_equals_an_explicit_zero_flow_rollout(model, inputs, full):
 def test_zeroed_risk_features(model, inputs, full):
     with torch.no_grad():
         out = model(inputs, risk_features="zero")
-    assert (
-        out["risk_features"].abs().max() == 0 and out["world"].abs().max() == 0
-    )  # visual none: W0 = R
-    assert torch.equal(
-        out["risk_fut_logits"], full["risk_fut_logits"]
-    )  # the reconstruction head is not perturbed
+    # visual none: W0 = R
+    assert out["risk_features"].abs().max() == 0 and out["world"].abs().max() == 0
+    # the reconstruction head is not perturbed
+    assert torch.equal(out["risk_fut_logits"], full["risk_fut_logits"])
     assert not torch.allclose(out["bcs_logits"], full["bcs_logits"])
 
 
@@ -252,9 +252,8 @@ def test_shuffled_risk_features_come_from_the_donor_samples_only(model, inputs, 
     for key in ("occ", "scene", "flow"):  # sample 0 now evolves sample 2's world
         torch.testing.assert_close(out[key], full[key].roll(1, dims=0), rtol=1e-4, atol=1e-4)
     assert not torch.allclose(out["bcs_logits"], full["bcs_logits"])
-    assert not torch.allclose(
-        out["csr_logits"], full["csr_logits"].roll(1, dims=0)
-    )  # CSR still reads its own frame
+    # CSR still reads its own frame
+    assert not torch.allclose(out["csr_logits"], full["csr_logits"].roll(1, dims=0))
     for key in full:  # a sample that donates to itself is the normal pass: nothing else was swapped
         torch.testing.assert_close(own[key], full[key], rtol=0, atol=0, msg=key)
     with pytest.raises(ValueError, match="donor"):

@@ -1,5 +1,6 @@
-"""Checkpoint evaluation on the toy cache: deterministic rows, the oracle and CSR rows against values
-computed by hand, the AUPRC helper against sklearn, the history shuffle, the report files, the CLI."""
+"""Checkpoint evaluation on the toy cache: deterministic rows, the oracle and CSR rows against
+values computed by hand, the AUPRC helper against sklearn, the history shuffle, the report files,
+the CLI."""
 
 from __future__ import annotations
 
@@ -102,7 +103,7 @@ def test_oracle_row_equals_the_cand_err_minimum(toy_cache, full):
     by_hand = np.mean(
         [
             np.linalg.norm(r["candidates"][k, :, :2] - r["ego_fut"][:, :2], axis=-1).mean()
-            for r, k in zip(rows, best)
+            for r, k in zip(rows, best, strict=True)
         ]
     )
     assert oracle["L2"]["3s"] == pytest.approx(by_hand, rel=1e-6)
@@ -226,9 +227,8 @@ def test_temporal_order_scores_incoming_cells_only():
     rng = np.random.default_rng(3)
     first = rng.random((6, 4, 4)) < 0.3
     last = rng.random((6, 4, 4)) < 0.4
-    good = np.where(last, 0.7, 0.2) + 0.1 * rng.random(
-        (6, 4, 4)
-    )  # separates the incoming positives
+    # separates the incoming positives
+    good = np.where(last, 0.7, 0.2) + 0.1 * rng.random((6, 4, 4))
     bad = rng.random((6, 4, 4))
     keep = np.array([0, 2, 3, 5])
     t = temporal_order(
@@ -317,9 +317,8 @@ def test_report_files_and_tables(toy_cache, full):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
     assert "Table III: does each stage help?" in format_report(report)
     full_row = next(r for r in report["variants"] if r["variant"] == "full")
-    assert (
-        report["pri"]["replaced"] == full_row["replaced"] > 0
-    )  # the diagnostics agree with the selections
+    # the diagnostics agree with the selections
+    assert report["pri"]["replaced"] == full_row["replaced"] > 0
     assert report["pri"]["n_samples"] == report["cache"]["n_split_samples"]
     assert "| trigger fires |" in md
 
@@ -346,9 +345,8 @@ def test_cross_scene_donors_are_a_seeded_permutation_across_scenes():
     scenes = np.array(["a"] * 5 + ["b"] * 3 + ["c"] * 4 + ["d"] * 1 + ["e"] * 5)
     for seed in range(20):
         donors = cross_scene_donors(scenes, seed)
-        assert sorted(donors.tolist()) == list(
-            range(len(scenes))
-        )  # a permutation: every sample donates once
+        # a permutation: every sample donates once
+        assert sorted(donors.tolist()) == list(range(len(scenes)))
         assert (scenes[donors] != scenes).all()  # never a sample of its own scene
         np.testing.assert_array_equal(donors, cross_scene_donors(scenes, seed))
     assert len({tuple(cross_scene_donors(scenes, s)) for s in range(20)}) > 10  # the seed matters
@@ -360,25 +358,18 @@ def test_cross_scene_donors_are_a_seeded_permutation_across_scenes():
 
 def test_shuffled_features_come_from_the_donor_positions(toy_cache, ckpt):
     model, _ = load_model(ckpt)
-    ds = RiskCacheDataset(
-        toy_cache, EVAL_FIELDS, split=None
-    )  # 84 samples in 5 scenes: shuffle-able
+    # 84 samples in 5 scenes: shuffle-able
+    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split=None)
     normal = run_inference(model, ds, 8, "cpu")
     own = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=np.arange(len(ds)))
-    for field in (
-        "selected",
-        "anchor",
-        "bcs_choice",
-        "pred_last",
-        "anchor_increase",
-    ):  # each batch got its own rows
+    # each batch got its own rows
+    for field in ("selected", "anchor", "bcs_choice", "pred_last", "anchor_increase"):
         np.testing.assert_array_equal(getattr(own, field), getattr(normal, field), err_msg=field)
     donors = cross_scene_donors(RiskCache(toy_cache).columns["scene"][ds.rows], 0)
     shuffled = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=donors)
     assert not np.array_equal(shuffled.pred_last, normal.pred_last)
-    np.testing.assert_array_equal(
-        shuffled.candidates, normal.candidates
-    )  # the candidates stay the sample's own
+    # the candidates stay the sample's own
+    np.testing.assert_array_equal(shuffled.candidates, normal.candidates)
 
 
 def test_written_predictions_rescore_to_the_report_rows(toy_cache, full, capsys):

@@ -306,9 +306,8 @@ def test_head_on_pair_meets_in_the_middle():
         1.5,
         1.0,
     )
-    np.testing.assert_allclose(
-        seg, [[0.0, 0.0, 0.0, 0.0]], atol=1e-12
-    )  # t* = 2 s, both at the origin
+    # t* = 2 s, both at the origin
+    np.testing.assert_allclose(seg, [[0.0, 0.0, 0.0, 0.0]], atol=1e-12)
     assert peak[0] == pytest.approx(math.exp(-2 / 1.5) * (1 - math.exp(-10.0)))
 
 
@@ -362,9 +361,8 @@ def test_normalize_matches_reference_and_edge_cases(case, support_only):
     if case == "one_hot" or (case == "sparse" and not support_only):
         g = np.log1p(f)  # all-cell percentiles of a 3 %-support field: p5 = p95 = 0 -> max scaling
         np.testing.assert_allclose(out, g / g.max(), atol=1e-6)
-    if (
-        case == "sparse" and support_only
-    ):  # percentile scaling over the support: 5 % clip at each end
+    # percentile scaling over the support: 5 % clip at each end
+    if case == "sparse" and support_only:
         support = f > 0
         assert (
             0.03 < np.mean(out[support] == 1.0) < 0.07

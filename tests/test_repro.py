@@ -23,8 +23,10 @@ from riskworld_model.repro import (
 
 def test_rescoring_the_gt_and_a_shifted_gt(toy_cache, tmp_path):
     es = load_eval_set(RiskCache(toy_cache), "val")
-    write_predictions(tmp_path / "gt.parquet", dict(zip(es.tokens.tolist(), es.gt)))
-    write_predictions(tmp_path / "right.parquet", dict(zip(es.tokens.tolist(), es.gt + [1.0, 0.0])))
+    write_predictions(tmp_path / "gt.parquet", dict(zip(es.tokens.tolist(), es.gt, strict=True)))
+    write_predictions(
+        tmp_path / "right.parquet", dict(zip(es.tokens.tolist(), es.gt + [1.0, 0.0], strict=True))
+    )
     scores = rescore(toy_cache, tmp_path, ("gt", "right"), "vad")
     full = int(es.mask.all(1).sum())
     for name, l2 in (("gt", 0.0), ("right", 1.0)):
@@ -114,9 +116,8 @@ def test_ordering_checks_follow_the_numbers():
     worse = copy.deepcopy(better)
     worse["ci"]["full_minus_csr"]["3s"]["ci95"] = [-2.0, 0.1]
     assert not check_orderings(per_seed, worse)["full_minus_csr_3s_ci_below_0"]
-    per_seed["1"]["rows"]["full"]["CR"]["3s"] = per_seed["1"]["rows"]["csr"]["CR"][
-        "3s"
-    ]  # a tie is no improvement
+    # a tie is no improvement
+    per_seed["1"]["rows"]["full"]["CR"]["3s"] = per_seed["1"]["rows"]["csr"]["CR"]["3s"]
     assert not check_orderings(per_seed, better)["full_beats_csr_3s_every_seed"]
 
 

@@ -80,7 +80,7 @@ def test_hash_is_sha256_of_canonical_json_and_the_content_versions():
 
 
 def test_hash_stable_across_processes():
-    code = "from riskprep.spec import load_spec; print(load_spec(%r).hash12)" % str(PAPER)
+    code = f"from riskprep.spec import load_spec; print(load_spec({str(PAPER)!r}).hash12)"
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
     )

@@ -49,9 +49,8 @@ def test_round_trip_equals_direct_computation(built, toy, spec4):
         cache.read_shard(15)["ego_fut"], np.stack([cache[r]["ego_fut"] for r in range(60, 64)])
     )
     assert set(cache.select(split="val")) == set(range(60, 84))
-    assert (
-        len(cache.select(full_future=True)) == 3 * 14 + 14
-    )  # scene-straight has 14, scene-still none
+    # scene-straight has 14, scene-still none
+    assert len(cache.select(full_future=True)) == 3 * 14 + 14
     cache.verify()
 
 
@@ -159,9 +158,8 @@ def test_sigkill_mid_build_then_resume_matches_a_clean_build(built, spec4, toy_l
     with pytest.raises(CacheError, match="no manifest.json"):
         RiskCache(units.parent)
     resumed = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=2))
-    assert (
-        resumed.skipped >= done - 1 and resumed.built == 21 - resumed.skipped
-    )  # a unit may die while recording
+    # a unit may die while recording
+    assert resumed.skipped >= done - 1 and resumed.built == 21 - resumed.skipped
     assert _digests(resumed.cache) == _digests(built.cache)
     RiskCache(resumed.cache).verify()
 
@@ -234,9 +232,8 @@ def test_a_second_builder_refuses_and_a_dead_ones_lock_is_taken_over(
     finally:
         holder.kill()
         holder.wait()
-    summary = build_cache(
-        _request(spec4, toy_logs_dir, tmp_path, workers=1)
-    )  # stale now: taken over
+    # stale now: taken over
+    summary = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert summary.skipped == 21 and not lock.exists()
 
 
@@ -291,9 +288,8 @@ def test_split_filter_and_batch_dequantization(built):
         moved["command"], batch["command"].long()
     )
     assert moved["ego_fut"].dtype == torch.float64
-    fast = ds.__getitems__(
-        [0, 3, 5]
-    )  # the DataLoader's batched path decodes straight into the batch
+    # the DataLoader's batched path decodes straight into the batch
+    fast = ds.__getitems__([0, 3, 5])
     slow = collate([ds[0], ds[3], ds[5]])
     assert set(fast.data) == set(slow.data) and collate(fast) is fast
     for name in slow.data:

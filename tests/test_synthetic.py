@@ -299,9 +299,8 @@ def test_map_layers(synth, nmap):
     assert any(nmap.get_next_roads(x, y - 2.0).values())
     assert len(nmap.discretize_centerlines(1.0)) == len(nmap.lane) + len(nmap.lane_connector)
     carparks = [nmap.extract_polygon(a["polygon_token"]) for a in nmap.carpark_area]
-    assert carparks and all(
-        p.is_valid and p.area > 100.0 for p in carparks
-    )  # two 5.5 m slot rows and an aisle
+    # two 5.5 m slot rows and an aisle
+    assert carparks and all(p.is_valid and p.area > 100.0 for p in carparks)
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     for loc in LOCATIONS:
@@ -330,7 +329,7 @@ def test_two_lanes_each_way(nmap):
             assert len(hit) == 1, (rec["token"], off)
             found.append(hit[0])
         forward = math.atan2(d[1], d[0])
-        for off, yaw in zip((-5.25, -1.75, 1.75, 5.25), found):
+        for off, yaw in zip((-5.25, -1.75, 1.75, 5.25), found, strict=True):
             want = forward if off < 0 else forward + math.pi  # right-hand traffic
             assert abs((yaw - want + math.pi) % (2 * math.pi) - math.pi) < 1e-3
 
@@ -412,20 +411,8 @@ def test_box_overlap_matches_shapely():
 def test_each_split_spreads_over_the_plans(nusc):
     # 6 train scenes take plans 0, 1, 2, 4, 5, 6 (j * 8 // 6); 2 val scenes plans 0 and 4
     assert [plan_index(0, j, 6) for j in range(6)] == [0, 1, 2, 4, 5, 6]
-    assert [plan_index(0, j, 12) for j in range(12)] == [
-        0,
-        1,
-        2,
-        3,
-        4,
-        5,
-        6,
-        7,
-        0,
-        1,
-        2,
-        3,
-    ]  # cycles from 8 on
+    # cycles from 8 on
+    assert [plan_index(0, j, 12) for j in range(12)] == [0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3]
     assert plan_index(3, 1, 2) == 7
     from nuscenes.utils.splits import create_splits_scenes
 
@@ -438,7 +425,8 @@ def test_each_split_spreads_over_the_plans(nusc):
 
 def test_no_vehicle_brakes_beyond_the_emergency_limit():
     # The no-collision clamp of the car-following model must never have to bite: merges wait at
-    # the line, lane changes need room, jaywalkers do not step out in front of a car that cannot stop.
+    # the line, lane changes need room, jaywalkers do not step out in front of a car that cannot
+    # stop.
     town = build_town(DEFAULT)
     plans = scene_plans([split for _, split in split_scene_names(DEFAULT)], DEFAULT.seed)
     for i, plan in enumerate(plans):

@@ -55,9 +55,8 @@ def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache)
     assert losses[-1] < losses[0], losses
     changed = {n for n, p in model.named_parameters() if not torch.equal(p.detach(), before[n])}
     listed = {n for n, _ in model.named_parameters() if n.startswith(stage.trains)}
-    assert (
-        listed and changed == listed
-    )  # no frozen parameter moved, no listed one was left without a gradient
+    # no frozen parameter moved, no listed one was left without a gradient
+    assert listed and changed == listed
 
 
 def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
@@ -67,7 +66,9 @@ def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
     grads = torch.autograd.grad(
         model(batch)["csr_logits"].sum(), [p for _, p in named], allow_unused=True
     )
-    reads = {n for (n, _), g in zip(named, grads) if g is not None and g.abs().sum() > 0}
+    reads = {
+        n for (n, _), g in zip(named, grads, strict=True) if g is not None and g.abs().sum() > 0
+    }
     assert any(n.startswith("current.") for n in reads)  # CSR reads the predicted O_0
     order = list(STAGES)
     for pri_bce in (False, True):
@@ -76,7 +77,8 @@ def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
         assert all(n.startswith(up_to) for n in reads)
         for later in order[order.index("scorer") + 1 :]:
             assert not [n for n in reads if n.startswith(table[later].trains)], later
-    # the same, end to end through train(): CSR's parameters after the scorer stage are those of model.pt
+    # the same, end to end through train(): CSR's parameters after the scorer stage are those of
+    # model.pt
     common = dict(
         cache=toy_cache,
         out=str(tmp_path / "run"),
@@ -94,9 +96,8 @@ def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
     final = read_checkpoint(tmp_path / "run" / "model.pt")
     assert final["done"] == {s: 1 for s in order}
     assert all(torch.equal(final["model"][n], scored[n]) for n in reads)
-    assert not all(
-        torch.equal(final["model"][n], scored[n]) for n in final["model"]
-    )  # later stages did train
+    # later stages did train
+    assert not all(torch.equal(final["model"][n], scored[n]) for n in final["model"])
 
 
 def test_batches_do_not_depend_on_ranks_or_interruptions():
@@ -116,9 +117,8 @@ def test_batches_do_not_depend_on_ranks_or_interruptions():
 
 
 def test_holdout_scenes_every_kth_in_order_of_appearance():
-    scenes = np.array(
-        ["s3", "s3", "s1", "s1", "s1", "s7", "s2", "s2", "s9"]
-    )  # appearance: s3 s1 s7 s2 s9
+    # appearance: s3 s1 s7 s2 s9
+    scenes = np.array(["s3", "s3", "s1", "s1", "s1", "s7", "s2", "s2", "s9"])
     np.testing.assert_array_equal(holdout_scenes(scenes, 2), [1, 1, 0, 0, 0, 1, 0, 0, 1])
     np.testing.assert_array_equal(holdout_scenes(scenes, 3), [1, 1, 0, 0, 0, 0, 1, 1, 0])
     assert not holdout_scenes(scenes, 0).any()
@@ -138,6 +138,7 @@ def test_with_a_holdout_only_calibration_sees_the_held_out_scenes(toy_cache, tmp
         return original(dataset, batch_sampler=batch_sampler, **kwargs)
 
     monkeypatch.setattr(train_module, "DataLoader", recording)
+    # train scenes in order: train-0 (held out), train-1, train-2
     train(
         TrainConfig(
             cache=toy_cache,
@@ -148,7 +149,7 @@ def test_with_a_holdout_only_calibration_sees_the_held_out_scenes(toy_cache, tmp
             progress=False,
             holdout_every=3,
         )
-    )  # train scenes in order: train-0 (held out), train-1, train-2
+    )
     seen = dict(zip(STAGES, calls, strict=True))
     assert seen["calibration"] == {"scene-train-0"}
     for stage in ("expert", "scorer", "evolution"):
@@ -168,13 +169,12 @@ def test_resume_continues_the_same_run(toy_cache, tmp_path):
     a, b = _state(tmp_path / "whole" / "model.pt"), _state(tmp_path / "split" / "model.pt")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert resumed["param_sum"] == whole["param_sum"]
-    lines = [json.loads(l) for l in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
-    assert [l["step"] for l in lines] == [1, 2, 3, 4] and all(l["stage"] == "scorer" for l in lines)
+    lines = [json.loads(x) for x in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4] and all(r["stage"] == "scorer" for r in lines)
     model, meta = load_model(tmp_path / "whole" / "model.pt")
     assert meta["done"] == {"scorer": 4} and not model.training
-    cache = RiskCache(
-        toy_cache
-    )  # the checkpoint names the cache it trained on, content version included
+    # the checkpoint names the cache it trained on, content version included
+    cache = RiskCache(toy_cache)
     assert meta["cache"] == {
         "manifest_hash12": cache.manifest["hash12"],
         "codebook": cache.manifest["codebook"]["hash"],
@@ -219,7 +219,7 @@ def test_ddp_two_cpu_processes_on_gloo(toy_cache, tmp_path):
     ]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr[-2000:]
-    summaries = [json.loads(l) for l in out.stdout.splitlines() if l.startswith("{")]
+    summaries = [json.loads(x) for x in out.stdout.splitlines() if x.startswith("{")]
     assert sorted(s["rank"] for s in summaries) == [0, 1]
     assert summaries[0]["param_sum"] == summaries[1]["param_sum"]  # gradients were all-reduced
     lines = (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()

@@ -59,7 +59,8 @@ def _flow(grid: Grid, dx: float, dy: float) -> torch.Tensor:
 )
 @pytest.mark.parametrize("grid", [RISK, ODD])
 def test_one_cell_flow_moves_content_one_cell(grid, cells_x, cells_y, di, dj):
-    """F = (res_x, 0) moves content one column right (+x); F = (0, res_y) one row up (forward, +y)."""
+    """F = (res_x, 0) moves content one column right (+x); F = (0, res_y) one row up (forward,
+    +y)."""
     i, j = 4, 7
     out = backward_warp(
         _impulse(grid, i, j), _flow(grid, cells_x * grid.res_x, cells_y * grid.res_y), grid
@@ -68,7 +69,8 @@ def test_one_cell_flow_moves_content_one_cell(grid, cells_x, cells_y, di, dj):
 
 
 def test_warp_samples_at_x_minus_flow():
-    """Warping the coordinate fields x and y by a constant F gives x - dx and y - dy (interior cells)."""
+    """Warping the coordinate fields x and y by a constant F gives x - dx and y - dy (interior
+    cells)."""
     centres = ODD.centres().permute(2, 0, 1)[None]  # (1, 2, H, W): the metric x and y of each cell
     dx, dy = 0.3, -0.9
     out = backward_warp(centres, _flow(ODD, dx, dy), ODD)
@@ -85,34 +87,30 @@ def test_half_cell_flow_is_bilinear_and_outside_is_empty():
     x = torch.rand(1, 1, ODD.height, ODD.width, generator=torch.Generator().manual_seed(1))
     out = backward_warp(x, _flow(ODD, ODD.res_x / 2, 0.0), ODD)
     torch.testing.assert_close(out[..., 1:], 0.5 * (x[..., 1:] + x[..., :-1]), rtol=0, atol=1e-6)
-    torch.testing.assert_close(
-        out[..., 0], 0.5 * x[..., 0], rtol=0, atol=1e-6
-    )  # half from outside (zero)
+    # half from outside (zero)
+    torch.testing.assert_close(out[..., 0], 0.5 * x[..., 0], rtol=0, atol=1e-6)
 
 
 def test_sample_points_reads_metric_locations():
     centres = RISK.centres().permute(2, 0, 1)[None]
     pts = torch.tensor([[[1.3, 2.7], [-10.0, 30.25], [5.5, -20.0]]])
     torch.testing.assert_close(sample_points(centres, RISK, pts), pts, rtol=0, atol=1e-5)
-    assert (
-        sample_points(centres, RISK, torch.tensor([[[100.0, 0.0]]])).abs().max() == 0
-    )  # outside reads zero
+    # outside reads zero
+    assert sample_points(centres, RISK, torch.tensor([[[100.0, 0.0]]])).abs().max() == 0
 
 
 def test_footprint_lattice_and_mask_hand_values():
     fp = Footprint(4.084, 1.85, 0.5)
-    ahead = torch.tensor(
-        [0.0, 0.0, math.pi / 2]
-    )  # heading +y (straight ahead in the planning frame)
+    # heading +y (straight ahead in the planning frame)
+    ahead = torch.tensor([0.0, 0.0, math.pi / 2])
     lattice = fp.lattice(ahead, 3, 3)  # rear to front, then right to left
     u = 0.5 + 4.084 * torch.tensor([-1 / 3, 0.0, 1 / 3])
     v = 1.85 * torch.tensor([-1 / 3, 0.0, 1 / 3])
     expected = torch.stack([(-v)[None].expand(3, 3), u[:, None].expand(3, 3)], -1).reshape(9, 2)
     torch.testing.assert_close(lattice, expected, rtol=0, atol=1e-5)
     assert fp.centres(ahead).tolist() == pytest.approx([0.0, 0.5], abs=1e-6)
-    east = torch.tensor(
-        [0.0, 0.0, 0.0]
-    )  # heading +x: footprint centre (0.5, 0), spans x in [-1.542, 2.542]
+    # heading +x: footprint centre (0.5, 0), spans x in [-1.542, 2.542]
+    east = torch.tensor([0.0, 0.0, 0.0])
     pts = torch.tensor([[2.5, 0.0], [2.6, 0.0], [0.5, 0.9], [0.5, 0.95], [-1.5, -0.9]])
     assert fp.contains(pts, east).tolist() == [True, False, True, False, True]
 

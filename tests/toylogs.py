@@ -145,7 +145,7 @@ def write_toy_logs(
                 if k not in actor.track:
                     continue
                 ax, ay, ayaw = actor.track[k]
-                w, l, h = actor.size
+                w, length, h = actor.size
                 inst = f"{scene.name}-{actor.name}"
                 box = {
                     "token": f"{inst}-{k}",
@@ -154,7 +154,7 @@ def write_toy_logs(
                     "category": actor.category,
                     "group": CATEGORY_GROUPS[actor.category],
                     "translation": [ax, ay, h / 2],
-                    "size": [w, l, h],
+                    "size": [w, length, h],
                     "rotation": yaw_quat(ayaw),
                     "velocity": [math.nan] * 3,
                     "num_lidar_pts": 10,
@@ -179,7 +179,8 @@ def write_toy_logs(
 
 
 LOCAL = -0.94
-"""An ego at the global origin heading north has its planning frame = global shifted 0.94 m south."""
+"""An ego at the global origin heading north has its planning frame = global shifted 0.94 m
+south."""
 
 
 def moving_scene(name: str, split: str, speed: float, turn: float = 0.0, n: int = 20) -> ToyScene:
@@ -193,7 +194,8 @@ def moving_scene(name: str, split: str, speed: float, turn: float = 0.0, n: int 
 
 def default_scenes() -> list[ToyScene]:
     """A still val scene with actors that appear, vanish, leave, enter, move and turn; three train
-    scenes at 3, 6, 9 m/s turning right, straight and left; a straight val scene with a parked car."""
+    scenes at 3, 6, 9 m/s turning right, straight and left; a straight val scene with a parked
+    car."""
     still = [(0.0, 0.0, math.pi / 2)] * 4
     car = ("vehicle.car", (2.0, 4.0, 1.5))
 

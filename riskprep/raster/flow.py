@@ -33,7 +33,8 @@ def transport_targets(
     Each box n (rows of ``boxes``: x, y, yaw, length, width, metres/radians) is matched to the
     same instance at the other keyframe (``other[n]``, NaN row where the instance is absent; a row
     with any non-finite x, y or yaw counts as absent). Boxes that fail `valid_box` are skipped. For
-    every cell centre x inside box n, the rigid motion maps x to ``x' = c' + R(yaw') R(yaw)^T (x - c)``.
+    every cell centre x inside box n, the rigid motion maps x to
+    ``x' = c' + R(yaw') R(yaw)^T (x - c)``.
 
     backward=True (boxes at t, other at t-1): ``flow[:, i, j] = x - x'`` (metres, the displacement
     the backward warp W(O_{t-1}, F)(x) = O_{t-1}(x - F) needs), ``flow_mask = 1``, and

@@ -1,4 +1,5 @@
-"""The raster convention (the README's Frames section), the one metres <-> cells helper every kernel uses.
+"""The raster convention (the README's Frames section), the one metres <-> cells helper every
+kernel uses.
 
 An array ``[..., H, W]`` covers ``x in [x_min, x_min + W*res)`` and ``y in (y_max - H*res, y_max]``.
 Row 0 is the far-forward edge; cell (i, j) has its centre at ``x = x_min + (j + 0.5) * res``,
@@ -57,7 +58,8 @@ def clip_cells(c: float, n: int) -> float:
 
 @njit(cache=True, inline="always")
 def cell_span(lo: float, hi: float, n: int) -> tuple[int, int]:
-    """Cells [a, b) whose centres (k + 0.5) may lie in the continuous interval [lo, hi], clipped to [0, n)."""
+    """Cells [a, b) whose centres (k + 0.5) may lie in the continuous interval [lo, hi],
+    clipped to [0, n)."""
     a = max(int(math.floor(clip_cells(lo - 0.5, n))), 0)
     b = min(int(math.ceil(clip_cells(hi - 0.5, n))) + 1, n)
     return a, b

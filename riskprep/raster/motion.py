@@ -12,7 +12,8 @@ from riskprep.raster.grid import cell_span, cell_x, cell_y, col_of_x, row_of_y, 
 
 @njit(cache=True, inline="always")
 def _usable_extent(a: float) -> bool:
-    """Whether the extent a > 0 has a square that neither underflows to 0 nor overflows (1/a^2 is used)."""
+    """Whether the extent a > 0 has a square that neither underflows to 0 nor overflows
+    (1/a^2 is used)."""
     return a > 0.0 and 0.0 < a * a < math.inf
 
 
@@ -41,7 +42,8 @@ def accumulate_motion(
         cx, cy, yaw: (N,) actor centres (m) and headings (rad) in the planning frame.
         sx, sy: (N,) longitudinal / lateral extents in metres (> 0).
         amplitude: (N,) class amplitudes A_n.
-        direction: (N,) signed directional gain a_n in (-1, 1): ``omega = 1 + a_n u / sqrt(u^2 + s_x^2)``.
+        direction: (N,) signed directional gain a_n in (-1, 1):
+            ``omega = 1 + a_n u / sqrt(u^2 + s_x^2)``.
         offroad: (N,) weight applied where ``drivable == 0``.
         drivable: (H, W) drivable-area mask (nonzero = drivable).
         truncation: phi = 0 where ``u^2/s_x^2 + v^2/s_y^2 > truncation^2``.

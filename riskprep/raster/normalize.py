@@ -1,4 +1,5 @@
-"""Normalization N of composite fields (paper sec. III-B): log compression, percentile scaling, clip."""
+"""Normalization N of composite fields (paper sec. III-B): log compression, percentile
+scaling, clip."""
 
 from __future__ import annotations
 
@@ -41,8 +42,9 @@ BUCKETS = 1024
 
 @njit(cache=True, inline="always")
 def _bucket(x: float, lo: float, hi: float) -> int:
-    """``floor((x - lo) / (hi - lo) * (BUCKETS - 1))`` for finite lo <= x <= hi, lo < hi: in [0, BUCKETS)
-    and non-decreasing in x for any magnitudes (the values are halved where ``hi - lo`` overflows)."""
+    """``floor((x - lo) / (hi - lo) * (BUCKETS - 1))`` for finite lo <= x <= hi, lo < hi: in
+    [0, BUCKETS) and non-decreasing in x for any magnitudes (the values are halved where
+    ``hi - lo`` overflows)."""
     span = hi - lo
     if span == math.inf:
         return int((0.5 * x - 0.5 * lo) / (0.5 * hi - 0.5 * lo) * (BUCKETS - 1))
@@ -51,7 +53,8 @@ def _bucket(x: float, lo: float, hi: float) -> int:
 
 @njit(cache=True)
 def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
-    """Exact order statistics ``a[ks]`` of the sorted finite values of 1-D ``a`` (ks ascending, 0-based).
+    """Exact order statistics ``a[ks]`` of the sorted finite values of 1-D ``a`` (ks ascending,
+    0-based).
 
     One pass buckets the values by `_bucket`, a non-decreasing function of v, so the k-th smallest
     value lies in the bucket where the cumulative count passes k; a quickselect among that
@@ -74,9 +77,8 @@ def _order_stats(a: np.ndarray, ks: np.ndarray) -> np.ndarray:
         count[b + 1] += 1
     for b in range(BUCKETS):
         count[b + 1] += count[b]  # count[b] = number of values in buckets < b
-    target = (
-        np.searchsorted(count, ks, side="right") - 1
-    )  # bucket of each k: count[b] <= k < count[b + 1]
+    # bucket of each k: count[b] <= k < count[b + 1]
+    target = np.searchsorted(count, ks, side="right") - 1
     wanted = np.full(BUCKETS, -1, dtype=np.int64)
     start = np.zeros(ks.shape[0] + 1, dtype=np.int64)
     slots = 0
@@ -140,7 +142,8 @@ def normalize_field(
     degenerate: float,
     support_only: bool,
 ) -> np.ndarray:
-    """N(field): ``g = log1p(max(field, 0) / log_scale)``, 5th-95th percentile scaling, clip to [0, 1].
+    """N(field): ``g = log1p(max(field, 0) / log_scale)``, 5th-95th percentile scaling, clip to
+    [0, 1].
 
     Args:
         field: (H, W) raw nonnegative potential (float32 or float64).
@@ -170,9 +173,9 @@ def _scale_log(
     """Percentile scaling of a log-compressed field g (1-D) to float32 [0, 1].
 
     Cells with g <= 0 or NaN (a raw value <= 0) count as 0, which is ``max(field, 0)``, and so do
-    cells with g = +inf (a non-finite raw value, or one that overflows ``field / log_scale``). Only the
-    support is searched: percentiles over all cells follow from those of the support and the number
-    of zeros (the smallest values).
+    cells with g = +inf (a non-finite raw value, or one that overflows ``field / log_scale``). Only
+    the support is searched: percentiles over all cells follow from those of the support and the
+    number of zeros (the smallest values).
     """
     n = g.shape[0]
     support = np.empty(n, dtype=np.float64)

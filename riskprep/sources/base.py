@@ -256,7 +256,7 @@ def _str(table: pa.Table, name: str) -> np.ndarray:
 
 
 def _codes(values: pa.ChunkedArray, keys: pa.ChunkedArray | pa.Array) -> np.ndarray:
-    """(n,) int64 position in ``keys`` of each of ``values`` (the first if repeated), -1 if absent."""
+    """(n,) int64 position in ``keys`` of each of ``values`` (first if repeated), -1 if absent."""
     if isinstance(keys, pa.ChunkedArray):
         keys = keys.combine_chunks()
     found = pc.index_in(values, value_set=keys)
@@ -264,7 +264,8 @@ def _codes(values: pa.ChunkedArray, keys: pa.ChunkedArray | pa.Array) -> np.ndar
 
 
 def _check_schema(path: Path, table: pa.Table, schema: pa.Schema) -> None:
-    """Raise `LogsError` naming the first column of ``table`` that is missing, extra, mistyped or has nulls."""
+    """Raise `LogsError` naming the first column of ``table`` that is missing, extra, mistyped
+    or has nulls."""
     names = table.schema.names
     for want in schema:
         if want.name not in names:
@@ -285,7 +286,9 @@ def _check_schema(path: Path, table: pa.Table, schema: pa.Schema) -> None:
 def _raise(path: Path, table: pa.Table, rows: np.ndarray, what: str) -> None:
     """Raise `LogsError`: the file, what is wrong, the count and the first 5 offending tokens."""
     tokens = table.column("token").take(pa.array(rows[:5])).to_pylist()
-    first = ", ".join(t if t is not None else f"row {r}" for t, r in zip(tokens, rows))
+    first = ", ".join(
+        t if t is not None else f"row {r}" for t, r in zip(tokens, rows, strict=False)
+    )
     more = ", ..." if len(rows) > 5 else ""
     raise LogsError(
         f"{path}: {what} ({len(rows)} row(s), token(s) {first}{more}); extract the logs again"
@@ -297,7 +300,7 @@ def _bad_quat(q: np.ndarray) -> np.ndarray:
 
 
 def is_unit_quaternion(q: Any) -> bool:
-    """Whether 4 numbers are a finite quaternion of norm 1 within `QUAT_TOL` (what the logs accept)."""
+    """Whether 4 numbers are a finite quaternion of norm 1 within `QUAT_TOL` (as the logs need)."""
     q = np.asarray(q, dtype=np.float64)
     return q.shape == (4,) and not _bad_quat(q[None])[0]
 
@@ -349,9 +352,10 @@ class CanonicalLogs:
             )
         if self.meta.get("extractor_version") != EXTRACTOR_VERSION:
             raise LogsError(
-                f"{meta_path}: written by extractor version {self.meta.get('extractor_version')}, this riskprep "
-                f"writes version {EXTRACTOR_VERSION}; extract again: riskprep extract --dataroot "
-                f"{self.meta.get('dataroot', 'DATAROOT')} --version {self.meta.get('version', 'VERSION')} --out {root} "
+                f"{meta_path}: written by extractor version {self.meta.get('extractor_version')}, "
+                f"this riskprep writes version {EXTRACTOR_VERSION}; extract again: "
+                f"riskprep extract --dataroot {self.meta.get('dataroot', 'DATAROOT')} "
+                f"--version {self.meta.get('version', 'VERSION')} --out {root} "
                 f"(or remove {root} and rerun the build)"
             )
         tables = {}
@@ -361,9 +365,8 @@ class CanonicalLogs:
                 raise LogsError(f"{path}: missing canonical table")
             try:
                 table = pq.read_table(path)
-            except (
-                pa.ArrowException
-            ) as exc:  # truncated, not parquet, or unreadable (a null fixed-size list)
+            except pa.ArrowException as exc:
+                # truncated, not parquet, or unreadable (a null fixed-size list)
                 raise LogsError(
                     f"{path}: not a readable parquet table ({exc}); extract the logs again"
                 ) from exc
@@ -381,7 +384,7 @@ class CanonicalLogs:
     def _index_samples(self) -> None:
         s = self.samples
         self.sample_tokens = _str(s, "token")
-        self.sample_row = dict(zip(self.sample_tokens, range(len(self.sample_tokens))))
+        self.sample_row = dict(zip(self.sample_tokens, range(len(self.sample_tokens)), strict=True))
         self.sample_scene = _codes(s.column("scene_token"), self.scenes.column("token")).astype(
             np.int32
         )
@@ -448,9 +451,8 @@ class CanonicalLogs:
             np.r_[False, same & (np.diff(self.timestamps) <= 0)],
             "timestamp not after the previous one",
         )
-        start = np.maximum.accumulate(
-            np.where(np.r_[True, ~same][: len(rows)], rows, 0)
-        )  # first row of the scene
+        # first row of the scene
+        start = np.maximum.accumulate(np.where(np.r_[True, ~same][: len(rows)], rows, 0))
         yield (
             "samples",
             self.sample_index != rows - start,

@@ -4,15 +4,15 @@ The devkit is loaded once, in this process only; later stages read the parquet t
 
 Bad input, and what happens to it (every skip is counted in the summary and listed in logs.json):
 
-=====================================  ================================================================
+=====================================  =============================================================
 input                                   handling
-=====================================  ================================================================
+=====================================  =============================================================
 dataroot or version folder missing      error naming the folder
 one of the 13 tables missing            error naming the file
 map expansion file missing              error naming the file and the scenes at that location
-scene whose sample chain is broken      scene skipped (``broken_sample_chain``: a next/prev token that
-                                        does not resolve, a sample of another scene, or a chain length
-                                        different from nbr_samples)
+scene whose sample chain is broken      scene skipped (``broken_sample_chain``: a next/prev token
+                                        that does not resolve, a sample of another scene, or a chain
+                                        length different from nbr_samples)
 sample without LIDAR_TOP / ego pose /   scene skipped (``no_lidar_pose``), naming the sample
 calibration, or with a non-finite pose
 or a non-unit quaternion
@@ -23,7 +23,7 @@ unknown category                        annotation skipped (``unknown_category``
 annotation prev/next that does not      annotation kept, velocity NaN (``broken_annotation_chain``)
 resolve
 map line with fewer than two nodes      line skipped (``map_line``: ``empty_line``)
-=====================================  ================================================================
+=====================================  =============================================================
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def check_dataroot(dataroot: Path, version: str) -> None:
 
 
 def version_splits(version: str) -> dict[str, str]:
-    """Scene name -> canonical split for a version string (``v1.0-mini``, ``v1.0-trainval``, ...)."""
+    """Scene name -> canonical split of a version string (``v1.0-mini``, ``v1.0-trainval``, ...)."""
     from nuscenes.utils.splits import create_splits_scenes
 
     suffix = version.rsplit("-", 1)[-1]
@@ -165,7 +165,7 @@ class NuScenesSource:
                 ("last_sample_token", chain[-1]["token"]),
             ):
                 scene_cols[k].append(v)
-            for index, (sample, pose) in enumerate(zip(chain, poses)):
+            for index, (sample, pose) in enumerate(zip(chain, poses, strict=True)):
                 row = {
                     "token": sample["token"],
                     "scene_token": scene["token"],

@@ -85,5 +85,5 @@ def pick(mix: tuple[tuple[ActorClass, float], ...], rng: np.random.Generator) ->
 def instance_size(cls: ActorClass, rng: np.random.Generator) -> tuple[float, float, float]:
     """The class size scaled by a factor in [0.92, 1.08] (height independently), m."""
     f, fh = rng.uniform(0.92, 1.08, size=2)
-    w, l, h = cls.size
-    return round(w * f, 3), round(l * f, 3), round(h * fh, 3)
+    w, length, h = cls.size
+    return round(w * f, 3), round(length * f, 3), round(h * fh, 3)

@@ -95,9 +95,8 @@ def visible_fraction(
     bearing = np.arctan2(rel[:, 1], rel[:, 0])
     off = wrap_angle(np.arctan2(corners[..., 1], corners[..., 0]) - bearing[:, None])
     lo, hi = off.min(axis=1), off.max(axis=1)
-    rays = (
-        bearing[:, None] + lo[:, None] + (hi - lo)[:, None] * (np.arange(RAYS) + 0.5) / RAYS
-    )  # (N, R)
+    # (N, R)
+    rays = bearing[:, None] + lo[:, None] + (hi - lo)[:, None] * (np.arange(RAYS) + 0.5) / RAYS
     rel_rays = wrap_angle(rays[None] - bearing[:, None, None])  # (occluder, target, ray)
     inside = (rel_rays >= lo[:, None, None]) & (rel_rays <= hi[:, None, None])
     closer = (dist[:, None] < dist[None, :] - 0.5) & occluder[:, None]
@@ -194,7 +193,9 @@ def annotate_scene(
         lidar_pts=pts[kf, act],
         radar_pts=radar,
         visibility=visibility,
-        attributes=tuple(_attributes(cat, kind, v) for cat, kind, v in zip(cats, kinds, spd)),
+        attributes=tuple(
+            _attributes(cat, kind, v) for cat, kind, v in zip(cats, kinds, spd, strict=True)
+        ),
         distance=d,
         crossing=on_road[kf, act] & np.array([k == "pedestrian" for k in kinds], dtype=bool),
         forced_single=forced_single,

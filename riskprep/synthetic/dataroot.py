@@ -39,6 +39,9 @@ from .tables import (
 from .tokens import token
 from .town import build_town
 
+# the default of write_dataroot (frozen, so one shared instance is safe)
+DEFAULT_CONFIG = SynthConfig()
+
 
 def _dumps(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
@@ -152,9 +155,11 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
         )
         facts = _ego_manoeuvres(ann.ego_pose, times_s)
         n_cross = len({int(a) for a in ann.actor[ann.crossing]})
+        turn = (
+            "turns left" if facts["left"] else "turns right" if facts["right"] else "goes straight"
+        )
         description = (
-            f"Synthetic town ({tracks.plan.name.replace('_', ' ')}): ego "
-            f"{'turns left' if facts['left'] else 'turns right' if facts['right'] else 'goes straight'}"
+            f"Synthetic town ({tracks.plan.name.replace('_', ' ')}): ego {turn}"
             f"{', stops' if facts['stop'] else ''}; {_count(len(tracks.cut_ins), 'cut-in')}, "
             f"{_count(n_cross, 'pedestrian')} crossing"
         )
@@ -221,7 +226,7 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
 
 
 def write_dataroot(
-    out: str | Path, config: SynthConfig = SynthConfig(), progress: bool = False
+    out: str | Path, config: SynthConfig = DEFAULT_CONFIG, progress: bool = False
 ) -> dict:
     """Write the dataroot into ``out`` (created; files of an earlier run are overwritten).
 

@@ -359,9 +359,8 @@ def town_map(town: Town, location: str) -> dict:
 
     for lk in town.links:
         n_p = len(pieces[lk.index]) - 1
-        if (
-            lk.nodes[0] >= 0
-        ):  # leaving an intersection: turning traffic yields at the exit crosswalk
+        if lk.nodes[0] >= 0:
+            # leaving an intersection: turning traffic yields at the exit crosswalk
             d0, d1 = BOX - CROSSWALK[0] + 0.5, BOX - CROSSWALK[0] + 1.5
             layers["stop_line"].append(
                 {

@@ -152,13 +152,12 @@ def separated(tracks: WalkerTracks, radius: np.ndarray) -> np.ndarray:
     their circumscribed ``radius``, m): walkers do not avoid each other, so the ones that would
     walk through another are left out, those who cross a road last."""
     n = tracks.x.shape[1]
-    stride = (
-        10  # candidate pairs from every 10th step; within one such interval nobody walks further
-    )
+    # candidate pairs from every 10th step; within one such interval nobody walks further
+    stride = 10
     v_max = float(np.max(np.nan_to_num(tracks.speed), initial=0.0))
     reach = radius[:, None] + radius[None, :] + 2 * v_max * stride * SIM_DT
     near = np.zeros((n, n), dtype=bool)
-    for x, y in zip(tracks.x[::stride], tracks.y[::stride]):
+    for x, y in zip(tracks.x[::stride], tracks.y[::stride], strict=True):
         with np.errstate(invalid="ignore"):
             near |= np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :]) < reach
     a, b = np.nonzero(np.triu(near, 1))

@@ -268,7 +268,8 @@ class _Builder:
         t0_state: int,
         cut_in_p: float,
     ) -> None:
-        """A queue (at a red light) and free-flow vehicles on one lane, clear of ``blocked`` (s ranges)."""
+        """A queue (at a red light) and free-flow vehicles on one lane, clear of ``blocked``
+        (s ranges)."""
         lk = self.town.links[link]
         path = lk.lanes[lane]
         s = lk.length - (STOP_LINE[0] - BOX) if lk.nodes[1] >= 0 else lk.length
@@ -324,7 +325,7 @@ class _Builder:
         keep = separated(
             walker_tracks, np.array([math.hypot(*cls.size[:2]) / 2 * 1.08 for _, cls in walkers])
         )
-        walkers = [w for w, k in zip(walkers, keep) if k]
+        walkers = [w for w, k in zip(walkers, keep, strict=True) if k]
         walker_tracks = walker_tracks.subset(keep)
         sim = TrafficSim(t, offsets, walker_tracks, self.times, rng)
 
@@ -361,7 +362,8 @@ class _Builder:
             front -= car_len + 2.5
         side_lo, own_lo = self.cutters(sim, link, lane, ego_s, stop_s, route)
 
-        # cyclists and a double-parked truck reserve their stretch of lane before the traffic fills in
+        # cyclists and a double-parked truck reserve their stretch of lane before the traffic
+        # fills in
         specials, blocked = self.lane_specials(active, link)
         blocked.setdefault((link, lane), []).append((own_lo, math.inf))
         blocked.setdefault((link, 1 - lane), []).append((side_lo, math.inf))
@@ -422,9 +424,8 @@ class _Builder:
             if moving
             else ((2.0, 0.0), (-6.0, 0.0), (-14.0, 0.0), (-22.0, 0.0))
         )
-        n_follow = (
-            (1 if n < 5 else 2) if moving else min(n, 3)
-        )  # a standing queue leaves no room before the line
+        # a standing queue leaves no room before the line
+        n_follow = (1 if n < 5 else 2) if moving else min(n, 3)
         straight = (self.town.exits[(lk.nodes[1], lk.heading)],)
         for off, dv in slots[: n - n_follow]:
             cls = A.CAR if rng.random() < 0.85 else A.MOTORCYCLE
@@ -515,7 +516,8 @@ class _Builder:
         return lk.road, road_s
 
     def random_jaywalker(self, sim: TrafficSim, active: list[int]) -> tuple[int, float]:
-        """A pedestrian crossing an active road mid-block at a random time; returns (road, road_s)."""
+        """A pedestrian crossing an active road mid-block at a random time; returns
+        (road, road_s)."""
         lk = self.town.links[active[int(self.rng.integers(len(active)))]]
         road = self.town.roads[lk.road]
         road_s = float(self.rng.uniform(25.0, road.length - 25.0))
@@ -624,7 +626,10 @@ class _Builder:
                 zone = (z0, z0 + 24.0)
                 self.work_zone(lk, z0)
 
-            def free(a: float, b: float) -> bool:  # the strip between s = a and b may be used
+            # the strip between s = a and b may be used (blocked and zone bound per link)
+            def free(
+                a: float, b: float, blocked: list[float] = blocked, zone: tuple[float, float] = zone
+            ) -> bool:
                 clear = all(abs(x - (a + b) / 2) > 3.0 + (b - a) / 2 for x in blocked)
                 return clear and (b < zone[0] - 1 or a > zone[1] + 1)
 
@@ -695,8 +700,8 @@ class _Builder:
             add(A.CONE, s, -7.35, float(rng.uniform(-3, 3)), "static")
         for s in (6.5, 9.5):
             add(A.BARRIER, s, -7.6, lk.yaw + math.pi / 2, "static")
-        w, l, h = A.instance_size(A.CONSTRUCTION, rng)
-        add(A.CONSTRUCTION, 15.0, PARKING_LINE - 0.1, lk.yaw, "parked", (min(w, 2.3), l, h))
+        w, length, h = A.instance_size(A.CONSTRUCTION, rng)
+        add(A.CONSTRUCTION, 15.0, PARKING_LINE - 0.1, lk.yaw, "parked", (min(w, 2.3), length, h))
         add(A.WORKER, 8.0, -8.8, lk.yaw + math.pi / 2, "static_ped")
         add(A.PUSHABLE, 11.0, -8.6, lk.yaw, "static")
 
@@ -723,11 +728,8 @@ class _Builder:
                 )
             )
         for p, (_, cls) in enumerate(walkers):
-            (
-                cats.append(cls.category),
-                kinds.append("pedestrian"),
-                sizes.append(A.instance_size(cls, self.rng)),
-            )
+            cats.append(cls.category), kinds.append("pedestrian")
+            sizes.append(A.instance_size(cls, self.rng))
             cols.append((wt.x[:, p], wt.y[:, p], wt.yaw[:, p], wt.speed[:, p], wt.road[:, p] >= 0))
         for j, jw in enumerate(traffic.jaywalkers):
             cats.append(jw.cls.category), kinds.append("pedestrian"), sizes.append(jw.size)
@@ -767,8 +769,8 @@ class _Builder:
             plan=self.plan,
             times=self.times,
             ego=ego,
-            categories=tuple(c for c, k in zip(cats, keep) if k),
-            kinds=tuple(c for c, k in zip(kinds, keep) if k),
+            categories=tuple(c for c, k in zip(cats, keep, strict=True) if k),
+            kinds=tuple(c for c, k in zip(kinds, keep, strict=True) if k),
             sizes=sizes[keep],
             x=x[:, keep],
             y=y[:, keep],
@@ -819,12 +821,11 @@ def _touching_ego(
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Whether rectangle ``a`` (4, 2) overlaps each rectangle of ``b`` (N, 4, 2) (touching counts)."""
+    """Whether rectangle ``a`` (4, 2) overlaps each one of ``b`` (N, 4, 2) (touching counts)."""
     out = np.ones(len(b), dtype=bool)
     for poly_axes in (a[None], b):
-        edges = np.diff(np.concatenate([poly_axes, poly_axes[:, :1]], axis=1), axis=1)[
-            :, :2
-        ]  # 2 axes per box
+        # 2 axes per box
+        edges = np.diff(np.concatenate([poly_axes, poly_axes[:, :1]], axis=1), axis=1)[:, :2]
         axes = np.stack([-edges[..., 1], edges[..., 0]], -1)
         axes = np.broadcast_to(axes, (len(b), 2, 2))
         pa = np.einsum("nkd,md->nkm", axes, a)  # (N, 2, 4)

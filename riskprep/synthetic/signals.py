@@ -40,7 +40,7 @@ GO, CAUTION, STOP = 0, 1, 2
 
 
 def cycle_time(offset: np.ndarray | float, t: float) -> np.ndarray:
-    """Position in the cycle, s, of intersections with the given ``offset`` (s) at time ``t`` (s)."""
+    """Position in the cycle, s, of intersections with the given ``offset`` at time ``t`` (s)."""
     return np.mod(np.asarray(offset) + t, CYCLE)
 
 

@@ -196,14 +196,14 @@ class Tables:
             )
         tokens = [
             token(ns, "sample_annotation", index, int(a), int(k))
-            for k, a in zip(ann.keyframe, ann.actor)
+            for k, a in zip(ann.keyframe, ann.actor, strict=True)
         ]
         by_actor: dict[int, list[int]] = {}
         for j, a in enumerate(ann.actor):
             by_actor.setdefault(int(a), []).append(j)
         prev_of, next_of = {}, {}
         for a, js in by_actor.items():
-            for p, q in zip(js[:-1], js[1:]):
+            for p, q in zip(js[:-1], js[1:], strict=True):
                 next_of[p], prev_of[q] = tokens[q], tokens[p]
             self.rows["instance"].append(
                 {

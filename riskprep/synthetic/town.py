@@ -65,7 +65,7 @@ HEADINGS = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
 
 
 def lane_offset(lane: int) -> float:
-    """Left-normal offset of a lane's centre line from the road centre line, m (negative = right)."""
+    """Left-normal offset of a lane's centre line from the road centre line, m (negative: right)."""
     return -(lane + 0.5) * LANE_WIDTH
 
 
@@ -229,7 +229,8 @@ class Town:
     extent: tuple[float, float]
 
     def path_arrays(self) -> dict[str, np.ndarray]:
-        """Vectorised path geometry: ``start`` (P, 2), ``yaw0``, ``curvature``, ``length``, ``speed_limit`` (P,)."""
+        """Vectorised path geometry: ``start`` (P, 2), ``yaw0``, ``curvature``, ``length``,
+        ``speed_limit`` (P,)."""
         return {
             "start": np.array([p.start for p in self.paths], dtype=np.float64),
             "yaw0": np.array([p.yaw0 for p in self.paths]),

@@ -87,7 +87,8 @@ TRACK_GAP = 8.0
 PED_CORRIDOR = 2.8
 """Lateral distance from a lane's centre within which a pedestrian blocks that lane, m."""
 JAY_YIELD_DECEL = 4.0
-"""A jaywalker steps out only if every vehicle it would block can stop at this deceleration, m/s^2."""
+"""A jaywalker steps out only if every vehicle it would block can stop at this deceleration
+(m/s^2)."""
 PED_MARGIN = 1.5
 """Extra distance drivers keep to a pedestrian, m."""
 MOVE_WEIGHTS = {"straight": 0.55, "right": 0.25, "left": 0.20}
@@ -504,9 +505,8 @@ class TrafficSim:
             & (self.p_link[c["path"][:n]] // 2 == jw.road)
             & ~self.p_conn[c["path"][:n]]
         )[0]
-        sign = np.where(
-            self.p_link[c["path"][ids]] % 2 == 0, 1.0, -1.0
-        )  # forward link of the road or not
+        # forward link of the road or not
+        sign = np.where(self.p_link[c["path"][ids]] % 2 == 0, 1.0, -1.0)
         s_cross = np.where(sign > 0, jw.road_s, self.town.roads[jw.road].length - jw.road_s)
         centre = sign * (self.p_offset[c["path"][ids]] + c["bias"][ids] + c["lat"][ids])
         return ids, centre, s_cross
@@ -520,9 +520,8 @@ class TrafficSim:
             return True
         c = self._cols
         d = direction * (centre - u)
-        reach = (
-            2.5 * jw.speed + jw.speed * self.dt
-        )  # the corridor ahead of the walker after this step
+        # the corridor ahead of the walker after this step
+        reach = 2.5 * jw.speed + jw.speed * self.dt
         blocked = np.abs(d) < PED_CORRIDOR + np.where(d > 0, reach, 0.0)
         to_line = s_cross - (c["s"][ids] + c["half"][ids]) - (0.5 + PED_MARGIN)
         v = c["v"][ids]
@@ -564,12 +563,8 @@ class TrafficSim:
             extra += self._ped_entries(int(road), float(road_s), float(u), float(du))
         if extra:
             ex = np.array(extra, dtype=np.float64)
-            (
-                path.append(ex[:, 0].astype(np.int64)),
-                s.append(ex[:, 1]),
-                half.append(ex[:, 2]),
-                v.append(ex[:, 3]),
-            )
+            path.append(ex[:, 0].astype(np.int64)), s.append(ex[:, 1])
+            half.append(ex[:, 2]), v.append(ex[:, 3])
         cat = [np.concatenate(a) for a in (path, s, half, v)]
         cat.append(np.arange(len(cat[0])) < len(ids) + len(ghosts))
         order = np.lexsort((cat[1], cat[0]))
@@ -691,9 +686,8 @@ class TrafficSim:
         c = self._cols
         n = len(self.vehicles)
         held = np.unique(c["path"][:n][c["alive"][:n] & self.p_conn[c["path"][:n]]])
-        per_exit = np.bincount(
-            self.p_exit[held], minlength=len(self.p_exit)
-        )  # held connectors per exit lane
+        # held connectors per exit lane
+        per_exit = np.bincount(self.p_exit[held], minlength=len(self.p_exit))
         others = per_exit[self.p_exit[np.maximum(connectors, 0)]] - np.isin(connectors, held)
         return (connectors >= 0) & self.p_conn[np.maximum(connectors, 0)] & (others > 0)
 
@@ -760,9 +754,8 @@ class TrafficSim:
                 return
             if not self.p_conn[c["path"][i]]:
                 self.routes[i].pop(0)
-            c["lc_src"][
-                i
-            ] = -1  # a lane change still under way finishes on the next path, without ghost
+            # a lane change still under way finishes on the next path, without ghost
+            c["lc_src"][i] = -1
             c["path"][i] = n
             c["nxt"][i], c["nxt2"][i] = self._successors(i)
 
@@ -780,7 +773,8 @@ class TrafficSim:
                 self.cut_ins.append((round(t, 3), i, round(float(gap), 3)))
 
     def _gap_ok(self, ent: _Entries, i: int, target: int, mandatory: bool) -> tuple[bool, float]:
-        """Whether the gap around vehicle ``i`` on ``target`` is acceptable; also the new leader gap."""
+        """Whether the gap around vehicle ``i`` on ``target`` is acceptable; also the new leader
+        gap."""
         c = self._cols
         s, h, v = c["s"][i], c["half"][i], c["v"][i]
         back, ahead = ent.around(target, s)
@@ -811,7 +805,8 @@ class TrafficSim:
                 self._replan_straight(i)
                 continue
             if mandatory and c["cut_in"][i]:
-                continue  # a cutter waits for its chance next to the ego (`_cut_ins`) or goes straight
+                # a cutter waits for its chance next to the ego (`_cut_ins`) or goes straight
+                continue
             duration = _lane_change_time(c["v"][i], LANE_CHANGE_S, MAX_SLIP_DEG[0])
             if (
                 rem < max(30.0, c["v"][i] * duration + 10.0)
@@ -866,7 +861,8 @@ class TrafficSim:
 
     def _cut_ins(self, ent: _Entries, t: float) -> None:
         """Cutters behind the ego in its lane pull out to overtake; cutters next to it cut in
-        when `CUT_IN_GAP` ahead of it with a safe time to collision (at most one per `CUT_IN_SPACING`)."""
+        when `CUT_IN_GAP` ahead of it with a safe time to collision (at most one per
+        `CUT_IN_SPACING`)."""
         cutters, ego_p = self._cutters_near_ego()
         if not len(cutters):
             return
