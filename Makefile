@@ -10,7 +10,9 @@
 #   OUT         output root for logs, caches, runs              (out)
 #   SCENES, DENSITY   synthetic town size and actor density     (16, 0.7)
 #   STEPS, LR   training steps per stage, AdamW learning rate   (300, 1e-3: a tiny model trained for
-#               minutes; the paper's 1e-4 is `riskworld train`'s default for full-scale runs)
+#               minutes; the paper's 1e-4 is `riskworld train`'s default for full-scale runs;
+#               `make demo` uses 150 steps unless STEPS is given)
+#   EVAL_FLAGS  extra `riskworld eval` options                  (empty; `make demo`: --no-experiments)
 #   WORKERS     build workers / DataLoader workers              (2)
 #   DEVICE      torch device for train / eval                   (cpu)
 #   REPORT      evaluation report folder                        (report)
@@ -33,6 +35,7 @@ DEVICE ?= cpu
 REPORT ?= report
 RUN ?= $(OUT)/run
 PROFILE ?= cpu
+EVAL_FLAGS ?=
 
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -43,7 +46,7 @@ export PYTHONUNBUFFERED := 1
 .PHONY: help install lint test test-fast demo synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | test | test-fast | lint | synth | extract | cache | train | eval | bench | repro | install | clean   (see README.md)"
+	@echo "make demo | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | install | clean   (see README.md)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -58,8 +61,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .
 
+# The whole suite on two pytest-xdist workers; module fixtures of a group are built in one worker.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup
+
+# The quick loop: without the tests marked slow, ddp or real_data (markers in pyproject.toml).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m "not slow and not ddp and not real_data"
 
 $(OUT)/synth/$(VERSION)/scene.json: | $(STAMP)
 	$(VENV)/bin/riskprep synth --out $(OUT)/synth --scenes $(SCENES) --density $(DENSITY) --version $(VERSION)
@@ -76,24 +84,41 @@ train: $(STAMP)
 	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --lr $(LR) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
 
 eval: $(STAMP)
-	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE)
+	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE) $(EVAL_FLAGS)
 
+# The demo's short schedule (about 6 minutes on 2 cores after the install): STEPS per stage and an
+# evaluation without the temporal-order and K-scaling experiments. The command line wins:
+# `make demo STEPS=300 EVAL_FLAGS=` is the full-length demo.
+demo: STEPS = 150
+demo: EVAL_FLAGS = --no-experiments
 demo: cache
 	$(VENV)/bin/riskprep inspect $(CACHE)
 	mkdir -p $(REPORT)
 	$(VENV)/bin/riskprep render $(CACHE) --index 0 --out $(REPORT)/cache_sample.png
 	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --lr $(LR) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
-	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE)
+	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE) $(EVAL_FLAGS)
 	@echo "report: $(REPORT)/report.md"
 
+# a benchmark that fails fails `make bench` (its output still goes through tee)
+bench: SHELL := /bin/bash
+bench: .SHELLFLAGS := -o pipefail -c
 bench: $(STAMP)
 	mkdir -p $(OUT)
-	$(PY) pipelines/bench_extract.py | tee $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_common.py | tee $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_extract.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_raster.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_labels.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_build.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_loader.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_model.py | tee -a $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_report.py $(OUT)/bench.jsonl
+
+# The README's benchmark table from the last `make bench`: its lines become docs/results/bench.jsonl
+.PHONY: bench-report
+bench-report: $(STAMP)
+	mkdir -p docs/results
+	cp $(OUT)/bench.jsonl docs/results/bench.jsonl
+	$(PY) pipelines/bench_report.py docs/results/bench.jsonl --write README.md
 
 repro: $(STAMP)
 	$(VENV)/bin/riskworld repro --profile $(PROFILE) --out $(OUT)/repro-$(PROFILE) --report $(REPORT) --device $(DEVICE)

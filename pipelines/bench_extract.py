@@ -11,9 +11,9 @@ import argparse
 import json
 import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
+
+from bench_common import emit, parse_blocks, work_folder, write_town
 
 DEVKIT_LOAD = """
 import json, resource, sys, time
@@ -53,52 +53,39 @@ def main() -> None:
     p.add_argument("--blocks", default="6x4")
     p.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
     args = p.parse_args()
-    from riskprep.synthetic import SynthConfig, write_dataroot
 
-    blocks = tuple(int(v) for v in args.blocks.split("x"))
-    with tempfile.TemporaryDirectory() as tmp:
-        work = args.workdir or Path(tmp)
-        root, version = work / "synth", "v1.0-trainval"
-        t0 = time.perf_counter()
-        summary = write_dataroot(
-            root, SynthConfig(scenes=args.scenes, density=args.density, blocks=blocks)
-        )
-        synth_s = time.perf_counter() - t0
-        print(
-            json.dumps(
-                {
-                    "bench": "synth",
-                    "scenes": args.scenes,
-                    "density": args.density,
-                    "blocks": args.blocks,
-                    "seconds": round(synth_s, 3),
-                    "summary": summary,
-                }
-            )
+    with work_folder(args.workdir) as work:
+        town = write_town(work, args.scenes, args.density, parse_blocks(args.blocks))
+        root, version = town.dataroot, town.version
+        emit(
+            {
+                "bench": "synth",
+                "scenes": args.scenes,
+                "density": args.density,
+                "blocks": args.blocks,
+                "seconds": round(town.seconds, 3),
+                "summary": town.summary,
+            }
         )
         load = _child(DEVKIT_LOAD, str(root), version)
-        print(
-            json.dumps(
-                {
-                    "bench": "devkit_table_load",
-                    **{k: round(v, 3) if isinstance(v, float) else v for k, v in load.items()},
-                }
-            )
+        emit(
+            {
+                "bench": "devkit_table_load",
+                **{k: round(v, 3) if isinstance(v, float) else v for k, v in load.items()},
+            }
         )
-        ext = _child(EXTRACT, str(root), version, str(work / "logs"))
+        ext = _child(EXTRACT, str(root), version, str(town.logs))
         samples = ext["counts"]["samples"]
-        print(
-            json.dumps(
-                {
-                    "bench": "extract",
-                    "seconds": round(ext["wall_s"], 3),
-                    "samples": samples,
-                    "boxes": ext["counts"]["boxes"],
-                    "samples_per_s": round(samples / ext["wall_s"], 1),
-                    "peak_rss_mb": round(ext["peak_rss_mb"], 1),
-                    "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2),
-                }
-            )
+        emit(
+            {
+                "bench": "extract",
+                "seconds": round(ext["wall_s"], 3),
+                "samples": samples,
+                "boxes": ext["counts"]["boxes"],
+                "samples_per_s": round(samples / ext["wall_s"], 1),
+                "peak_rss_mb": round(ext["peak_rss_mb"], 1),
+                "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2),
+            }
         )
 
 

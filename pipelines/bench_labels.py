@@ -10,16 +10,13 @@ Target: <= 3 ms per sample.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_common import DEFAULT_SPEC, emit, synthetic_logs, work_folder
 
 
 def _time(labeller, rows, contexts) -> float:
@@ -37,23 +34,25 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=6)
     p.add_argument("--density", type=float, default=1.0)
     p.add_argument("--samples", type=int, default=120)
-    p.add_argument("--spec", type=Path, default=ROOT / "cache_specs" / "nuscenes_drf.toml")
+    p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
+    p.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="folder of the town and its logs, reused when its settings match "
+        "(default: a temporary folder)",
+    )
     args = p.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from riskprep.codebook import fit_codebook
     from riskprep.fields import FieldRasterizer
     from riskprep.labels import Labeller
     from riskprep.sources import open_logs
-    from riskprep.sources.nuscenes import NuScenesSource
     from riskprep.spec import load_spec
-    from riskprep.synthetic import SynthConfig, write_dataroot
 
     spec = load_spec(args.spec)
-    with tempfile.TemporaryDirectory() as tmp:
-        root, logs_dir = Path(tmp) / "synth", Path(tmp) / "logs"
-        write_dataroot(root, SynthConfig(scenes=args.scenes, density=args.density))
-        NuScenesSource(root, "v1.0-trainval").extract(logs_dir, progress=False)
-        logs = open_logs(logs_dir)
+    with work_folder(args.workdir) as work:
+        logs = open_logs(synthetic_logs(work, args.scenes, args.density).logs)
         codebook = fit_codebook(logs, spec)
         rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int).tolist()
         fr = FieldRasterizer(logs, spec)
@@ -69,16 +68,14 @@ def main() -> None:
             "grid": [spec.grid.height, spec.grid.width],
             "candidates": spec.candidates.count,
         }
-        print(json.dumps({"bench": "labels", "ms_per_sample": round(t_plain * 1e3, 3), **base}))
-        print(
-            json.dumps(
-                {
-                    "bench": "labels_with_risk_fut",
-                    "ms_per_sample": round(t_full * 1e3, 3),
-                    "risk_future_channels": list(spec.channels.risk_future),
-                    **base,
-                }
-            )
+        emit({"bench": "labels", "ms_per_sample": round(t_plain * 1e3, 3), **base})
+        emit(
+            {
+                "bench": "labels_with_risk_fut",
+                "ms_per_sample": round(t_full * 1e3, 3),
+                "risk_future_channels": list(spec.channels.risk_future),
+                **base,
+            }
         )
 
 

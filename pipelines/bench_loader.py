@@ -20,7 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench_common import ROOT, emit
+
 INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
 """What the network reads at inference (training stages add their targets)."""
 
@@ -121,20 +122,18 @@ def main() -> None:
                 ]
                 # the median pass
                 best = sorted(runs, key=lambda r: r["samples_per_s"])[len(runs) // 2]
-                print(
-                    json.dumps(
-                        {
-                            "bench": f"loader_{name}",
-                            "fields": fields_name,
-                            "workers": args.workers,
-                            "batch": args.batch,
-                            **best,
-                            "target_samples_per_s": 1000,
-                            "target_first_batch_s": 2.0,
-                        }
-                    )
+                emit(
+                    {
+                        "bench": f"loader_{name}",
+                        "fields": fields_name,
+                        "workers": args.workers,
+                        "batch": args.batch,
+                        **best,
+                        "target_samples_per_s": 1000,
+                        "target_first_batch_s": 2.0,
+                    }
                 )
-        print(json.dumps(_checksum_cost(cache)))
+        emit(_checksum_cost(cache))
 
 
 if __name__ == "__main__":

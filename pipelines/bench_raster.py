@@ -16,7 +16,6 @@ nuScenes density on the large map. Prints JSON lines:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -25,8 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_common import DEFAULT_SPEC, ROOT, emit, parse_blocks, synthetic_logs, work_folder
 
 FIRST_CALL = """
 import sys, time
@@ -101,26 +99,29 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=6)
     p.add_argument("--density", type=float, default=1.0)
     p.add_argument("--blocks", default="6x4")
-    p.add_argument("--spec", type=Path, default=ROOT / "cache_specs" / "nuscenes_drf.toml")
+    p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
     p.add_argument("--samples", type=int, default=60, help="samples timed")
     p.add_argument("--repeats", type=int, default=5, help="timed passes; the median is reported")
+    p.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="folder of the town and its logs, reused when its settings match "
+        "(default: a temporary folder)",
+    )
     args = p.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     from riskprep.fields import EgoPose, FieldRasterizer, MapContext, frame_channels
     from riskprep.sources import open_logs
-    from riskprep.sources.nuscenes import NuScenesSource
     from riskprep.spec import MAP_LAYERS, load_spec
     from riskprep.states import actor_states, ego_states, planning_frame
-    from riskprep.synthetic import SynthConfig, write_dataroot
 
     spec = load_spec(args.spec)
-    with tempfile.TemporaryDirectory() as tmp:
-        root, logs_dir = Path(tmp) / "synth", Path(tmp) / "logs"
-        blocks = tuple(int(v) for v in args.blocks.split("x"))
-        write_dataroot(root, SynthConfig(scenes=args.scenes, density=args.density, blocks=blocks))
-        NuScenesSource(root, "v1.0-trainval").extract(logs_dir, progress=False)
+    with work_folder(args.workdir) as work:
+        town = synthetic_logs(work, args.scenes, args.density, parse_blocks(args.blocks))
+        root, logs_dir = town.dataroot, town.logs
         logs = open_logs(logs_dir)
         fr = FieldRasterizer(logs, spec)
         rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int)
@@ -131,20 +132,18 @@ def main() -> None:
         map_vertices = len(fr.map_index(logs.sample_location(0)).packed.xy)
 
         per_sample = _median_of(args.repeats, lambda: [fr.sample(int(r)) for r in rows]) / len(rows)
-        print(
-            json.dumps(
-                {
-                    "bench": "raster_sample",
-                    "ms_per_sample": round(per_sample * 1e3, 3),
-                    "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
-                    "history": spec.time.history,
-                    "channels": len(spec.channels.risk),
-                    "grid": [spec.grid.height, spec.grid.width],
-                    "actors_per_frame": round(float(n_actors), 1),
-                    "map_vertices": map_vertices,
-                    "target_ms_per_frame": 2.0,
-                }
-            )
+        emit(
+            {
+                "bench": "raster_sample",
+                "ms_per_sample": round(per_sample * 1e3, 3),
+                "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
+                "history": spec.time.history,
+                "channels": len(spec.channels.risk),
+                "grid": [spec.grid.height, spec.grid.width],
+                "actors_per_frame": round(float(n_actors), 1),
+                "map_vertices": map_vertices,
+                "target_ms_per_frame": 2.0,
+            }
         )
 
         contexts = []
@@ -166,15 +165,13 @@ def main() -> None:
                 frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
 
         ours = _median_of(args.repeats, one_frame) / len(contexts)
-        print(
-            json.dumps(
-                {
-                    "bench": "raster_frame",
-                    "ms_per_frame": round(ours * 1e3, 3),
-                    "target_ms": 2.0,
-                    "what": "map layers + every channel of one frame, nothing shared",
-                }
-            )
+        emit(
+            {
+                "bench": "raster_frame",
+                "ms_per_frame": round(ours * 1e3, 3),
+                "target_ms": 2.0,
+                "what": "map layers + every channel of one frame, nothing shared",
+            }
         )
 
         nmap = NuScenesMap(dataroot=str(root), map_name=logs.sample_location(0))
@@ -184,22 +181,20 @@ def main() -> None:
             args.repeats,
             lambda: [_devkit_frame(nmap, f, fr.grid, a, devkit_layers) for _, f, a, _ in contexts],
         ) / len(contexts)
-        print(
-            json.dumps(
-                {
-                    "bench": "devkit_frame",
-                    "ms_per_frame": round(devkit * 1e3, 3),
-                    "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
-                    "speedup": round(devkit / ours, 1),
-                    "target_speedup": 20,
-                }
-            )
+        emit(
+            {
+                "bench": "devkit_frame",
+                "ms_per_frame": round(devkit * 1e3, 3),
+                "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
+                "speedup": round(devkit / ours, 1),
+                "target_speedup": 20,
+            }
         )
 
         with tempfile.TemporaryDirectory() as cache:
             cold = _first_call(logs_dir, args.spec, cache)
             warm = _first_call(logs_dir, args.spec, cache)
-        print(json.dumps({"bench": "jit", "cold_cache": cold, "warm_cache": warm}))
+        emit({"bench": "jit", "cold_cache": cold, "warm_cache": warm})
 
 
 if __name__ == "__main__":

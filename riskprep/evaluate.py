@@ -409,12 +409,17 @@ def _corners(x: float, y: float, yaw: float, length: float, width: float) -> np.
     )[0]
 
 
-def _fill(raster: np.ndarray, corners: np.ndarray, flip_y: bool) -> None:
+def _fill_boxes(raster: np.ndarray, step: np.ndarray, corners: np.ndarray, flip_y: bool) -> None:
+    """Rasterize boxes into ``raster`` (6, 200, 200): box j's (4, 2) ``corners[j]`` at step
+    ``step[j]``, one `cv2.fillPoly` per box (one call for several boxes would leave their overlaps
+    empty under the even-odd rule)."""
     import cv2
 
-    col = np.round((corners[:, 0] - FIRST_BIN + RES / 2) / RES)
-    row = np.round(((-corners[:, 1] if flip_y else corners[:, 1]) - FIRST_BIN + RES / 2) / RES)
-    cv2.fillPoly(raster, [np.stack([col, row], -1).astype(np.int32)], 1)
+    col = np.round((corners[..., 0] - FIRST_BIN + RES / 2) / RES)
+    row = np.round(((-corners[..., 1] if flip_y else corners[..., 1]) - FIRST_BIN + RES / 2) / RES)
+    cells = np.stack([col, row], -1).astype(np.int32)
+    for t, polygon in zip(step.tolist(), cells, strict=True):
+        cv2.fillPoly(raster[t], [polygon], 1)
 
 
 def _raster_hits(raster: np.ndarray, xy: np.ndarray, vad: bool) -> np.ndarray:
@@ -441,14 +446,11 @@ def _vad_obstacles(es: EvalSet, i: int) -> np.ndarray:
         & (np.abs(b[:, 0, 1]) < 30)
         & np.isin(es.names[i], list(VAD_CLASSES))
     )
-    for k in np.flatnonzero(keep):
-        for t in range(1, STEPS + 1):
-            if m[k, t]:
-                _fill(
-                    raster[t - 1],
-                    _corners(b[k, t, 0], b[k, t, 1], b[k, t, 2], b[k, 0, 3], b[k, 0, 4]),
-                    flip_y=True,
-                )
+    # the current box's size, moved to each future pose
+    k, t = np.nonzero(keep[:, None] & m[:, 1:])
+    at = b[k, t + 1]
+    corners = box_corners_xy(at[:, :2], b[k, 0, 3], b[k, 0, 4], at[:, 2])
+    _fill_boxes(raster, t, corners, flip_y=True)
     return raster
 
 
@@ -456,13 +458,11 @@ def _uniad_obstacles(es: EvalSet, i: int) -> np.ndarray:
     raster = np.zeros((STEPS, GRID, GRID), dtype=np.uint8)
     b, m = es.boxes[i], es.box_mask[i]
     vehicles = np.isin(es.names[i], list(UNIAD_CLASSES))
-    for t in range(1, STEPS + 1):
-        if not es.mask[i, t - 1]:
-            # UniAD fills missing future frames with 255: the GT always "collides"
-            raster[t - 1] = 1
-            continue
-        for k in np.flatnonzero(vehicles & m[:, t]):
-            _fill(raster[t - 1], _corners(*b[k, t, :5]), flip_y=False)
+    k, t = np.nonzero(vehicles[:, None] & m[:, 1:] & es.mask[i][None, :])
+    at = b[k, t + 1]
+    _fill_boxes(raster, t, box_corners_xy(at[:, :2], at[:, 3], at[:, 4], at[:, 2]), flip_y=False)
+    # UniAD fills missing future frames with 255: the GT always "collides"
+    raster[~es.mask[i]] = 1
     return raster
 
 

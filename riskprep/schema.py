@@ -94,13 +94,15 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
             (k, t, 3),
             "float32",
             None,
-            "candidate x, y (m), heading (rad); candidate order in riskprep.labels",
+            "codebook prototypes of the (speed bin, command) group, then the slow-factor "
+            "candidates: x, y (m), heading (rad); order in riskprep.labels",
         ),
         "cand_coll": ArraySpec(
             (k, t),
             "uint8",
             None,
-            "1 if the candidate ego footprint overlaps a GT actor box at step t",
+            "1 if the candidate ego footprint overlaps a GT object box (any annotated object, "
+            "static ones included) at step t",
         ),
         "cand_coll_mask": ArraySpec(
             (k, t), "uint8", None, "1 where the collision label is defined (future keyframe exists)"
@@ -121,7 +123,8 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
             (nb, t + 1, len(BOX_FEATURES)),
             "float32",
             None,
-            "boxes of every annotated object at t = 0..T, features BOX_FEATURES",
+            "boxes of every annotated object within actors.box_radius at t = 0..T, "
+            "features BOX_FEATURES",
         ),
         "fut_boxes_mask": ArraySpec(
             (nb, t + 1), "uint8", None, "1 where the object is annotated at that keyframe"
@@ -137,7 +140,7 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
             (t, 2, h, w),
             "float16",
             None,
-            "backward displacement (dx, dy) in metres of cells occupied at t "
+            "backward rigid-instance displacement (dx, dy) in metres of cells occupied at t "
             "by an instance present at t-1",
         ),
         "flow_mask": ArraySpec((t, h, w), "uint8", None, "1 where flow is defined"),
@@ -151,6 +154,7 @@ def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
             (t, cf, h, w),
             "uint8",
             QUANTIZED["risk_fut"],
-            "future DRF channels (channels.risk_future) at t = 1..T",
+            "future DRF channels (channels.risk_future) at t = 1..T, "
+            "RiskExpert's pretraining target",
         ),
     }

@@ -39,7 +39,17 @@ class ResidualBlock(nn.Module):
         )
 
     def forward(self, x: Tensor) -> Tensor:
-        return x + self.mlp(self.norm(self.spatial(x)))
+        return x + self.mlp(self.norm(self.spatial(_depthwise_layout(x)))).contiguous()
+
+
+def _depthwise_layout(x: Tensor) -> Tensor:
+    """The memory layout of a depthwise convolution's input: channels-last in CPU float32, where
+    the backward in the default layout is ~25x the forward (3x faster channels-last: the largest
+    single cost of a tiny model's training step); the default layout under CPU bf16 autocast
+    (channels-last is ~3x slower there) and on other devices."""
+    if x.device.type == "cpu" and not torch.is_autocast_enabled("cpu"):
+        return x.contiguous(memory_format=torch.channels_last)
+    return x
 
 
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:

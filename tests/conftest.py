@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
+import fcntl
+import json
 import os
+import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
+
+# One torch (OpenMP) thread per test process and per subprocess it starts: `make test` runs two
+# pytest workers on two cores, and OpenMP threads that spin-wait for a busy core make a tiny model's
+# forward passes several times slower than one thread does. An explicit setting wins.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_MINI = Path(
@@ -14,6 +25,45 @@ REAL_MINI = Path(
 """Real nuScenes v1.0-mini scenes (its README says what is exact); ``RISKWORLD_REAL_MINI``
 overrides."""
 SPECS = ROOT / "cache_specs"
+
+
+def once_per_run(
+    tmp_path_factory,
+    name: str,
+    make: Callable[[Path], Any],
+    encode: Callable[[Any], Any] = str,
+    decode: Callable[[Any], Any] = Path,
+) -> Any:
+    """``make(folder)`` of a session fixture, run once per test run, in a new folder.
+
+    Under pytest-xdist (`make test` runs two workers) every worker has a session of its own, so
+    session scope alone would build an expensive fixture in each of them. Here the first worker to
+    ask builds it into a folder of the run that all workers share, under a lock, and records
+    ``encode(result)`` as JSON; the others wait for the lock and return ``decode`` of the record.
+    Without xdist it is an ordinary session fixture in the session's own temporary folder."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return make(tmp_path_factory.mktemp(name))
+    # the folder of the run's temporary folders, one per worker (a --basetemp outlives the run:
+    # the names hold the run's id)
+    shared = tmp_path_factory.getbasetemp().parent
+    folder = shared / f"{name}-{os.environ['PYTEST_XDIST_TESTRUNUID']}"
+    record = folder.with_suffix(".json")
+    with open(folder.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not record.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # what a worker that failed here left
+            folder.mkdir()
+            record.write_text(json.dumps(encode(make(folder))))
+    return decode(json.loads(record.read_text()))
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects
+def pytest_collection_modifyitems(items) -> None:
+    """Every test that requests the real mini dataroot, directly or through another fixture, is
+    marked real_data (tests that choose it by parameter mark that parameter themselves)."""
+    for item in items:
+        if "real_mini" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.real_data)
 
 
 @pytest.fixture(scope="session")
@@ -36,9 +86,11 @@ def real_nusc(real_mini):
 def real_logs_dir(real_mini, tmp_path_factory) -> Path:
     from riskprep.sources.nuscenes import NuScenesSource
 
-    out = tmp_path_factory.mktemp("real_logs")
-    NuScenesSource(real_mini, "v1.0-mini").extract(out, progress=False)
-    return out
+    def extract(out: Path) -> Path:
+        NuScenesSource(real_mini, "v1.0-mini").extract(out, progress=False)
+        return out
+
+    return once_per_run(tmp_path_factory, "real_logs", extract)
 
 
 @pytest.fixture(scope="session")
@@ -53,7 +105,10 @@ def toy_logs_dir(tmp_path_factory) -> Path:
     """Hand-built canonical logs (tests/toylogs.py): 5 scenes, 84 samples, no devkit."""
     from toylogs import default_scenes, write_toy_logs
 
-    return write_toy_logs(tmp_path_factory.mktemp("toy_logs"), default_scenes())
+    # once per run: every worker resumes builds from the very files `built` was built from
+    return once_per_run(
+        tmp_path_factory, "toy_logs", lambda out: write_toy_logs(out, default_scenes())
+    )
 
 
 @pytest.fixture(scope="session")
@@ -68,8 +123,13 @@ def synth_dataroot(tmp_path_factory) -> tuple[Path, dict]:
     """The default synthetic town (8 scenes, density 0.5, v1.0-trainval) and its summary."""
     from riskprep.synthetic import SynthConfig, write_dataroot
 
-    root = tmp_path_factory.mktemp("synth")
-    return root, write_dataroot(root, SynthConfig())
+    return once_per_run(
+        tmp_path_factory,
+        "synth",
+        lambda root: (root, write_dataroot(root, SynthConfig())),
+        encode=lambda value: [str(value[0]), value[1]],
+        decode=lambda value: (Path(value[0]), value[1]),
+    )
 
 
 @pytest.fixture(scope="session")
@@ -83,9 +143,11 @@ def synth_nusc(synth_dataroot):
 def synth_logs_dir(synth_dataroot, tmp_path_factory) -> Path:
     from riskprep.sources.nuscenes import NuScenesSource
 
-    out = tmp_path_factory.mktemp("synth_logs")
-    NuScenesSource(synth_dataroot[0], "v1.0-trainval").extract(out, progress=False)
-    return out
+    def extract(out: Path) -> Path:
+        NuScenesSource(synth_dataroot[0], "v1.0-trainval").extract(out, progress=False)
+        return out
+
+    return once_per_run(tmp_path_factory, "synth_logs", extract)
 
 
 @pytest.fixture(scope="session")
@@ -100,19 +162,20 @@ def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     """A risk cache of the toy logs at the mini spec (84 samples: train 60, val 24), built once."""
     from riskprep.build import BuildRequest, build_cache
 
-    out = tmp_path_factory.mktemp("toy_cache")
-    summary = build_cache(
-        BuildRequest(
-            spec_path=SPECS / "mini.toml",
-            dataroot=None,
-            version="toy",
-            out=str(out),
-            logs=toy_logs_dir,
-            workers=1,
-            progress=False,
-        )
-    )
-    return summary.cache
+    def build(out: Path) -> str:
+        return build_cache(
+            BuildRequest(
+                spec_path=SPECS / "mini.toml",
+                dataroot=None,
+                version="toy",
+                out=str(out),
+                logs=toy_logs_dir,
+                workers=1,
+                progress=False,
+            )
+        ).cache
+
+    return once_per_run(tmp_path_factory, "toy_cache", build, encode=str, decode=str)
 
 
 SHARD4 = 'inherit = "{base}"\nname = "tiny4"\n[store]\nshard_size = 4\n'
@@ -144,16 +207,24 @@ def shard_digests(cache_dir: str) -> dict[str, str]:
 @pytest.fixture(scope="session")
 def spec4(tmp_path_factory) -> Path:
     """The mini spec with 4-sample shards: the 84 toy samples make 21 units."""
-    path = tmp_path_factory.mktemp("spec") / "tiny4.toml"
-    path.write_text(SHARD4.format(base=SPECS / "mini.toml"))
-    return path
+
+    def write(folder: Path) -> Path:
+        (folder / "tiny4.toml").write_text(SHARD4.format(base=SPECS / "mini.toml"))
+        return folder / "tiny4.toml"
+
+    # once per run: every worker resumes builds from the very files `built` was built from
+    return once_per_run(tmp_path_factory, "spec", write)
 
 
 @pytest.fixture(scope="session")
 def built(spec4, toy_logs_dir, tmp_path_factory):
     """A clean build of the toy logs at `spec4` (2 workers): the reference bytes of fault tests."""
-    from riskprep.build import build_cache
+    from riskprep.build import BuildSummary, build_cache
 
-    return build_cache(
-        build_request(spec4, toy_logs_dir, tmp_path_factory.mktemp("cache_a"), workers=2)
+    return once_per_run(
+        tmp_path_factory,
+        "cache_a",
+        lambda out: build_cache(build_request(spec4, toy_logs_dir, out, workers=2)),
+        encode=dataclasses.asdict,
+        decode=lambda fields: BuildSummary(**fields),
     )

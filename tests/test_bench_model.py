@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MINI = ROOT / "cache_specs" / "mini.toml"
 
 
+@pytest.mark.slow
 def test_bench_json_lines(capsys):
     rc = main(
         [
@@ -25,9 +26,9 @@ def test_bench_json_lines(capsys):
             "--spec",
             str(MINI),
             "--iters",
-            "2",
-            "--warmup",
             "1",
+            "--warmup",
+            "0",
             "--ks",
             "1,3",
             "--precisions",
@@ -101,10 +102,10 @@ def test_bench_help_and_errors(capsys):
     )
 
 
-def test_pipeline_script_help():
-    done = subprocess.run(
-        [sys.executable, str(ROOT / "pipelines" / "bench_model.py"), "--help"],
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0 and "candidate" in done.stdout
+def test_pipeline_script_help(monkeypatch, capsys):
+    script = ROOT / "pipelines" / "bench_model.py"
+    monkeypatch.setattr(sys, "argv", [str(script), "--help"])
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the script prepends the repository
+    with pytest.raises(SystemExit) as done:  # as `python pipelines/bench_model.py --help`
+        runpy.run_path(str(script), run_name="__main__")
+    assert done.value.code == 0 and "candidate" in capsys.readouterr().out

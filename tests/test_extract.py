@@ -16,8 +16,10 @@ from riskprep.sources.nuscenes import DatarootError, NuScenesSource
 
 DATASETS = pytest.mark.parametrize(
     "data",
-    [("real_logs", "real_nusc"), ("synth_logs", "synth_nusc")],
-    ids=["real_mini", "synthetic"],
+    [
+        pytest.param(("real_logs", "real_nusc"), id="real_mini", marks=pytest.mark.real_data),
+        pytest.param(("synth_logs", "synth_nusc"), id="synthetic"),
+    ],
 )
 
 
@@ -76,29 +78,31 @@ def test_splits_and_scene_order(pair):
             assert logs.sample_index[nxt] == logs.sample_index[row] + 1
 
 
+@pytest.mark.slow
 @DATASETS
 def test_boxes_in_lidar_frame_equal_get_sample_data(pair):
     from pyquaternion import Quaternion
 
     logs, nusc = pair
+    tokens = logs.boxes.column("token").to_pylist()
     worst = 0.0
     for row, token in enumerate(logs.sample_tokens):
         sample = nusc.get("sample", token)
         _, boxes, _ = nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
         frame = sensor_frame(logs.ego_t[row], logs.ego_q[row], logs.lidar_t[row], logs.lidar_q[row])
         sl = slice(logs.box_start[row], logs.box_end[row])
-        ours = dict(
-            zip(logs.boxes.column("token").to_pylist()[sl], range(sl.start, sl.stop), strict=True)
-        )
+        ours = dict(zip(tokens[sl], range(sl.start, sl.stop), strict=True))
         assert set(ours) == {b.token for b in boxes}
-        for box in boxes:
-            i = ours[box.token]
-            center = frame.points(logs.box_xyz[i])
+        if not boxes:
+            continue
+        rows = [ours[box.token] for box in boxes]  # ours in the devkit's order
+        centers = frame.points(logs.box_xyz[rows])
+        for box, i, center in zip(boxes, rows, centers, strict=True):
             rot = frame.rotation @ Quaternion(logs.box_q[i]).rotation_matrix
             worst = max(
                 worst, np.abs(center - box.center).max(), np.abs(rot - box.rotation_matrix).max()
             )
-            np.testing.assert_array_equal(logs.box_wlh[i], box.wlh)
+        np.testing.assert_array_equal(logs.box_wlh[rows], np.stack([box.wlh for box in boxes]))
     assert worst < 1e-6
 
 

@@ -30,6 +30,9 @@ from riskprep.build import build_cache
 from riskprep.errors import CacheError, CheckpointError, LogsError
 from riskprep.store import LOCK, UNITS, first_bad_file
 
+# every test starts processes, builds caches or fills a disk
+pytestmark = pytest.mark.slow
+
 RISKPREP = [sys.executable, "-c", "import sys; from riskprep.cli import main; sys.exit(main())"]
 RISKWORLD = [
     sys.executable,

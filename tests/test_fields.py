@@ -86,6 +86,7 @@ class _Oracle:
                         if layer in POLYGON_LAYERS
                         else shapely.LineString(pts[0])
                     )
+            shapely.prepare(geoms)  # fast point queries, the same answers
             self.cache[(location, layer)] = (geoms, shapely.STRtree(geoms))
         return self.cache[(location, layer)]
 
@@ -99,12 +100,21 @@ class _Oracle:
         geoms, tree = self.geometries(self.logs.sample_location(row), layer)
         out = np.zeros(x.shape, bool)
         view = shapely.box(gx.min() - 5, gy.min() - 5, gx.max() + 5, gy.max() + 5)
+        half = SPEC.map.line_half_width
         for k in tree.query(view):
-            part = shapely.intersection(geoms[k], view)  # exact inside the view; fewer vertices
             if layer in POLYGON_LAYERS:
-                out |= shapely.contains_xy(part, gx, gy)
+                part, pad = geoms[k], 0.0  # prepared: the whole polygon is as fast as its part
             else:
-                out |= shapely.distance(part, shapely.points(gx, gy)) < SPEC.map.line_half_width
+                part, pad = shapely.intersection(geoms[k], view), half  # exact inside the view
+            # only the centres within reach of the part's bounding box can be in it
+            x0, y0, x1, y1 = part.bounds
+            near = (gx >= x0 - pad) & (gx <= x1 + pad) & (gy >= y0 - pad) & (gy <= y1 + pad)
+            if not near.any():
+                continue
+            if layer in POLYGON_LAYERS:
+                out[near] |= shapely.contains_xy(part, gx[near], gy[near])
+            else:
+                out[near] |= shapely.distance(part, shapely.points(gx[near], gy[near])) < half
         return out
 
 
@@ -112,18 +122,32 @@ def _datasets(request):
     return request.getfixturevalue(request.param)
 
 
-@pytest.fixture(params=["real_logs", "synth_logs"])
+@pytest.fixture(params=[pytest.param("real_logs", marks=pytest.mark.real_data), "synth_logs"])
 def logs(request):
     return _datasets(request)
 
 
-def test_map_layers_match_cell_centre_oracle(logs):
+@pytest.fixture(scope="module")
+def map_index():
+    """The MapIndex of a location of some logs, built once per module (a real map takes seconds)."""
+    built = {}
+
+    def get(logs, location: str) -> MapIndex:
+        if (id(logs), location) not in built:  # the logs are kept: their id stays theirs
+            built[id(logs), location] = logs, MapIndex(logs.map_table(location))
+        return built[id(logs), location][1]
+
+    return get
+
+
+# one worker runs both map tests of a dataset: they share its MapIndex
+@pytest.mark.xdist_group("map_layers")
+def test_map_layers_match_cell_centre_oracle(logs, map_index):
     oracle = _Oracle(logs)
-    index = {loc: MapIndex(logs.map_table(loc)) for loc in logs.locations}
     checked = 0
     for row in _sample_rows(logs, 8):
         frame = planning_frame(logs, row)
-        raster = rasterize_map(index[logs.sample_location(row)], frame, GRID, SPEC)
+        raster = rasterize_map(map_index(logs, logs.sample_location(row)), frame, GRID, SPEC)
         for layer in MAP_LAYERS:
             exact = oracle.layer(row, frame, layer)
             ours = raster.layer(layer) > 0
@@ -152,20 +176,20 @@ def devkit_line_patch(monkeypatch):
     monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(mask_for_lines))
 
 
-def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch):
+@pytest.mark.xdist_group("map_layers")
+def test_map_layers_match_devkit_get_map_mask(logs, devkit_line_patch, map_index):
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     dataroot = logs.meta["dataroot"]
-    maps, index = {}, {}
+    maps = {}
     devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
     stats = {m: [] for m in MAP_LAYERS}
     for row in _sample_rows(logs, 8):
         loc = logs.sample_location(row)
         if loc not in maps:
             maps[loc] = NuScenesMap(dataroot=dataroot, map_name=loc)
-            index[loc] = MapIndex(logs.map_table(loc))
         frame = planning_frame(logs, row)
-        ours = rasterize_map(index[loc], frame, GRID, SPEC)
+        ours = rasterize_map(map_index(logs, loc), frame, GRID, SPEC)
         patch, angle = devkit_patch(frame, GRID)
         masks = maps[loc].get_map_mask(
             patch, angle, devkit_layers, canvas_size=(GRID.height, GRID.width)

@@ -163,6 +163,7 @@ def offenders(world, protocol, rows) -> set[str]:
     return bad | (set(scored_tokens(world["es"], protocol)) - set(tokens))
 
 
+@pytest.mark.slow
 @settings(FUZZ, max_examples=150)
 @given(corrupted())
 def test_corrupted_tables_name_an_offending_token_and_valid_ones_score_the_reference(world, case):

@@ -706,6 +706,7 @@ test_fuzz_raster.hostile_batch()
 """
 
 
+@pytest.mark.slow
 def test_no_kernel_writes_out_of_bounds(tmp_path):
     """The hostile batch under numba bounds checking in a subprocess: an out-of-bounds index raises
     IndexError and fails it. Its JIT cache is a folder of its own that only ever holds

@@ -115,6 +115,7 @@ def fuzz_path(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("fuzz") / "fuzz.toml"
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None, derandomize=True)
 @given(key=st.sampled_from(KEYS), value=VALUES)
 def test_one_mutated_key_loads_or_names_file_and_key(fuzz_path, key, value):

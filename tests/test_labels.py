@@ -272,8 +272,8 @@ def _warp(prev, flow, mask, grid):
     return out
 
 
-@pytest.mark.parametrize("which", ["toy", "real"])
-def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
+@pytest.mark.parametrize("which", ["toy", pytest.param("real", marks=pytest.mark.real_data)])
+def test_gt_flow_warps_occupancy_onto_the_next_step(which, request):
     """Rigid toy motion must warp exactly; real boxes change size and jitter in yaw between
     keyframes, so there the bound is lower (bilinear warp thresholded at 0.5, IoU over the
     flow-masked cells)."""
@@ -281,6 +281,7 @@ def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
 
     cases, bound, min_cells = [], (0.95 if which == "toy" else 0.85), (8 if which == "toy" else 20)
     if which == "toy":
+        toy = request.getfixturevalue("toy")
         spec, logs, rows = (
             MINI,
             toy,
@@ -294,7 +295,7 @@ def test_gt_flow_warps_occupancy_onto_the_next_step(which, toy, real_logs):
             ],
         )
     else:
-        spec, logs, rows = SPEC, real_logs, list(range(5, 300, 37))
+        spec, logs, rows = SPEC, request.getfixturevalue("real_logs"), list(range(5, 300, 37))
     grid = RasterGrid.from_spec(spec.grid)
     labeller = Labeller(logs, spec, zero_codebook(spec))
     for row in rows:

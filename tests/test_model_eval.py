@@ -5,6 +5,7 @@ the CLI."""
 from __future__ import annotations
 
 import json
+from functools import partial
 
 import numpy as np
 import pytest
@@ -36,6 +37,25 @@ from riskworld_model.evaluate import (
     temporal_order,
 )
 from riskworld_model.model import RiskWorld
+
+# one worker runs the module: `full` is built once
+pytestmark = pytest.mark.xdist_group("model_eval")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def short_timings():
+    """Fewer timed forward passes in every evaluation of this module (FPS over 4 samples, the
+    K-scaling medians of 2 calls): no test here checks a timing, only the rows that report them."""
+    import riskworld_model.evaluate as evaluate
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate, "measure_fps", partial(evaluate.measure_fps, n=4, warmup=1))
+        mp.setattr(
+            evaluate,
+            "measure_scalability",
+            partial(evaluate.measure_scalability, iters=2, warmup=1),
+        )
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +92,12 @@ def full(toy_cache, ckpt, tmp_path_factory):
     ), out
 
 
+@pytest.fixture(scope="module")
+def plain(toy_cache, ckpt) -> dict:
+    """The report without ablations."""
+    return evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
+
+
 def _untimed(report: dict) -> dict:
     main_row = {k: v for k, v in report["main"].items() if k != "fps"}
     return {
@@ -80,8 +106,9 @@ def _untimed(report: dict) -> dict:
     }
 
 
-def test_evaluation_is_deterministic(toy_cache, ckpt, full):
-    a = evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
+@pytest.mark.slow
+def test_evaluation_is_deterministic(toy_cache, ckpt, plain, full):
+    a = plain
     b = evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
     assert _untimed(a) == _untimed(b)
     assert _untimed(a)["main"] == _untimed(full[0])["main"]
@@ -90,6 +117,7 @@ def test_evaluation_is_deterministic(toy_cache, ckpt, full):
     assert (normal["L2"], normal["CR"]) == (a["main"]["L2"], a["main"]["CR"])
 
 
+@pytest.mark.slow
 def test_oracle_row_equals_the_cand_err_minimum(toy_cache, full):
     cache = RiskCache(toy_cache, ("cand_err", "candidates", "ego_fut", "ego_fut_mask"))
     rows = [cache[int(r)] for r in cache.select(split="val", full_future=True)]
@@ -114,6 +142,7 @@ def test_oracle_row_equals_the_cand_err_minimum(toy_cache, full):
     )
 
 
+@pytest.mark.slow
 def test_csr_selects_the_anchor_and_its_row_scores_the_anchors(toy_cache, ckpt, full):
     model, _ = load_model(ckpt)
     ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split="val")
@@ -286,6 +315,7 @@ def test_repeated_candidates_are_shifted_copies():
     assert torch.equal(out[:, 12:, :, 1:], cands[..., 1:])
 
 
+@pytest.mark.slow
 def test_report_files_and_tables(toy_cache, full):
     report, out = full
     assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(report))
@@ -323,13 +353,14 @@ def test_report_files_and_tables(toy_cache, full):
     assert "| trigger fires |" in md
 
 
-def test_cli_eval(toy_cache, ckpt, capsys):
+@pytest.mark.slow
+def test_cli_eval(toy_cache, ckpt, plain, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["eval", "--help"])
     assert exc.value.code == 0 and "--no-ablations" in capsys.readouterr().out
     assert main(["eval", "--cache", toy_cache, "--ckpt", ckpt, "--no-ablations"]) == 0
     text = capsys.readouterr().out
-    report = evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
+    report = plain  # evaluate_checkpoint(EvalRequest(toy_cache, ckpt, ablations=False))
     lines = text.splitlines()
     row = lines[lines.index("Table I: planning (main row)") + 2].split()
     assert row[:2] == ["full", "normal"]
@@ -356,10 +387,13 @@ def test_cross_scene_donors_are_a_seeded_permutation_across_scenes():
         cross_scene_donors(np.array(["a", "a", "a", "b", "c"]), 0)
 
 
+@pytest.mark.slow
 def test_shuffled_features_come_from_the_donor_positions(toy_cache, ckpt):
     model, _ = load_model(ckpt)
-    # 84 samples in 5 scenes: shuffle-able
-    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split=None)
+    # 44 samples of both splits in 3 scenes of 4, 20 and 20: shuffle-able, the last batch partial
+    scenes = ["scene-still", "scene-train-0", "scene-straight"]
+    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split=None, scenes=scenes)
+    assert len(ds) == 44
     normal = run_inference(model, ds, 8, "cpu")
     own = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=np.arange(len(ds)))
     # each batch got its own rows
@@ -372,6 +406,7 @@ def test_shuffled_features_come_from_the_donor_positions(toy_cache, ckpt):
     np.testing.assert_array_equal(shuffled.candidates, normal.candidates)
 
 
+@pytest.mark.slow
 def test_written_predictions_rescore_to_the_report_rows(toy_cache, full, capsys):
     from riskprep.cli import main as riskprep_main
 

@@ -115,6 +115,7 @@ def test_rebuild_is_byte_identical_and_resume_skips_everything(
     )
 
 
+@pytest.mark.slow
 def test_dask_backend_writes_the_same_bytes(built, spec4, toy_logs_dir, tmp_path):
     summary = build_cache(_request(spec4, toy_logs_dir, tmp_path, workers=2, backend="dask"))
     assert summary.built == 21 and _digests(summary.cache) == _digests(built.cache)
@@ -137,6 +138,7 @@ build_cache(BuildRequest(spec_path=Path(sys.argv[1]), dataroot=None, version="to
 """
 
 
+@pytest.mark.slow
 def test_sigkill_mid_build_then_resume_matches_a_clean_build(built, spec4, toy_logs_dir, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(

@@ -23,11 +23,13 @@ from riskprep.synthetic.scenario import (
     simulate_scene,
 )
 from riskprep.synthetic.tables import split_scene_names
-from riskprep.synthetic.town import build_town
 from riskprep.synthetic.traffic import MAX_DECEL
 
 VERSION = "v1.0-trainval"
 DEFAULT = SynthConfig()
+
+# one worker runs the module: `again` is built once
+pytestmark = pytest.mark.xdist_group("synthetic")
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +40,33 @@ def synth(synth_dataroot) -> tuple[Path, dict]:
 @pytest.fixture(scope="module")
 def nusc(synth_nusc):
     return synth_nusc
+
+
+@pytest.fixture(scope="module")
+def again(tmp_path_factory) -> dict:
+    """The default town written a second time, and what its generation computed on the way: the
+    tables (with the true velocities) and, per scene, the plan and the simulated tracks. A
+    simulation costs seconds; these are the very calls a test would otherwise repeat."""
+    import riskprep.synthetic.dataroot as dataroot
+
+    seen = {"root": tmp_path_factory.mktemp("again"), "tables": [], "plans": [], "tracks": []}
+
+    def recording_generate(*args, **kwargs):
+        out = generate(*args, **kwargs)
+        seen["tables"].append(out[0])
+        return out
+
+    def recording_simulate(town, config, i, plan):
+        seen["plans"].append((config, i, plan))
+        seen["tracks"].append(simulate_scene(town, config, i, plan))
+        return seen["tracks"][-1]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dataroot, "generate", recording_generate)
+        mp.setattr(dataroot, "simulate_scene", recording_simulate)
+        write_dataroot(seen["root"], DEFAULT)
+    assert len(seen["tables"]) == 1 and len(seen["tracks"]) == DEFAULT.scenes
+    return seen
 
 
 @pytest.fixture(scope="module")
@@ -218,9 +247,9 @@ def test_annotation_fields_are_plausible(nusc):
             assert attrs == {"pedestrian"}
 
 
-def test_box_velocity_nan_and_matches_simulation(nusc):
-    tables, _, _ = generate(DEFAULT)
-    truth = tables.velocity
+@pytest.mark.slow
+def test_box_velocity_nan_and_matches_simulation(nusc, again):
+    truth = again["tables"][0].velocity  # of generate(DEFAULT)
     errors, nan_single, gaps = [], 0, 0
     for a in nusc.sample_annotation:
         v = nusc.box_velocity(a["token"])
@@ -423,14 +452,15 @@ def test_each_split_spreads_over_the_plans(nusc):
     assert val_plans == ["left on green", "jaywalker ahead"]
 
 
-def test_no_vehicle_brakes_beyond_the_emergency_limit():
+@pytest.mark.slow
+def test_no_vehicle_brakes_beyond_the_emergency_limit(again):
     # The no-collision clamp of the car-following model must never have to bite: merges wait at
     # the line, lane changes need room, jaywalkers do not step out in front of a car that cannot
     # stop.
-    town = build_town(DEFAULT)
     plans = scene_plans([split for _, split in split_scene_names(DEFAULT)], DEFAULT.seed)
-    for i, plan in enumerate(plans):
-        tracks = simulate_scene(town, DEFAULT, i, plan)
+    # the default town's simulation, scene by scene: simulate_scene(town, DEFAULT, i, plans[i])
+    assert again["plans"] == [(DEFAULT, i, plan) for i, plan in enumerate(plans)]
+    for i, tracks in enumerate(again["tracks"]):
         vehicles = np.array([k == "vehicle" for k in tracks.kinds])
         decel = -np.diff(tracks.speed[:, vehicles], axis=0) / SIM_DT
         assert np.nanmax(decel) <= MAX_DECEL + 1e-9, f"scene {i}: {np.nanmax(decel):.1f} m/s^2"
@@ -447,17 +477,18 @@ def test_risk_summary(synth):
     )
 
 
-def test_density_one_is_nuscenes_like(tmp_path):
-    summary = write_dataroot(tmp_path, SynthConfig(density=1.0, seed=1))
+@pytest.mark.slow
+def test_density_one_is_nuscenes_like():
+    _, _, summary = generate(SynthConfig(density=1.0, seed=1))  # write_dataroot's summary
     assert 30.0 <= summary["mean_actors_within_50m"] <= 50.0
     assert summary["cut_ins"] > 0
 
 
-def test_deterministic(synth, tmp_path):
+@pytest.mark.slow
+def test_deterministic(synth, again, tmp_path):
     root, _ = synth
-    write_dataroot(tmp_path / "again", DEFAULT)
     write_dataroot(tmp_path / "other", SynthConfig(seed=1))
-    a, b, c = _tree([root]), _tree([tmp_path / "again"]), _tree([tmp_path / "other"])
+    a, b, c = _tree([root]), _tree([again["root"]]), _tree([tmp_path / "other"])
     assert a == b
     assert a.keys() == c.keys()
     assert a[f"{VERSION}/sample_annotation.json"] != c[f"{VERSION}/sample_annotation.json"]

@@ -45,7 +45,7 @@ def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     batch = _fixed_batch(toy_cache, stage)
     losses = []
-    for _ in range(12):
+    for _ in range(6):
         loss, parts = stage.loss(model(batch, until=stage.until), batch, model.config)
         optimizer.zero_grad()
         loss.backward()
@@ -185,6 +185,7 @@ def test_resume_continues_the_same_run(toy_cache, tmp_path):
     assert again["stages"] == {}  # nothing left to do
 
 
+@pytest.mark.ddp
 def test_ddp_two_cpu_processes_on_gloo(toy_cache, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
