@@ -288,6 +288,7 @@ import json, sys
 import fsspec
 from riskprep.store import write_json_atomic
 fs = fsspec.filesystem("file")
+print("ready", flush=True)
 i = 0
 while True:
     i += 1
@@ -299,13 +300,20 @@ def test_sigkill_during_an_atomic_manifest_write_leaves_the_old_file_or_the_new_
     path = tmp_path / "manifest.json"
     path.write_text(json.dumps({"i": 0, "pad": ""}))
     seen = set()
-    for delay in (0.3, 0.45, 0.6, 0.75, 0.9, 1.2):
+    for delay in (0.05, 0.1, 0.2, 0.3, 0.45, 0.6):
         proc = subprocess.Popen(
-            [sys.executable, "-c", WRITER, str(path)], env={**os.environ, "PYTHONPATH": str(ROOT)}
+            [sys.executable, "-c", WRITER, str(path)],
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            stdout=subprocess.PIPE,
+            text=True,
         )
+        # the delays count from when the writer starts writing, not from its start-up (imports
+        # take seconds on a loaded machine)
+        assert proc.stdout.readline() == "ready\n"
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+        proc.stdout.close()
         data = json.loads(path.read_text())  # never torn: always one complete version
         assert data["pad"] in ("", "x" * 4_000_000)
         seen.add(data["i"])
