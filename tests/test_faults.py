@@ -54,6 +54,13 @@ def _cli(
     )
 
 
+def _build(spec: Path, logs: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """``riskprep build`` of ``spec`` from canonical ``logs`` into ``out`` in a fresh process."""
+    return _cli(
+        RISKPREP, "build", "--spec", str(spec), "--logs", str(logs), "--out", str(out), *extra
+    )
+
+
 def _one_error_line(proc: subprocess.CompletedProcess, *needles: str) -> str:
     """The single stderr line of a failed command; it must hold every needle."""
     assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
@@ -132,19 +139,7 @@ def test_disk_full_names_the_shard_records_nothing_partial_and_a_rerun_resumes(
             victim = disk / name / "arrays.zarr" / "occ" / "c" / "5" / "0" / "0" / "0"
             victim.parent.mkdir(parents=True)
             victim.symlink_to("/dev/full")
-        proc = _cli(
-            RISKPREP,
-            "build",
-            "--spec",
-            str(spec4),
-            "--logs",
-            str(toy_logs_dir),
-            "--out",
-            str(disk),
-            "--workers",
-            "1",
-            "--no-progress",
-        )
+        proc = _build(spec4, toy_logs_dir, disk, "--workers", "1", "--no-progress")
         line = _one_error_line(proc, "No space left on device", f"{disk / name}: shard ")
         failed = int(line.split(": shard ")[1].split()[0])
         done = _recorded_units_verify(disk / name)
@@ -176,17 +171,7 @@ def test_read_only_or_unusable_output_root_is_one_line(spec4, toy_logs_dir, tmp_
             ro.rmdir()
             ro.write_text("not a folder")
             reason = "Not a directory"
-        proc = _cli(
-            RISKPREP,
-            "build",
-            "--spec",
-            str(spec4),
-            "--logs",
-            str(toy_logs_dir),
-            "--out",
-            str(ro / "out"),
-            "--no-progress",
-        )
+        proc = _build(spec4, toy_logs_dir, ro / "out", "--no-progress")
         _one_error_line(proc, f"output root {ro / 'out'}", reason)
         with pytest.raises(
             LogsError, match=f"{ro / 'logs'}: could not write the canonical logs .*{reason}"
@@ -195,17 +180,7 @@ def test_read_only_or_unusable_output_root_is_one_line(spec4, toy_logs_dir, tmp_
             write_toy_logs(ro / "logs", default_scenes())
     a_file = tmp_path / "a_file"
     a_file.write_text("not a folder")
-    proc = _cli(
-        RISKPREP,
-        "build",
-        "--spec",
-        str(spec4),
-        "--logs",
-        str(toy_logs_dir),
-        "--out",
-        str(a_file / "out"),
-        "--no-progress",
-    )
+    proc = _build(spec4, toy_logs_dir, a_file / "out", "--no-progress")
     _one_error_line(proc, f"output root {a_file / 'out'}", "Not a directory")
     proc = _cli(RISKPREP, "inspect", str(tmp_path / "no_such_cache"))
     _one_error_line(proc, str(tmp_path / "no_such_cache"), "no manifest.json")
