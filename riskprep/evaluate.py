@@ -59,6 +59,7 @@ import pyarrow.parquet as pq
 
 from riskprep.errors import InputError, PredictionError
 from riskprep.geometry import box_corners_xy
+from riskprep.parquet import read_table
 from riskprep.sources.base import CATEGORIES
 from riskprep.store import RiskCache
 from riskprep.trajectory import central_headings
@@ -170,7 +171,7 @@ def _read_table(path: str | Path) -> pa.Table:
     if path.stat().st_size == 0:
         raise PredictionError(f"{path}: empty file (0 bytes), not a parquet file")
     try:
-        table = pq.read_table(path)
+        table = read_table(path)
         table.validate(full=True)  # e.g. invalid UTF-8 in a string column
     except (pa.ArrowException, OSError) as exc:
         raise PredictionError(f"{path}: not a readable parquet file ({exc})") from None

@@ -45,10 +45,10 @@ from typing import Any
 import fsspec
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from numcodecs import Zstd
 
 from riskprep.errors import CacheError
+from riskprep.parquet import read_table
 from riskprep.schema import ArraySpec, sample_arrays
 from riskprep.spec import CacheSpec, canonical_json, spec_from_dict, spec_hash
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION, cache_key
@@ -550,7 +550,7 @@ class RiskCache:
             raise CacheError(
                 f"{index_path}: corrupted or truncated (sha256 differs from the manifest)"
             )
-        self.index = pq.read_table(pa.BufferReader(raw))
+        self.index = read_table(pa.BufferReader(raw))
         self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
 
     @property

@@ -18,12 +18,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from riskprep import RiskCache
 from riskprep.build import build_cache
 from riskprep.errors import CacheError, LogsError
+from riskprep.parquet import read_table
 from riskprep.sources import open_logs
 from riskprep.store import MANIFEST_DIGEST, manifest_digest
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, cache_key
@@ -56,7 +56,7 @@ def logs_digests(logs_dir: Path) -> dict[str, str]:
     paths = sorted(logs_dir.glob("*.parquet")) + sorted((logs_dir / "maps").glob("*.parquet"))
     return {
         str(p.relative_to(logs_dir)): _sha(
-            json.dumps(pq.read_table(p).to_pydict(), sort_keys=True).encode()
+            json.dumps(read_table(p).to_pydict(), sort_keys=True).encode()
         )
         for p in paths
     }

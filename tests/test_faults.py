@@ -468,3 +468,42 @@ def test_checkpoints_of_another_model_are_named(tiny_ckpt, toy_cache, tmp_path):
     save_checkpoint(no_config, {"model": ckpt["model"]})
     with pytest.raises(CheckpointError, match="no_config.pt: not a RiskWorld checkpoint"):
         load_model(no_config)
+
+
+ARROW_THREADS = """
+import os, sys
+import numpy as np, torch  # torch loaded is the condition under which Arrow's pool aborts at exit
+from riskprep import RiskCache
+from riskprep.evaluate import read_predictions, write_predictions
+from riskprep.sources import open_logs
+
+def threads():
+    return len(os.listdir("/proc/self/task"))
+
+before = threads()
+cache = RiskCache(sys.argv[1])
+logs = open_logs(sys.argv[2])
+maps = [logs.map_table(loc).num_rows for loc in logs.locations]
+path = write_predictions(sys.argv[3], {t: np.zeros((6, 2)) for t in cache.columns["token"][:3]})
+read = read_predictions(path)
+print(before, threads(), cache.index.num_rows, logs.samples.num_rows, sum(maps), len(read))
+"""
+
+
+def test_reading_parquet_starts_no_arrow_thread_pool(toy_cache, toy_logs_dir, tmp_path):
+    """The cache index, the canonical logs and map tables, and a predictions file are read without
+    Arrow's thread pool, whose teardown at exit aborts a process that has torch loaded
+    (`riskprep.parquet`); ``pyarrow.parquet.read_table`` in their place starts a pool thread."""
+    proc = subprocess.run(
+        [sys.executable, "-c", ARROW_THREADS, toy_cache, str(toy_logs_dir), str(tmp_path / "p.pq")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    before, after, n_index, n_samples, n_map_rows, n_read = map(int, proc.stdout.split())
+    assert n_index == len(RiskCache(toy_cache).index) and n_samples > 0 and n_map_rows > 0
+    assert n_read == 3
+    assert after == before

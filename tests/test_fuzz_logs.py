@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from riskprep.parquet import read_table
 from riskprep.sources import LogsError, open_logs
 from riskprep.sources.base import GROUPS, TABLES
 
@@ -23,7 +24,7 @@ Tables = dict[str, pa.Table]
 
 @pytest.fixture(scope="module")
 def toy_tables(toy_logs_dir) -> Tables:
-    return {name: pq.read_table(toy_logs_dir / f"{name}.parquet") for name in TABLES}
+    return {name: read_table(toy_logs_dir / f"{name}.parquet") for name in TABLES}
 
 
 def _write(tables: Tables, logs_dir: Path, out: Path) -> Path:

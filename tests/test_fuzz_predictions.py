@@ -23,6 +23,7 @@ from riskprep.evaluate import (
     score,
     write_predictions,
 )
+from riskprep.parquet import read_table
 from riskprep.store import RiskCache
 
 PROTOCOLS = ("vad", "sparsedrive", "uniad")
@@ -180,7 +181,7 @@ def test_corrupted_tables_name_an_offending_token_and_valid_ones_score_the_refer
         extra=enc["extra"],
     )
     if enc["dictionary"]:
-        table = pq.read_table(path)
+        table = read_table(path)
         table = table.set_column(
             0, "sample_token", table.column("sample_token").dictionary_encode()
         )

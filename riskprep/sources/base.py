@@ -31,6 +31,7 @@ import pyarrow.parquet as pq
 
 from riskprep.errors import LogsError, UnknownSampleError
 from riskprep.geometry import quat_to_matrix
+from riskprep.parquet import read_table
 from riskprep.versions import EXTRACTOR_VERSION, LOGS_SCHEMA_VERSION
 
 GROUPS = ("vehicle", "pedestrian", "cyclist", "static")
@@ -364,7 +365,7 @@ class CanonicalLogs:
             if not path.exists():
                 raise LogsError(f"{path}: missing canonical table")
             try:
-                table = pq.read_table(path)
+                table = read_table(path)
             except pa.ArrowException as exc:
                 # truncated, not parquet, or unreadable (a null fixed-size list)
                 raise LogsError(
@@ -504,7 +505,7 @@ class CanonicalLogs:
             path = self.root / "maps" / f"{location}.parquet"
             if not path.exists():
                 raise LogsError(f"{path}: no map geometry for location '{location}'")
-            self._maps[location] = pq.read_table(path)
+            self._maps[location] = read_table(path)
         return self._maps[location]
 
     def row_of(self, sample_token: str) -> int:
