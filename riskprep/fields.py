@@ -74,6 +74,24 @@ def _clean_velocity(v: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(v), v, 0.0)
 
 
+def footprints(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
+    """(H, W) float64 mask of the union of the boxes of ``actors`` (`fill_boxes` with value 1)."""
+    mask = np.zeros((grid.height, grid.width))
+    fill_boxes(
+        mask,
+        actors.xy[:, 0],
+        actors.xy[:, 1],
+        actors.length,
+        actors.width,
+        actors.yaw,
+        np.ones(len(actors.rows)),
+        grid.x_min,
+        grid.y_max,
+        grid.res,
+    )
+    return mask
+
+
 def static_map_raw(maps: MapRaster, spec: CacheSpec) -> np.ndarray:
     """Raw static-map risk of the map alone (H, W) float64: non-drivable penalty + proximity
     potentials."""
@@ -96,20 +114,7 @@ def static_raw(
     static = actors.select(actors.group == STATIC)
     if not len(static.rows) or spec.static.static_object <= 0:
         return static_map
-    mask = np.zeros((grid.height, grid.width))
-    fill_boxes(
-        mask,
-        static.xy[:, 0],
-        static.xy[:, 1],
-        static.length,
-        static.width,
-        static.yaw,
-        np.ones(len(static.rows)),
-        grid.x_min,
-        grid.y_max,
-        grid.res,
-    )
-    return static_map + spec.static.static_object * mask
+    return static_map + spec.static.static_object * footprints(static, grid)
 
 
 def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
@@ -118,20 +123,7 @@ def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
     for g in DYNAMIC:
         a = actors.select(actors.group == g)
         if len(a.rows):
-            mask = np.zeros_like(out)
-            fill_boxes(
-                mask,
-                a.xy[:, 0],
-                a.xy[:, 1],
-                a.length,
-                a.width,
-                a.yaw,
-                np.ones(len(a.rows)),
-                grid.x_min,
-                grid.y_max,
-                grid.res,
-            )
-            out += mask
+            out += footprints(a, grid)
     return out
 
 

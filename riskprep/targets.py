@@ -21,8 +21,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from riskprep.fields import DYNAMIC, EgoPose, SampleContext, frame_channels, in_groups
-from riskprep.raster.boxes import fill_boxes
+from riskprep.fields import (
+    DYNAMIC,
+    EgoPose,
+    SampleContext,
+    footprints,
+    frame_channels,
+    in_groups,
+)
 from riskprep.raster.flow import transport_targets
 from riskprep.raster.grid import RasterGrid
 from riskprep.sources.base import CanonicalLogs
@@ -66,20 +72,7 @@ def world_targets(
         everything = ctx.actors(logs, int(r))
         dyn = everything.select(in_groups(everything.group, DYNAMIC))
         states.append(dyn)
-        mask = np.zeros((h, w))
-        fill_boxes(
-            mask,
-            dyn.xy[:, 0],
-            dyn.xy[:, 1],
-            dyn.length,
-            dyn.width,
-            dyn.yaw,
-            np.ones(len(dyn.rows)),
-            grid.x_min,
-            grid.y_max,
-            grid.res,
-        )
-        occ[t] = mask > 0
+        occ[t] = footprints(dyn, grid) > 0
         if t >= 1:
             pose = EgoPose(ego.xy[t - 1], float(ego.yaw[t - 1]), _ego_velocity(ego, t - 1, spec))
             risk_fut[t - 1] = frame_channels(

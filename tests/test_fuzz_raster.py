@@ -83,6 +83,11 @@ def rows(draw, valid: list, spoiled: dict, max_rows: int = 10) -> np.ndarray:
     return np.array(out, dtype=np.float64).reshape(-1, len(valid))
 
 
+def spoilers(n: int, sizes: tuple[int, ...] = ()) -> dict:
+    """`rows` spoilers of columns 0..n-1: a bad size in ``sizes``, a non-finite value elsewhere."""
+    return {k: BAD_SIZE if k in sizes else NONFINITE for k in range(n)}
+
+
 def columns(a: np.ndarray) -> list[np.ndarray]:
     """Contiguous columns of a 2-D array (the kernels' 1-D arguments)."""
     return [np.ascontiguousarray(c) for c in a.T]
@@ -97,7 +102,7 @@ def finite_rows(a: np.ndarray, *positive: int) -> np.ndarray:
 
 BOXES = rows(
     [coords(1e12), coords(1e12), SIZE, SIZE, YAW, st.floats(-1, 1)],  # cx cy length width yaw value
-    {0: NONFINITE, 1: NONFINITE, 2: BAD_SIZE, 3: BAD_SIZE, 4: NONFINITE, 5: NONFINITE},
+    spoilers(6, sizes=(2, 3)),
 )
 
 
@@ -290,7 +295,7 @@ def test_polyline_distance_skips_non_finite_segments(polylines, closed, radius):
 
 TUBES = rows(
     [coords(1e6), coords(1e6), coords(1e6), coords(1e6), st.floats(-1, 2)],  # ax ay bx by peak
-    {k: NONFINITE for k in range(5)},
+    spoilers(5),
 )
 
 
@@ -317,16 +322,7 @@ def test_accumulate_tubes_skips_invalid_and_matches_numpy(tubes):
 EXTENT = st.one_of(st.floats(1e-3, 50), st.sampled_from([1e-200, 1e200]))
 MOTION_ROWS = rows(
     [coords(1e6), coords(1e6), YAW, EXTENT, EXTENT, UNIT, st.floats(-0.9, 0.9), UNIT],
-    {
-        0: NONFINITE,
-        1: NONFINITE,
-        2: NONFINITE,
-        3: BAD_SIZE,
-        4: BAD_SIZE,
-        5: NONFINITE,
-        6: NONFINITE,
-        7: NONFINITE,
-    },
+    spoilers(8, sizes=(3, 4)),
 )
 DRIVABLE = (np.abs(_centers()[0]) < 12).astype(np.uint8)
 
@@ -357,16 +353,7 @@ def test_accumulate_motion_skips_invalid_actors(actors):
 FLOW_BOXES = rows(
     # box, other x y yaw
     [coords(1e3), coords(1e3), YAW, SIZE, SIZE, coords(1e3), coords(1e3), YAW],
-    {
-        0: NONFINITE,
-        1: NONFINITE,
-        2: NONFINITE,
-        3: BAD_SIZE,
-        4: BAD_SIZE,
-        5: NONFINITE,
-        6: NONFINITE,
-        7: NONFINITE,
-    },
+    spoilers(8, sizes=(3, 4)),
 )
 
 
@@ -422,10 +409,10 @@ def rectangles(x, y, yaw, length, width) -> np.ndarray:
 
 @FUZZ
 @given(
-    waypoints=rows([coords(40), coords(40), YAW], {k: NONFINITE for k in range(3)}, 12),
+    waypoints=rows([coords(40), coords(40), YAW], spoilers(3), 12),
     boxes=rows(
         [coords(40), coords(40), YAW, SIZE, SIZE, st.sampled_from([0.0, 1.0])],
-        {0: NONFINITE, 1: NONFINITE, 2: NONFINITE, 3: BAD_SIZE, 4: BAD_SIZE},
+        spoilers(5, sizes=(3, 4)),
         12,
     ),
 )
@@ -462,14 +449,7 @@ def test_footprint_collisions_match_shapely(waypoints, boxes):
 # the reference's math.sqrt refuses w < 0
 PAIR_ROWS = rows(
     [coords(40), coords(40), st.floats(-8, 8), st.floats(-8, 8), st.floats(0, 2), st.floats(0, 1)],
-    {
-        0: NONFINITE,
-        1: NONFINITE,
-        2: NONFINITE,
-        3: NONFINITE,
-        4: NONFINITE,
-        5: st.sampled_from([math.nan, math.inf]),
-    },
+    spoilers(5) | {5: st.sampled_from([math.nan, math.inf])},
     12,
 )
 
