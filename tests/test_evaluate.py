@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -234,24 +235,13 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     es = load_eval_set(RiskCache(cache), split="train")
     write_predictions(tmp_path / "gt.parquet", dict(zip(es.tokens, es.gt, strict=True)))
     capsys.readouterr()
-    assert (
-        main(
-            [
-                "eval-plan",
-                "--cache",
-                str(cache),
-                "--pred",
-                str(tmp_path / "gt.parquet"),
-                "--protocol",
-                "vad",
-                "--split",
-                "train",
-                "--json",
-            ]
-        )
-        == 0
-    )
-    result = json.loads(capsys.readouterr().out)
+
+    def eval_plan_json(pred: Path) -> dict:
+        argv = ["eval-plan", "--cache", str(cache), "--pred", str(pred), "--protocol", "vad"]
+        assert main([*argv, "--split", "train", "--json"]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    result = eval_plan_json(tmp_path / "gt.parquet")
     assert set(result) == {"protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR"}
     assert result["protocol"] == "vad" and result["n_samples"] == result["n_protocol"] == 275
     # samples without a complete future: VAD does not score them
@@ -263,24 +253,7 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     write_predictions(
         tmp_path / "right.parquet", dict(zip(es.tokens, es.gt + [1.0, 0.0], strict=True))
     )
-    assert (
-        main(
-            [
-                "eval-plan",
-                "--cache",
-                str(cache),
-                "--pred",
-                str(tmp_path / "right.parquet"),
-                "--protocol",
-                "vad",
-                "--split",
-                "train",
-                "--json",
-            ]
-        )
-        == 0
-    )
-    right = json.loads(capsys.readouterr().out)
+    right = eval_plan_json(tmp_path / "right.parquet")
     assert right["L2"] == pytest.approx({"1s": 1.0, "2s": 1.0, "3s": 1.0, "avg": 1.0})
     full = es.mask.all(axis=1)
     short = {t: g for t, g in zip(es.tokens, es.gt, strict=True) if t != es.tokens[full][-1]}
