@@ -262,7 +262,7 @@ def _run_codebook(args: argparse.Namespace) -> int:
 
 
 def _add_eval_plan(p: argparse.ArgumentParser) -> None:
-    from riskprep.evaluate import PROTOCOLS
+    from riskprep.metrics import PROTOCOLS
 
     p.add_argument("--cache", required=True, help="risk cache folder holding the GT")
     p.add_argument(
@@ -291,7 +291,7 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
 
 
 def _run_eval_plan(args: argparse.Namespace) -> int:
-    from riskprep.evaluate import evaluate_predictions, format_result
+    from riskprep.metrics import evaluate_predictions, format_result
 
     result = evaluate_predictions(
         args.cache,

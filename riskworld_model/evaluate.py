@@ -1,7 +1,7 @@
 """Open-loop evaluation of a RiskWorld checkpoint on a cache split (paper sec. IV).
 
 ``evaluate_checkpoint(EvalRequest(cache, ckpt))`` runs the network over the split in cache order
-(no shuffling) and scores the selected candidates with `riskprep.evaluate.score`, then builds:
+(no shuffling) and scores the selected candidates with `riskprep.metrics.score`, then builds:
 
 * ``main``: the Table I row (L2 in m and CR in % at 1 / 2 / 3 s and their mean under the chosen
   protocol, parameters, FPS of the batch-1 forward, the device named);
@@ -31,7 +31,7 @@ both orders, `BOOTSTRAP_DRAWS` draws, 2.5 / 97.5 percentiles) and computes the w
 `RankedCells` (equal to sklearn's with sample weights, but sorted once).
 
 With ``write_preds`` every scored selection is also written as a predictions parquet
-(`riskprep.evaluate.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
+(`riskprep.metrics.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
 ``no_transport.parquet``, ``full_zero.parquet``, ``full_shuffle.parquet``) and by reference
 (``bcs.parquet``, ``oracle.parquet``), so that ``riskprep eval-plan`` or any other implementation
 of a metric can rescore each row.
@@ -55,7 +55,7 @@ from sklearn.metrics import average_precision_score
 from torch import Tensor
 
 from riskprep.errors import CheckpointError, InputError
-from riskprep.evaluate import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
+from riskprep.metrics import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
 from riskprep.store import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.bench import _timed, device_name, time_candidate_counts
@@ -101,7 +101,7 @@ class EvalRequest:
         split: split to evaluate.
         variant: inference variant of the main row (`VARIANTS`).
         risk_features: RiskExpert features of the main row (`RISK_FEATURES`).
-        protocol: planning-metric protocol (`riskprep.evaluate.PROTOCOLS`).
+        protocol: planning-metric protocol (`riskprep.metrics.PROTOCOLS`).
         ablations: also Tables II and III and the PRI diagnostics.
         experiments: with ``ablations``, also the temporal-order experiment and the candidate-count
             scalability.
@@ -600,7 +600,7 @@ class _Passes:
 def write_prediction_files(
     selections: dict[str, np.ndarray], tokens: np.ndarray, out: Path
 ) -> list[Path]:
-    """One predictions parquet per selection, ``out/<name>.parquet`` (`riskprep.evaluate`
+    """One predictions parquet per selection, ``out/<name>.parquet`` (`riskprep.metrics`
     format)."""
     out.mkdir(parents=True, exist_ok=True)
     return [
@@ -950,7 +950,7 @@ def _identity_lines(report: dict[str, Any]) -> list[str]:
 
 
 def format_report(report: dict[str, Any]) -> str:
-    """Human-readable text tables of a report (like `riskprep.evaluate.format_result`)."""
+    """Human-readable text tables of a report (like `riskprep.metrics.format_result`)."""
     blocks = ["\n".join(_identity_lines(report))]
     for title, header, rows, note in _tables(report):
         widths = [max(len(x) for x in col) for col in zip(header, *rows, strict=True)]

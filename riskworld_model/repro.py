@@ -4,7 +4,7 @@ One profile (`PROFILES`) fixes a synthetic town, a cache spec, a model size, a t
 and the training seeds. `run_repro` writes the town, builds its cache, then per seed trains every
 stage (`riskworld_model.train`) and evaluates the val split with the ablations
 (`riskworld_model.evaluate`), writing every row's predictions under ``OUT/seed-<s>/preds``. The
-rows are then rescored from those files (`riskprep.evaluate.sample_scores`), per seed and pooled
+rows are then rescored from those files (`riskprep.metrics.sample_scores`), per seed and pooled
 over the seeds, with paired bootstrap 95 % CIs over samples of Full minus CSR and Full minus
 No-Transport collision rates, and the paper's orderings are checked (`CHECKS`).
 
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from riskprep.evaluate import HORIZONS, load_eval_set, read_predictions, sample_scores
+from riskprep.metrics import HORIZONS, load_eval_set, read_predictions, sample_scores
 from riskprep.store import RiskCache
 
 ROWS = ("bcs", "csr", "no_transport", "full")

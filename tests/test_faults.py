@@ -474,7 +474,7 @@ ARROW_THREADS = """
 import os, sys
 import numpy as np, torch  # torch loaded is the condition under which Arrow's pool aborts at exit
 from riskprep import RiskCache
-from riskprep.evaluate import read_predictions, write_predictions
+from riskprep.metrics import read_predictions, write_predictions
 from riskprep.sources import open_logs
 
 def threads():

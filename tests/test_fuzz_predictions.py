@@ -16,7 +16,7 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from riskprep.errors import PredictionError
-from riskprep.evaluate import (
+from riskprep.metrics import (
     evaluate_predictions,
     load_eval_set,
     sample_scores,

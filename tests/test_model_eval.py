@@ -12,7 +12,7 @@ import pytest
 import torch
 from sklearn.metrics import average_precision_score
 
-from riskprep.evaluate import load_eval_set, score
+from riskprep.metrics import load_eval_set, score
 from riskprep.store import RiskCache
 from riskworld_model.checkpoint import config_to_dict, load_model, save_checkpoint
 from riskworld_model.cli import main

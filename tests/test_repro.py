@@ -8,7 +8,7 @@ import copy
 import numpy as np
 import pytest
 
-from riskprep.evaluate import load_eval_set, write_predictions
+from riskprep.metrics import load_eval_set, write_predictions
 from riskprep.store import RiskCache
 from riskworld_model.repro import (
     CHECKS,

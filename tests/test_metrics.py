@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from riskprep.evaluate import (
+from riskprep.metrics import (
     EvalSet,
     PredictionError,
     evaluate_predictions,
@@ -206,7 +206,7 @@ def test_predictions_file_round_trip_and_errors(tmp_path):
 
 def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     from riskprep.cli import main
-    from riskprep.evaluate import load_eval_set
+    from riskprep.metrics import load_eval_set
     from riskprep.store import RiskCache
 
     out = tmp_path / "out"
