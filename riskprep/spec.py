@@ -34,12 +34,12 @@ import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from riskprep.errors import SpecError
 from riskprep.versions import SCHEMA_VERSION, cache_key
 
-RISK_CHANNELS = (
+RiskChannel = Literal[
     "static_map",
     "occupancy",
     "motion_vehicle",
@@ -47,11 +47,14 @@ RISK_CHANNELS = (
     "interaction",
     "ttc",
     "aggregate",
-)
+]
+"""A DRF channel name (a spec loads only these: `_convert` checks every `Literal`)."""
+
+RISK_CHANNELS: tuple[str, ...] = typing.get_args(RiskChannel)
 """Every DRF channel the rasterizer can produce, in canonical order (the README's DRF
 channels section)."""
 
-MAP_LAYERS = (
+MapLayer = Literal[
     "drivable_area",
     "lane",
     "ped_crossing",
@@ -61,7 +64,10 @@ MAP_LAYERS = (
     "road_divider",
     "lane_divider",
     "road_edge",
-)
+]
+"""A map layer name."""
+
+MAP_LAYERS: tuple[str, ...] = typing.get_args(MapLayer)
 """The nine binary map layers, in canonical order: six polygon layers, then three line layers."""
 
 POLYGON_LAYERS = MAP_LAYERS[:6]
@@ -84,7 +90,7 @@ def _field(default: Any = dataclasses.MISSING, *, why: str = "", **bounds: float
     return dataclasses.field(default=default, metadata={"bounds": bounds, "why": why})
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class GridSpec:
     """The BEV risk grid in the planning frame.
 
@@ -125,7 +131,7 @@ class GridSpec:
                 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TimeSpec:
     """History and future lengths in keyframes (nuScenes keyframes at ~2 Hz; nothing is
     interpolated).
@@ -143,7 +149,7 @@ class TimeSpec:
     keyframe_interval: float = _field(0.5, gt=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ChannelSpec:
     """Which channels the cache stores, in order.
 
@@ -157,9 +163,9 @@ class ChannelSpec:
             raw potential at every future step (about 3x the rasterization time of a sample).
     """
 
-    risk: tuple[str, ...] = RISK_CHANNELS
-    map: tuple[str, ...] = MAP_LAYERS
-    risk_future: tuple[str, ...] = ("occupancy", "motion_vehicle", "motion_vru")
+    risk: tuple[RiskChannel, ...] = RISK_CHANNELS
+    map: tuple[MapLayer, ...] = MAP_LAYERS
+    risk_future: tuple[RiskChannel, ...] = ("occupancy", "motion_vehicle", "motion_vru")
 
     def validate(self, where: str) -> None:
         _check_subsequence(self.risk, RISK_CHANNELS, f"{where}: channels.risk", "RISK_CHANNELS")
@@ -169,7 +175,7 @@ class ChannelSpec:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MapSpec:
     """Map-layer rasterization.
 
@@ -186,7 +192,7 @@ class MapSpec:
     query_margin: float = _field(4.0, ge=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ProximitySpec:
     """A truncated Gaussian proximity potential around one kind of map line.
 
@@ -197,6 +203,9 @@ class ProximitySpec:
         amplitude: peak value on the line (dimensionless).
         sigma: Gaussian width in metres.
         truncation: cut-off radius in metres.
+
+    No defaults of its own: each use names its values, keyword by keyword (the defaults are
+    documented where it is used).
     """
 
     amplitude: float = _field(ge=0)
@@ -204,7 +213,7 @@ class ProximitySpec:
     truncation: float = _field(gt=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StaticSpec:
     """Static-map risk (paper sec. III-B): non-drivable penalty plus proximity potentials.
 
@@ -217,21 +226,22 @@ class StaticSpec:
         nondrivable: penalty of a cell outside the drivable area. Default 1.0.
         static_object: penalty inside the footprint of a static object (barrier, cone, debris,
             bicycle rack: the ``static`` group). Default 1.0. Not named in the paper; 0 disables it.
-        road_edge: potential of the drivable-area boundary. Default (1.0, 0.75 m, 3.0 m).
-        road_divider: potential of road dividers. Default (0.8, 0.5 m, 2.0 m).
-        lane_divider: potential of lane dividers. Default (0.3, 0.4 m, 1.5 m).
-        ped_crossing: potential of pedestrian crossings. Default (0.5, 1.0 m, 3.0 m).
+        road_edge: potential of the drivable-area boundary. Default amplitude 1.0, sigma 0.75 m,
+            truncation 3.0 m.
+        road_divider: potential of road dividers. Default 0.8, 0.5 m, 2.0 m (same order).
+        lane_divider: potential of lane dividers. Default 0.3, 0.4 m, 1.5 m.
+        ped_crossing: potential of pedestrian crossings. Default 0.5, 1.0 m, 3.0 m.
     """
 
     nondrivable: float = _field(1.0, ge=0)
     static_object: float = _field(1.0, ge=0)
-    road_edge: ProximitySpec = ProximitySpec(1.0, 0.75, 3.0)
-    road_divider: ProximitySpec = ProximitySpec(0.8, 0.5, 2.0)
-    lane_divider: ProximitySpec = ProximitySpec(0.3, 0.4, 1.5)
-    ped_crossing: ProximitySpec = ProximitySpec(0.5, 1.0, 3.0)
+    road_edge: ProximitySpec = ProximitySpec(amplitude=1.0, sigma=0.75, truncation=3.0)
+    road_divider: ProximitySpec = ProximitySpec(amplitude=0.8, sigma=0.5, truncation=2.0)
+    lane_divider: ProximitySpec = ProximitySpec(amplitude=0.3, sigma=0.4, truncation=1.5)
+    ped_crossing: ProximitySpec = ProximitySpec(amplitude=0.5, sigma=1.0, truncation=3.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class KernelClassSpec:
     """Per-class constants of the motion kernel ``eq:drf_motion_kernel``.
 
@@ -246,6 +256,9 @@ class KernelClassSpec:
         speed_gain: growth of s_x with speed, in seconds (metres of extent per m/s).
         lateral_margin: added lateral extent in metres.
         offroad_weight: drivable-area weighting outside the drivable area, in [0, 1].
+
+    No defaults of its own: each use names its values, keyword by keyword (the defaults are
+    documented where it is used).
     """
 
     amplitude: float = _field(ge=0)
@@ -256,7 +269,7 @@ class KernelClassSpec:
     offroad_weight: float = _field(ge=0, le=1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MotionSpec:
     """Motion-induced risk ``phi_i = A_i * omega_i * exp(-u^2/(s_x^2+eps) - v^2/(s_y^2+eps))``.
 
@@ -272,21 +285,46 @@ class MotionSpec:
             u^2/s_x^2 + v^2/s_y^2 > truncation^2. Default 3.0.
         directional_gain: maximal directional asymmetry in [0, 1). Default 0.6.
         directional_speed: speed scale of the asymmetry in m/s. Default 3.0.
-        vehicle: constants of the vehicle group (cars, trucks, buses, motorcycles, ...).
-        pedestrian: constants of pedestrians.
-        cyclist: constants of bicycles. Pedestrians and cyclists form the VRU channel.
+        vehicle: constants of the vehicle group (cars, trucks, buses, motorcycles, ...). Default
+            amplitude 1.0, length_factor 0.5, width_factor 0.5, speed_gain 0.4 s, lateral_margin
+            0.5 m, offroad_weight 0.3.
+        pedestrian: constants of pedestrians. Default 0.8, 0.5, 0.5, 0.6 s, 0.6 m, 1.0 (same
+            order).
+        cyclist: constants of bicycles. Default 0.9, 0.5, 0.5, 0.5 s, 0.5 m, 1.0. Pedestrians and
+            cyclists form the VRU channel.
     """
 
     eps: float = _field(1e-3, gt=0)
     truncation: float = _field(3.0, gt=0)
     directional_gain: float = _field(0.6, ge=0, lt=1)
     directional_speed: float = _field(3.0, gt=0)
-    vehicle: KernelClassSpec = KernelClassSpec(1.0, 0.5, 0.5, 0.4, 0.5, 0.3)
-    pedestrian: KernelClassSpec = KernelClassSpec(0.8, 0.5, 0.5, 0.6, 0.6, 1.0)
-    cyclist: KernelClassSpec = KernelClassSpec(0.9, 0.5, 0.5, 0.5, 0.5, 1.0)
+    vehicle: KernelClassSpec = KernelClassSpec(
+        amplitude=1.0,
+        length_factor=0.5,
+        width_factor=0.5,
+        speed_gain=0.4,
+        lateral_margin=0.5,
+        offroad_weight=0.3,
+    )
+    pedestrian: KernelClassSpec = KernelClassSpec(
+        amplitude=0.8,
+        length_factor=0.5,
+        width_factor=0.5,
+        speed_gain=0.6,
+        lateral_margin=0.6,
+        offroad_weight=1.0,
+    )
+    cyclist: KernelClassSpec = KernelClassSpec(
+        amplitude=0.9,
+        length_factor=0.5,
+        width_factor=0.5,
+        speed_gain=0.5,
+        lateral_margin=0.5,
+        offroad_weight=1.0,
+    )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PairSpec:
     """Constant-velocity closest-approach potentials (interaction: actor-actor; ttc: ego-actor).
 
@@ -313,6 +351,9 @@ class PairSpec:
         vehicle: class weight A of vehicles.
         pedestrian: class weight A of pedestrians.
         cyclist: class weight A of cyclists.
+
+    No defaults of its own: each use names its values, keyword by keyword (the defaults are
+    documented where it is used).
     """
 
     horizon: float = _field(ge=0)
@@ -328,7 +369,7 @@ class PairSpec:
     cyclist: float = _field(ge=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class AggregateSpec:
     """Weights of the raw potentials summed into the ``aggregate`` channel before normalization.
 
@@ -347,7 +388,7 @@ class AggregateSpec:
     ttc: float = _field(1.0, ge=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class NormalizeSpec:
     """Normalization N of composite fields (paper sec. III-B) to [0, 1].
 
@@ -385,7 +426,7 @@ class NormalizeSpec:
             )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EgoSpec:
     """The ego vehicle.
 
@@ -393,17 +434,17 @@ class EgoSpec:
         length: footprint length in metres along the heading. Default 4.084 (VAD/ST-P3).
         width: footprint width in metres. Default 1.85.
         lidar_offset: footprint centre ahead of the lidar origin in metres. Default 0.5.
-        use_can: add CAN-bus ego status to the ego history. Default false: it leaks the answer in
-            open-loop nuScenes; the history then comes from pose differences only.
+
+    The ego history comes from pose differences only; no CAN-bus ego status enters a cache (it
+    leaks the answer in open-loop nuScenes).
     """
 
     length: float = _field(4.084, gt=0)
     width: float = _field(1.85, gt=0)
     lidar_offset: float = 0.5
-    use_can: bool = False
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class CodebookSpec:
     """The trajectory codebook, learned from the train split only.
 
@@ -436,7 +477,7 @@ class CodebookSpec:
             )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class CandidateSpec:
     """Candidate trajectories per sample: codebook prototypes plus kinematic fallbacks.
 
@@ -452,7 +493,7 @@ class CandidateSpec:
     slow_factors: tuple[float, ...] = _field((0.5, 0.0), ge=0, le=1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ActorSpec:
     """Actor tokens (network input) and object boxes (evaluation and collision labels).
 
@@ -473,7 +514,7 @@ class ActorSpec:
     box_radius: float = _field(60.0, gt=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StoreSpec:
     """On-disk layout.
 
@@ -486,14 +527,20 @@ class StoreSpec:
     zstd_level: int = _field(3, ge=1, le=22)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class CacheSpec:
     """A complete cache specification. See the module docstring for loading and hashing.
 
     Attributes:
-        name: cache name, the prefix of the cache directory.
-        grid, time, channels, map, static, motion, interaction, ttc, aggregate, normalize, ego,
-        codebook, candidates, actors, store: the sections documented on their classes.
+        name: cache name, the prefix of the cache directory. Default "nuscenes_drf".
+        interaction: the actor-actor pair potential (`PairSpec`). Default horizon 3.0 s,
+            max_distance 30.0 m, max_clearance 4.0 m, clearance_scale 1.5 m, time_scale 1.5 s,
+            sigma 1.0 m, truncation 3.0, speed_scale 1.0 m/s, class weights vehicle 1.0,
+            pedestrian 0.8, cyclist 0.9.
+        ttc: the ego-actor pair potential (`PairSpec`). Default as ``interaction`` except
+            max_distance 40.0 m and the class weights 1.0, 1.0, 1.0.
+        grid, time, channels, map, static, motion, aggregate, normalize, ego, codebook,
+        candidates, actors, store: the sections documented on their classes.
     """
 
     name: str = "nuscenes_drf"
@@ -503,8 +550,32 @@ class CacheSpec:
     map: MapSpec = MapSpec()
     static: StaticSpec = StaticSpec()
     motion: MotionSpec = MotionSpec()
-    interaction: PairSpec = PairSpec(3.0, 30.0, 4.0, 1.5, 1.5, 1.0, 3.0, 1.0, 1.0, 0.8, 0.9)
-    ttc: PairSpec = PairSpec(3.0, 40.0, 4.0, 1.5, 1.5, 1.0, 3.0, 1.0, 1.0, 1.0, 1.0)
+    interaction: PairSpec = PairSpec(
+        horizon=3.0,
+        max_distance=30.0,
+        max_clearance=4.0,
+        clearance_scale=1.5,
+        time_scale=1.5,
+        sigma=1.0,
+        truncation=3.0,
+        speed_scale=1.0,
+        vehicle=1.0,
+        pedestrian=0.8,
+        cyclist=0.9,
+    )
+    ttc: PairSpec = PairSpec(
+        horizon=3.0,
+        max_distance=40.0,
+        max_clearance=4.0,
+        clearance_scale=1.5,
+        time_scale=1.5,
+        sigma=1.0,
+        truncation=3.0,
+        speed_scale=1.0,
+        vehicle=1.0,
+        pedestrian=1.0,
+        cyclist=1.0,
+    )
     aggregate: AggregateSpec = AggregateSpec()
     normalize: NormalizeSpec = NormalizeSpec()
     ego: EgoSpec = EgoSpec()
@@ -630,6 +701,13 @@ def _convert(tp: Any, value: Any, where: str, key: str) -> Any:
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where, key + ".")
     origin = typing.get_origin(tp)
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed or type(value) is not type(allowed[0]):
+            raise SpecError(
+                f"{where}: key '{key}' must be one of {', '.join(map(str, allowed))}, got {value!r}"
+            )
+        return value
     if origin is tuple:
         (item_tp, _ellipsis) = typing.get_args(tp)
         if not isinstance(value, list):

@@ -36,9 +36,9 @@ import hashlib
 import json
 from pathlib import Path
 
-SCHEMA_VERSION = 3
-"""Cache layout; 3: a crc32c per chunk, a self-checking manifest (2, zstd frame checksums, was a
-development state)."""
+SCHEMA_VERSION = 4
+"""Cache layout and spec fields; 4: the inert ``ego.use_can`` removed from the spec; 3: a crc32c
+per chunk, a self-checking manifest (2, zstd frame checksums, was a development state)."""
 
 CONTENT_VERSION = 1
 """Bytes a build writes for given logs and spec."""

@@ -153,8 +153,12 @@ def test_invalid_values_are_errors(tmp_path):
         load_spec(_write(tmp_path, "[grid]\nresolution = 0.7\n"))
     with pytest.raises(SpecError, match="candidates.count = 12"):
         load_spec(_write(tmp_path, "[candidates]\nslow_factors = [0.5]\n"))
-    with pytest.raises(SpecError, match="unknown channel 'speed'"):
+    with pytest.raises(
+        SpecError, match=r"key 'channels\.risk\[1\]' must be one of static_map, .*got 'speed'"
+    ):
         load_spec(_write(tmp_path, '[channels]\nrisk = ["static_map", "speed"]\n'))
+    with pytest.raises(SpecError, match=r"key 'channels\.map\[0\]' must be one of drivable_area"):
+        load_spec(_write(tmp_path, "[channels]\nmap = [3]\n"))
     with pytest.raises(SpecError, match="in the order"):
         load_spec(
             _write(tmp_path, '[channels]\nrisk = ["occupancy", "static_map"]\nrisk_future = []\n')
