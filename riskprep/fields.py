@@ -38,22 +38,25 @@ from riskprep.raster.lines import accumulate_tubes
 from riskprep.raster.motion import accumulate_motion
 from riskprep.raster.normalize import normalize_field
 from riskprep.raster.pairs import closest_approach
-from riskprep.sources.base import GROUPS, CanonicalLogs
-from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, PairSpec
-from riskprep.states import ActorStates, EgoStates, actor_states, ego_states, planning_frame
-
-VEHICLE, PEDESTRIAN, CYCLIST, STATIC = (
-    GROUPS.index(g) for g in ("vehicle", "pedestrian", "cyclist", "static")
+from riskprep.sources.base import (
+    CYCLIST,
+    DYNAMIC,
+    GROUPS,
+    PEDESTRIAN,
+    STATIC,
+    VEHICLE,
+    CanonicalLogs,
+    in_groups,
 )
-DYNAMIC = (VEHICLE, PEDESTRIAN, CYCLIST)
-
-
-def in_groups(group: np.ndarray, groups: tuple[int, ...]) -> np.ndarray:
-    """Boolean mask of the group codes in ``groups`` (a lookup table: np.isin is slow on small
-    arrays)."""
-    table = np.zeros(len(GROUPS), dtype=bool)
-    table[list(groups)] = True
-    return table[group]
+from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, PairSpec
+from riskprep.states import (
+    ActorStates,
+    EgoStates,
+    actor_states,
+    ego_states,
+    history_rows,
+    planning_frame,
+)
 
 
 @dataclass(frozen=True)
@@ -324,15 +327,6 @@ def frame_channels(
                 nm.support_only,
             )
     return out
-
-
-def history_rows(logs: CanonicalLogs, row: int, length: int) -> np.ndarray:
-    """Rows of the ``length`` keyframes ending at ``row``, oldest first (missing: the earliest)."""
-    rows = [row]
-    for _ in range(length - 1):
-        prev = logs.prev_row[rows[0]]
-        rows.insert(0, prev if prev >= 0 else rows[0])
-    return np.array(rows, dtype=np.int64)
 
 
 class FieldRasterizer:

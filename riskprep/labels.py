@@ -36,26 +36,18 @@ from __future__ import annotations
 import numpy as np
 
 from riskprep.codebook import Codebook
-from riskprep.fields import (
-    CYCLIST,
-    DYNAMIC,
-    PEDESTRIAN,
-    VEHICLE,
-    FieldRasterizer,
-    SampleContext,
-    history_rows,
-    in_groups,
-)
+from riskprep.fields import FieldRasterizer, SampleContext
 from riskprep.geometry import Frame
 from riskprep.raster.collide import footprint_collisions
 from riskprep.schema import ACTOR_FEATURES, BOX_FEATURES
-from riskprep.sources.base import CanonicalLogs
+from riskprep.sources.base import CYCLIST, DYNAMIC, PEDESTRIAN, VEHICLE, CanonicalLogs, in_groups
 from riskprep.spec import CacheSpec
 from riskprep.states import (
     ego_future,
     ego_speed_heading,
     ego_states,
     future_rows,
+    history_rows,
     instance_slots,
 )
 from riskprep.targets import world_targets

@@ -153,6 +153,15 @@ class EgoFuture:
     mask: np.ndarray
 
 
+def history_rows(logs: CanonicalLogs, row: int, length: int) -> np.ndarray:
+    """Rows of the ``length`` keyframes ending at ``row``, oldest first (missing: the earliest)."""
+    rows = [row]
+    for _ in range(length - 1):
+        prev = logs.prev_row[rows[0]]
+        rows.insert(0, prev if prev >= 0 else rows[0])
+    return np.array(rows, dtype=np.int64)
+
+
 def future_rows(logs: CanonicalLogs, row: int, length: int) -> np.ndarray:
     """Rows of the next ``length`` keyframes after ``row`` in its scene, -1 past the scene end."""
     out = np.full(length, -1, dtype=np.int64)

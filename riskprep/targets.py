@@ -21,17 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from riskprep.fields import (
-    DYNAMIC,
-    EgoPose,
-    SampleContext,
-    footprints,
-    frame_channels,
-    in_groups,
-)
+from riskprep.fields import EgoPose, SampleContext, footprints, frame_channels
 from riskprep.raster.flow import transport_targets
 from riskprep.raster.grid import RasterGrid
-from riskprep.sources.base import CanonicalLogs
+from riskprep.sources.base import DYNAMIC, CanonicalLogs, in_groups
 from riskprep.spec import CacheSpec
 from riskprep.states import ActorStates, EgoFuture, instance_slots
 

@@ -27,7 +27,6 @@ import shapely
 from conftest import SPECS
 
 from riskprep.fields import (
-    VEHICLE,
     EgoPose,
     FieldRasterizer,
     MapContext,
@@ -39,6 +38,7 @@ from riskprep.geometry import box_corners_xy
 from riskprep.maps import MapIndex, devkit_patch, rasterize_map
 from riskprep.raster.grid import RasterGrid
 from riskprep.sources import open_logs
+from riskprep.sources.base import VEHICLE
 from riskprep.spec import LINE_LAYERS, MAP_LAYERS, POLYGON_LAYERS, load_spec
 from riskprep.states import actor_states, planning_frame
 

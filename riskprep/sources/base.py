@@ -37,6 +37,20 @@ from riskprep.versions import EXTRACTOR_VERSION, LOGS_SCHEMA_VERSION
 GROUPS = ("vehicle", "pedestrian", "cyclist", "static")
 """Actor groups, in the order of their integer codes (0..3)."""
 
+VEHICLE, PEDESTRIAN, CYCLIST, STATIC = (
+    GROUPS.index(g) for g in ("vehicle", "pedestrian", "cyclist", "static")
+)
+DYNAMIC = (VEHICLE, PEDESTRIAN, CYCLIST)
+
+
+def in_groups(group: np.ndarray, groups: tuple[int, ...]) -> np.ndarray:
+    """Boolean mask of the group codes in ``groups`` (a lookup table: np.isin is slow on small
+    arrays)."""
+    table = np.zeros(len(GROUPS), dtype=bool)
+    table[list(groups)] = True
+    return table[group]
+
+
 CATEGORY_GROUPS: dict[str, str] = {
     "vehicle.car": "vehicle",
     "vehicle.truck": "vehicle",
