@@ -52,7 +52,8 @@ def _time_loader(dataset, workers: int, batch: int) -> dict:
 def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
     """Reading every sample (all arrays, batches of 16, one process) against checking the crc32c of
     the same compressed chunks alone; the best of ``repeats`` passes each."""
-    from riskprep.store import EMPTY, RiskCache, crc32c
+    from riskprep.store.layout import EMPTY, crc32c
+    from riskprep.store.reader import RiskCache
     from riskworld_model.data import RiskCacheDataset
 
     cache = RiskCache(cache_url)

@@ -34,7 +34,7 @@ _key_numba_cache()
 def __getattr__(name: str):
     """``from riskprep import RiskCache`` without importing the store (zarr) for every import."""
     if name == "RiskCache":
-        from riskprep.store import RiskCache
+        from riskprep.store.reader import RiskCache
 
         return RiskCache
     raise AttributeError(f"module 'riskprep' has no attribute {name!r}")

@@ -41,12 +41,12 @@ from tqdm import tqdm
 
 import riskprep
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
-from riskprep.errors import InputError
+from riskprep.errors import CacheError, InputError
 from riskprep.fields import FieldRasterizer
 from riskprep.labels import Labeller
 from riskprep.sources import open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
-from riskprep.store import (
+from riskprep.store.layout import (
     ARRAYS,
     CODEBOOK,
     INDEX,
@@ -55,15 +55,15 @@ from riskprep.store import (
     MANIFEST,
     MANIFEST_DIGEST,
     UNITS,
-    BuildLock,
-    CacheError,
     cache_arrays,
-    create_arrays,
     filesystem,
-    first_bad_file,
     join,
     manifest_digest,
-    sha256_of,
+)
+from riskprep.store.reader import first_bad_file, sha256_of
+from riskprep.store.writer import (
+    BuildLock,
+    create_arrays,
     shard_files,
     write_bytes_atomic,
     write_json_atomic,

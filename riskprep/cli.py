@@ -121,7 +121,7 @@ def _run_render(args: argparse.Namespace) -> int:
     from riskprep.render import render_channels
 
     if args.cache:
-        from riskprep.store import RiskCache
+        from riskprep.store.reader import RiskCache
 
         cache = RiskCache(args.cache, fields=("risk_hist", "map_layers"))
         if not 0 <= args.index < len(cache):

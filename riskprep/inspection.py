@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from riskprep.schema import COMMANDS
-from riskprep.store import RiskCache, join
+from riskprep.store.layout import join
+from riskprep.store.reader import RiskCache
 
 
 def inspect_cache(path: str) -> dict[str, Any]:

@@ -61,7 +61,7 @@ from riskprep.errors import InputError, PredictionError
 from riskprep.geometry import box_corners_xy
 from riskprep.parquet import read_table
 from riskprep.sources.base import CATEGORIES
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskprep.trajectory import central_headings
 
 STEPS = 6

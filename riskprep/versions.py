@@ -26,7 +26,7 @@ not only by the golden test.
 The cache key ``hash12`` (`cache_key`) covers the spec, `SCHEMA_VERSION`, `CONTENT_VERSION` and
 `EXTRACTOR_VERSION`: a build after a content change goes to a new folder instead of resuming into
 the old bytes, and the old cache stays readable (its manifest records the versions it was built
-with; `riskprep.store.RiskCache.stale` says whether they are the current ones).
+with; `riskprep.store.reader.RiskCache.stale` says whether they are the current ones).
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 
 from riskprep.errors import CheckpointError, RiskprepError
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.model import RiskWorld
 

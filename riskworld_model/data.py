@@ -23,7 +23,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
 from riskprep.errors import InputError
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 
 
 def _rows(

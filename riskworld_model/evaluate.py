@@ -56,7 +56,7 @@ from torch import Tensor
 
 from riskprep.errors import CheckpointError, InputError
 from riskprep.metrics import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.bench import _timed, device_name, time_candidate_counts
 from riskworld_model.checkpoint import cache_identity, load_model

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from riskprep.metrics import HORIZONS, load_eval_set, read_predictions, sample_scores
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 
 ROWS = ("bcs", "csr", "no_transport", "full")
 """Table III's selections, by predictions-file name."""

@@ -35,7 +35,7 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
 from riskprep.errors import CheckpointError, InputError
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.checkpoint import (
     cache_identity,

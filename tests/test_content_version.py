@@ -25,7 +25,7 @@ from riskprep.build import build_cache
 from riskprep.errors import CacheError, LogsError
 from riskprep.parquet import read_table
 from riskprep.sources import open_logs
-from riskprep.store import MANIFEST_DIGEST, manifest_digest
+from riskprep.store.layout import MANIFEST_DIGEST, manifest_digest
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, cache_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -28,7 +28,8 @@ from toylogs import default_scenes, write_toy_logs
 from riskprep import RiskCache
 from riskprep.build import build_cache
 from riskprep.errors import CacheError, CheckpointError, LogsError
-from riskprep.store import LOCK, UNITS, first_bad_file
+from riskprep.store.layout import LOCK, UNITS
+from riskprep.store.reader import first_bad_file
 
 # every test starts processes, builds caches or fills a disk
 pytestmark = pytest.mark.slow
@@ -261,7 +262,7 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
 WRITER = """
 import json, sys
 import fsspec
-from riskprep.store import write_json_atomic
+from riskprep.store.writer import write_json_atomic
 fs = fsspec.filesystem("file")
 print("ready", flush=True)
 i = 0

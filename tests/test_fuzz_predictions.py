@@ -24,7 +24,7 @@ from riskprep.metrics import (
     write_predictions,
 )
 from riskprep.parquet import read_table
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 
 PROTOCOLS = ("vad", "sparsedrive", "uniad")
 GHOSTS = [f"ghost-s{k:03d}" for k in range(20)]  # tokens of no cache at all

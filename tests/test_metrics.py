@@ -207,7 +207,7 @@ def test_predictions_file_round_trip_and_errors(tmp_path):
 def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     from riskprep.cli import main
     from riskprep.metrics import load_eval_set
-    from riskprep.store import RiskCache
+    from riskprep.store.reader import RiskCache
 
     out = tmp_path / "out"
     assert (

@@ -13,7 +13,7 @@ import torch
 from sklearn.metrics import average_precision_score
 
 from riskprep.metrics import load_eval_set, score
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskworld_model.checkpoint import config_to_dict, load_model, save_checkpoint
 from riskworld_model.cli import main
 from riskworld_model.config import RiskWorldConfig

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from riskprep.metrics import load_eval_set, write_predictions
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskworld_model.repro import (
     CHECKS,
     PROFILES,

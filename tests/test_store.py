@@ -20,9 +20,10 @@ from conftest import shard_digests as _digests
 from riskprep import RiskCache
 from riskprep.build import build_cache, compute_sample
 from riskprep.codebook import load_codebook
+from riskprep.errors import CacheError
 from riskprep.labels import Labeller
 from riskprep.spec import load_spec
-from riskprep.store import LOCK, MANIFEST_DIGEST, CacheError, manifest_digest
+from riskprep.store.layout import LOCK, MANIFEST_DIGEST, manifest_digest
 
 
 def test_round_trip_equals_direct_computation(built, toy, spec4):

@@ -15,7 +15,7 @@ import pytest
 import torch
 from conftest import ROOT
 
-from riskprep.store import RiskCache
+from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.checkpoint import load_model, read_checkpoint
 from riskworld_model.config import RiskWorldConfig
