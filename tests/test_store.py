@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import signal
@@ -303,6 +304,35 @@ def test_split_filter_and_batch_dequantization(built):
         RiskCacheDataset(built.cache, split="test")
     with pytest.raises(CacheError, match="no array 'nope'"):
         RiskCacheDataset(built.cache, fields=("nope",))
+
+
+READER_ONLY = """
+import sys
+from riskprep import RiskCache
+import riskprep.store.reader
+assert RiskCache is riskprep.store.reader.RiskCache
+writing = ("riskprep.store.writer", "riskprep.build", "numba", "torch")
+print(sorted(m for m in writing if m in sys.modules))
+"""
+
+
+def test_the_reading_side_imports_nothing_of_the_writing_side():
+    # no import of the writer anywhere in the reading modules, also not inside a function
+    for module in ("layout", "reader", "__init__"):
+        tree = ast.parse((ROOT / "riskprep" / "store" / f"{module}.py").read_text())
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | {
+            a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+        }
+        assert not imported & {"riskprep.store.writer", "riskprep.build"}, module
+    # and a fresh process that opens caches loads neither the writer nor the builder
+    out = subprocess.run(
+        [sys.executable, "-c", READER_ONLY],
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert out.strip() == "[]", out
 
 
 def test_quantization_rounds_half_up_and_clips():
