@@ -19,11 +19,11 @@ import numpy as np
 from bench_common import DEFAULT_SPEC, emit, synthetic_logs, work_folder
 
 
-def _time(labeller, rows, contexts) -> float:
-    labeller.label(contexts[rows[0]])  # JIT warm-up
+def _time(pipeline, rows, contexts) -> float:
+    pipeline.label(contexts[rows[0]])  # JIT warm-up
     t0 = time.perf_counter()
     for r in rows:
-        labeller.label(contexts[r])
+        pipeline.label(contexts[r])
     return (time.perf_counter() - t0) / len(rows)
 
 
@@ -45,8 +45,7 @@ def main() -> None:
     args = p.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from riskprep.codebook import fit_codebook
-    from riskprep.fields import FieldRasterizer
-    from riskprep.labels import Labeller
+    from riskprep.sample import SamplePipeline
     from riskprep.sources import open_logs
     from riskprep.spec import load_spec
 
@@ -55,13 +54,11 @@ def main() -> None:
         logs = open_logs(synthetic_logs(work, args.scenes, args.density).logs)
         codebook = fit_codebook(logs, spec)
         rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int).tolist()
-        fr = FieldRasterizer(logs, spec)
-        contexts = {r: fr.context(r) for r in rows}
+        full = SamplePipeline(logs, spec, codebook)
+        contexts = {r: full.context(r) for r in rows}
         without = replace(spec, channels=replace(spec.channels, risk_future=()))
-        t_plain = _time(
-            Labeller(logs, without, codebook, FieldRasterizer(logs, without)), rows, contexts
-        )
-        t_full = _time(Labeller(logs, spec, codebook, fr), rows, contexts)
+        t_plain = _time(SamplePipeline(logs, without, codebook), rows, contexts)
+        t_full = _time(full, rows, contexts)
         base = {
             "samples": len(rows),
             "target_ms": 3.0,

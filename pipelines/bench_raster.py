@@ -29,14 +29,14 @@ from bench_common import DEFAULT_SPEC, ROOT, emit, parse_blocks, synthetic_logs,
 FIRST_CALL = """
 import sys, time
 t0 = time.perf_counter()
-from riskprep.fields import FieldRasterizer
+from riskprep.sample import SamplePipeline
 from riskprep.sources import open_logs
 from riskprep.spec import load_spec
 t1 = time.perf_counter()
-fr = FieldRasterizer(open_logs(sys.argv[1]), load_spec(sys.argv[2]))
-fr.map_index(fr.logs.sample_location(0))
+pipeline = SamplePipeline(open_logs(sys.argv[1]), load_spec(sys.argv[2]))
+pipeline.rasterizer.map_index(pipeline.logs.sample_location(0))
 t2 = time.perf_counter()
-fr.sample(0)
+pipeline.rasterize(pipeline.context(0))
 t3 = time.perf_counter()
 print(t1 - t0, t2 - t1, t3 - t2)
 """
@@ -113,7 +113,8 @@ def main() -> None:
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    from riskprep.fields import EgoPose, FieldRasterizer, MapContext, frame_channels
+    from riskprep.fields import EgoPose, MapContext, frame_channels
+    from riskprep.sample import SamplePipeline
     from riskprep.sources import open_logs
     from riskprep.spec import MAP_LAYERS, load_spec
     from riskprep.states import actor_states, ego_states, planning_frame
@@ -123,15 +124,20 @@ def main() -> None:
         town = synthetic_logs(work, args.scenes, args.density, parse_blocks(args.blocks))
         root, logs_dir = town.dataroot, town.logs
         logs = open_logs(logs_dir)
-        fr = FieldRasterizer(logs, spec)
+        pipeline = SamplePipeline(logs, spec)
+        fr = pipeline.rasterizer
+
+        def rasterize(r: int) -> dict:
+            return pipeline.rasterize(pipeline.context(r))
+
         rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int)
-        fr.sample(int(rows[0]))  # JIT warm-up and map index
+        rasterize(int(rows[0]))  # JIT warm-up and map index
         n_actors = np.mean(
             [len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows]
         )
         map_vertices = len(fr.map_index(logs.sample_location(0)).packed.xy)
 
-        per_sample = _median_of(args.repeats, lambda: [fr.sample(int(r)) for r in rows]) / len(rows)
+        per_sample = _median_of(args.repeats, lambda: [rasterize(int(r)) for r in rows]) / len(rows)
         emit(
             {
                 "bench": "raster_sample",

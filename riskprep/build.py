@@ -36,14 +36,12 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from numba import njit
 from tqdm import tqdm
 
 import riskprep
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
 from riskprep.errors import CacheError, InputError
-from riskprep.fields import FieldRasterizer
-from riskprep.labels import Labeller
+from riskprep.sample import SamplePipeline
 from riskprep.sources import open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store.layout import (
@@ -138,53 +136,6 @@ class BuildSummary:
 # ------------------------------------------------------------------------------------- one sample
 
 
-@njit(cache=True)
-def _to_uint8(value: np.ndarray, inv_scale: float) -> np.ndarray:
-    flat = value.ravel()
-    out = np.empty(flat.shape[0], dtype=np.uint8)
-    for i in range(flat.shape[0]):
-        out[i] = np.uint8(min(max(flat[i] * inv_scale + 0.5, 0.0), 255.0))  # round half up, clipped
-    return out.reshape(value.shape)
-
-
-def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
-    """Storage form of an array: ``floor(clip(x / scale) + 0.5)`` as uint8 for quantized fields
-    (round half up, one pass), a cast otherwise."""
-    value = np.asarray(value)
-    if scale is not None:
-        if dtype != "uint8":
-            raise ValueError(f"quantized arrays are stored as uint8, not {dtype}")
-        return _to_uint8(np.ascontiguousarray(value, dtype=np.float32), 1.0 / scale)
-    return value.astype(dtype)
-
-
-def compute_sample(labeller: Labeller, row: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Every stored array of the sample at logs row ``row`` (storage dtypes) and its index
-    fields."""
-    ctx = labeller.rasterizer.context(row)
-    values = {**labeller.rasterizer.sample(row, ctx), **labeller.label(ctx)}
-    arrays = {
-        name: quantize(values[name], a.dtype, a.scale)
-        for name, a in cache_arrays(labeller.spec).items()
-    }
-    logs = labeller.logs
-    speed = float(np.hypot(*values["ego_hist"][-1, 4:6]))
-    meta = {
-        "token": str(logs.sample_tokens[row]),
-        "scene": logs.samples.column("scene_name")[row].as_py(),
-        "split": logs.samples.column("split")[row].as_py(),
-        "location": logs.sample_location(row),
-        "timestamp": int(logs.timestamps[row]),
-        "index_in_scene": int(logs.sample_index[row]),
-        "command": int(values["command"]),
-        "ego_speed": speed,
-        "has_full_future": bool(values["ego_fut_mask"].all()),
-        "n_actors": int(values["actors_mask"][:, -1].sum()),
-        "n_boxes_dropped": int(values["n_boxes_dropped"]),
-    }
-    return arrays, meta
-
-
 # -------------------------------------------------------------------------------------- one unit
 
 
@@ -201,30 +152,29 @@ class Unit:
     codebook: str  # the codebook JSON text: workers need no shared file
 
 
-_LABELLERS: dict[tuple[str, str, str], Labeller] = {}
+_PIPELINES: dict[tuple[str, str, str], SamplePipeline] = {}
 
 
-def _labeller(unit: Unit) -> Labeller:
-    """A per-process Labeller (map indices and JIT code are reused across units)."""
+def _pipeline(unit: Unit) -> SamplePipeline:
+    """A per-process sample pipeline (map indices and JIT code are reused across units)."""
     spec = spec_from_dict(unit.spec)
     codebook = loads_codebook(unit.codebook)
     key = (unit.logs_dir, spec.hash12, codebook.hash)
-    if key not in _LABELLERS:
-        logs = open_logs(unit.logs_dir)
-        _LABELLERS[key] = Labeller(logs, spec, codebook, FieldRasterizer(logs, spec))
-    return _LABELLERS[key]
+    if key not in _PIPELINES:
+        _PIPELINES[key] = SamplePipeline(open_logs(unit.logs_dir), spec, codebook)
+    return _PIPELINES[key]
 
 
 def compute_unit(unit: Unit) -> tuple[dict[str, np.ndarray], dict[str, list[Any]]]:
     """Every stored array of one shard's samples (name -> (n, *shape)) and their index fields."""
-    labeller = _labeller(unit)
-    arrays = cache_arrays(labeller.spec)
+    pipeline = _pipeline(unit)
+    arrays = cache_arrays(pipeline.spec)
     buffers = {
         name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()
     }
     meta: dict[str, list[Any]] = {}
     for i, row in enumerate(unit.rows):
-        values, info = compute_sample(labeller, row)
+        values, info = pipeline.stored(row)
         for name, value in values.items():
             buffers[name][i] = value
         for k, v in info.items():

@@ -121,6 +121,7 @@ def _run_render(args: argparse.Namespace) -> int:
     from riskprep.render import render_channels
 
     if args.cache:
+        from riskprep.schema import dequantize
         from riskprep.store.reader import RiskCache
 
         cache = RiskCache(args.cache, fields=("risk_hist", "map_layers"))
@@ -128,7 +129,7 @@ def _run_render(args: argparse.Namespace) -> int:
             raise InputError(f"--index {args.index}: {args.cache} holds rows 0..{len(cache) - 1}")
         sample = cache[args.index]
         risk, layers, spec = (
-            sample["risk_hist"][-1] * cache.arrays["risk_hist"].scale,
+            dequantize(sample["risk_hist"][-1], cache.arrays["risk_hist"].scale),
             sample["map_layers"],
             cache.spec,
         )
@@ -138,7 +139,7 @@ def _run_render(args: argparse.Namespace) -> int:
             f"#{c['index_in_scene'][args.index]}  (row {args.index})"
         )
     elif args.logs and args.sample:
-        from riskprep.fields import rasterize_sample
+        from riskprep.sample import rasterize_sample
         from riskprep.sources import open_logs
         from riskprep.spec import load_spec
 

@@ -25,8 +25,9 @@ frames at the start of a scene repeat the earliest available keyframe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,14 +50,10 @@ from riskprep.sources.base import (
     in_groups,
 )
 from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, PairSpec
-from riskprep.states import (
-    ActorStates,
-    EgoStates,
-    actor_states,
-    ego_states,
-    history_rows,
-    planning_frame,
-)
+from riskprep.states import ActorStates, EgoStates, ego_states, history_rows
+
+if TYPE_CHECKING:  # riskprep.sample builds the context and imports this module
+    from riskprep.sample import SampleContext
 
 
 @dataclass(frozen=True)
@@ -366,56 +363,11 @@ class FieldRasterizer:
             )
         return out
 
-    def context(self, row: int) -> SampleContext:
-        """The planning frame and map context of the sample at ``row``."""
-        frame = planning_frame(self.logs, row)
-        return SampleContext(row, frame, MapContext.build(self.map_raster(row, frame), self.spec))
-
-    def sample(self, row: int, ctx: SampleContext | None = None) -> dict[str, np.ndarray]:
-        """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of one sample."""
-        ctx = ctx or self.context(row)
-        rows = history_rows(self.logs, row, self.spec.time.history)
+    def sample(self, ctx: SampleContext) -> dict[str, np.ndarray]:
+        """``risk_hist`` (T_h, C, H, W) float32 and ``map_layers`` (M, H, W) uint8 of the sample
+        of ``ctx`` (`riskprep.sample.SamplePipeline.context`)."""
+        rows = history_rows(self.logs, ctx.row, self.spec.time.history)
         ego = ego_states(self.logs, rows, ctx.frame)
         risk = self.frames(rows, ego, self.spec.channels.risk, ctx)
         keep = [MAP_LAYERS.index(m) for m in self.spec.channels.map]
         return {"risk_hist": risk, "map_layers": ctx.maps.raster.layers[keep]}
-
-
-@dataclass(frozen=True)
-class SampleContext:
-    """Per-sample state shared by the rasterizer and the labeller.
-
-    Attributes:
-        row: the sample's row in the canonical samples table.
-        frame: its planning frame.
-        maps: its map raster and raw static-map risk.
-        _actors: memo of `actors` (history and future keyframes are needed several times).
-    """
-
-    row: int
-    frame: Frame
-    maps: MapContext
-    _actors: dict[int, ActorStates] = field(default_factory=dict, compare=False, repr=False)
-
-    def actors(self, logs: CanonicalLogs, row: int) -> ActorStates:
-        """Every box of keyframe ``row`` in this sample's frame, computed once per sample."""
-        if row not in self._actors:
-            self._actors[row] = actor_states(logs, row, self.frame)
-        return self._actors[row]
-
-
-def rasterize_sample(
-    logs: CanonicalLogs, sample_token: str, spec: CacheSpec
-) -> dict[str, np.ndarray]:
-    """``risk_hist`` (T_h, C, H, W) float32 in [0, 1] (oldest frame first) and ``map_layers``
-    (M, H, W) uint8 of one sample, channel orders ``spec.channels.risk`` / ``spec.channels.map``.
-
-    Raises:
-        UnknownSampleError (a KeyError): naming the token if the sample is not in the logs.
-    """
-    return _rasterizer(logs, spec).sample(logs.row_of(sample_token))
-
-
-@lru_cache(maxsize=4)
-def _rasterizer(logs: CanonicalLogs, spec: CacheSpec) -> FieldRasterizer:
-    return FieldRasterizer(logs, spec)

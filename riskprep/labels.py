@@ -33,12 +33,14 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from riskprep.codebook import Codebook
-from riskprep.fields import FieldRasterizer, SampleContext
 from riskprep.geometry import Frame
 from riskprep.raster.collide import footprint_collisions
+from riskprep.raster.grid import RasterGrid
 from riskprep.schema import ACTOR_FEATURES, BOX_FEATURES
 from riskprep.sources.base import CYCLIST, DYNAMIC, PEDESTRIAN, VEHICLE, CanonicalLogs, in_groups
 from riskprep.spec import CacheSpec
@@ -52,6 +54,9 @@ from riskprep.states import (
 )
 from riskprep.targets import world_targets
 from riskprep.trajectory import command_of, path_headings, prefix_errors, reference_path
+
+if TYPE_CHECKING:  # riskprep.sample builds the context and imports this module
+    from riskprep.sample import SampleContext
 
 
 def ego_history(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) -> np.ndarray:
@@ -149,10 +154,9 @@ class Labeller:
         logs: CanonicalLogs,
         spec: CacheSpec,
         codebook: Codebook,
-        rasterizer: FieldRasterizer | None = None,
     ) -> None:
         self.logs, self.spec, self.codebook = logs, spec, codebook
-        self.rasterizer = rasterizer or FieldRasterizer(logs, spec)
+        self.grid = RasterGrid.from_spec(spec.grid)
 
     def label(self, ctx: SampleContext) -> dict[str, np.ndarray]:
         """Every label and target of `riskprep.schema` for the sample of ``ctx``."""
@@ -190,7 +194,7 @@ class Labeller:
             "actors": actors,
             "actors_mask": actors_mask,
             **self._fut_boxes(boxes, box_mask, category, pts),
-            **world_targets(logs, rows, ctx, fut, self.rasterizer.grid, spec),
+            **world_targets(logs, rows, ctx, fut, self.grid, spec),
         }
         return out
 
@@ -214,16 +218,3 @@ class Labeller:
             "fut_boxes_class": cls,
             "n_boxes_dropped": np.int32(len(near) - len(keep)),
         }
-
-
-def label_sample(
-    logs: CanonicalLogs, sample_token: str, spec: CacheSpec, codebook: Codebook
-) -> dict[str, np.ndarray]:
-    """Labels and targets of one sample (names of `riskprep.schema`), usable without any store.
-
-    Raises:
-        UnknownSampleError (a KeyError): naming the token if the sample is not in the logs.
-    """
-    row = logs.row_of(sample_token)
-    labeller = Labeller(logs, spec, codebook)
-    return labeller.label(labeller.rasterizer.context(row))

@@ -10,6 +10,9 @@ far-forward edge.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from riskprep.spec import CacheSpec
 
@@ -59,6 +62,30 @@ class ArraySpec:
     dtype: str
     scale: float | None
     doc: str
+
+
+def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
+    """Storage form of an array (`ArraySpec` ``dtype`` and ``scale``): ``floor(clip(x / scale) +
+    0.5)`` as uint8 for quantized fields (round half up, one pass), a cast otherwise."""
+    value = np.asarray(value)
+    if scale is not None:
+        if dtype != "uint8":
+            raise ValueError(f"quantized arrays are stored as uint8, not {dtype}")
+        from riskprep.raster.quantize import to_uint8  # numba: only writers need it, not readers
+
+        return to_uint8(np.ascontiguousarray(value, dtype=np.float32), 1.0 / scale)
+    return value.astype(dtype)
+
+
+def dequantize(stored: Any, scale: float | None) -> Any:
+    """Float value of a stored array, ``stored * scale`` in float32, for a numpy array and for a
+    torch tensor alike (riskprep never imports torch; `riskworld_model.data.Batch.to` passes its
+    tensors on the device); an array with ``scale`` None is returned as it is."""
+    if scale is None:
+        return stored
+    if isinstance(stored, np.ndarray):
+        return stored.astype(np.float32) * np.float32(scale)
+    return stored.float().mul_(scale)
 
 
 def sample_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:

@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
 from riskprep.errors import InputError
+from riskprep.schema import QUANTIZED, dequantize
 from riskprep.store.reader import RiskCache
 
 
@@ -188,7 +189,7 @@ class Batch:
             t = t.to(device, non_blocking=non_blocking)
             scale = self.scales.get(name)
             if scale is not None:
-                t = t.float().mul_(scale)
+                t = dequantize(t, scale)
             elif name == "command" or t.dtype in (torch.int16, torch.int32, torch.int64):
                 t = t.long()
             elif t.dtype in (torch.uint8, torch.float16):
@@ -215,8 +216,6 @@ def collate(
     The dequantization factors come from the cache schema: risk_hist and risk_fut are uint8 with
     scale 1/255 in every cache of this schema version.
     """
-    from riskprep.schema import QUANTIZED
-
     if isinstance(samples, Batch):
         return samples
     names = samples[0].keys()

@@ -24,6 +24,7 @@ from riskprep import RiskCache
 from riskprep.build import build_cache
 from riskprep.errors import CacheError, LogsError
 from riskprep.parquet import read_table
+from riskprep.sample import SamplePipeline
 from riskprep.sources import open_logs
 from riskprep.store.layout import MANIFEST_DIGEST, manifest_digest
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, cache_key
@@ -119,14 +120,14 @@ def test_a_resume_after_a_source_edit_checks_two_units_and_refuses_other_bytes(
         [original, "refactor0000"]
     )
     assert RiskCache(resumed.cache).manifest["sources_digest"] == "refactor0000"
-    compute = build.compute_sample
+    stored = SamplePipeline.stored
 
-    def edited(labeller, row):  # an edit of the occupancy raster, without a bump
-        arrays, meta = compute(labeller, row)
+    def edited(pipeline, row):  # an edit of the occupancy raster, without a bump
+        arrays, meta = stored(pipeline, row)
         return {**arrays, "occ": 1 - arrays["occ"]}, meta
 
     monkeypatch.setattr(build, "sources_digest", lambda folder="": "fieldsedit00")
-    monkeypatch.setattr(build, "compute_sample", edited)
+    monkeypatch.setattr(SamplePipeline, "stored", edited)
     with pytest.raises(CacheError) as err:
         build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
     message = str(err.value)

@@ -37,6 +37,7 @@ from riskprep.fields import (
 from riskprep.geometry import box_corners_xy
 from riskprep.maps import MapIndex, devkit_patch, rasterize_map
 from riskprep.raster.grid import RasterGrid
+from riskprep.sample import SamplePipeline
 from riskprep.sources import open_logs
 from riskprep.sources.base import VEHICLE
 from riskprep.spec import LINE_LAYERS, MAP_LAYERS, POLYGON_LAYERS, load_spec
@@ -279,9 +280,10 @@ def test_frame_offsets_of_placed_actors(real_logs_dir):
 
 
 def test_nan_velocity_is_a_standing_actor_and_never_nan(logs):
-    fr = FieldRasterizer(logs, SPEC)
+    pipeline = SamplePipeline(logs, SPEC)
+    fr = pipeline.rasterizer
     for row in _sample_rows(logs, 4):
-        out = fr.sample(int(row))
+        out = pipeline.rasterize(pipeline.context(int(row)))
         assert np.isfinite(out["risk_hist"]).all()
         assert out["risk_hist"].min() >= 0 and out["risk_hist"].max() <= 1
     row = int(_sample_rows(logs, 4)[1])
@@ -301,7 +303,7 @@ def test_nan_velocity_is_a_standing_actor_and_never_nan(logs):
 
 
 def test_channel_order_and_shapes_follow_the_spec(logs):
-    from riskprep.fields import rasterize_sample
+    from riskprep.sample import rasterize_sample
 
     token = logs.sample_tokens[len(logs.sample_tokens) // 2]
     out = rasterize_sample(logs, token, SPEC)

@@ -11,8 +11,9 @@ from conftest import SPECS
 
 from riskprep.codebook import Codebook, _finish, fit_codebook, load_codebook, save_codebook
 from riskprep.geometry import box_corners_xy
-from riskprep.labels import Labeller, candidate_set, label_sample
+from riskprep.labels import candidate_set
 from riskprep.raster.collide import footprint_collisions, rectangles_intersect
+from riskprep.sample import SamplePipeline, label_sample
 from riskprep.schema import sample_arrays
 from riskprep.sources import open_logs
 from riskprep.spec import load_spec
@@ -167,8 +168,8 @@ def _label(logs, scene, index, spec=MINI, codebook=None):
             & (logs.sample_index == index)
         )[0]
     )
-    labeller = Labeller(logs, spec, codebook or zero_codebook(spec))
-    return labeller.label(labeller.rasterizer.context(row))
+    pipeline = SamplePipeline(logs, spec, codebook or zero_codebook(spec))
+    return pipeline.label(pipeline.context(row))
 
 
 def test_ego_future_command_and_scene_end(toy):
@@ -297,9 +298,9 @@ def test_gt_flow_warps_occupancy_onto_the_next_step(which, request):
     else:
         spec, logs, rows = SPEC, request.getfixturevalue("real_logs"), list(range(5, 300, 37))
     grid = RasterGrid.from_spec(spec.grid)
-    labeller = Labeller(logs, spec, zero_codebook(spec))
+    pipeline = SamplePipeline(logs, spec, zero_codebook(spec))
     for row in rows:
-        out = labeller.label(labeller.rasterizer.context(row))
+        out = pipeline.label(pipeline.context(row))
         for t in range(1, 4):
             mask = out["flow_mask"][t - 1] > 0
             if mask.sum() < min_cells:

@@ -19,10 +19,10 @@ from conftest import build_request as _request
 from conftest import shard_digests as _digests
 
 from riskprep import RiskCache
-from riskprep.build import build_cache, compute_sample
+from riskprep.build import build_cache
 from riskprep.codebook import load_codebook
 from riskprep.errors import CacheError
-from riskprep.labels import Labeller
+from riskprep.sample import SamplePipeline
 from riskprep.spec import load_spec
 from riskprep.store.layout import LOCK, MANIFEST_DIGEST, manifest_digest
 
@@ -38,9 +38,9 @@ def test_round_trip_equals_direct_computation(built, toy, spec4):
     spec = load_spec(spec4)
     codebook = load_codebook(Path(built.cache) / "codebook.json")
     assert codebook.hash == cache.manifest["codebook"]["hash"]
-    labeller = Labeller(toy, spec, codebook)
+    pipeline = SamplePipeline(toy, spec, codebook)
     for row in (0, 37, 61, 83):
-        expected, meta = compute_sample(labeller, toy.sample_row[cache.columns["token"][row]])
+        expected, meta = pipeline.stored(toy.sample_row[cache.columns["token"][row]])
         got = cache[row]
         assert set(got) == set(expected)
         for name in expected:
@@ -336,7 +336,7 @@ def test_the_reading_side_imports_nothing_of_the_writing_side():
 
 
 def test_quantization_rounds_half_up_and_clips():
-    from riskprep.build import quantize
+    from riskprep.schema import quantize
 
     x = np.array([-0.1, 0.0, 0.5 / 255, 1.49 / 255, 1.5 / 255, 0.999, 1.0, 1.2], dtype=np.float32)
     np.testing.assert_array_equal(quantize(x, "uint8", 1 / 255), [0, 0, 1, 1, 2, 255, 255, 255])
