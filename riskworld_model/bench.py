@@ -47,8 +47,17 @@ def device_name(device: torch.device) -> str:
     return platform.processor() or platform.machine()
 
 
-def _timed(fn: Callable[[], object], device: torch.device) -> float:
-    """Milliseconds of one call, the device synchronized before and after."""
+def timed(fn: Callable[[], object], device: torch.device) -> float:
+    """Milliseconds of one call of ``fn()``, the device synchronized before and after (CUDA runs
+    asynchronously: without it the clock would stop before the kernels finish).
+
+    Args:
+        fn: the call to time; its result is discarded.
+        device: the device ``fn`` runs on (synchronized only when it is a CUDA device).
+
+    Returns:
+        Wall-clock milliseconds (``time.perf_counter``).
+    """
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     start = time.perf_counter()
@@ -72,8 +81,8 @@ def time_candidate_counts(
     with torch.inference_mode():
         for round_ in range(warmup + iters):
             for k, batch in inputs.items():
-                w = _timed(partial(model.predict_world, batch), device)
-                f = _timed(partial(model, batch), device)
+                w = timed(partial(model.predict_world, batch), device)
+                f = timed(partial(model, batch), device)
                 if round_ >= warmup:
                     world[k].append(w)
                     forward[k].append(f)

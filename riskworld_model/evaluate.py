@@ -58,7 +58,7 @@ from riskprep.errors import CheckpointError, InputError
 from riskprep.metrics import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
 from riskprep.store import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
-from riskworld_model.bench import _timed, device_name, time_candidate_counts
+from riskworld_model.bench import device_name, time_candidate_counts, timed
 from riskworld_model.checkpoint import cache_identity, load_model
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.intervention import at_candidate
@@ -490,7 +490,7 @@ def measure_fps(
     with torch.inference_mode():
         for _ in range(warmup):
             model(samples[0], variant, risk_features)
-        ms = [_timed(lambda s=s: model(s, variant, risk_features), dev) for s in samples]
+        ms = [timed(lambda s=s: model(s, variant, risk_features), dev) for s in samples]
     return {"fps": 1e3 * len(ms) / sum(ms), "fps_samples": len(ms), "fps_warmup": warmup}
 
 
