@@ -1,6 +1,7 @@
-"""Network benchmark (paper sec. IV, candidate-count scalability): parameters and forward latency.
+"""Network timing (paper sec. IV): the `riskworld bench` figures and the FPS and K-scaling rows of
+`riskworld eval`.
 
-Every figure is one JSON-ready dict:
+Every figure of `bench_model` is one JSON-ready dict:
 
 * ``model_params``: parameters per module and in total, for each named size;
 * ``model_latency``: batch-1 latency for each K and precision (fp32, bf16 autocast): the full
@@ -12,6 +13,10 @@ Every figure is one JSON-ready dict:
 
 The K values are timed round-robin (one call of each per round) so that drift of the machine
 affects them alike.
+
+For a checkpoint on a cache split (`riskworld_model.evaluate`), `measure_fps` times the batch-1
+forward over the first samples and `measure_scalability` the same medians per K on one sample
+whose candidates `repeat_candidates` extends to K. Every call is timed by `timed`.
 """
 
 from __future__ import annotations
@@ -23,16 +28,26 @@ import time
 from collections.abc import Callable, Iterator
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import torch
+from torch import Tensor
 
 from riskprep.errors import InputError
 from riskprep.spec import CacheSpec
 from riskworld_model.config import SIZES, RiskWorldConfig
+from riskworld_model.data import RiskCacheDataset
 from riskworld_model.model import RiskWorld, parameter_counts, synthetic_inputs
 
 K_SCALING_TARGET = 1.05
 """Largest acceptable latency ratio K = 24 / K = 1 (the README's Benchmarks section)."""
+
+SCALING_KS = (1, 6, 12, 24)
+JITTER_M = 0.25
+"""Lateral shift (m) of each further copy of the K cache candidates when K exceeds them."""
+FPS_SAMPLES = 32
+TIMING_WARMUP = 3
+TIMING_ITERS = 20
 
 
 def device_name(device: torch.device) -> str:
@@ -162,3 +177,61 @@ def bench_model(
             "target": K_SCALING_TARGET,
             "ok": ratio <= K_SCALING_TARGET,
         }
+
+
+# ---------------------------------------------------------------- timings of riskworld eval
+
+
+def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
+    """(B, k, T, 3) from (B, K0, T, 3): the first k of the K0, then further copies shifted right by
+    `JITTER_M` metres per copy (deterministic)."""
+    k0 = candidates.shape[1]
+    index = torch.arange(k, device=candidates.device)
+    shift = torch.zeros(k, 1, 3, device=candidates.device, dtype=candidates.dtype)
+    shift[:, 0, 0] = JITTER_M * (index // k0).to(candidates.dtype)
+    return candidates[:, index % k0] + shift
+
+
+def measure_fps(
+    model: RiskWorld,
+    dataset: RiskCacheDataset,
+    device: str,
+    variant: str,
+    risk_features: str,
+    n: int = FPS_SAMPLES,
+    warmup: int = TIMING_WARMUP,
+) -> dict[str, Any]:
+    """Samples per second of the full forward at batch 1 over the first ``n`` samples, inputs on the
+    device beforehand, after ``warmup`` untimed calls (data loading excluded)."""
+    dev = torch.device(device)
+    samples = [dataset.__getitems__([i]).to(dev).data for i in range(min(n, len(dataset)))]
+    with torch.inference_mode():
+        for _ in range(warmup):
+            model(samples[0], variant, risk_features)
+        ms = [timed(lambda s=s: model(s, variant, risk_features), dev) for s in samples]
+    return {"fps": 1e3 * len(ms) / sum(ms), "fps_samples": len(ms), "fps_warmup": warmup}
+
+
+def measure_scalability(
+    model: RiskWorld,
+    inputs: dict[str, Tensor],
+    device: str,
+    ks: tuple[int, ...] = SCALING_KS,
+    iters: int = TIMING_ITERS,
+    warmup: int = TIMING_WARMUP,
+) -> dict[str, Any]:
+    """Median batch-1 milliseconds of the forward and of the shared world prediction per K
+    (candidates from `repeat_candidates`; `time_candidate_counts`), and the K = max / K = min
+    ratios."""
+    per_k = {k: {**inputs, "candidates": repeat_candidates(inputs["candidates"], k)} for k in ks}
+    medians = time_candidate_counts(model, per_k, torch.device(device), iters, warmup)
+    rows = [{"K": k, "forward_ms": medians[k][0], "world_ms": medians[k][1]} for k in ks]
+    lo, hi = rows[0], rows[-1]
+    return {
+        "rows": rows,
+        "iters": iters,
+        "warmup": warmup,
+        "batch": 1,
+        "forward_ratio": hi["forward_ms"] / lo["forward_ms"],
+        "world_ratio": hi["world_ms"] / lo["world_ms"],
+    }

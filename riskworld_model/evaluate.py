@@ -4,7 +4,8 @@
 (no shuffling) and scores the selected candidates with `riskprep.metrics.score`, then builds:
 
 * ``main``: the Table I row (L2 in m and CR in % at 1 / 2 / 3 s and their mean under the chosen
-  protocol, parameters, FPS of the batch-1 forward, the device named);
+  protocol, parameters, FPS of the batch-1 forward by `riskworld_model.bench.measure_fps`, the
+  device named);
 * ``references``: the cache's candidate set scored by its oracle (the lowest GT 3 s error,
   ``cand_err[:, :, 2]``) and by the BCS choice (``bcs_choice`` of the main pass);
 
@@ -19,7 +20,8 @@ and with ``ablations``:
 * ``temporal_order``: 3 s incoming-cell AUPRC with chronological vs shuffled history (the
   current frame fixed, earlier frames permuted per sample by a seeded derangement), and the
   paired-bootstrap 95 % CI of the difference (None where no incoming cell is positive);
-* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24;
+* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24
+  (`riskworld_model.bench.measure_scalability`);
 * ``pri``: why PRI did or did not replace the anchor in the main pass (`pri_diagnostics`).
 
 Incoming cells (temporal order): the GT ``occ`` of the risk grid is max-pooled to the world grid by
@@ -58,7 +60,7 @@ from riskprep.errors import CheckpointError, InputError
 from riskprep.metrics import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
 from riskprep.store import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
-from riskworld_model.bench import device_name, time_candidate_counts, timed
+from riskworld_model.bench import device_name, measure_fps, measure_scalability
 from riskworld_model.checkpoint import cache_identity, load_model
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.intervention import at_candidate
@@ -80,12 +82,6 @@ collision labels of the PRI diagnostics)."""
 HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
 """Inputs with a history axis (oldest frame first) and its position."""
 
-SCALING_KS = (1, 6, 12, 24)
-JITTER_M = 0.25
-"""Lateral shift (m) of each further copy of the K cache candidates when K exceeds them."""
-FPS_SAMPLES = 32
-TIMING_WARMUP = 3
-TIMING_ITERS = 20
 BOOTSTRAP_DRAWS = 1000
 FIGURE_SAMPLES = 3
 HORIZONS = ("1s", "2s", "3s", "avg")
@@ -461,61 +457,6 @@ def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
         "anchor_collides": _share(hit),
         "triggered_when_colliding": _share(r.triggered[hit]),
         "rho": rho,
-    }
-
-
-def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
-    """(B, k, T, 3) from (B, K0, T, 3): the first k of the K0, then further copies shifted right by
-    `JITTER_M` metres per copy (deterministic)."""
-    k0 = candidates.shape[1]
-    index = torch.arange(k, device=candidates.device)
-    shift = torch.zeros(k, 1, 3, device=candidates.device, dtype=candidates.dtype)
-    shift[:, 0, 0] = JITTER_M * (index // k0).to(candidates.dtype)
-    return candidates[:, index % k0] + shift
-
-
-def measure_fps(
-    model: RiskWorld,
-    dataset: RiskCacheDataset,
-    device: str,
-    variant: str,
-    risk_features: str,
-    n: int = FPS_SAMPLES,
-    warmup: int = TIMING_WARMUP,
-) -> dict[str, Any]:
-    """Samples per second of the full forward at batch 1 over the first ``n`` samples, inputs on the
-    device beforehand, after ``warmup`` untimed calls (data loading excluded)."""
-    dev = torch.device(device)
-    samples = [dataset.__getitems__([i]).to(dev).data for i in range(min(n, len(dataset)))]
-    with torch.inference_mode():
-        for _ in range(warmup):
-            model(samples[0], variant, risk_features)
-        ms = [timed(lambda s=s: model(s, variant, risk_features), dev) for s in samples]
-    return {"fps": 1e3 * len(ms) / sum(ms), "fps_samples": len(ms), "fps_warmup": warmup}
-
-
-def measure_scalability(
-    model: RiskWorld,
-    inputs: dict[str, Tensor],
-    device: str,
-    ks: tuple[int, ...] = SCALING_KS,
-    iters: int = TIMING_ITERS,
-    warmup: int = TIMING_WARMUP,
-) -> dict[str, Any]:
-    """Median batch-1 milliseconds of the forward and of the shared world prediction per K
-    (candidates from `repeat_candidates`; `riskworld_model.bench.time_candidate_counts`), and the
-    K = max / K = min ratios."""
-    per_k = {k: {**inputs, "candidates": repeat_candidates(inputs["candidates"], k)} for k in ks}
-    medians = time_candidate_counts(model, per_k, torch.device(device), iters, warmup)
-    rows = [{"K": k, "forward_ms": medians[k][0], "world_ms": medians[k][1]} for k in ks]
-    lo, hi = rows[0], rows[-1]
-    return {
-        "rows": rows,
-        "iters": iters,
-        "warmup": warmup,
-        "batch": 1,
-        "forward_ratio": hi["forward_ms"] / lo["forward_ms"],
-        "world_ratio": hi["world_ms"] / lo["world_ms"],
     }
 
 

@@ -14,14 +14,13 @@ from sklearn.metrics import average_precision_score
 
 from riskprep.metrics import load_eval_set, score
 from riskprep.store import RiskCache
+from riskworld_model.bench import JITTER_M, SCALING_KS, repeat_candidates
 from riskworld_model.checkpoint import config_to_dict, load_model, save_checkpoint
 from riskworld_model.cli import main
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset
 from riskworld_model.evaluate import (
     EVAL_FIELDS,
-    JITTER_M,
-    SCALING_KS,
     EvalRequest,
     Inference,
     RankedCells,
@@ -32,7 +31,6 @@ from riskworld_model.evaluate import (
     format_report,
     permute_history,
     pri_diagnostics,
-    repeat_candidates,
     run_inference,
     temporal_order,
 )
@@ -46,14 +44,16 @@ pytestmark = pytest.mark.xdist_group("model_eval")
 def short_timings():
     """Fewer timed forward passes in every evaluation of this module (FPS over 4 samples, the
     K-scaling medians of 2 calls): no test here checks a timing, only the rows that report them."""
+    import riskworld_model.bench as bench
     import riskworld_model.evaluate as evaluate
 
+    # evaluate_checkpoint looks both up in the evaluate module, which imports them from bench
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(evaluate, "measure_fps", partial(evaluate.measure_fps, n=4, warmup=1))
+        mp.setattr(evaluate, "measure_fps", partial(bench.measure_fps, n=4, warmup=1))
         mp.setattr(
             evaluate,
             "measure_scalability",
-            partial(evaluate.measure_scalability, iters=2, warmup=1),
+            partial(bench.measure_scalability, iters=2, warmup=1),
         )
         yield
 
