@@ -19,20 +19,18 @@ from riskworld_model.checkpoint import config_to_dict, load_model, save_checkpoi
 from riskworld_model.cli import main
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset
+from riskworld_model.diagnostics import RankedCells, pri_diagnostics, temporal_order
 from riskworld_model.evaluate import (
     EVAL_FIELDS,
     EvalRequest,
     Inference,
-    RankedCells,
     ShuffleError,
     cross_scene_donors,
     derangements,
     evaluate_checkpoint,
     format_report,
     permute_history,
-    pri_diagnostics,
     run_inference,
-    temporal_order,
 )
 from riskworld_model.model import RiskWorld
 
