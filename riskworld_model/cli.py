@@ -217,7 +217,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
-    from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint, format_report
+    from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint
+    from riskworld_model.report import format_report
 
     report = evaluate_checkpoint(
         EvalRequest(

@@ -66,7 +66,7 @@ from riskworld_model.model import (
     RiskWorld,
     parameter_counts,
 )
-from riskworld_model.report import FigureSample, write_figures
+from riskworld_model.report import FigureSample, format_markdown, write_figures
 from riskworld_model.stages import INPUTS
 
 EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
@@ -77,7 +77,8 @@ HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
 """Inputs with a history axis (oldest frame first) and its position."""
 
 FIGURE_SAMPLES = 3
-HORIZONS = ("1s", "2s", "3s", "avg")
+VARIANT_ORDER = ("csr", "no_transport", "full")
+"""The variants of Table III (``variants``), in row order."""
 
 
 @dataclass(frozen=True)
@@ -574,182 +575,3 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
         (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
         (out / "report.md").write_text(format_markdown(report))
     return report
-
-
-# ------------------------------------------------------------------------------------- tables
-
-
-def _f(value: float | None, digits: int = 3) -> str:
-    return "n/a" if value is None else f"{value:.{digits}f}"
-
-
-def _metrics(row: dict[str, Any]) -> list[str]:
-    return [_f(row["L2"][h]) for h in HORIZONS] + [_f(row["CR"][h]) for h in HORIZONS]
-
-
-METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
-VARIANT_ORDER = ("csr", "no_transport", "full")
-ABLATION_MARKS = {
-    "bcs": ("no", "no", "-"),
-    "csr": ("yes", "no", "-"),
-    "no_transport": ("yes", "yes", "no"),
-    "full": ("yes", "yes", "yes"),
-}
-"""Table III: whether CSR, PRI and flow transport are on in each selection (bcs: the base scorer's
-choice, by the anchor rule on its own scores)."""
-
-
-def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]], str]]:
-    """(title, header, rows, note) of every table of a report."""
-    m = report["main"]
-    n = f"n = {m['n_samples']} ({m['denominator']}); L2 in m, CR in %"
-    tables = [
-        (
-            "Table I: planning (main row)",
-            ["variant", "risk features", "params (M)", "FPS"] + METRIC_HEADER,
-            [
-                [m["variant"], m["risk_features"], _f(m["params"] / 1e6, 3), _f(m["fps"], 1)]
-                + _metrics(m)
-            ],
-            f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; "
-            f"FPS at batch 1 over {m['fps_samples']} samples on {m['device']} ({m['device_name']})",
-        ),
-        (
-            "Reference: the cache's candidate set",
-            ["selection"] + METRIC_HEADER,
-            [[name] + _metrics(r) for name, r in report["references"].items()],
-            "oracle: the candidate with the lowest GT 3 s error; "
-            "bcs: the BCS choice of the main pass",
-        ),
-    ]
-    if "risk_features" in report:
-        tables.append(
-            (
-                "Table II: RiskExpert features at inference (variant full)",
-                ["risk features", "L2 avg", "CR avg", "replaced"],
-                [
-                    [r["risk_features"], _f(r["L2"]["avg"]), _f(r["CR"]["avg"]), _f(r["replaced"])]
-                    if "unavailable" not in r
-                    else [r["risk_features"], "n/a", "n/a", "n/a"]
-                    for r in report["risk_features"]
-                ],
-                "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample "
-                "from another scene (seeded cross-scene permutation); the weights, candidates, "
-                "command and ego context, and CSR's direct read of the current occupancy channel "
-                "stay the sample's own; replaced: share of samples where PRI replaced the anchor"
-                + "".join(
-                    f"; {r['risk_features']}: {r['unavailable']}"
-                    for r in report["risk_features"]
-                    if "unavailable" in r
-                ),
-            )
-        )
-        rows = [("bcs", report["references"]["bcs"], None)] + [
-            (r["variant"], r, r["replaced"]) for r in report["variants"]
-        ]
-        tables.append(
-            (
-                "Table III: does each stage help? BCS choice, CSR anchor, No-Transport, Full",
-                ["selection", "CSR", "PRI", "FT"] + METRIC_HEADER + ["replaced"],
-                [[name, *ABLATION_MARKS[name]] + _metrics(r) + [_f(rep)] for name, r, rep in rows],
-                "one checkpoint, one sample set; replaced: share of samples where the selection "
-                "is not the CSR anchor",
-            )
-        )
-        tables.append(_pri_table(report["pri"]))
-    if "temporal_order" in report:
-        t = report["temporal_order"]
-        tables.append(
-            (
-                "Temporal order: 3 s incoming-cell AUPRC",
-                ["history", "AUPRC"],
-                [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],
-                f"difference {_f(t['difference'], 4)}, paired bootstrap 95% CI "
-                f"[{', '.join(_f(v, 4) for v in t['ci95'] or (None, None))}] ({t['draws']} draws); "
-                f"{t['n_samples']} samples, "
-                f"{t['n_cells']} incoming cells, {t['n_positive']} positive",
-            )
-        )
-        s = report["scalability"]
-        tables.append(
-            (
-                "Candidate-count scalability (batch 1)",
-                ["K", "forward ms", "world ms"],
-                [[str(r["K"]), _f(r["forward_ms"], 2), _f(r["world_ms"], 2)] for r in s["rows"]],
-                f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: "
-                f"forward x{_f(s['forward_ratio'])}, world x{_f(s['world_ratio'])}; "
-                f"medians of {s['iters']} calls on {s['device']} ({s['device_name']})",
-            )
-        )
-    return tables
-
-
-def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
-    rho = d["rho"]
-    rows = [
-        ["trigger fires", _f(d["triggered"])],
-        ["an alternative is eligible", _f(d["alternative"])],
-        ["replaced (both)", _f(d["replaced"])],
-        ["anchor correction b > 0 at some step", _f(d["anchor_corrected"])],
-        [
-            "anchor max_j (r^F - r^C), mean / max",
-            f"{_f(d['anchor_increase_mean'], 4)} / "
-            f"{_f(d['anchor_increase_max'], 4)} (eta {d['margin']})",
-        ],
-        ["anchor collides (GT labels)", _f(d["anchor_collides"])],
-        ["trigger fires when the anchor collides", _f(d["triggered_when_colliding"])],
-    ]
-    rows += [
-        [
-            f"anchor rho^F / rho^C, {name} steps (n = {v['steps']})",
-            f"{_f(v['future'])} / {_f(v['persistence'])}",
-        ]
-        for name, v in rho.items()
-    ]
-    return (
-        "PRI diagnostics (main pass)",
-        ["quantity", "value"],
-        rows,
-        f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its "
-        "forecast occupancy rho^F exceeds the persistence rho^C",
-    )
-
-
-def _identity_lines(report: dict[str, Any]) -> list[str]:
-    c, k = report["cache"], report["checkpoint"]
-    return [
-        f"command: {report['command']} (seed {report['seed']})",
-        f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), "
-        f"split {c['split']} ({c['n_split_samples']} samples)",
-        f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
-        f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
-        f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
-        *(f"WARNING: {w}" for w in report.get("warnings", [])),
-    ]
-
-
-def format_report(report: dict[str, Any]) -> str:
-    """Human-readable text tables of a report (like `riskprep.metrics.format_result`)."""
-    blocks = ["\n".join(_identity_lines(report))]
-    for title, header, rows, note in _tables(report):
-        widths = [max(len(x) for x in col) for col in zip(header, *rows, strict=True)]
-        lines = [title] + [
-            "  ".join(x.rjust(w) for x, w in zip(r, widths, strict=True)) for r in [header, *rows]
-        ]
-        blocks.append("\n".join(lines + ([note] if note else [])))
-    return "\n\n".join(blocks)
-
-
-def format_markdown(report: dict[str, Any]) -> str:
-    """report.md: the identity, markdown tables mirroring Tables I-III and the other experiments,
-    figures."""
-    parts = ["# RiskWorld evaluation", "\n".join(f"- {line}" for line in _identity_lines(report))]
-    for title, header, rows, note in _tables(report):
-        table = [f"| {' | '.join(header)} |", f"|{'|'.join('---' for _ in header)}|"]
-        table += [f"| {' | '.join(r)} |" for r in rows]
-        parts.append(f"## {title}\n\n" + "\n".join(table) + (f"\n\n{note}" if note else ""))
-    if "figures" in report:
-        parts.append(
-            "## Figures\n\n" + "\n".join(f"![{name}]({name})" for name in report["figures"])
-        )
-    return "\n\n".join(parts) + "\n"

@@ -28,11 +28,11 @@ from riskworld_model.evaluate import (
     cross_scene_donors,
     derangements,
     evaluate_checkpoint,
-    format_report,
     permute_history,
     run_inference,
 )
 from riskworld_model.model import RiskWorld
+from riskworld_model.report import format_report
 
 # one worker runs the module: `full` is built once
 pytestmark = pytest.mark.xdist_group("model_eval")
