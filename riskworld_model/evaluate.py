@@ -4,7 +4,8 @@
 (no shuffling) and scores the selected candidates with `riskprep.metrics.score`, then builds:
 
 * ``main``: the Table I row (L2 in m and CR in % at 1 / 2 / 3 s and their mean under the chosen
-  protocol, parameters, FPS of the batch-1 forward, the device named);
+  protocol, parameters, FPS of the batch-1 forward by `riskworld_model.bench.measure_fps`, the
+  device named);
 * ``references``: the cache's candidate set scored by its oracle (the lowest GT 3 s error,
   ``cand_err[:, :, 2]``) and by the BCS choice (``bcs_choice`` of the main pass);
 
@@ -18,17 +19,12 @@ and with ``ablations``:
   of the full pass: the csr variant changes nothing but the selection);
 * ``temporal_order``: 3 s incoming-cell AUPRC with chronological vs shuffled history (the
   current frame fixed, earlier frames permuted per sample by a seeded derangement), and the
-  paired-bootstrap 95 % CI of the difference (None where no incoming cell is positive);
-* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24;
-* ``pri``: why PRI did or did not replace the anchor in the main pass (`pri_diagnostics`).
-
-Incoming cells (temporal order): the GT ``occ`` of the risk grid is max-pooled to the world grid by
-``feature_stride`` (`riskworld_model.losses.to_world`); over the samples with a complete future,
-a cell is *incoming* if unoccupied at t = 0, and positive if occupied at t = T; it is scored by
-the predicted ``occ[:, T]``. AUPRC is sklearn's ``average_precision_score`` over all incoming
-cells of all those samples; the bootstrap resamples samples with replacement (the same draw for
-both orders, `BOOTSTRAP_DRAWS` draws, 2.5 / 97.5 percentiles) and computes the weighted AP with
-`RankedCells` (equal to sklearn's with sample weights, but sorted once).
+  paired-bootstrap 95 % CI of the difference (None where no incoming cell is positive;
+  `riskworld_model.diagnostics.temporal_order`);
+* ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24
+  (`riskworld_model.bench.measure_scalability`);
+* ``pri``: why PRI did or did not replace the anchor in the main pass
+  (`riskworld_model.diagnostics.pri_diagnostics`).
 
 With ``write_preds`` every scored selection is also written as a predictions parquet
 (`riskprep.metrics.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
@@ -51,16 +47,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from sklearn.metrics import average_precision_score
 from torch import Tensor
 
 from riskprep.errors import CheckpointError, InputError
 from riskprep.metrics import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
 from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
-from riskworld_model.bench import _timed, device_name, time_candidate_counts
+from riskworld_model.bench import device_name, measure_fps, measure_scalability
 from riskworld_model.checkpoint import cache_identity, load_model
 from riskworld_model.data import RiskCacheDataset, collate
+from riskworld_model.diagnostics import pri_diagnostics, temporal_order
 from riskworld_model.intervention import at_candidate
 from riskworld_model.losses import collision_label_mask, to_world
 from riskworld_model.model import (
@@ -70,7 +66,7 @@ from riskworld_model.model import (
     RiskWorld,
     parameter_counts,
 )
-from riskworld_model.report import FigureSample, write_figures
+from riskworld_model.report import FigureSample, format_markdown, write_figures
 from riskworld_model.stages import INPUTS
 
 EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
@@ -80,15 +76,9 @@ collision labels of the PRI diagnostics)."""
 HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
 """Inputs with a history axis (oldest frame first) and its position."""
 
-SCALING_KS = (1, 6, 12, 24)
-JITTER_M = 0.25
-"""Lateral shift (m) of each further copy of the K cache candidates when K exceeds them."""
-FPS_SAMPLES = 32
-TIMING_WARMUP = 3
-TIMING_ITERS = 20
-BOOTSTRAP_DRAWS = 1000
 FIGURE_SAMPLES = 3
-HORIZONS = ("1s", "2s", "3s", "avg")
+VARIANT_ORDER = ("csr", "no_transport", "full")
+"""The variants of Table III (``variants``), in row order."""
 
 
 @dataclass(frozen=True)
@@ -307,216 +297,6 @@ def run_inference(
                 parts[k].append(v.cpu().numpy())
             start += len(b)
     return Inference(**{k: np.concatenate(v) for k, v in parts.items()})
-
-
-# ----------------------------------------------------------------------------- incoming AUPRC
-
-
-@dataclass(frozen=True)
-class RankedCells:
-    """Binary cells sorted once by descending score, for (sample-weighted) average precision.
-
-    Attributes:
-        positive: (n,) bool, in descending score order.
-        sample: (n,) int64 sample index of each cell, same order.
-        last: (g,) index of the last cell of each group of tied scores.
-    """
-
-    positive: np.ndarray
-    sample: np.ndarray
-    last: np.ndarray
-
-    @classmethod
-    def rank(cls, labels: np.ndarray, scores: np.ndarray, sample: np.ndarray) -> RankedCells:
-        """From (n,) labels, scores and sample indices."""
-        s = np.asarray(scores, dtype=np.float64)
-        order = np.argsort(-s, kind="stable")
-        s = s[order]
-        last = (
-            np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1] if len(s) else np.zeros(0, np.int64)
-        )
-        return cls(
-            np.asarray(labels, dtype=bool)[order], np.asarray(sample, dtype=np.int64)[order], last
-        )
-
-    def average_precision(self, weights: np.ndarray | None = None) -> float:
-        """AP = sum_i (R_i - R_{i-1}) P_i over the score thresholds, as sklearn's
-        ``average_precision_score``, with every cell weighted by ``weights[sample]`` (default 1);
-        NaN without a positive of non-zero weight. Integer weights keep every sum exact."""
-        w = (
-            np.ones(len(self.sample))
-            if weights is None
-            else np.asarray(weights, dtype=np.float64)[self.sample]
-        )
-        tp = np.cumsum(np.where(self.positive, w, 0.0))[self.last]
-        predicted = np.cumsum(w)[self.last]
-        if len(tp) == 0 or tp[-1] <= 0:
-            return float("nan")
-        precision = np.divide(tp, predicted, out=np.zeros_like(tp), where=predicted > 0)
-        return float(np.sum(np.diff(tp / tp[-1], prepend=0.0) * precision))
-
-
-def incoming_cells(
-    result: Inference, keep: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Labels (n,) bool, scores (n,) float32 and sample indices (n,) of the incoming cells of
-    ``keep`` (positions into ``result``): unoccupied at t = 0, positive if occupied at t = T."""
-    first, last, pred = result.gt_first[keep], result.gt_last[keep], result.pred_last[keep]
-    incoming = ~first
-    sample = np.broadcast_to(np.arange(len(keep))[:, None, None], first.shape)
-    return last[incoming], pred[incoming], sample[incoming]
-
-
-def paired_bootstrap(
-    a: RankedCells, b: RankedCells, n_samples: int, draws: int, seed: int
-) -> np.ndarray:
-    """(draws,) AP(a) - AP(b), each draw resampling the ``n_samples`` samples with replacement
-    (the same resample for both)."""
-    rng = np.random.default_rng(seed)
-    out = np.empty(draws)
-    for i in range(draws):
-        counts = np.bincount(rng.integers(0, n_samples, n_samples), minlength=n_samples)
-        out[i] = a.average_precision(counts) - b.average_precision(counts)
-    return out
-
-
-def _auprc(labels: np.ndarray, scores: np.ndarray) -> float | None:
-    """sklearn's average precision; None without a positive cell."""
-    return float(average_precision_score(labels, scores)) if labels.any() else None
-
-
-def temporal_order(
-    chronological: Inference,
-    shuffled: Inference,
-    keep: np.ndarray,
-    seed: int,
-    draws: int = BOOTSTRAP_DRAWS,
-) -> dict[str, Any]:
-    """The temporal-order experiment on samples ``keep`` (see the module docstring)."""
-    labels, chrono_scores, sample = incoming_cells(chronological, keep)
-    _, shuffled_scores, _ = incoming_cells(shuffled, keep)
-    diffs = paired_bootstrap(
-        RankedCells.rank(labels, chrono_scores, sample),
-        RankedCells.rank(labels, shuffled_scores, sample),
-        len(keep),
-        draws,
-        seed,
-    )
-    a, b = _auprc(labels, chrono_scores), _auprc(labels, shuffled_scores)
-    finite = diffs[np.isfinite(diffs)]
-    ci = [float(v) for v in np.percentile(finite, [2.5, 97.5])] if len(finite) else None
-    return {
-        "chronological": a,
-        "shuffled": b,
-        "difference": None if a is None else a - b,
-        "ci95": ci,
-        "n_samples": int(len(keep)),
-        "n_cells": int(len(labels)),
-        "n_positive": int(labels.sum()),
-        "draws": draws,
-        "seed": seed,
-        "shuffle": "per-sample seeded derangement of history frames 0..T_h-2, current frame fixed",
-    }
-
-
-# ------------------------------------------------------------------------------------- timings
-
-
-def _share(flags: np.ndarray) -> float | None:
-    return float(flags.mean()) if flags.size else None
-
-
-def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
-    """Why PRI did or did not replace the CSR anchor in a pass (shares are of all samples unless
-    named).
-
-    ``triggered``: the trigger rule fired; ``replaced``: it fired and some alternative was eligible
-    (the selection then differs from the anchor); ``anchor_corrected``: b > 0 at some anchor step;
-    ``anchor_increase_mean`` / ``_max``: max_j (r^F - r^C) of the anchor over the samples, to set
-    against the margin eta; ``anchor_collides``: the anchor's GT collision label is set at some
-    step, and ``triggered_when_colliding`` the trigger share among those samples; ``rho`` the mean
-    rho^F and rho^C of the anchor over its labelled steps that collide and those that do not (PRI
-    can only raise the risk where the forecast occupancy exceeds the persistence one).
-    """
-    hit = r.anchor_collides.any(1)
-    increase = r.anchor_increase.max(1)
-    free = r.anchor_labelled & ~r.anchor_collides
-    rho = {
-        name: {
-            "steps": int(m.sum()),
-            "future": _share(r.anchor_rho_future[m]),
-            "persistence": _share(r.anchor_rho_persistence[m]),
-        }
-        for name, m in (("colliding", r.anchor_collides), ("free", free))
-    }
-    return {
-        "n_samples": len(r.rows),
-        "margin": margin,
-        "triggered": _share(r.triggered),
-        "alternative": _share(r.alternative),
-        "replaced": _share(r.triggered & r.alternative),
-        "anchor_corrected": _share(r.anchor_corrected),
-        "anchor_increase_mean": float(increase.mean()),
-        "anchor_increase_max": float(increase.max()),
-        "anchor_collides": _share(hit),
-        "triggered_when_colliding": _share(r.triggered[hit]),
-        "rho": rho,
-    }
-
-
-def repeat_candidates(candidates: Tensor, k: int) -> Tensor:
-    """(B, k, T, 3) from (B, K0, T, 3): the first k of the K0, then further copies shifted right by
-    `JITTER_M` metres per copy (deterministic)."""
-    k0 = candidates.shape[1]
-    index = torch.arange(k, device=candidates.device)
-    shift = torch.zeros(k, 1, 3, device=candidates.device, dtype=candidates.dtype)
-    shift[:, 0, 0] = JITTER_M * (index // k0).to(candidates.dtype)
-    return candidates[:, index % k0] + shift
-
-
-def measure_fps(
-    model: RiskWorld,
-    dataset: RiskCacheDataset,
-    device: str,
-    variant: str,
-    risk_features: str,
-    n: int = FPS_SAMPLES,
-    warmup: int = TIMING_WARMUP,
-) -> dict[str, Any]:
-    """Samples per second of the full forward at batch 1 over the first ``n`` samples, inputs on the
-    device beforehand, after ``warmup`` untimed calls (data loading excluded)."""
-    dev = torch.device(device)
-    samples = [dataset.__getitems__([i]).to(dev).data for i in range(min(n, len(dataset)))]
-    with torch.inference_mode():
-        for _ in range(warmup):
-            model(samples[0], variant, risk_features)
-        ms = [_timed(lambda s=s: model(s, variant, risk_features), dev) for s in samples]
-    return {"fps": 1e3 * len(ms) / sum(ms), "fps_samples": len(ms), "fps_warmup": warmup}
-
-
-def measure_scalability(
-    model: RiskWorld,
-    inputs: dict[str, Tensor],
-    device: str,
-    ks: tuple[int, ...] = SCALING_KS,
-    iters: int = TIMING_ITERS,
-    warmup: int = TIMING_WARMUP,
-) -> dict[str, Any]:
-    """Median batch-1 milliseconds of the forward and of the shared world prediction per K
-    (candidates from `repeat_candidates`; `riskworld_model.bench.time_candidate_counts`), and the
-    K = max / K = min ratios."""
-    per_k = {k: {**inputs, "candidates": repeat_candidates(inputs["candidates"], k)} for k in ks}
-    medians = time_candidate_counts(model, per_k, torch.device(device), iters, warmup)
-    rows = [{"K": k, "forward_ms": medians[k][0], "world_ms": medians[k][1]} for k in ks]
-    lo, hi = rows[0], rows[-1]
-    return {
-        "rows": rows,
-        "iters": iters,
-        "warmup": warmup,
-        "batch": 1,
-        "forward_ratio": hi["forward_ms"] / lo["forward_ms"],
-        "world_ratio": hi["world_ms"] / lo["world_ms"],
-    }
 
 
 # ---------------------------------------------------------------------------------- evaluation
@@ -795,182 +575,3 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
         (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
         (out / "report.md").write_text(format_markdown(report))
     return report
-
-
-# ------------------------------------------------------------------------------------- tables
-
-
-def _f(value: float | None, digits: int = 3) -> str:
-    return "n/a" if value is None else f"{value:.{digits}f}"
-
-
-def _metrics(row: dict[str, Any]) -> list[str]:
-    return [_f(row["L2"][h]) for h in HORIZONS] + [_f(row["CR"][h]) for h in HORIZONS]
-
-
-METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
-VARIANT_ORDER = ("csr", "no_transport", "full")
-ABLATION_MARKS = {
-    "bcs": ("no", "no", "-"),
-    "csr": ("yes", "no", "-"),
-    "no_transport": ("yes", "yes", "no"),
-    "full": ("yes", "yes", "yes"),
-}
-"""Table III: whether CSR, PRI and flow transport are on in each selection (bcs: the base scorer's
-choice, by the anchor rule on its own scores)."""
-
-
-def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]], str]]:
-    """(title, header, rows, note) of every table of a report."""
-    m = report["main"]
-    n = f"n = {m['n_samples']} ({m['denominator']}); L2 in m, CR in %"
-    tables = [
-        (
-            "Table I: planning (main row)",
-            ["variant", "risk features", "params (M)", "FPS"] + METRIC_HEADER,
-            [
-                [m["variant"], m["risk_features"], _f(m["params"] / 1e6, 3), _f(m["fps"], 1)]
-                + _metrics(m)
-            ],
-            f"protocol {report['protocol']}: {PROTOCOLS[report['protocol']]}; {n}; "
-            f"FPS at batch 1 over {m['fps_samples']} samples on {m['device']} ({m['device_name']})",
-        ),
-        (
-            "Reference: the cache's candidate set",
-            ["selection"] + METRIC_HEADER,
-            [[name] + _metrics(r) for name, r in report["references"].items()],
-            "oracle: the candidate with the lowest GT 3 s error; "
-            "bcs: the BCS choice of the main pass",
-        ),
-    ]
-    if "risk_features" in report:
-        tables.append(
-            (
-                "Table II: RiskExpert features at inference (variant full)",
-                ["risk features", "L2 avg", "CR avg", "replaced"],
-                [
-                    [r["risk_features"], _f(r["L2"]["avg"]), _f(r["CR"]["avg"]), _f(r["replaced"])]
-                    if "unavailable" not in r
-                    else [r["risk_features"], "n/a", "n/a", "n/a"]
-                    for r in report["risk_features"]
-                ],
-                "zero: RiskExpert's features R set to 0; shuffle: each sample gets R of a sample "
-                "from another scene (seeded cross-scene permutation); the weights, candidates, "
-                "command and ego context, and CSR's direct read of the current occupancy channel "
-                "stay the sample's own; replaced: share of samples where PRI replaced the anchor"
-                + "".join(
-                    f"; {r['risk_features']}: {r['unavailable']}"
-                    for r in report["risk_features"]
-                    if "unavailable" in r
-                ),
-            )
-        )
-        rows = [("bcs", report["references"]["bcs"], None)] + [
-            (r["variant"], r, r["replaced"]) for r in report["variants"]
-        ]
-        tables.append(
-            (
-                "Table III: does each stage help? BCS choice, CSR anchor, No-Transport, Full",
-                ["selection", "CSR", "PRI", "FT"] + METRIC_HEADER + ["replaced"],
-                [[name, *ABLATION_MARKS[name]] + _metrics(r) + [_f(rep)] for name, r, rep in rows],
-                "one checkpoint, one sample set; replaced: share of samples where the selection "
-                "is not the CSR anchor",
-            )
-        )
-        tables.append(_pri_table(report["pri"]))
-    if "temporal_order" in report:
-        t = report["temporal_order"]
-        tables.append(
-            (
-                "Temporal order: 3 s incoming-cell AUPRC",
-                ["history", "AUPRC"],
-                [["chronological", _f(t["chronological"], 4)], ["shuffled", _f(t["shuffled"], 4)]],
-                f"difference {_f(t['difference'], 4)}, paired bootstrap 95% CI "
-                f"[{', '.join(_f(v, 4) for v in t['ci95'] or (None, None))}] ({t['draws']} draws); "
-                f"{t['n_samples']} samples, "
-                f"{t['n_cells']} incoming cells, {t['n_positive']} positive",
-            )
-        )
-        s = report["scalability"]
-        tables.append(
-            (
-                "Candidate-count scalability (batch 1)",
-                ["K", "forward ms", "world ms"],
-                [[str(r["K"]), _f(r["forward_ms"], 2), _f(r["world_ms"], 2)] for r in s["rows"]],
-                f"K = {s['rows'][-1]['K']} / K = {s['rows'][0]['K']}: "
-                f"forward x{_f(s['forward_ratio'])}, world x{_f(s['world_ratio'])}; "
-                f"medians of {s['iters']} calls on {s['device']} ({s['device_name']})",
-            )
-        )
-    return tables
-
-
-def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
-    rho = d["rho"]
-    rows = [
-        ["trigger fires", _f(d["triggered"])],
-        ["an alternative is eligible", _f(d["alternative"])],
-        ["replaced (both)", _f(d["replaced"])],
-        ["anchor correction b > 0 at some step", _f(d["anchor_corrected"])],
-        [
-            "anchor max_j (r^F - r^C), mean / max",
-            f"{_f(d['anchor_increase_mean'], 4)} / "
-            f"{_f(d['anchor_increase_max'], 4)} (eta {d['margin']})",
-        ],
-        ["anchor collides (GT labels)", _f(d["anchor_collides"])],
-        ["trigger fires when the anchor collides", _f(d["triggered_when_colliding"])],
-    ]
-    rows += [
-        [
-            f"anchor rho^F / rho^C, {name} steps (n = {v['steps']})",
-            f"{_f(v['future'])} / {_f(v['persistence'])}",
-        ]
-        for name, v in rho.items()
-    ]
-    return (
-        "PRI diagnostics (main pass)",
-        ["quantity", "value"],
-        rows,
-        f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its "
-        "forecast occupancy rho^F exceeds the persistence rho^C",
-    )
-
-
-def _identity_lines(report: dict[str, Any]) -> list[str]:
-    c, k = report["cache"], report["checkpoint"]
-    return [
-        f"command: {report['command']} (seed {report['seed']})",
-        f"cache: {c['path']} ({c['name']}-{c['hash12']}, codebook {c['codebook_hash'][:12]}), "
-        f"split {c['split']} ({c['n_split_samples']} samples)",
-        f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
-        f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
-        f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
-        *(f"WARNING: {w}" for w in report.get("warnings", [])),
-    ]
-
-
-def format_report(report: dict[str, Any]) -> str:
-    """Human-readable text tables of a report (like `riskprep.metrics.format_result`)."""
-    blocks = ["\n".join(_identity_lines(report))]
-    for title, header, rows, note in _tables(report):
-        widths = [max(len(x) for x in col) for col in zip(header, *rows, strict=True)]
-        lines = [title] + [
-            "  ".join(x.rjust(w) for x, w in zip(r, widths, strict=True)) for r in [header, *rows]
-        ]
-        blocks.append("\n".join(lines + ([note] if note else [])))
-    return "\n\n".join(blocks)
-
-
-def format_markdown(report: dict[str, Any]) -> str:
-    """report.md: the identity, markdown tables mirroring Tables I-III and the other experiments,
-    figures."""
-    parts = ["# RiskWorld evaluation", "\n".join(f"- {line}" for line in _identity_lines(report))]
-    for title, header, rows, note in _tables(report):
-        table = [f"| {' | '.join(header)} |", f"|{'|'.join('---' for _ in header)}|"]
-        table += [f"| {' | '.join(r)} |" for r in rows]
-        parts.append(f"## {title}\n\n" + "\n".join(table) + (f"\n\n{note}" if note else ""))
-    if "figures" in report:
-        parts.append(
-            "## Figures\n\n" + "\n".join(f"![{name}]({name})" for name in report["figures"])
-        )
-    return "\n\n".join(parts) + "\n"
