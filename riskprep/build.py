@@ -31,7 +31,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -39,8 +39,9 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 import riskprep
+from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
-from riskprep.errors import CacheError, InputError
+from riskprep.errors import CacheError
 from riskprep.sample import SamplePipeline
 from riskprep.sources import open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
@@ -71,6 +72,9 @@ from riskprep.store.writer import (
 )
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION, sources_digest
 
+Backend = Literal["loky", "dask"]
+"""The parallel engines of a build: loky processes on this machine, or Dask (via joblib)."""
+
 
 @dataclass(frozen=True)
 class BuildRequest:
@@ -96,11 +100,14 @@ class BuildRequest:
     out: str
     logs: Path | None = None
     workers: int = 2
-    backend: str = "loky"
+    backend: Backend = "loky"
     scheduler: str | None = None
     splits: tuple[str, ...] = ("train", "val")
     codebook: Path | None = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        check_choices(self)
 
 
 @dataclass
@@ -388,8 +395,6 @@ def _run(units: list[Unit], req: BuildRequest, progress: tqdm) -> list[dict[str,
             client.close()
             if cluster is not None:
                 cluster.close()
-    if req.backend != "loky":
-        raise InputError(f"backend must be loky or dask, got {req.backend!r}")
     records = []
     with parallel_config(backend="loky", initializer=_ignore_sigint):
         parallel = Parallel(n_jobs=req.workers, return_as="generator_unordered")

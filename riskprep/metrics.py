@@ -50,7 +50,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -560,7 +560,10 @@ def score(es: EvalSet, pred: np.ndarray, protocol: str) -> dict[str, Any]:
     }
 
 
-PROTOCOLS = {
+Protocol = Literal["vad", "sparsedrive", "uniad"]
+"""A planning-metric protocol (the keys of `PROTOCOLS`)."""
+
+PROTOCOLS: dict[str, str] = {
     "vad": "VAD / ST-P3 (raster, current boxes propagated, 32-cell footprint)",
     "sparsedrive": "SparseDrive / DiffusionDrive (polygons, every future box with lidar points)",
     "uniad": "UniAD (vehicle raster per future frame, value at the horizon over all samples)",

@@ -27,14 +27,17 @@ Grids (all in the planning frame, x right, y forward, metres; the README's Frame
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
+from riskprep.choices import check_choices
 from riskprep.errors import InputError
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Footprint, Grid
 
-VISUAL_MODES = ("none", "precomputed")
+Visual = Literal["none", "precomputed"]
+VISUAL_MODES: tuple[str, ...] = typing.get_args(Visual)
 """Visual frontends: ``none`` (risk only, fusion is the identity) or ``precomputed`` BEV features
 (`riskworld_model.visual`)."""
 
@@ -143,7 +146,7 @@ class RiskWorldConfig:
     ego_width: float
     ego_lidar_offset: float
 
-    visual: str = "none"
+    visual: Visual = "none"
     visual_channels: int = 0
     visual_extent: tuple[float, float, float, float] | None = None
     visual_shape: tuple[int, int] | None = None
@@ -164,7 +167,9 @@ class RiskWorldConfig:
     error_prefix_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
-        """Check cross-field constraints; raise ValueError naming the field."""
+        """Check the closed sets (`check_choices`) and the cross-field constraints; raise
+        `InputError` naming the field."""
+        check_choices(self)
         stride = self.token_stride
         if self.grid_height % stride or self.grid_width % stride:
             raise InputError(
@@ -189,8 +194,6 @@ class RiskWorldConfig:
                     f"{name} ({width}) must be divisible by attention_heads "
                     f"({self.attention_heads})"
                 )
-        if self.visual not in VISUAL_MODES:
-            raise InputError(f"visual must be one of {VISUAL_MODES}, got {self.visual!r}")
         if self.visual == "precomputed" and (
             self.visual_extent is None or self.visual_shape is None or self.visual_channels < 1
         ):

@@ -49,8 +49,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from riskprep.choices import check_choices
 from riskprep.errors import CheckpointError, InputError
-from riskprep.metrics import PROTOCOLS, EvalSet, load_eval_set, score, write_predictions
+from riskprep.metrics import EvalSet, Protocol, load_eval_set, score, write_predictions
 from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.bench import device_name, measure_fps, measure_scalability
@@ -62,8 +63,9 @@ from riskworld_model.losses import collision_label_mask, to_world
 from riskworld_model.model import (
     EXPERT_INPUTS,
     RISK_FEATURES,
-    VARIANTS,
+    RiskFeatures,
     RiskWorld,
+    Variant,
     parameter_counts,
 )
 from riskworld_model.report import FigureSample, format_markdown, write_figures
@@ -105,9 +107,9 @@ class EvalRequest:
     cache: str
     ckpt: str
     split: str = "val"
-    variant: str = "full"
-    risk_features: str = "normal"
-    protocol: str = "vad"
+    variant: Variant = "full"
+    risk_features: RiskFeatures = "normal"
+    protocol: Protocol = "vad"
     ablations: bool = True
     experiments: bool = True
     batch: int = 8
@@ -115,6 +117,11 @@ class EvalRequest:
     out: str | None = None
     seed: int = 0
     write_preds: str | None = None
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        if self.batch < 1:
+            raise InputError(f"batch must be >= 1, got {self.batch}")
 
 
 @dataclass(frozen=True)
@@ -397,20 +404,6 @@ def _feature_row(passes: _Passes, risk_features: str) -> dict[str, Any]:
         return {"variant": "full", "risk_features": risk_features, "unavailable": str(exc)}
 
 
-def _check(req: EvalRequest) -> None:
-    if (
-        req.variant not in VARIANTS
-        or req.risk_features not in RISK_FEATURES
-        or req.protocol not in PROTOCOLS
-    ):
-        raise InputError(
-            f"variant must be one of {VARIANTS}, risk_features one of {RISK_FEATURES}, "
-            f"protocol one of {tuple(PROTOCOLS)}"
-        )
-    if req.batch < 1:
-        raise InputError(f"batch must be >= 1, got {req.batch}")
-
-
 def _command(req: EvalRequest) -> str:
     parts = [
         "riskworld eval",
@@ -514,7 +507,6 @@ def _figure_samples(passes: _Passes, es: EvalSet) -> list[FigureSample]:
 def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     """The evaluation report of a checkpoint on a cache split (keys in the module docstring, plus
     ``command``, ``seed``, ``cache``, ``checkpoint`` and, with ``out``, ``figures``)."""
-    _check(req)
     model, ckpt = load_model(req.ckpt, req.device)
     if model.config.visual != "none":
         raise InputError(

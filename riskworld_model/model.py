@@ -49,6 +49,8 @@ of the current ``occupancy`` channel, and every weight stay the sample's own (pa
 from __future__ import annotations
 
 import math
+import typing
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -65,8 +67,12 @@ from riskworld_model.intervention import (
 from riskworld_model.risk_expert import RiskExpert
 from riskworld_model.scorer import BaseCandidateScorer, CurrentStateRescoring
 
-VARIANTS = ("full", "csr", "no_transport")
-RISK_FEATURES = ("normal", "zero", "shuffle")
+Variant = Literal["full", "csr", "no_transport"]
+"""An inference variant: Full (PRI with transport), CSR (the CSR anchor), No-Transport."""
+VARIANTS: tuple[str, ...] = typing.get_args(Variant)
+RiskFeatures = Literal["normal", "zero", "shuffle"]
+"""RiskExpert features at inference: the sample's own, zeroed, or another scene's."""
+RISK_FEATURES: tuple[str, ...] = typing.get_args(RiskFeatures)
 OUTPUTS = ("reconstruction", "scores", "forecast", "selection")
 """How far `RiskWorld.forward` runs (``until``)."""
 EXPERT_INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist")
