@@ -527,6 +527,22 @@ class StoreSpec:
     zstd_level: int = _field(3, ge=1, le=22)
 
 
+_INTERACTION = PairSpec(
+    horizon=3.0,
+    max_distance=30.0,
+    max_clearance=4.0,
+    clearance_scale=1.5,
+    time_scale=1.5,
+    sigma=1.0,
+    truncation=3.0,
+    speed_scale=1.0,
+    vehicle=1.0,
+    pedestrian=0.8,
+    cyclist=0.9,
+)
+"""The default actor-actor pair potential; the ego-actor one differs in reach and class weights."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class CacheSpec:
     """A complete cache specification. See the module docstring for loading and hashing.
@@ -550,31 +566,9 @@ class CacheSpec:
     map: MapSpec = MapSpec()
     static: StaticSpec = StaticSpec()
     motion: MotionSpec = MotionSpec()
-    interaction: PairSpec = PairSpec(
-        horizon=3.0,
-        max_distance=30.0,
-        max_clearance=4.0,
-        clearance_scale=1.5,
-        time_scale=1.5,
-        sigma=1.0,
-        truncation=3.0,
-        speed_scale=1.0,
-        vehicle=1.0,
-        pedestrian=0.8,
-        cyclist=0.9,
-    )
-    ttc: PairSpec = PairSpec(
-        horizon=3.0,
-        max_distance=40.0,
-        max_clearance=4.0,
-        clearance_scale=1.5,
-        time_scale=1.5,
-        sigma=1.0,
-        truncation=3.0,
-        speed_scale=1.0,
-        vehicle=1.0,
-        pedestrian=1.0,
-        cyclist=1.0,
+    interaction: PairSpec = _INTERACTION
+    ttc: PairSpec = dataclasses.replace(
+        _INTERACTION, max_distance=40.0, pedestrian=1.0, cyclist=1.0
     )
     aggregate: AggregateSpec = AggregateSpec()
     normalize: NormalizeSpec = NormalizeSpec()
