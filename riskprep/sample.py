@@ -122,10 +122,11 @@ def label_sample(
         UnknownSampleError (a KeyError): naming the token if the sample is not in the logs.
     """
     row = logs.row_of(sample_token)
-    pipeline = SamplePipeline(logs, spec, codebook)
-    return pipeline.label(pipeline.context(row))
+    return Labeller(logs, spec, codebook).label(_pipeline(logs, spec).context(row))
 
 
 @lru_cache(maxsize=4)
 def _pipeline(logs: CanonicalLogs, spec: CacheSpec) -> SamplePipeline:
+    """One pipeline per logs and spec, so that repeated one-sample calls reuse its map indices
+    (about 1.6 s to build per real nuScenes location)."""
     return SamplePipeline(logs, spec)

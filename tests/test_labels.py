@@ -363,3 +363,32 @@ def test_label_sample_names_shapes_and_dtypes_follow_the_schema(real_logs):
     assert (out["fut_boxes_class"] >= 0).sum() == (out["fut_boxes_mask"].sum(1) > 0).sum()
     with pytest.raises(KeyError):
         label_sample(real_logs, "nope", SPEC, cb)
+
+
+def test_one_sample_calls_reuse_the_map_index_and_match_a_fresh_pipeline(real_logs, monkeypatch):
+    import riskprep.fields
+    from riskprep import sample
+
+    built = []
+    original = riskprep.fields.MapIndex
+
+    def counting(table):
+        built.append(1)
+        return original(table)
+
+    monkeypatch.setattr(riskprep.fields, "MapIndex", counting)
+    sample._pipeline.cache_clear()
+    cb = zero_codebook()
+    location = real_logs.sample_location(40)
+    tokens = [
+        t for r, t in enumerate(real_logs.sample_tokens) if real_logs.sample_location(r) == location
+    ]
+    first = label_sample(real_logs, tokens[0], SPEC, cb)
+    label_sample(real_logs, tokens[1], SPEC, cb)
+    sample.rasterize_sample(real_logs, tokens[2], SPEC)
+    assert len(built) == 1  # one index for the location, not one per call
+    fresh = SamplePipeline(real_logs, SPEC, cb)
+    expected = fresh.label(fresh.context(real_logs.row_of(tokens[0])))
+    assert set(first) == set(expected)
+    for name in expected:
+        np.testing.assert_array_equal(first[name], expected[name], err_msg=name)
