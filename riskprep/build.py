@@ -43,6 +43,7 @@ from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
 from riskprep.errors import CacheError
 from riskprep.sample import SamplePipeline
+from riskprep.schema import sample_arrays
 from riskprep.sources import open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store.layout import (
@@ -54,7 +55,6 @@ from riskprep.store.layout import (
     MANIFEST,
     MANIFEST_DIGEST,
     UNITS,
-    cache_arrays,
     filesystem,
     join,
     manifest_digest,
@@ -175,7 +175,7 @@ def _pipeline(unit: Unit) -> SamplePipeline:
 def compute_unit(unit: Unit) -> tuple[dict[str, np.ndarray], dict[str, list[Any]]]:
     """Every stored array of one shard's samples (name -> (n, *shape)) and their index fields."""
     pipeline = _pipeline(unit)
-    arrays = cache_arrays(pipeline.spec)
+    arrays = sample_arrays(pipeline.spec)
     buffers = {
         name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()
     }
@@ -505,7 +505,7 @@ def _write_manifest(
 ) -> None:
     import zarr
 
-    arrays = cache_arrays(spec)
+    arrays = sample_arrays(spec)
     full = sum(sum(r["meta"]["has_full_future"]) for r in records)
     metadata = [join(ARRAYS, "zarr.json")] + [join(ARRAYS, name, "zarr.json") for name in arrays]
     manifest = {

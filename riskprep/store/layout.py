@@ -33,8 +33,7 @@ import fsspec
 import numpy as np
 import pyarrow as pa
 
-from riskprep.schema import ArraySpec, sample_arrays
-from riskprep.spec import CacheSpec, canonical_json
+from riskprep.spec import canonical_json
 
 ARRAYS = "arrays.zarr"
 MANIFEST = "manifest.json"
@@ -61,11 +60,6 @@ INDEX_SCHEMA = pa.schema(
         ("n_boxes_dropped", pa.int32()),
     ]
 )
-
-
-def cache_arrays(spec: CacheSpec) -> dict[str, ArraySpec]:
-    """Every stored per-sample array of a spec, in storage order."""
-    return sample_arrays(spec)
 
 
 def filesystem(url: str) -> tuple[fsspec.AbstractFileSystem, str]:

@@ -25,7 +25,7 @@ from numcodecs import Zstd
 
 from riskprep.errors import CacheError
 from riskprep.parquet import read_table
-from riskprep.schema import ArraySpec
+from riskprep.schema import ArraySpec, sample_arrays
 from riskprep.spec import spec_from_dict, spec_hash
 from riskprep.store.layout import (
     ARRAYS,
@@ -33,7 +33,6 @@ from riskprep.store.layout import (
     INDEX,
     MANIFEST,
     MANIFEST_DIGEST,
-    cache_arrays,
     crc32c,
     filesystem,
     join,
@@ -269,7 +268,7 @@ class RiskCache:
             raise CacheError(
                 f"{manifest_path}: hash12 does not match the spec and versions it records (edited)"
             )
-        arrays = cache_arrays(self.spec)
+        arrays = sample_arrays(self.spec)
         unknown = [f for f in (fields or ()) if f not in arrays]
         if unknown:
             raise CacheError(f"{self.url}: no array '{unknown[0]}' (arrays: {', '.join(arrays)})")

@@ -17,11 +17,11 @@ import numpy as np
 from numcodecs import Zstd
 
 from riskprep.errors import CacheError
+from riskprep.schema import sample_arrays
 from riskprep.spec import CacheSpec
 from riskprep.store.layout import (
     ARRAYS,
     EMPTY,
-    cache_arrays,
     crc32c,
     filesystem,
     join,
@@ -37,7 +37,7 @@ def create_arrays(cache_url: str, spec: CacheSpec, n_samples: int) -> None:
 
     group = zarr.open_group(store=zarr_store(join(cache_url, ARRAYS)), mode="a", zarr_format=3)
     s = spec.store.shard_size
-    for name, a in cache_arrays(spec).items():
+    for name, a in sample_arrays(spec).items():
         shape = (n_samples, *a.shape)
         if name in group:
             existing = group[name]
