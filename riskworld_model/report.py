@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from riskprep.metrics import PROTOCOLS
+from riskprep.metrics import HORIZONS, PROTOCOLS
 from riskprep.render import axes_grid, draw_ego, render_channels
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Grid
@@ -187,7 +187,8 @@ def write_figures(
 
 # ------------------------------------------------------------------------------------- tables
 
-HORIZONS = ("1s", "2s", "3s", "avg")
+COLUMNS = (*HORIZONS, "avg")
+"""The metric columns of a row: the horizons of `riskprep.metrics.HORIZONS`, then their mean."""
 
 
 def _f(value: float | None, digits: int = 3) -> str:
@@ -195,10 +196,10 @@ def _f(value: float | None, digits: int = 3) -> str:
 
 
 def _metrics(row: dict[str, Any]) -> list[str]:
-    return [_f(row["L2"][h]) for h in HORIZONS] + [_f(row["CR"][h]) for h in HORIZONS]
+    return [_f(row["L2"][h]) for h in COLUMNS] + [_f(row["CR"][h]) for h in COLUMNS]
 
 
-METRIC_HEADER = [f"L2 {h}" for h in HORIZONS] + [f"CR {h}" for h in HORIZONS]
+METRIC_HEADER = [f"L2 {h}" for h in COLUMNS] + [f"CR {h}" for h in COLUMNS]
 ABLATION_MARKS = {
     "bcs": ("no", "no", "-"),
     "csr": ("yes", "no", "-"),
