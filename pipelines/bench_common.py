@@ -85,6 +85,18 @@ class Town:
         return self.summary is None
 
 
+def add_workdir_option(parser: argparse.ArgumentParser) -> None:
+    """``--workdir``: the folder of the town and its logs, reused by `synthetic_logs` when its
+    settings match (default: a temporary folder, `work_folder`)."""
+    parser.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="folder of the town and its logs, reused when its settings match "
+        "(default: a temporary folder)",
+    )
+
+
 def _town_config(scenes: int, density: float, blocks: tuple[int, int], seed: int) -> dict:
     return {
         "scenes": scenes,

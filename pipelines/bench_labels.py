@@ -16,7 +16,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from bench_common import DEFAULT_SPEC, emit, synthetic_logs, work_folder
+from bench_common import DEFAULT_SPEC, add_workdir_option, emit, synthetic_logs, work_folder
 
 
 def _time(pipeline, rows, contexts) -> float:
@@ -35,13 +35,7 @@ def main() -> None:
     p.add_argument("--density", type=float, default=1.0)
     p.add_argument("--samples", type=int, default=120)
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
-    p.add_argument(
-        "--workdir",
-        type=Path,
-        default=None,
-        help="folder of the town and its logs, reused when its settings match "
-        "(default: a temporary folder)",
-    )
+    add_workdir_option(p)
     args = p.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from riskprep.codebook import fit_codebook

@@ -24,7 +24,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_common import DEFAULT_SPEC, ROOT, emit, parse_blocks, synthetic_logs, work_folder
+from bench_common import (
+    DEFAULT_SPEC,
+    ROOT,
+    add_workdir_option,
+    emit,
+    parse_blocks,
+    synthetic_logs,
+    work_folder,
+)
 
 FIRST_CALL = """
 import sys, time
@@ -102,13 +110,7 @@ def main() -> None:
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
     p.add_argument("--samples", type=int, default=60, help="samples timed")
     p.add_argument("--repeats", type=int, default=5, help="timed passes; the median is reported")
-    p.add_argument(
-        "--workdir",
-        type=Path,
-        default=None,
-        help="folder of the town and its logs, reused when its settings match "
-        "(default: a temporary folder)",
-    )
+    add_workdir_option(p)
     args = p.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     from nuscenes.map_expansion.map_api import NuScenesMap
