@@ -29,6 +29,7 @@ import signal
 import subprocess
 import sys
 import time
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -74,6 +75,7 @@ from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION, SCHEMA_VERSION
 
 Backend = Literal["loky", "dask"]
 """The parallel engines of a build: loky processes on this machine, or Dask (via joblib)."""
+BACKENDS: tuple[str, ...] = typing.get_args(Backend)
 
 
 @dataclass(frozen=True)

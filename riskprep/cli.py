@@ -160,6 +160,8 @@ def _run_render(args: argparse.Namespace) -> int:
 
 
 def _add_build(p: argparse.ArgumentParser) -> None:
+    from riskprep.build import BACKENDS
+
     p.add_argument("--spec", required=True, type=Path, help="cache spec TOML")
     p.add_argument(
         "--dataroot", type=Path, help="nuScenes dataroot (optional when --logs holds finished logs)"
@@ -176,7 +178,7 @@ def _add_build(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=int, default=2, help="parallel work units (default 2)")
     p.add_argument(
-        "--backend", choices=("loky", "dask"), default="loky", help="joblib backend (default loky)"
+        "--backend", choices=BACKENDS, default="loky", help="joblib backend (default loky)"
     )
     p.add_argument(
         "--scheduler", help="Dask scheduler address (default: a LocalCluster of --workers)"
