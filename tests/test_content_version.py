@@ -224,6 +224,22 @@ if __name__ == "__main__":
     _record()
 
 
+def test_every_numba_kernel_lives_in_the_keyed_raster_package():
+    """The JIT cache is keyed by ``riskprep/raster/`` alone, so no module outside it may use
+    numba (a kernel elsewhere would load stale machine code after an edit)."""
+    root = Path(__file__).resolve().parents[1] / "riskprep"
+    outside = [
+        p.relative_to(root).as_posix()
+        for p in root.rglob("*.py")
+        if "raster" not in p.relative_to(root).parts
+        and any(
+            line.strip().startswith(("import numba", "from numba"))
+            for line in p.read_text().splitlines()
+        )
+    ]
+    assert outside == []
+
+
 def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
     """numba checks only a kernel's own file: an edit to an inlined helper must not reuse old
     code."""
@@ -260,6 +276,9 @@ def test_the_jit_cache_is_keyed_by_the_sources(tmp_path):
         return parent
 
     before = keyed()
+    assert keyed() == before
+    cli = copy / "riskprep" / "cli.py"
+    cli.write_text(cli.read_text() + "\n# an edit outside the kernels keeps their compiled code\n")
     assert keyed() == before
     grid = copy / "riskprep" / "raster" / "grid.py"
     grid.write_text(
