@@ -41,6 +41,12 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 CACHE = $(OUT)/$$($(VENV)/bin/riskprep spec $(SPEC) --dirname)
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
+# numpy's AVX-512 kernels (SVML sin, cos, arctan2, ...) round differently from its AVX2 ones, so a
+# cache built on an AVX-512 machine would differ from one built elsewhere in the last bits of its
+# float arrays (and fail the golden digests of tests/test_content_version.py). Every target runs
+# numpy on the same code path on every x86-64 machine; unset it (`make ... NPY_DISABLE_CPU_FEATURES=`)
+# to let numpy use AVX-512.
+export NPY_DISABLE_CPU_FEATURES ?= AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR
 export PYTHONUNBUFFERED := 1
 
 .PHONY: help install lint test test-fast demo synth extract cache train eval bench repro clean

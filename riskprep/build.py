@@ -40,6 +40,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 import riskprep
+from riskprep.cameras import CAMERAS, camera_table
 from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
 from riskprep.errors import CacheError
@@ -49,6 +50,7 @@ from riskprep.sources import open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store.layout import (
     ARRAYS,
+    CAMERA_TABLE,
     CODEBOOK,
     INDEX,
     INDEX_SCHEMA,
@@ -469,9 +471,11 @@ def build_cache(req: BuildRequest) -> BuildSummary:
         records = [done[k] for k in sorted(done)]
         with writing(f"{cache_url}: index and manifest"):
             _write_index(fs, root, records)
+            cameras = camera_table(logs, rows)
+            _write_parquet(fs, join(root, CAMERA_TABLE), cameras)
             total_bytes = sum(fs.size(join(root, rel)) for r in records for rel in r["files"])
             _write_manifest(
-                fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes
+                fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes, cameras
             )
     finally:
         lock.release()
@@ -496,14 +500,17 @@ def _write_index(fs, root: str, records: list[dict[str, Any]]) -> None:
         cols["shard"] += [r["shard"]] * n
         for k, v in r["meta"].items():
             cols[k] += v
-    table = pa.Table.from_pydict(cols, schema=INDEX_SCHEMA)
+    _write_parquet(fs, join(root, INDEX), pa.Table.from_pydict(cols, schema=INDEX_SCHEMA))
+
+
+def _write_parquet(fs, path: str, table: pa.Table) -> None:
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
-    write_bytes_atomic(fs, join(root, INDEX), sink.getvalue().to_pybytes())
+    write_bytes_atomic(fs, path, sink.getvalue().to_pybytes())
 
 
 def _write_manifest(
-    fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes
+    fs, root, req, spec, logs, codebook, records, rows, by_split, total_bytes, cameras
 ) -> None:
     import zarr
 
@@ -547,10 +554,24 @@ def _write_manifest(
             "bytes": int(total_bytes),
             "boxes_dropped": int(sum(sum(r["meta"]["n_boxes_dropped"]) for r in records)),
         },
+        "cameras": {
+            "channels": list(CAMERAS),
+            "images": cameras.num_rows,
+            "samples_with_all": int(
+                (
+                    np.bincount(cameras.column("row").to_numpy(), minlength=len(rows))
+                    == len(CAMERAS)
+                ).sum()
+            ),
+            "stored_images": False,
+        },
         "skip_counts": logs.meta.get("skip_counts", {}),
         "skips": logs.meta.get("skips", []),
         "shards": {str(r["shard"]): {"rows": r["rows"], "files": r["files"]} for r in records},
-        "files": {rel: sha256_of(fs, join(root, rel)) for rel in (INDEX, CODEBOOK, *metadata)},
+        "files": {
+            rel: sha256_of(fs, join(root, rel))
+            for rel in (INDEX, CAMERA_TABLE, CODEBOOK, *metadata)
+        },
     }
     write_json_atomic(
         fs, join(root, MANIFEST), {**manifest, MANIFEST_DIGEST: manifest_digest(manifest)}

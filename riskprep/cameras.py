@@ -68,3 +68,81 @@ class CameraRecords:
                 f"sample {self.tokens[row]}: no camera image for {', '.join(missing)} in the "
                 "cache's camera records (the dataroot had no such sample_data keyframe)"
             )
+
+
+def homogeneous(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) rigid transforms from rotations (..., 3, 3) and translations (..., 3)."""
+    out = np.zeros((*rotation.shape[:-2], 4, 4))
+    out[..., :3, :3] = rotation
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def camera_table(logs, rows: np.ndarray):
+    """The cache's camera table (`riskprep.store.layout.CAMERAS_SCHEMA`) for cache rows that are
+    the logs rows ``rows``: one row per camera image, in cache-row and `CAMERAS` order, with the
+    camera -> planning-frame transform of the camera's own ego pose."""
+    import pyarrow as pa
+
+    from riskprep.geometry import quat_to_matrix
+    from riskprep.store.layout import CAMERAS_SCHEMA
+
+    c = logs.cameras
+    take = np.concatenate([np.arange(logs.cam_start[r], logs.cam_end[r]) for r in rows] or [[]])
+    take = take.astype(np.int64)
+    cache_row = np.repeat(np.arange(len(rows)), logs.cam_end[rows] - logs.cam_start[rows])
+
+    def vec(name: str, width: int) -> np.ndarray:
+        flat = c.column(name).combine_chunks().values.to_numpy(zero_copy_only=False)
+        return flat.reshape(-1, width).astype(np.float64)[take]
+
+    cam_to_global = homogeneous(
+        quat_to_matrix(vec("ego_rotation", 4)), vec("ego_translation", 3)
+    ) @ homogeneous(quat_to_matrix(vec("rotation", 4)), vec("translation", 3))
+    s = rows[cache_row]
+    lidar_to_global = homogeneous(quat_to_matrix(logs.ego_q[s]), logs.ego_t[s]) @ homogeneous(
+        quat_to_matrix(logs.lidar_q[s]), logs.lidar_t[s]
+    )
+    to_plan = np.linalg.inv(lidar_to_global)
+    picked = c.take(pa.array(take))
+    return pa.Table.from_pydict(
+        {
+            "row": cache_row.astype(np.int64),
+            "channel": picked.column("channel"),
+            "token": picked.column("token"),
+            "filename": picked.column("filename"),
+            "timestamp": picked.column("timestamp"),
+            "width": picked.column("width"),
+            "height": picked.column("height"),
+            "intrinsic": picked.column("intrinsic"),
+            "cam_to_plan": pa.FixedSizeListArray.from_arrays(
+                pa.array((to_plan @ cam_to_global).reshape(-1)), 16
+            ),
+        },
+        schema=CAMERAS_SCHEMA,
+    )
+
+
+def camera_records(table, tokens: np.ndarray, stored: bool = False) -> CameraRecords:
+    """`CameraRecords` of a cache from its camera table and its index tokens (by row)."""
+    n, nc = len(tokens), len(CAMERAS)
+    rows = table.column("row").to_numpy()
+    cam = np.array([CAMERAS.index(ch) for ch in table.column("channel").to_pylist()], np.int64)
+    filename = np.full((n, nc), "", dtype=object)
+    width, height = np.zeros((n, nc), np.int32), np.zeros((n, nc), np.int32)
+    intrinsic = np.full((n, nc, 3, 3), np.nan)
+    cam_to_plan = np.full((n, nc, 4, 4), np.nan)
+    if len(rows):
+        filename[rows, cam] = table.column("filename").to_pylist()
+        width[rows, cam] = table.column("width").to_numpy()
+        height[rows, cam] = table.column("height").to_numpy()
+        for name, out, shape in (
+            ("intrinsic", intrinsic, (3, 3)),
+            ("cam_to_plan", cam_to_plan, (4, 4)),
+        ):
+            flat = table.column(name).combine_chunks().values.to_numpy(zero_copy_only=False)
+            out[rows, cam] = flat.reshape(-1, *shape)
+    return CameraRecords(
+        CAMERAS, tokens, filename, width, height, intrinsic, cam_to_plan, stored=stored
+    )

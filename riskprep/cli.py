@@ -11,12 +11,14 @@ from riskprep.commands import Command, print_json_line, run
 from riskprep.errors import InputError
 
 
-def _blocks(text: str) -> tuple[int, int]:
+def _pair(text: str) -> tuple[int, int]:
     try:
-        cols, rows = (int(v) for v in text.lower().split("x"))
+        a, b = (int(v) for v in text.lower().split("x"))
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected COLSxROWS such as 2x2, got {text!r}") from exc
-    return cols, rows
+        raise argparse.ArgumentTypeError(
+            f"expected two integers AxB such as 2x2 or 800x450, got {text!r}"
+        ) from exc
+    return a, b
 
 
 def _add_synth(p: argparse.ArgumentParser) -> None:
@@ -36,9 +38,21 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--blocks",
-        type=_blocks,
+        type=_pair,
         default=(2, 2),
         help="intersection grid COLSxROWS (default 2x2; 6x4 is the large benchmark map)",
+    )
+    p.add_argument(
+        "--cameras",
+        action="store_true",
+        help="render the six nuScenes cameras at every keyframe (JPEGs under samples/CAM_*/)",
+    )
+    p.add_argument(
+        "--camera-size",
+        type=_pair,
+        default=(800, 450),
+        metavar="WxH",
+        help="rendered image size with --cameras (default 800x450)",
     )
 
 
@@ -51,6 +65,8 @@ def _run_synth(args: argparse.Namespace) -> int:
         density=args.density,
         version=args.version,
         blocks=args.blocks,
+        cameras=args.cameras,
+        camera_size=args.camera_size,
     )
     summary = write_dataroot(args.out, config, progress=True)
     print(json.dumps(summary, indent=2))

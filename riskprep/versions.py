@@ -36,18 +36,19 @@ import hashlib
 import json
 from pathlib import Path
 
-SCHEMA_VERSION = 4
-"""Cache layout and spec fields; 4: the inert ``ego.use_can`` removed from the spec; 3: a crc32c
-per chunk, a self-checking manifest (2, zstd frame checksums, was a development state)."""
+SCHEMA_VERSION = 5
+"""Cache layout and spec fields; 5: the camera table ``cameras.parquet``; 4: the inert
+``ego.use_can`` removed from the spec; 3: a crc32c per chunk, a self-checking manifest (2, zstd
+frame checksums, was a development state)."""
 
 CONTENT_VERSION = 1
 """Bytes a build writes for given logs and spec."""
 
-LOGS_SCHEMA_VERSION = 1
-"""Canonical logs layout."""
+LOGS_SCHEMA_VERSION = 2
+"""Canonical logs layout; 2: the cameras table."""
 
-EXTRACTOR_VERSION = 1
-"""Rows the nuScenes extractor writes for a given dataroot."""
+EXTRACTOR_VERSION = 2
+"""Rows the nuScenes extractor writes for a given dataroot; 2: camera records."""
 
 
 def cache_key(

@@ -11,6 +11,13 @@
 
 Samples stay in their storage dtypes (uint8 fields, float16 flow) until `Batch.to`, so that the
 bytes that cross process and device boundaries are the small ones.
+
+Camera images: with ``camera_root=DATAROOT`` (the nuScenes dataroot the cache was built from)
+each sample also holds the six camera images (`riskprep.cameras.CAMERAS` order), decoded from
+the dataroot's JPEGs and resized and cropped to ``camera_size`` (`riskworld_model.cameras`):
+``images`` uint8 (6, 3, H, W), ``cam_intrinsic`` float32 (6, 3, 3) for the resized image and
+``cam_to_plan`` float32 (6, 4, 4), camera frame -> planning frame at the camera's own timestamp.
+Images stay uint8 on the device too (the encoder normalizes them).
 """
 
 from __future__ import annotations
@@ -25,6 +32,17 @@ from torch.utils.data import Dataset, IterableDataset, get_worker_info
 from riskprep.errors import InputError
 from riskprep.schema import QUANTIZED, dequantize
 from riskprep.store.reader import RiskCache
+from riskworld_model.cameras import CameraLoader
+
+CAMERA_SIZE = (704, 256)
+"""Default (width, height) of loaded camera images: BEVDet's 0.44 x nuScenes' 1600 x 900, the
+bottom 256 rows."""
+
+
+def _camera_loader(
+    cache: RiskCache, camera_root: str | os.PathLike | None, camera_size: tuple[int, int]
+) -> CameraLoader | None:
+    return None if camera_root is None else CameraLoader(cache.cameras, camera_root, camera_size)
 
 
 def _rows(
@@ -46,6 +64,9 @@ class RiskCacheDataset(Dataset):
         path: cache folder (local path or fsspec URL).
         fields: arrays to read (default all); fewer fields read faster.
         split, scenes, full_future: filters on the cache index (`RiskCache.select`).
+        camera_root: the dataroot holding the images of the cache's camera records; None (the
+            default) reads no image. A cache without camera records raises `CacheError` here.
+        camera_size: (width, height) of the loaded images.
     """
 
     def __init__(
@@ -55,16 +76,20 @@ class RiskCacheDataset(Dataset):
         split: str | None = None,
         scenes: list[str] | None = None,
         full_future: bool | None = None,
+        camera_root: str | os.PathLike | None = None,
+        camera_size: tuple[int, int] = CAMERA_SIZE,
     ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
+        self.cameras = _camera_loader(self.cache, camera_root, camera_size)
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         row = int(self.rows[i])
-        return {**self.cache[row], "row": np.int64(row)}
+        images = self.cameras.load(row) if self.cameras is not None else {}
+        return {**self.cache[row], **images, "row": np.int64(row)}
 
     def __getitems__(self, indices: list[int]) -> Batch:
         """A whole batch at once (the DataLoader calls this when it exists): every chunk is decoded
@@ -77,6 +102,17 @@ class RiskCacheDataset(Dataset):
             t = torch.empty((len(rows), *a.shape), dtype=_TORCH[a.dtype])
             data[name] = t.share_memory_() if shared else t
         self.cache.read_into(rows, {name: t.numpy() for name, t in data.items()})
+        if self.cameras is not None:
+            c, (w, h) = len(self.cameras.records.channels), self.cameras.size
+            shapes = {
+                "images": ((c, 3, h, w), torch.uint8),
+                "cam_intrinsic": ((c, 3, 3), torch.float32),
+                "cam_to_plan": ((c, 4, 4), torch.float32),
+            }
+            for name, (shape, dtype) in shapes.items():
+                t = torch.empty((len(rows), *shape), dtype=dtype)
+                data[name] = t.share_memory_() if shared else t
+            self.cameras.load_into(rows, *(data[n].numpy() for n in shapes))
         data["row"] = torch.from_numpy(rows.copy())
         return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()})
 
@@ -99,6 +135,7 @@ class StreamingRiskDataset(IterableDataset):
 
     Args:
         path, fields, split, scenes, full_future: as `RiskCacheDataset`.
+        camera_root, camera_size: as `RiskCacheDataset`.
         shuffle: shuffle shards and samples; False streams rows in ascending order per consumer.
         buffer_size: samples held for the shuffle.
         seed: base seed.
@@ -114,9 +151,12 @@ class StreamingRiskDataset(IterableDataset):
         shuffle: bool = True,
         buffer_size: int = 256,
         seed: int = 0,
+        camera_root: str | os.PathLike | None = None,
+        camera_size: tuple[int, int] = CAMERA_SIZE,
     ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
+        self.cameras = _camera_loader(self.cache, camera_root, camera_size)
         self.shuffle, self.buffer_size, self.seed, self.epoch = shuffle, buffer_size, seed, 0
         s = self.cache.spec.store.shard_size
         self.shards = np.unique(self.rows // s)
@@ -147,7 +187,9 @@ class StreamingRiskDataset(IterableDataset):
             for k, row in enumerate(self.cache.shard_rows(int(shard))):
                 if row not in selected:
                     continue
-                buffer.append({**{n: v[k] for n, v in data.items()}, "row": np.int64(row)})
+                images = self.cameras.load(row) if self.cameras is not None else {}
+                sample = {n: v[k] for n, v in data.items()}
+                buffer.append({**sample, **images, "row": np.int64(row)})
                 if self.shuffle and len(buffer) >= self.buffer_size:
                     yield buffer.pop(int(rng.integers(len(buffer))))
                 elif not self.shuffle:
@@ -183,7 +225,8 @@ class Batch:
     def to(self, device: torch.device | str, non_blocking: bool = True) -> Batch:
         """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale; other uint8
         (binary layers, masks) and float16 -> float32; ``command``, ``row`` and int16 codes ->
-        int64; float32 and float64 (the GT path) keep their dtype."""
+        int64; float32 and float64 (the GT path) and the camera ``images`` (uint8) keep their
+        dtype."""
         out = {}
         for name, t in self.data.items():
             t = t.to(device, non_blocking=non_blocking)
@@ -192,7 +235,7 @@ class Batch:
                 t = dequantize(t, scale)
             elif name == "command" or t.dtype in (torch.int16, torch.int32, torch.int64):
                 t = t.long()
-            elif t.dtype in (torch.uint8, torch.float16):
+            elif t.dtype == torch.float16 or (t.dtype == torch.uint8 and name != "images"):
                 t = t.float()
             out[name] = t
         return Batch(out, {k: None for k in self.scales})

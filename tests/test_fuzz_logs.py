@@ -53,6 +53,11 @@ def _get(t: pa.Table, column: str, row: int):
     return t.column(column)[row].as_py()
 
 
+def _filled(tables, rows: int) -> list[str]:
+    """The tables with at least ``rows`` rows (the toy logs have no cameras)."""
+    return [name for name in TABLES if len(tables[name]) >= rows]
+
+
 def _row(draw, t: pa.Table, ok=lambda row: True) -> int:
     return draw(st.sampled_from([r for r in range(len(t)) if ok(r)]))
 
@@ -61,7 +66,7 @@ def _row(draw, t: pa.Table, ok=lambda row: True) -> int:
 
 
 def duplicated_token(tables, draw):
-    name = draw(st.sampled_from(list(TABLES)))
+    name = draw(st.sampled_from(_filled(tables, 2)))
     t = tables[name]
     j = _row(draw, t, lambda r: r > 0)
     token = _get(t, "token", draw(st.integers(0, j - 1)))
@@ -167,7 +172,7 @@ def boxes_out_of_order(tables, draw):
 def null_value(tables, draw):
     """A null scalar (a null vector cannot be read back at all:
     `test_unreadable_table_names_the_file`)."""
-    name = draw(st.sampled_from(list(TABLES)))
+    name = draw(st.sampled_from(_filled(tables, 1)))
     scalars = [
         f.name
         for f in TABLES[name]
@@ -188,7 +193,7 @@ OTHER_TYPE = {
 
 
 def wrong_column(tables, draw):
-    name = draw(st.sampled_from(list(TABLES)))
+    name = draw(st.sampled_from(_filled(tables, 2)))
     t = tables[name]
     column = draw(st.sampled_from(t.column_names))
     how = draw(st.sampled_from(["drop", "retype", "extra"]))

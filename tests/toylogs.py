@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from riskprep.sources.base import CATEGORY_GROUPS, write_logs
+from riskprep.sources.base import CAMERAS_SCHEMA, CATEGORY_GROUPS, write_logs
 
 LIDAR_T = [0.94, 0.0, 1.84]
 LIDAR_Q = [math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4)]
@@ -55,6 +55,7 @@ def write_toy_logs(
 ) -> Path:
     """Write the scenes as canonical logs; the map is one square drivable area with its edge."""
     cols = {
+        "cameras": {k: [] for k in CAMERAS_SCHEMA.names},  # toy logs have no cameras
         "scenes": {
             k: []
             for k in (

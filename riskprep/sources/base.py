@@ -5,6 +5,9 @@ A source (`Source`) writes, once per dataset version, into a folder ``LOGS``::
     LOGS/scenes.parquet          one row per kept scene (SCENES_SCHEMA)
     LOGS/samples.parquet         one row per keyframe, scene by scene in time order (SAMPLES_SCHEMA)
     LOGS/boxes.parquet           one row per sample annotation, in sample order (BOXES_SCHEMA)
+    LOGS/cameras.parquet         one row per camera keyframe image of a sample, in sample order
+                                 and `riskprep.cameras.CAMERAS` order (CAMERAS_SCHEMA; empty
+                                 for a dataroot without camera sample_data)
     LOGS/maps/<location>.parquet map geometry in global coordinates (MAP_SCHEMA)
     LOGS/logs.json               source, version, devkit version, counts, skips
 
@@ -29,6 +32,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from riskprep.cameras import CAMERAS
 from riskprep.errors import LogsError, UnknownSampleError
 from riskprep.geometry import quat_to_matrix
 from riskprep.parquet import read_table
@@ -143,6 +147,23 @@ BOXES_SCHEMA = pa.schema(
     ]
 )
 
+CAMERAS_SCHEMA = pa.schema(
+    [
+        ("token", pa.string()),  # the camera's keyframe sample_data
+        ("sample_token", pa.string()),
+        ("channel", pa.string()),  # one of riskprep.cameras.CAMERAS
+        ("filename", pa.string()),  # relative to the dataroot
+        ("timestamp", pa.int64()),  # the camera's own time, microseconds
+        ("width", pa.int32()),
+        ("height", pa.int32()),
+        ("intrinsic", pa.list_(pa.float64(), 9)),  # row-major 3 x 3 pinhole matrix
+        ("translation", _f64_3),  # calibrated_sensor: camera -> ego
+        ("rotation", _f64_4),
+        ("ego_translation", _f64_3),  # ego pose at the camera's timestamp, global frame
+        ("ego_rotation", _f64_4),
+    ]
+)
+
 MAP_SCHEMA = pa.schema(
     [
         ("layer", pa.string()),
@@ -153,7 +174,12 @@ MAP_SCHEMA = pa.schema(
     ]
 )
 
-TABLES = {"scenes": SCENES_SCHEMA, "samples": SAMPLES_SCHEMA, "boxes": BOXES_SCHEMA}
+TABLES = {
+    "scenes": SCENES_SCHEMA,
+    "samples": SAMPLES_SCHEMA,
+    "boxes": BOXES_SCHEMA,
+    "cameras": CAMERAS_SCHEMA,
+}
 
 QUAT_TOL = 1e-6
 """Largest accepted ``| |q| - 1 |`` of a stored quaternion (nuScenes stores them to ~1e-16)."""
@@ -164,7 +190,8 @@ class Skip:
     """One record left out (or degraded) during extraction, with the reason.
 
     Attributes:
-        kind: what was affected: ``scene``, ``annotation``, ``velocity`` or ``map_line``.
+        kind: what was affected: ``scene``, ``annotation``, ``velocity``, ``camera`` or
+            ``map_line``.
         record: the token (or file) of the record at fault.
         reason: a short machine-readable reason, e.g. ``broken_sample_chain``.
         detail: human-readable detail.
@@ -352,6 +379,8 @@ class CanonicalLogs:
         box_xyz, box_wlh, box_q, box_vel: (M, 3/3/4/3) float64 global-frame box columns.
         box_axis: (M, 3) float64 global direction of each box's length (heading) axis.
         box_lidar_pts: (M,) int32.
+        cameras: the cameras table; cam_start, cam_end: (N,) int64, the camera images of sample
+            i are its rows cam_start[i]:cam_end[i].
     """
 
     def __init__(self, root: Path) -> None:
@@ -390,9 +419,11 @@ class CanonicalLogs:
         self.scenes: pa.Table = tables["scenes"]
         self.samples: pa.Table = tables["samples"]
         self.boxes: pa.Table = tables["boxes"]
+        self.cameras: pa.Table = tables["cameras"]
         self._maps: dict[str, pa.Table] = {}
         self._index_samples()
         self._index_boxes()
+        self._index_cameras()
         self._validate()
         self.box_axis = quat_to_matrix(self.box_q)[..., 0] if len(self.box_q) else np.zeros((0, 3))
 
@@ -427,6 +458,14 @@ class CanonicalLogs:
         self.box_q = _vec(b, "rotation", 4)
         self.box_vel = _vec(b, "velocity", 3)
         self.box_lidar_pts = b.column("num_lidar_pts").to_numpy().astype(np.int32)
+
+    def _index_cameras(self) -> None:
+        c = self.cameras
+        n = len(self.sample_tokens)
+        self._cam_row = rows = _codes(c.column("sample_token"), self.samples.column("token"))
+        self.cam_start = np.searchsorted(rows, np.arange(n), side="left").astype(np.int64)
+        self.cam_end = np.searchsorted(rows, np.arange(n), side="right").astype(np.int64)
+        self.cam_channel = _codes(c.column("channel"), pa.array(CAMERAS))
 
     def _validate(self) -> None:
         """Raise `LogsError` for the first failed consistency check of `_problems`."""
@@ -507,6 +546,28 @@ class CanonicalLogs:
         yield "boxes", ~(self.box_wlh > 0), "size not positive"
         yield "boxes", _bad_quat(self.box_q), "rotation not a unit quaternion"
         yield "boxes", np.isinf(self.box_vel), "infinite velocity (NaN is unknown, inf is not)"
+        yield "cameras", _repeated(self.cameras.column("token")), "duplicated token"
+        yield "cameras", self._cam_row < 0, "sample_token not in samples.parquet"
+        yield "cameras", self.cam_channel < 0, f"channel not one of {', '.join(CAMERAS)}"
+        order = self._cam_row * len(CAMERAS) + self.cam_channel
+        yield (
+            "cameras",
+            np.r_[False, np.diff(order) <= 0],
+            "cameras not in sample order and channel order, or a channel repeated",
+        )
+        c = self.cameras
+        for col, width in (
+            ("intrinsic", 9),
+            ("translation", 3),
+            ("rotation", 4),
+            ("ego_translation", 3),
+            ("ego_rotation", 4),
+        ):
+            yield "cameras", ~np.isfinite(_vec(c, col, width)), f"non-finite {col}"
+        for col in ("rotation", "ego_rotation"):
+            yield "cameras", _bad_quat(_vec(c, col, 4)), f"{col} not a unit quaternion"
+        size = np.stack([c.column(k).to_numpy() for k in ("width", "height")], -1)
+        yield "cameras", ~(size.reshape(-1, 2) > 0), "image size not positive"
 
     @property
     def locations(self) -> list[str]:

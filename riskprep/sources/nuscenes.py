@@ -22,6 +22,9 @@ that is not a unit quaternion
 unknown category                        annotation skipped (``unknown_category``)
 annotation prev/next that does not      annotation kept, velocity NaN (``broken_annotation_chain``)
 resolve
+camera keyframe without a usable        camera record skipped (``camera``: ``bad_camera_record``,
+calibration or ego pose (non-finite,    naming the sample_data); a sample without CAM_* keyframes
+non-unit quaternion, no intrinsic)      simply has no camera records (no skip)
 map line with fewer than two nodes      line skipped (``map_line``: ``empty_line``)
 =====================================  =============================================================
 """
@@ -37,8 +40,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from riskprep.cameras import CAMERAS
 from riskprep.errors import DatarootError
 from riskprep.sources.base import (
+    CAMERAS_SCHEMA,
     CATEGORY_GROUPS,
     ExtractSummary,
     Skip,
@@ -137,6 +142,7 @@ class NuScenesSource:
         scene_cols: dict[str, list[Any]] = {k: [] for k in _SCENE_COLS}
         sample_cols: dict[str, list[Any]] = {k: [] for k in _SAMPLE_COLS}
         box_cols: dict[str, list[Any]] = {k: [] for k in _BOX_COLS}
+        camera_cols: dict[str, list[Any]] = {k: [] for k in CAMERAS_SCHEMA.names}
         visibility_level = {
             v["token"]: int(v["token"]) for v in nusc.visibility if v["token"].isdigit()
         }
@@ -185,6 +191,9 @@ class NuScenesSource:
                     if box is not None:
                         for k in _BOX_COLS:
                             box_cols[k].append(box[k])
+                for camera in _camera_rows(nusc, sample, skips):
+                    for k, v in camera.items():
+                        camera_cols[k].append(v)
 
         maps = {}
         for location in sorted(locations_needed):
@@ -197,6 +206,7 @@ class NuScenesSource:
             "samples": len(sample_cols["token"]),
             "boxes": len(box_cols["token"]),
             "instances": len(set(box_cols["instance_token"])),
+            "camera_images": len(camera_cols["token"]),
             "map_locations": len(maps),
             "map_records": sum(len(m["token"]) for m in maps.values()),
         }
@@ -211,9 +221,13 @@ class NuScenesSource:
             "skip_counts": summary.skip_counts(),
             "skips": [s.__dict__ for s in skips],
         }
-        write_logs(
-            out, {"scenes": scene_cols, "samples": sample_cols, "boxes": box_cols}, maps, meta
-        )
+        tables = {
+            "scenes": scene_cols,
+            "samples": sample_cols,
+            "boxes": box_cols,
+            "cameras": camera_cols,
+        }
+        write_logs(out, tables, maps, meta)
         summary.seconds = time.perf_counter() - t0
         summary.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         return summary
@@ -415,6 +429,62 @@ def _box_row(
         "prev": ann["prev"] if links_ok else "",
         "next": ann["next"] if links_ok else "",
     }
+
+
+def _camera_rows(nusc: Any, sample: dict[str, Any], skips: list[Skip]) -> list[dict[str, Any]]:
+    """The CAMERAS_SCHEMA rows of a sample's CAM_* keyframes, in `CAMERAS` order; a record with
+    an unusable calibration or ego pose is skipped and counted."""
+    rows = []
+    for channel in CAMERAS:
+        sd_token = sample.get("data", {}).get(channel)
+        if not sd_token:
+            continue
+        sd = _lookup(nusc, "sample_data", sd_token)
+        pose = _lookup(nusc, "ego_pose", sd["ego_pose_token"]) if sd else None
+        cal = _lookup(nusc, "calibrated_sensor", sd["calibrated_sensor_token"]) if sd else None
+        k = np.asarray(cal.get("camera_intrinsic", []) if cal else [], dtype=np.float64)
+        values = [*pose["translation"], *pose["rotation"]] if pose else []
+        values += [*cal["translation"], *cal["rotation"]] if cal else []
+        ok = (
+            pose is not None
+            and cal is not None
+            and k.shape == (3, 3)
+            and len(values) == 14
+            and _finite([*values, *k.ravel().tolist()])
+            and is_unit_quaternion(pose["rotation"])
+            and is_unit_quaternion(cal["rotation"])
+            and sd["width"] > 0
+            and sd["height"] > 0
+            and bool(sd["filename"])
+        )
+        if not ok:
+            skips.append(
+                Skip(
+                    "camera",
+                    sd_token,
+                    "bad_camera_record",
+                    f"{channel} of sample {sample['token']}: needs an ego pose, a calibration "
+                    "with a 3x3 intrinsic and unit quaternions, a file name and a size",
+                )
+            )
+            continue
+        rows.append(
+            {
+                "token": sd_token,
+                "sample_token": sample["token"],
+                "channel": channel,
+                "filename": sd["filename"],
+                "timestamp": int(sd["timestamp"]),
+                "width": int(sd["width"]),
+                "height": int(sd["height"]),
+                "intrinsic": k.ravel().tolist(),
+                "translation": [float(v) for v in cal["translation"]],
+                "rotation": [float(v) for v in cal["rotation"]],
+                "ego_translation": [float(v) for v in pose["translation"]],
+                "ego_rotation": [float(v) for v in pose["rotation"]],
+            }
+        )
+    return rows
 
 
 def _rings_of(polygon: Any) -> list[list[float]]:

@@ -10,6 +10,8 @@
                          axis first, one chunk = one sample, one shard = store.shard_size samples,
                          zstd, then a crc32c per chunk
       codebook.json      the codebook the candidates came from
+      cameras.parquet    one row per camera image of a sample (CAMERAS_SCHEMA; no rows when the
+                         dataroot had no camera sample_data): `riskprep.cameras`
       units/<k>.json     build records of finished shards (resume); kept for inspection
 
 The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...).
@@ -39,6 +41,7 @@ ARRAYS = "arrays.zarr"
 MANIFEST = "manifest.json"
 INDEX = "index.parquet"
 CODEBOOK = "codebook.json"
+CAMERA_TABLE = "cameras.parquet"
 UNITS = "units"
 LOCK = "build.lock"
 EMPTY = np.uint64(2**64 - 1)
@@ -58,6 +61,23 @@ INDEX_SCHEMA = pa.schema(
         ("has_full_future", pa.bool_()),
         ("n_actors", pa.int32()),
         ("n_boxes_dropped", pa.int32()),
+    ]
+)
+
+
+CAMERAS_SCHEMA = pa.schema(
+    [
+        ("row", pa.int64()),
+        ("channel", pa.string()),  # one of riskprep.cameras.CAMERAS
+        ("token", pa.string()),  # the camera's sample_data
+        ("filename", pa.string()),  # relative to the dataroot
+        ("timestamp", pa.int64()),  # the camera's own time, microseconds
+        ("width", pa.int32()),
+        ("height", pa.int32()),
+        ("intrinsic", pa.list_(pa.float64(), 9)),  # row-major 3 x 3
+        # row-major 4 x 4: camera frame (x right, y down, z forward) -> planning frame (the
+        # sample's LIDAR_TOP frame), from the camera's calibration and its own ego pose
+        ("cam_to_plan", pa.list_(pa.float64(), 16)),
     ]
 )
 

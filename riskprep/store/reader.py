@@ -23,12 +23,14 @@ import numpy as np
 import pyarrow as pa
 from numcodecs import Zstd
 
+from riskprep.cameras import CameraRecords, camera_records
 from riskprep.errors import CacheError
 from riskprep.parquet import read_table
 from riskprep.schema import ArraySpec, sample_arrays
 from riskprep.spec import spec_from_dict, spec_hash
 from riskprep.store.layout import (
     ARRAYS,
+    CAMERA_TABLE,
     EMPTY,
     INDEX,
     MANIFEST,
@@ -320,6 +322,19 @@ class RiskCache:
             for name in out:
                 # a view, also for 0-d samples
                 self.reader.read(name, int(row), out[name][i : i + 1])
+
+    @cached_property
+    def cameras(self) -> CameraRecords:
+        """The camera records of every row (`riskprep.cameras.CameraRecords`; all filenames empty
+        when the dataroot had no camera sample_data), read once and checked against the
+        manifest's sha256."""
+        path = join(self.root, CAMERA_TABLE)
+        if not self.fs.exists(path):
+            raise CacheError(f"{path}: missing")
+        raw = self.fs.cat_file(path)
+        if hashlib.sha256(raw).hexdigest() != self.manifest["files"][CAMERA_TABLE]:
+            raise CacheError(f"{path}: corrupted or truncated (sha256 differs from the manifest)")
+        return camera_records(read_table(pa.BufferReader(raw)), self.columns["token"])
 
     @cached_property
     def columns(self) -> dict[str, np.ndarray]:

@@ -70,6 +70,46 @@ class SceneAnnotations:
     forced_gap: bool
 
 
+@dataclass(frozen=True)
+class States:
+    """Simulated states interpolated at K arbitrary times (between `SIM_DT` steps).
+
+    Attributes:
+        ego_pose: (K, 3) ego pose (rear axle) x, y (m), yaw (rad). ego_speed: (K,) m/s.
+        x, y, yaw, speed: (K, N) actor box centres (m), yaws (rad), speeds (m/s); NaN where an
+            actor does not exist. on_road: (K, N) bool (either neighbouring step).
+    """
+
+    ego_pose: np.ndarray
+    ego_speed: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    on_road: np.ndarray
+
+
+def states_at(tracks: SceneTracks, times: np.ndarray) -> States:
+    """The states of ``tracks`` at ``times`` (s from the scene start): positions and speeds
+    linear between simulation steps, yaws along the shorter arc."""
+    pos = np.clip(times / SIM_DT, 0, len(tracks.times) - 1 - 1e-9)
+    i0 = np.floor(pos).astype(np.int64)
+    f = pos - i0
+    ego = tracks.ego
+    ex, ey, espd = _interp(ego[:, 0], i0, f), _interp(ego[:, 1], i0, f), _interp(ego[:, 3], i0, f)
+    eyaw = ego[i0, 2] + f * wrap_angle(ego[i0 + 1, 2] - ego[i0, 2])
+    c, s = np.cos(eyaw), np.sin(eyaw)
+    return States(
+        ego_pose=np.stack([ex - EGO_CENTRE_AHEAD * c, ey - EGO_CENTRE_AHEAD * s, eyaw], -1),
+        ego_speed=espd,
+        x=_interp(tracks.x, i0, f),
+        y=_interp(tracks.y, i0, f),
+        yaw=tracks.yaw[i0] + f[:, None] * wrap_angle(tracks.yaw[i0 + 1] - tracks.yaw[i0]),
+        speed=_interp(tracks.speed, i0, f),
+        on_road=tracks.on_road[i0] | tracks.on_road[i0 + 1],
+    )
+
+
 def _interp(a: np.ndarray, i0: np.ndarray, f: np.ndarray) -> np.ndarray:
     return (
         a[i0] + f[:, None] * (a[i0 + 1] - a[i0]) if a.ndim == 2 else a[i0] + f * (a[i0 + 1] - a[i0])
@@ -114,21 +154,12 @@ def annotate_scene(
     """Annotations at keyframe ``times`` (s from the scene start) of one simulated scene.
 
     ``lidar_offset`` is the lidar's (x, y) in the ego frame (from the calibration), m."""
-    pos = np.clip(times / SIM_DT, 0, len(tracks.times) - 1 - 1e-9)
-    i0 = np.floor(pos).astype(np.int64)
-    f = pos - i0
-    ego = tracks.ego
-    ex, ey, espd = _interp(ego[:, 0], i0, f), _interp(ego[:, 1], i0, f), _interp(ego[:, 3], i0, f)
-    eyaw = ego[i0, 2] + f * wrap_angle(ego[i0 + 1, 2] - ego[i0, 2])
-    c, s = np.cos(eyaw), np.sin(eyaw)
-    pose = np.stack([ex - EGO_CENTRE_AHEAD * c, ey - EGO_CENTRE_AHEAD * s, eyaw], -1)
+    st = states_at(tracks, times)
+    pose, x, y, yaw = st.ego_pose, st.x, st.y, st.yaw
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
     lx, ly = lidar_offset
     lidar = pose[:, :2] + np.stack([c * lx - s * ly, s * lx + c * ly], -1)
-
-    x, y = _interp(tracks.x, i0, f), _interp(tracks.y, i0, f)
-    yaw = tracks.yaw[i0] + f[:, None] * wrap_angle(tracks.yaw[i0 + 1] - tracks.yaw[i0])
-    speed = _interp(tracks.speed, i0, f)
-    on_road = tracks.on_road[i0] | tracks.on_road[i0 + 1]
+    speed, on_road = st.speed, st.on_road
     sizes = tracks.sizes
     occluder = sizes[:, 2] >= OCCLUDER_HEIGHT
 
@@ -183,7 +214,7 @@ def annotate_scene(
     ).astype(np.int64)
     return SceneAnnotations(
         ego_pose=pose,
-        ego_speed=espd,
+        ego_speed=st.ego_speed,
         keyframe=kf,
         actor=act,
         centre=np.stack([x[kf, act], y[kf, act], sizes[act, 2] / 2], -1),

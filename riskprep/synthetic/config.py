@@ -49,6 +49,11 @@ class SynthConfig:
         arm_m: length of the roads leaving the grid at its border, metres (default 150).
         annotation_range_m: objects are annotated within this distance of the ego, metres (70,
             like nuScenes).
+        cameras: render the six nuScenes cameras at every keyframe (`riskprep.synthetic.cameras`)
+            and write them as CAM_* sample_data with JPEGs under ``samples/``; off by default (it
+            is the slow part of a build: see the README for images per second).
+        camera_size: rendered image size (width, height), pixels; the intrinsics are nuScenes'
+            1600 x 900 ones scaled to it (default 800 x 450, half size).
     """
 
     scenes: int = 8
@@ -61,6 +66,8 @@ class SynthConfig:
     block_m: float = 140.0
     arm_m: float = 150.0
     annotation_range_m: float = 70.0
+    cameras: bool = False
+    camera_size: tuple[int, int] = (800, 450)
 
     def __post_init__(self) -> None:
         if self.version not in VERSIONS:
@@ -80,6 +87,10 @@ class SynthConfig:
             raise InputError(f"block_m must be in [100, 400] m, got {self.block_m}")
         if not 120.0 <= self.arm_m <= 400.0:
             raise InputError(f"arm_m must be in [120, 400] m, got {self.arm_m}")
+        if len(self.camera_size) != 2 or not all(32 <= int(v) <= 3200 for v in self.camera_size):
+            raise InputError(
+                f"camera_size must be (width, height) in 32..3200 pixels, got {self.camera_size}"
+            )
         if not 20.0 <= self.annotation_range_m <= 150.0:
             raise InputError(
                 f"annotation_range_m must be in [20, 150] m, got {self.annotation_range_m}"

@@ -5,6 +5,8 @@
     out/maps/<token>.png                  placeholders named by the map table (1x1 grey PNGs)
     out/maps/expansion/<location>.json    the town (map expansion v1.3); empty stubs for the
                                           other three locations
+    out/samples/CAM_*/<logfile>__CAM_*__<timestamp>.jpg
+                                          the six cameras' keyframe images (``cameras=True``)
 
 JSON is written with sorted keys, one record per line, so that one config always gives the
 same bytes. The ``samples/`` lidar files are referenced but not written.
@@ -23,11 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from .annotate import annotate_scene
+from .cameras import ground_texture, render_scene, scene_cameras
 from .config import LOCATIONS, SynthConfig
 from .mapexp import stub_map, town_map
 from .scenario import PLANS, scene_plans, simulate_scene
 from .standard import attribute_records, category_records, visibility_records
 from .tables import (
+    CAMERA_SENSOR_TOKEN,
     LIDAR_SENSOR_TOKEN,
     SCENE_GAP_S,
     SCENES_PER_LOG,
@@ -125,11 +129,18 @@ def _nan_velocity(rows: dict[str, list[dict]]) -> int:
     return n
 
 
-def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict, dict]:
-    """Simulate and annotate every scene in memory: (tables, town map object, summary)."""
+def generate(
+    config: SynthConfig, progress: bool = False, out: Path | None = None
+) -> tuple[Tables, dict, dict]:
+    """Simulate and annotate every scene in memory: (tables, town map object, summary). With
+    ``config.cameras`` the images are rendered scene by scene and written under ``out``."""
     t0 = time.perf_counter()
+    if config.cameras and out is None:
+        raise ValueError("generate: config.cameras needs the dataroot folder `out` for the images")
     town = build_town(config)
     town_obj = town_map(town, config.location)
+    texture = ground_texture(town_obj) if config.cameras else None
+    render_s = 0.0
     names = split_scene_names(config)
     plans_of = scene_plans([split for _, split in names], config.seed)
     tables = Tables()
@@ -164,6 +175,12 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
             f"{_count(n_cross, 'pedestrian')} crossing"
         )
         tables.add_scene(config, i, name, description, log, timestamps, calibration, ann, tracks)
+        if texture is not None:
+            t_render = time.perf_counter()
+            cams = scene_cameras(np.random.default_rng([config.seed, i, 7919]), config.camera_size)
+            shots = render_scene(out, log[2], texture, cams, tracks, ann, timestamps)
+            tables.add_cameras(config, i, cams, shots, *config.camera_size)
+            render_s += time.perf_counter() - t_render
         stats.update(
             cut_ins=len(tracks.cut_ins),
             crossing_pedestrians=n_cross,
@@ -182,7 +199,13 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
             print(f"scene {i + 1}/{len(names)} {name} ({split}): {description}", file=sys.stderr)
     rows = tables.rows
     counts = {k: len(v) for k, v in rows.items()}
-    counts.update(attribute=8, category=23, visibility=4, sensor=1, map=len(LOCATIONS))
+    counts.update(
+        attribute=8,
+        category=23,
+        visibility=4,
+        sensor=1 + len(CAMERA_SENSOR_TOKEN) * config.cameras,
+        map=len(LOCATIONS),
+    )
     summary = {
         "version": config.version,
         "location": config.location,
@@ -222,6 +245,14 @@ def generate(config: SynthConfig, progress: bool = False) -> tuple[Tables, dict,
         },
         "seconds": round(time.perf_counter() - t0, 3),
     }
+    if texture is not None:
+        images = sum(1 for r in rows["sample_data"] if r["fileformat"] == "jpg")
+        summary["cameras"] = {
+            "images": images,
+            "size": list(config.camera_size),
+            "render_seconds": round(render_s, 3),
+            "images_per_s": round(images / max(render_s, 1e-9), 1),
+        }
     return tables, town_obj, summary
 
 
@@ -234,7 +265,7 @@ def write_dataroot(
     number of annotated actors within 50 m of the ego per keyframe, ego manoeuvres, timings."""
     t0 = time.perf_counter()
     out = Path(out)
-    tables, town_obj, summary = generate(config, progress)
+    tables, town_obj, summary = generate(config, progress, out)
     version_dir = out / config.version
     expansion = out / "maps" / "expansion"
     version_dir.mkdir(parents=True, exist_ok=True)
@@ -257,14 +288,20 @@ def write_dataroot(
         "attribute": attribute_records(),
         "category": category_records(),
         "visibility": visibility_records(),
-        "sensor": [{"channel": "LIDAR_TOP", "modality": "lidar", "token": LIDAR_SENSOR_TOKEN}],
+        "sensor": [{"channel": "LIDAR_TOP", "modality": "lidar", "token": LIDAR_SENSOR_TOKEN}]
+        + [
+            {"channel": c, "modality": "camera", "token": t}
+            for c, t in CAMERA_SENSOR_TOKEN.items()
+            if config.cameras
+        ],
         "map": map_rows,
     }
     for name, records in {**rows, **fixed}.items():
         _write_table(version_dir / f"{name}.json", records)
     summary["dataroot"] = str(out)
-    summary["bytes"] = sum(p.stat().st_size for p in out.rglob("*.json")) + sum(
-        p.stat().st_size for p in (out / "maps").glob("*.png")
+    images = list(out.glob("samples/CAM_*/*.jpg")) if config.cameras else []
+    summary["bytes"] = sum(
+        p.stat().st_size for p in [*out.rglob("*.json"), *(out / "maps").glob("*.png"), *images]
     )
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     return summary

@@ -16,6 +16,7 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
+from riskprep.cameras import CAMERAS
 from riskprep.errors import InputError
 
 from .annotate import SceneAnnotations
@@ -26,6 +27,8 @@ from .tokens import token
 
 LIDAR_SENSOR_TOKEN = "dc8b396651c05aedbb9cdaae573bb567"
 """The real nuScenes LIDAR_TOP sensor token."""
+CAMERA_SENSOR_TOKEN = {c: token("riskworld-synth", "sensor", c) for c in CAMERAS}
+"""Sensor tokens of the six cameras (synthetic: nuScenes' own are not needed by the devkit)."""
 LIDAR_TRANSLATION = (0.943713, 0.0, 1.84023)
 """Nominal LIDAR_TOP position in the ego frame, m."""
 SCENES_PER_LOG = 4
@@ -118,6 +121,57 @@ class Tables:
             }
         )
         return tok, start_s * 1_000_000, logfile
+
+    def add_cameras(
+        self, config: SynthConfig, index: int, cameras: tuple, shots: list, width: int, height: int
+    ) -> None:
+        """Append the calibrated_sensor records of one scene's cameras (`cameras.Camera`) and
+        the ego_pose and sample_data records of its images (`cameras.Shot`, keyframe-major)."""
+        ns = _ns(config)
+        calib = {}
+        for cam in cameras:
+            calib[cam.channel] = tok = token(ns, "calibrated_sensor", index, cam.channel)
+            self.rows["calibrated_sensor"].append(
+                {
+                    "camera_intrinsic": [[float(v) for v in row] for row in cam.intrinsic],
+                    "rotation": list(cam.rotation),
+                    "sensor_token": CAMERA_SENSOR_TOKEN[cam.channel],
+                    "token": tok,
+                    "translation": list(cam.translation),
+                }
+            )
+        by_channel: dict[str, list] = {}
+        for shot in shots:
+            by_channel.setdefault(shot.channel, []).append(shot)
+        for channel, seq in by_channel.items():
+            toks = [token(ns, "camera", index, shot.keyframe, channel) for shot in seq]
+            for j, shot in enumerate(seq):
+                pose_tok = token(ns, "ego_pose", index, shot.keyframe, channel)
+                x, y, yaw = shot.pose
+                self.rows["ego_pose"].append(
+                    {
+                        "rotation": yaw_quaternion(yaw),
+                        "timestamp": shot.timestamp,
+                        "token": pose_tok,
+                        "translation": [x, y, 0.0],
+                    }
+                )
+                self.rows["sample_data"].append(
+                    {
+                        "calibrated_sensor_token": calib[channel],
+                        "ego_pose_token": pose_tok,
+                        "fileformat": "jpg",
+                        "filename": shot.filename,
+                        "height": height,
+                        "is_key_frame": True,
+                        "next": toks[j + 1] if j + 1 < len(toks) else "",
+                        "prev": toks[j - 1] if j else "",
+                        "sample_token": token(ns, "sample", index, shot.keyframe),
+                        "timestamp": shot.timestamp,
+                        "token": toks[j],
+                        "width": width,
+                    }
+                )
 
     def add_scene(
         self,
