@@ -116,6 +116,7 @@ bench: $(STAMP)
 	$(PY) pipelines/bench_labels.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_build.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_loader.py | tee -a $(OUT)/bench.jsonl
+	$(PY) pipelines/bench_cameras.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_model.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_report.py $(OUT)/bench.jsonl
 
