@@ -17,6 +17,8 @@
 #   DEVICE      torch device for train / eval                   (cpu)
 #   REPORT      evaluation report folder                        (report)
 #   PROFILE     `make repro` profile: cpu (tiny, ~45 min on 2 cores) or gpu (paper size)   (cpu)
+#   NPY_DISABLE_CPU_FEATURES  numpy's AVX-512 features, off so that float bytes agree across x86
+#               machines (see below; empty: numpy uses AVX-512)
 
 PYTHON ?= python3
 VENV ?= .venv

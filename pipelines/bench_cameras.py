@@ -1,12 +1,13 @@
 """Benchmark: the camera path, on a synthetic town with cameras (2 cores).
 
 Prints JSON lines: the render rate of `riskprep synth --cameras` (images/s, render + JPEG
-encode) and its synth time; the bytes of the images and of the cache's camera table per sample;
-loader samples/s of `RiskCacheDataset(..., camera_root=..., camera_size=(704, 256))` with 2
-DataLoader workers, batch 8, the network inputs plus the six images, against the same dataset
-without images in the same run (target: >= 100 samples/s with images)::
+encode) and its synth time; the cache's bytes per sample without and with stored images
+(``cameras.store_images``) and its camera table's; loader samples/s at 6 x 256 x 704 with 2
+DataLoader workers, batch 8, the network inputs plus the six images, from the dataroot's
+800 x 450 JPEGs and from the cache's stored ones, against the same dataset without images in the
+same run (after the first batch: worker start-up excluded; target >= 100 samples/s)::
 
-    python pipelines/bench_cameras.py [--scenes 2] [--workdir DIR]
+    python pipelines/bench_cameras.py [--scenes 4] [--workdir DIR]
 """
 
 from __future__ import annotations
@@ -28,15 +29,18 @@ def _samples_per_s(dataset, workers: int = 2, batch: int = 8) -> float:
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=batch, num_workers=workers, collate_fn=collate
     )
-    t0, n = time.perf_counter(), 0
+    t0, n = None, 0
     for b in loader:
-        n += len(b)
+        if t0 is None:  # the clock starts at the first batch: worker start-up left out
+            t0 = time.perf_counter()
+        else:
+            n += len(b)
     return n / (time.perf_counter() - t0)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenes", type=int, default=2, help="scenes of the town (default 2)")
+    p.add_argument("--scenes", type=int, default=4, help="scenes of the town (default 4)")
     add_workdir_option(p)
     args = p.parse_args()
 
@@ -63,32 +67,56 @@ def main() -> None:
                 "image_bytes_per_sample": round(sum(f.stat().st_size for f in images) / samples),
             }
         )
-        built = build_cache(
-            BuildRequest(
-                spec_path=DEFAULT_SPEC,
-                dataroot=work / "synth",
-                version=config.version,
-                out=str(work / "out"),
-                progress=False,
+        spec = work / "stored.toml"
+        spec.write_text(
+            f'inherit = "{DEFAULT_SPEC}"\nname = "stored"\n'
+            "[cameras]\nstore_images = true\nstored_size = [704, 256]\njpeg_quality = 90\n"
+        )
+        caches = {}
+        for name, spec_path in (("records", DEFAULT_SPEC), ("stored", spec)):
+            caches[name] = build_cache(
+                BuildRequest(
+                    spec_path=spec_path,
+                    dataroot=work / "synth",
+                    version=config.version,
+                    out=str(work / "out"),
+                    logs=work / "logs",
+                    progress=False,
+                )
             )
+        plain, stored = caches["records"], caches["stored"]
+        table = Path(plain.cache) / "cameras.parquet"
+        emit(
+            {
+                "bench": "camera_cache",
+                "samples": plain.samples,
+                "bytes_per_sample": round(plain.bytes / plain.samples),
+                "with_stored_images_bytes_per_sample": round(stored.bytes / stored.samples),
+                "camera_table_bytes_per_sample": round(table.stat().st_size / plain.samples, 1),
+                "build_s": round(plain.seconds, 2),
+                "with_stored_images_build_s": round(stored.seconds, 2),
+            }
         )
-        table = Path(built.cache) / "cameras.parquet"
-        plain = RiskCacheDataset(built.cache, fields=INPUTS)
-        with_images = RiskCacheDataset(
-            built.cache, fields=INPUTS, camera_root=work / "synth", camera_size=(704, 256)
-        )
-        base, cam = _samples_per_s(plain), _samples_per_s(with_images)
+        loaders = {
+            "none": RiskCacheDataset(plain.cache, fields=INPUTS),
+            "dataroot": RiskCacheDataset(
+                plain.cache, fields=INPUTS, camera_root=work / "synth", camera_size=(704, 256)
+            ),
+            "stored": RiskCacheDataset(
+                stored.cache, fields=INPUTS, stored_images=True, camera_size=(704, 256)
+            ),
+        }
+        rates = {k: _samples_per_s(ds) for k, ds in loaders.items()}
         emit(
             {
                 "bench": "camera_loader",
                 "camera_size": [704, 256],
                 "workers": 2,
                 "batch": 8,
-                "samples": len(plain),
-                "samples_per_s": round(cam, 1),
-                "without_images_samples_per_s": round(base, 1),
-                "cache_bytes_per_sample": round(built.bytes / built.samples),
-                "camera_table_bytes_per_sample": round(table.stat().st_size / built.samples, 1),
+                "samples": len(loaders["none"]),
+                "dataroot_samples_per_s": round(rates["dataroot"], 1),
+                "stored_samples_per_s": round(rates["stored"], 1),
+                "without_images_samples_per_s": round(rates["none"], 1),
                 "target_samples_per_s": 100,
             }
         )

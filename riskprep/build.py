@@ -40,7 +40,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 import riskprep
-from riskprep.cameras import CAMERAS, camera_table
+from riskprep.cameras import CAMERAS, camera_table, stored_images
 from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
 from riskprep.errors import CacheError
@@ -68,6 +68,7 @@ from riskprep.store.writer import (
     create_arrays,
     shard_files,
     write_bytes_atomic,
+    write_images,
     write_json_atomic,
     write_shard,
     write_text_atomic,
@@ -199,6 +200,15 @@ def run_unit(unit: Unit) -> dict[str, Any]:
     spec = spec_from_dict(unit.spec)
     fs, root = filesystem(unit.cache_url)
     written = write_shard(unit.cache_url, spec, unit.shard, buffers)
+    if spec.cameras.store_images:
+        images = stored_images(
+            _pipeline(unit).logs,
+            np.asarray(unit.rows),
+            unit.start,
+            tuple(spec.cameras.stored_size),
+            spec.cameras.jpeg_quality,
+        )
+        written.update(write_images(unit.cache_url, unit.shard, images))
     for rel, digest in written.items():  # verify: the files hold exactly the bytes encoded
         if sha256_of(fs, join(root, rel)) != digest:
             raise CacheError(
@@ -563,7 +573,7 @@ def _write_manifest(
                     == len(CAMERAS)
                 ).sum()
             ),
-            "stored_images": False,
+            "stored_images": spec.cameras.store_images,
         },
         "skip_counts": logs.meta.get("skip_counts", {}),
         "skips": logs.meta.get("skips", []),

@@ -42,7 +42,9 @@ class CameraRecords:
         intrinsic: (N, C, 3, 3) float64 pinhole matrix at that size (NaN where missing).
         cam_to_plan: (N, C, 4, 4) float64 homogeneous transform from the camera frame to the
             planning frame (NaN where missing).
-        stored: whether the cache holds resized JPEG bytes of the images (`cameras.store_images`).
+        stored_size: (width, height) of the JPEG bytes the cache stores of every image
+            (`cameras.store_images`; `riskprep.images.fit_geometry` of the original size), None
+            when it stores none.
     """
 
     channels: tuple[str, ...]
@@ -52,7 +54,7 @@ class CameraRecords:
     height: np.ndarray
     intrinsic: np.ndarray
     cam_to_plan: np.ndarray
-    stored: bool = False
+    stored_size: tuple[int, int] | None = None
 
     @property
     def present(self) -> np.ndarray:
@@ -124,7 +126,9 @@ def camera_table(logs, rows: np.ndarray):
     )
 
 
-def camera_records(table, tokens: np.ndarray, stored: bool = False) -> CameraRecords:
+def camera_records(
+    table, tokens: np.ndarray, stored_size: tuple[int, int] | None = None
+) -> CameraRecords:
     """`CameraRecords` of a cache from its camera table and its index tokens (by row)."""
     n, nc = len(tokens), len(CAMERAS)
     rows = table.column("row").to_numpy()
@@ -144,5 +148,46 @@ def camera_records(table, tokens: np.ndarray, stored: bool = False) -> CameraRec
             flat = table.column(name).combine_chunks().values.to_numpy(zero_copy_only=False)
             out[rows, cam] = flat.reshape(-1, *shape)
     return CameraRecords(
-        CAMERAS, tokens, filename, width, height, intrinsic, cam_to_plan, stored=stored
+        CAMERAS, tokens, filename, width, height, intrinsic, cam_to_plan, stored_size
     )
+
+
+def stored_images(logs, rows: np.ndarray, first_row: int, size: tuple[int, int], quality: int):
+    """The images of logs rows ``rows`` (cache rows ``first_row``..) re-encoded for the cache
+    (``cameras.store_images``): each decoded from the logs' dataroot, resized and cropped to
+    ``size`` (`riskprep.images.fit_geometry`) and encoded as JPEG at ``quality``; one table of
+    `riskprep.store.layout.IMAGES_SCHEMA` per sample, in `CAMERAS` order.
+
+    Raises:
+        CacheError: the logs do not name their dataroot.
+        DatarootError: an image is missing or unreadable, naming the sample, channel and file.
+    """
+    from pathlib import Path
+
+    import pyarrow as pa
+
+    from riskprep.images import decode_image, encode_jpeg
+    from riskprep.store.layout import IMAGES_SCHEMA
+
+    dataroot = logs.meta.get("dataroot")
+    if not dataroot:
+        raise CacheError(f"{logs.root}: cameras.store_images needs logs that name their dataroot")
+    c = logs.cameras
+    out = []
+    for i, r in enumerate(rows):
+        span = range(logs.cam_start[r], logs.cam_end[r])
+        jpegs = []
+        for j in span:
+            path = Path(dataroot) / c.column("filename")[j].as_py()
+            expect = (c.column("width")[j].as_py(), c.column("height")[j].as_py())
+            channel = c.column("channel")[j].as_py()
+            pixels, _ = decode_image(path, size, logs.sample_tokens[r], channel, expect)
+            jpegs.append(encode_jpeg(pixels, quality))
+        channels = [c.column("channel")[j].as_py() for j in span]
+        out.append(
+            pa.Table.from_pydict(
+                {"row": [first_row + i] * len(span), "channel": channels, "jpeg": jpegs},
+                schema=IMAGES_SCHEMA,
+            )
+        )
+    return out

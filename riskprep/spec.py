@@ -527,6 +527,32 @@ class StoreSpec:
     zstd_level: int = _field(3, ge=1, le=22)
 
 
+@dataclass(frozen=True, kw_only=True)
+class CameraSpec:
+    """Camera images (`riskprep.cameras`). A cache always records each sample's camera images
+    (file, size, intrinsics, camera -> planning transform) when the dataroot has them.
+
+    Attributes:
+        store_images: also store every image in the cache as JPEG bytes at ``stored_size``
+            (`riskprep.images.fit_geometry`: scaled to the width, cropped from the top), one
+            parquet file per shard: a self-contained store whose images load without the
+            dataroot and decode fast. Default false (the README gives the bytes per sample).
+        stored_size: (width, height) of stored images, pixels. Default (704, 256), BEVDet's
+            input size.
+        jpeg_quality: JPEG quality of stored images, 1..100 (4:4:4). Default 90.
+    """
+
+    store_images: bool = False
+    stored_size: tuple[int, ...] = _field((704, 256), ge=16, le=4096)
+    jpeg_quality: int = _field(90, ge=1, le=100)
+
+    def validate(self, where: str) -> None:
+        if len(self.stored_size) != 2:
+            raise SpecError(
+                f"{where}: cameras.stored_size must be [width, height], got {self.stored_size}"
+            )
+
+
 _INTERACTION = PairSpec(
     horizon=3.0,
     max_distance=30.0,
@@ -556,7 +582,7 @@ class CacheSpec:
         ttc: the ego-actor pair potential (`PairSpec`). Default as ``interaction`` except
             max_distance 40.0 m and the class weights 1.0, 1.0, 1.0.
         grid, time, channels, map, static, motion, aggregate, normalize, ego, codebook,
-        candidates, actors, store: the sections documented on their classes.
+        candidates, actors, store, cameras: the sections documented on their classes.
     """
 
     name: str = "nuscenes_drf"
@@ -577,6 +603,7 @@ class CacheSpec:
     candidates: CandidateSpec = CandidateSpec()
     actors: ActorSpec = ActorSpec()
     store: StoreSpec = StoreSpec()
+    cameras: CameraSpec = CameraSpec()
 
     def validate(self, where: str = "<spec>") -> None:
         """Check every field's range (`_check_ranges`), then the cross-field constraints; raise
@@ -591,6 +618,7 @@ class CacheSpec:
         self.channels.validate(where)
         self.normalize.validate(where)
         self.codebook.validate(where)
+        self.cameras.validate(where)
         expected = self.codebook.prototypes + len(self.candidates.slow_factors)
         if self.candidates.count != expected:
             raise SpecError(

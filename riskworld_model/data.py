@@ -12,9 +12,10 @@
 Samples stay in their storage dtypes (uint8 fields, float16 flow) until `Batch.to`, so that the
 bytes that cross process and device boundaries are the small ones.
 
-Camera images: with ``camera_root=DATAROOT`` (the nuScenes dataroot the cache was built from)
-each sample also holds the six camera images (`riskprep.cameras.CAMERAS` order), decoded from
-the dataroot's JPEGs and resized and cropped to ``camera_size`` (`riskworld_model.cameras`):
+Camera images: with ``camera_root=DATAROOT`` (the nuScenes dataroot the cache was built from),
+or ``stored_images=True`` for a cache that stores its images, each sample also holds the six
+camera images (`riskprep.cameras.CAMERAS` order), decoded from the JPEGs and resized and cropped
+to ``camera_size`` (`riskworld_model.cameras`):
 ``images`` uint8 (6, 3, H, W), ``cam_intrinsic`` float32 (6, 3, 3) for the resized image and
 ``cam_to_plan`` float32 (6, 4, 4), camera frame -> planning frame at the camera's own timestamp.
 Images stay uint8 on the device too (the encoder normalizes them).
@@ -40,9 +41,15 @@ bottom 256 rows."""
 
 
 def _camera_loader(
-    cache: RiskCache, camera_root: str | os.PathLike | None, camera_size: tuple[int, int]
+    cache: RiskCache,
+    camera_root: str | os.PathLike | None,
+    camera_size: tuple[int, int],
+    stored_images: bool,
 ) -> CameraLoader | None:
-    return None if camera_root is None else CameraLoader(cache.cameras, camera_root, camera_size)
+    if camera_root is None and not stored_images:
+        return None
+    stored = cache.stored_images if stored_images else None
+    return CameraLoader(cache.cameras, camera_root, camera_size, stored)
 
 
 def _rows(
@@ -67,6 +74,8 @@ class RiskCacheDataset(Dataset):
         camera_root: the dataroot holding the images of the cache's camera records; None (the
             default) reads no image. A cache without camera records raises `CacheError` here.
         camera_size: (width, height) of the loaded images.
+        stored_images: read the images from the JPEG bytes the cache stores
+            (``cameras.store_images``) instead of a dataroot (camera_root must then be None).
     """
 
     def __init__(
@@ -78,10 +87,11 @@ class RiskCacheDataset(Dataset):
         full_future: bool | None = None,
         camera_root: str | os.PathLike | None = None,
         camera_size: tuple[int, int] = CAMERA_SIZE,
+        stored_images: bool = False,
     ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
-        self.cameras = _camera_loader(self.cache, camera_root, camera_size)
+        self.cameras = _camera_loader(self.cache, camera_root, camera_size, stored_images)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -135,7 +145,7 @@ class StreamingRiskDataset(IterableDataset):
 
     Args:
         path, fields, split, scenes, full_future: as `RiskCacheDataset`.
-        camera_root, camera_size: as `RiskCacheDataset`.
+        camera_root, camera_size, stored_images: as `RiskCacheDataset`.
         shuffle: shuffle shards and samples; False streams rows in ascending order per consumer.
         buffer_size: samples held for the shuffle.
         seed: base seed.
@@ -153,10 +163,11 @@ class StreamingRiskDataset(IterableDataset):
         seed: int = 0,
         camera_root: str | os.PathLike | None = None,
         camera_size: tuple[int, int] = CAMERA_SIZE,
+        stored_images: bool = False,
     ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
-        self.cameras = _camera_loader(self.cache, camera_root, camera_size)
+        self.cameras = _camera_loader(self.cache, camera_root, camera_size, stored_images)
         self.shuffle, self.buffer_size, self.seed, self.epoch = shuffle, buffer_size, seed, 0
         s = self.cache.spec.store.shard_size
         self.shards = np.unique(self.rows // s)

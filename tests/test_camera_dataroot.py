@@ -232,22 +232,34 @@ def write_dataroot(root: Path) -> dict[str, np.ndarray]:
     return landmarks
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory, toy_cache):
-    root = tmp_path_factory.mktemp("camera_root")
-    landmarks = write_dataroot(root / "data")
-    summary = build_cache(
+def _build(root: Path, spec: Path, codebook: Path, out: str):
+    return build_cache(
         BuildRequest(
-            spec_path=SPECS / "mini.toml",
+            spec_path=spec,
             dataroot=root / "data",
             version="v1.0-mini",
-            out=str(root / "out"),
+            out=str(root / out),
             logs=root / "logs",
-            codebook=Path(toy_cache) / "codebook.json",  # two samples fit no codebook
+            codebook=codebook,  # two samples fit no codebook
             progress=False,
         )
+    ).cache
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, toy_cache):
+    """(dataroot, cache, landmarks, logs, cache with stored images, its spec)."""
+    root = tmp_path_factory.mktemp("camera_root")
+    landmarks = write_dataroot(root / "data")
+    codebook = Path(toy_cache) / "codebook.json"
+    spec = root / "stored.toml"
+    spec.write_text(
+        f'inherit = "{SPECS / "mini.toml"}"\nname = "mini_images"\n'
+        "[cameras]\nstore_images = true\nstored_size = [704, 256]\njpeg_quality = 90\n"
     )
-    return root / "data", summary.cache, landmarks, open_logs(root / "logs")
+    plain = _build(root, SPECS / "mini.toml", codebook, "out")
+    stored = _build(root, spec, codebook, "out")
+    return root / "data", plain, landmarks, open_logs(root / "logs"), stored, spec
 
 
 def test_logs_hold_each_camera_with_its_own_timestamp_and_pose(built):
@@ -259,15 +271,25 @@ def test_logs_hold_each_camera_with_its_own_timestamp_and_pose(built):
     assert (ts - logs.timestamps[:, None] == [FIRE_OFFSET_US[c] for c in CAMERAS]).all()
 
 
-def test_loaded_images_and_geometry_put_each_landmark_on_its_square(built):
-    root, cache, landmarks, logs = built
-    ds = RiskCacheDataset(cache, camera_root=root, camera_size=(704, 256))
+@pytest.mark.parametrize(
+    "source, size",
+    [("dataroot", (704, 256)), ("stored", (704, 256)), ("stored", (352, 128))],
+)
+def test_loaded_images_and_geometry_put_each_landmark_on_its_square(built, source, size):
+    """From the dataroot's 1600 x 900 files, from the cache's stored 704 x 256 JPEGs as they are,
+    and from those resized again."""
+    root, plain, landmarks, logs, stored, _ = built
+    if source == "dataroot":
+        ds = RiskCacheDataset(plain, camera_root=root, camera_size=size)
+    else:
+        ds = RiskCacheDataset(stored, stored_images=True, camera_size=size)
     for i in range(len(ds)):
         item = ds[i]
         row = int(item["row"])
         k = int(ds.cache.columns["index_in_scene"][row])
         lidar_to_global = _matrix(logs.ego_t[k], logs.ego_q[k]) @ _matrix(*LIDAR)
-        assert item["images"].shape == (6, 3, 256, 704) and item["images"].dtype == np.uint8
+        assert item["images"].shape == (6, 3, size[1], size[0])
+        assert item["images"].dtype == np.uint8
         for c, channel in enumerate(CAMERAS):
             plan = np.linalg.inv(lidar_to_global) @ np.r_[landmarks[k, channel], 1.0]
             cam = np.linalg.inv(item["cam_to_plan"][c].astype(np.float64)) @ plan
@@ -275,13 +297,42 @@ def test_loaded_images_and_geometry_put_each_landmark_on_its_square(built):
             u, v = uv[:2] / uv[2]
             bright = item["images"][c].astype(np.float64).mean(axis=0)
             ii, jj = np.nonzero(bright > 128)
-            assert len(ii) > 9, channel
+            assert len(ii) >= 4, channel
             # pixel centres at +0.5: the blob's centroid in continuous image coordinates
             assert abs(jj.mean() + 0.5 - u) < 1.0 and abs(ii.mean() + 0.5 - v) < 1.0, (
                 channel,
                 (u, v),
                 (jj.mean() + 0.5, ii.mean() + 0.5),
             )
+
+
+def test_stored_images_are_deterministic_checked_and_counted(built, tmp_path):
+    import shutil
+
+    from riskprep import RiskCache
+
+    root, plain, _, _, stored, spec = built
+    cache = RiskCache(stored)
+    assert cache.manifest["cameras"] == {
+        "channels": list(CAMERAS),
+        "images": 12,
+        "samples_with_all": 2,
+        "stored_images": True,
+    }
+    assert not (Path(plain) / "images").exists()
+    images = Path(stored) / "images" / "0.parquet"
+    again = _build(root.parent, spec, Path(plain) / "codebook.json", "again")
+    assert (Path(again) / "images" / "0.parquet").read_bytes() == images.read_bytes()
+    # a flipped byte inside a JPEG fails the page checksum, naming the file
+    copy = tmp_path / Path(stored).name
+    shutil.copytree(stored, copy)
+    data = bytearray((copy / "images" / "0.parquet").read_bytes())
+    data[len(data) // 3] ^= 0xFF
+    (copy / "images" / "0.parquet").write_bytes(bytes(data))
+    with pytest.raises(CacheError, match="0.parquet"):
+        RiskCacheDataset(copy, stored_images=True)[0]
+    with pytest.raises(CacheError, match="0.parquet"):
+        RiskCache(copy).verify()
 
 
 def test_a_missing_image_names_the_sample_and_the_file(built, tmp_path):
@@ -304,3 +355,8 @@ def test_a_cache_without_camera_records_gives_one_clear_error(toy_cache, real_lo
     assert real_logs.cameras.num_rows == 0  # the real mini fixture has no camera sample_data
     with pytest.raises(CacheError, match="no camera records"):
         RiskCacheDataset(toy_cache, camera_root=tmp_path)
+
+
+def test_stored_images_asked_of_a_cache_without_them(built):
+    with pytest.raises(CacheError, match="stores no camera images"):
+        RiskCacheDataset(built[1], stored_images=True)

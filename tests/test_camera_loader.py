@@ -1,5 +1,6 @@
-"""riskworld_model.cameras: the resize/crop geometry, the intrinsics that follow it, image decoding
-and CameraLoader, against hand-computed values and images written here."""
+"""riskprep.images and riskworld_model.cameras: the resize/crop geometry, the intrinsics that
+follow it, image decoding and CameraLoader, against hand-computed values and images written
+here."""
 
 from __future__ import annotations
 
@@ -15,13 +16,8 @@ from PIL import Image
 
 from riskprep.cameras import CAMERAS, CameraRecords
 from riskprep.errors import CacheError, DatarootError, InputError
-from riskworld_model.cameras import (
-    CameraLoader,
-    ImageGeometry,
-    adjust_intrinsic,
-    fit_geometry,
-    load_image,
-)
+from riskprep.images import ImageGeometry, adjust_intrinsic, fit_geometry, load_image
+from riskworld_model.cameras import CameraLoader
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = (704, 256)
@@ -389,7 +385,10 @@ def test_decode_rate(tmp_path, size):
 
 def test_torch_free():
     """The loader runs in processes without torch (data workers, preprocessing)."""
-    code = "import sys, riskworld_model.cameras; assert 'torch' not in sys.modules, 'torch'"
+    code = (
+        "import sys, riskprep.images, riskworld_model.cameras; "
+        "assert 'torch' not in sys.modules, 'torch'"
+    )
     subprocess.run(
         [sys.executable, "-c", code], check=True, env=os.environ | {"PYTHONPATH": str(ROOT)}
     )

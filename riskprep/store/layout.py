@@ -12,6 +12,8 @@
       codebook.json      the codebook the candidates came from
       cameras.parquet    one row per camera image of a sample (CAMERAS_SCHEMA; no rows when the
                          dataroot had no camera sample_data): `riskprep.cameras`
+      images/<k>.parquet the images of shard k as JPEG bytes (IMAGES_SCHEMA, one row group per
+                         sample, page checksums), only with ``cameras.store_images``
       units/<k>.json     build records of finished shards (resume); kept for inspection
 
 The root may be a local path or an fsspec URL (``file://``, ``s3://``, ...).
@@ -80,6 +82,20 @@ CAMERAS_SCHEMA = pa.schema(
         ("cam_to_plan", pa.list_(pa.float64(), 16)),
     ]
 )
+
+
+IMAGES_SCHEMA = pa.schema(
+    [
+        ("row", pa.int64()),
+        ("channel", pa.string()),
+        ("jpeg", pa.binary()),  # at spec.cameras.stored_size, riskprep.images.fit_geometry
+    ]
+)
+
+
+def image_file(shard: int) -> str:
+    """Path of a shard's stored images relative to the cache folder."""
+    return join("images", f"{shard}.parquet")
 
 
 def filesystem(url: str) -> tuple[fsspec.AbstractFileSystem, str]:

@@ -21,6 +21,7 @@ from typing import Any
 import fsspec
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 from numcodecs import Zstd
 
 from riskprep.cameras import CameraRecords, camera_records
@@ -37,6 +38,7 @@ from riskprep.store.layout import (
     MANIFEST_DIGEST,
     crc32c,
     filesystem,
+    image_file,
     join,
     manifest_digest,
     shard_file,
@@ -285,6 +287,7 @@ class RiskCache:
             )
         self.index = read_table(pa.BufferReader(raw))
         self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
+        self._image_groups: dict[int, dict[int, int]] = {}  # shard -> cache row -> row group
 
     @property
     def content_version(self) -> int:
@@ -334,7 +337,43 @@ class RiskCache:
         raw = self.fs.cat_file(path)
         if hashlib.sha256(raw).hexdigest() != self.manifest["files"][CAMERA_TABLE]:
             raise CacheError(f"{path}: corrupted or truncated (sha256 differs from the manifest)")
-        return camera_records(read_table(pa.BufferReader(raw)), self.columns["token"])
+        stored = self.spec.cameras.stored_size if self.spec.cameras.store_images else None
+        return camera_records(
+            read_table(pa.BufferReader(raw)),
+            self.columns["token"],
+            None if stored is None else (int(stored[0]), int(stored[1])),
+        )
+
+    def stored_images(self, row: int) -> dict[str, bytes]:
+        """The JPEG bytes the cache stores of row ``row``'s camera images, by channel
+        (``cameras.store_images``; page checksums are verified on every read).
+
+        Raises:
+            CacheError: the cache stores no images, or the shard's image file is missing or
+                corrupted (naming it).
+        """
+        if not self.spec.cameras.store_images:
+            raise CacheError(f"{self.url}: stores no camera images (cameras.store_images false)")
+        shard = row // self.spec.store.shard_size
+        path = join(self.root, image_file(shard))
+        try:
+            if shard not in self._image_groups:
+                with self.fs.open(path, "rb") as f:
+                    rows = pq.ParquetFile(f).read(columns=["row"]).column(0).to_numpy()
+                first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+                self._image_groups[shard] = dict(
+                    zip(rows[first].tolist(), range(len(first)), strict=True)
+                )
+            group = self._image_groups[shard].get(row)
+            if group is None:
+                return {}
+            with self.fs.open(path, "rb") as f:
+                table = pq.ParquetFile(f, page_checksum_verification=True).read_row_group(group)
+        except (OSError, pa.ArrowException) as exc:
+            raise CacheError(f"{path}: stored images unreadable or corrupted ({exc})") from exc
+        return dict(
+            zip(table.column("channel").to_pylist(), table.column("jpeg").to_pylist(), strict=True)
+        )
 
     @cached_property
     def columns(self) -> dict[str, np.ndarray]:

@@ -22,8 +22,10 @@ from riskprep.spec import CacheSpec
 from riskprep.store.layout import (
     ARRAYS,
     EMPTY,
+    IMAGES_SCHEMA,
     crc32c,
     filesystem,
+    image_file,
     join,
     shard_file,
     zarr_store,
@@ -85,15 +87,37 @@ def write_shard(
 ) -> dict[str, str]:
     """Write one whole shard of every array (one file each); returns relative path -> sha256 of
     the bytes written. The arrays' zarr metadata must exist (`create_arrays`)."""
+    return {
+        rel: _put(cache_url, shard, rel, data)
+        for rel, data in shard_files(spec, shard, buffers).items()
+    }
+
+
+def _put(cache_url: str, shard: int, rel: str, data: bytes) -> str:
+    """Write one file of a shard (``rel`` under the cache folder); returns its sha256."""
     fs, root = filesystem(cache_url)
-    digests = {}
-    for rel, data in shard_files(spec, shard, buffers).items():
-        with writing(f"{cache_url}: shard {shard} file {rel}"):
-            fs.makedirs(posixpath.dirname(join(root, rel)), exist_ok=True)
-            with fs.open(join(root, rel), "wb") as f:
-                f.write(data)
-        digests[rel] = hashlib.sha256(data).hexdigest()
-    return digests
+    with writing(f"{cache_url}: shard {shard} file {rel}"):
+        fs.makedirs(posixpath.dirname(join(root, rel)), exist_ok=True)
+        with fs.open(join(root, rel), "wb") as f:
+            f.write(data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def write_images(cache_url: str, shard: int, tables: list) -> dict[str, str]:
+    """Write a shard's stored images (`riskprep.cameras.stored_images`: one table per sample, one
+    row group each, with page checksums); returns relative path -> sha256."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    sink = pa.BufferOutputStream()
+    with pq.ParquetWriter(
+        sink, IMAGES_SCHEMA, compression="none", write_page_checksum=True
+    ) as parquet:
+        for table in tables:
+            if table.num_rows:
+                parquet.write_table(table)
+    rel = image_file(shard)
+    return {rel: _put(cache_url, shard, rel, sink.getvalue().to_pybytes())}
 
 
 def shard_files(spec: CacheSpec, shard: int, buffers: dict[str, np.ndarray]) -> dict[str, bytes]:

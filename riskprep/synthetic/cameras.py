@@ -11,14 +11,13 @@ Each image is ray-cast (`riskprep.raster.camera.render_view`) from the town's 3D
 camera's timestamp: the ground plane painted by map layer (`GROUND_CLASSES`: road surface, lane
 and road dividers as painted lines, crosswalk stripes, stop lines, walkways, carparks, off-road),
 every object annotated at that keyframe as a cuboid in its category's colour (`CATEGORY_COLOURS`,
-one shade per face), sky above the horizon. JPEGs are encoded by Pillow at `JPEG_QUALITY` without
-chroma subsampling (4:4:4, so that small objects keep their colour): the same config gives the
-same bytes.
+one shade per face), sky above the horizon. JPEGs are encoded at `JPEG_QUALITY` without chroma
+subsampling (`riskprep.images.encode_jpeg`, 4:4:4, so that small objects keep their colour): the
+same config gives the same bytes.
 """
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from riskprep.cameras import CAMERAS
+from riskprep.images import encode_jpeg
 
 from .annotate import SceneAnnotations, states_at
 from .scenario import SceneTracks
@@ -333,8 +333,6 @@ def render_scene(
 ) -> list[Shot]:
     """Render and write the JPEGs of every keyframe and camera of one scene under
     ``out/samples/CAM_*/``; returns their shots (keyframe-major, `CAMERAS` order)."""
-    from PIL import Image
-
     from riskprep.raster.camera import render_view
 
     palette = np.array([CATEGORY_COLOURS[c] for c in tracks.categories], np.uint8).reshape(-1, 3)
@@ -370,8 +368,6 @@ def render_scene(
             name = f"samples/{camera.channel}/{logfile}__{camera.channel}__{t_cam}.jpg"
             path = out / name
             path.parent.mkdir(parents=True, exist_ok=True)
-            buf = io.BytesIO()
-            Image.fromarray(rgb).save(buf, format="JPEG", quality=JPEG_QUALITY, subsampling=0)
-            path.write_bytes(buf.getvalue())
+            path.write_bytes(encode_jpeg(rgb, JPEG_QUALITY))
             shots.append(Shot(camera.channel, k, int(t_cam), pose, name))
     return shots
