@@ -360,3 +360,16 @@ def test_a_cache_without_camera_records_gives_one_clear_error(toy_cache, real_lo
 def test_stored_images_asked_of_a_cache_without_them(built):
     with pytest.raises(CacheError, match="stores no camera images"):
         RiskCacheDataset(built[1], stored_images=True)
+
+
+def test_the_streaming_dataset_loads_the_same_images(built):
+    from riskworld_model.data import StreamingRiskDataset
+
+    root, plain = built[:2]
+    mapped = RiskCacheDataset(plain, camera_root=root)
+    streamed = list(StreamingRiskDataset(plain, camera_root=root, shuffle=False))
+    assert len(streamed) == len(mapped) == 2
+    for item in streamed:
+        want = mapped[int(np.flatnonzero(mapped.rows == item["row"])[0])]
+        for name in ("images", "cam_intrinsic", "cam_to_plan"):
+            np.testing.assert_array_equal(item[name], want[name])
