@@ -7,18 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from riskprep.commands import Command, print_json_line, run
+from riskprep.commands import Command, int_pair, print_json_line, run
 from riskprep.errors import InputError
-
-
-def _pair(text: str) -> tuple[int, int]:
-    try:
-        a, b = (int(v) for v in text.lower().split("x"))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"expected two integers AxB such as 2x2 or 800x450, got {text!r}"
-        ) from exc
-    return a, b
 
 
 def _add_synth(p: argparse.ArgumentParser) -> None:
@@ -38,7 +28,7 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--blocks",
-        type=_pair,
+        type=int_pair,
         default=(2, 2),
         help="intersection grid COLSxROWS (default 2x2; 6x4 is the large benchmark map)",
     )
@@ -49,7 +39,7 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--camera-size",
-        type=_pair,
+        type=int_pair,
         default=(800, 450),
         metavar="WxH",
         help="rendered image size with --cameras (default 800x450)",

@@ -109,6 +109,17 @@ def check_numba_cache_dir() -> None:
         ) from None
 
 
+def int_pair(text: str) -> tuple[int, int]:
+    """An argparse type: ``"AxB"`` -> ``(A, B)``, such as 2x2 blocks or an 800x450 image size."""
+    try:
+        a, b = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"expected two integers AxB such as 2x2 or 800x450, got {text!r}"
+        ) from exc
+    return a, b
+
+
 def print_json_line(obj: object) -> None:
     """Print ``obj`` as one JSON line in a single write, so that lines from parallel processes
     sharing one stdout (torchrun ranks, say) never interleave, buffered or not."""

@@ -100,17 +100,26 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
 
 
 def load_model(
-    path: str | os.PathLike, device: str | torch.device = "cpu"
+    path: str | os.PathLike, device: str | torch.device = "cpu", visual: str | None = None
 ) -> tuple[RiskWorld, dict[str, Any]]:
     """The model of a checkpoint (in eval mode, on ``device``) and the checkpoint dict.
+
+    ``visual="precomputed"`` loads a camera checkpoint as a precomputed-feature model: the same
+    weights without the camera encoder, reading the encoder's exported features
+    (`riskworld_model.features`) instead of images.
 
     Raises:
         CheckpointError: naming the file when its config is invalid or its weights do not fit it.
     """
     ckpt = read_checkpoint(path, device)
-    model = RiskWorld(checkpoint_config(path, ckpt))
+    config = checkpoint_config(path, ckpt)
+    weights = ckpt["model"]
+    if visual == "precomputed" and config.visual == "camera":
+        config = config.replace(visual="precomputed")
+        weights = {k: v for k, v in weights.items() if not k.startswith("camera.")}
+    model = RiskWorld(config)
     try:
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(weights)
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()
         raise CheckpointError(

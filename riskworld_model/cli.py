@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from riskprep.commands import Command, print_json_line, run
+from riskprep.commands import Command, int_pair, print_json_line, run
 
 
 def _int_list(text: str, minimum: int = 1) -> tuple[int, ...]:
@@ -84,6 +84,29 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_visual(p: argparse.ArgumentParser) -> None:
+    """``--visual``, ``--camera-root``, ``--stored-images``: a run's visual input
+    (`riskworld_model.visual.VisualSource`)."""
+    p.add_argument(
+        "--visual",
+        default="none",
+        metavar="{none,camera,precomputed:PATH}",
+        help="visual input: none (risk only), camera (the built-in camera encoder on the six "
+        "images) or precomputed:PATH (a BEV feature store, e.g. from riskworld features or a "
+        "GeoBEV export); default none",
+    )
+    p.add_argument(
+        "--camera-root",
+        default=None,
+        help="with --visual camera: the nuScenes dataroot holding the images",
+    )
+    p.add_argument(
+        "--stored-images",
+        action="store_true",
+        help="with --visual camera: read the images the cache stores (cameras.store_images)",
+    )
+
+
 def _add_train(p: argparse.ArgumentParser) -> None:
     from riskworld_model.config import SIZES
     from riskworld_model.stages import STAGES
@@ -131,6 +154,15 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         help="keep every k-th train scene for the calibration stage only "
         "(not in the paper; default 0: off)",
     )
+    _add_visual(p)
+    p.add_argument(
+        "--camera-size",
+        type=int_pair,
+        default=None,
+        metavar="WxH",
+        help="with --visual camera: image size of a new model (default: the size's, "
+        "352x128 tiny, 704x256 paper)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -153,6 +185,10 @@ def _run_train(args: argparse.Namespace) -> int:
             resume=args.resume,
             progress=not args.no_progress,
             pri_bce=args.pri_bce,
+            visual=args.visual,
+            camera_root=args.camera_root,
+            stored_images=args.stored_images,
+            camera_size=args.camera_size,
             holdout_every=args.holdout_every,
         )
     )
@@ -214,6 +250,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
         "(default 0)",
     )
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    _add_visual(p)
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -235,6 +272,9 @@ def _run_eval(args: argparse.Namespace) -> int:
             out=str(args.out) if args.out else None,
             seed=args.seed,
             write_preds=str(args.write_preds) if args.write_preds else None,
+            visual=args.visual,
+            camera_root=args.camera_root,
+            stored_images=args.stored_images,
         )
     )
     if args.json:
@@ -299,6 +339,47 @@ def _run_repro(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_features(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cache", required=True, help="risk cache whose samples to encode")
+    p.add_argument("--ckpt", required=True, type=Path, help="a visual=camera checkpoint")
+    p.add_argument("--out", required=True, type=Path, help="precomputed store folder to write")
+    p.add_argument(
+        "--dataroot", default=None, help="the nuScenes dataroot holding the camera images"
+    )
+    p.add_argument(
+        "--stored-images", action="store_true", help="read the images the cache stores instead"
+    )
+    p.add_argument("--split", default=None, help="only this split (default: every sample)")
+    p.add_argument("--batch", type=int, default=8, help="samples per encoder pass (default 8)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument(
+        "--dtype",
+        choices=("float32", "float16"),
+        default="float32",
+        help="stored dtype (default float32: evaluation then matches the camera model's)",
+    )
+
+
+def _run_features(args: argparse.Namespace) -> int:
+    from riskworld_model.features import FeaturesRequest, export_features
+
+    summary = export_features(
+        FeaturesRequest(
+            cache=args.cache,
+            ckpt=str(args.ckpt),
+            out=str(args.out),
+            camera_root=args.dataroot,
+            stored_images=args.stored_images,
+            split=args.split,
+            batch=args.batch,
+            device=args.device,
+            dtype=args.dtype,
+        )
+    )
+    print_json_line(summary)
+    return 0
+
+
 COMMANDS: dict[str, Command] = {
     "bench": (
         "network parameter counts and forward latency vs candidate count (JSON lines)",
@@ -315,6 +396,11 @@ COMMANDS: dict[str, Command] = {
         _add_eval,
         _run_eval,
     ),
+    "features": (
+        "export a camera model's BEV features of every sample (for --visual precomputed:FEATS)",
+        _add_features,
+        _run_features,
+    ),
     "repro": (
         "the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, "
         "the paper's orderings",
@@ -325,7 +411,12 @@ COMMANDS: dict[str, Command] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run("riskworld", "RiskWorld network: benchmark, training, evaluation.", COMMANDS, argv)
+    return run(
+        "riskworld",
+        "RiskWorld network: benchmark, training, evaluation, feature export.",
+        COMMANDS,
+        argv,
+    )
 
 
 if __name__ == "__main__":

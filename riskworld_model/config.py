@@ -21,7 +21,7 @@ Grids (all in the planning frame, x right, y forward, metres; the README's Frame
   features;
 * the **world grid** of W0, the forecast and the occupancy / flow / source / sink outputs: the
   feature grid with ``visual = "none"``, the visual grid (``visual_extent``, ``visual_shape``) with
-  ``visual = "precomputed"``.
+  ``visual = "precomputed"`` or ``"camera"`` (by default the risk extent at the feature stride).
 """
 
 from __future__ import annotations
@@ -36,10 +36,11 @@ from riskprep.errors import InputError
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Footprint, Grid
 
-Visual = Literal["none", "precomputed"]
+Visual = Literal["none", "precomputed", "camera"]
 VISUAL_MODES: tuple[str, ...] = typing.get_args(Visual)
-"""Visual frontends: ``none`` (risk only, fusion is the identity) or ``precomputed`` BEV features
-(`riskworld_model.visual`)."""
+"""Visual frontends: ``none`` (risk only, fusion is the identity), ``precomputed`` BEV features
+(`riskworld_model.visual`), or ``camera``: the built-in camera-to-BEV encoder on the six images
+(`riskworld_model.camera`)."""
 
 
 @dataclass(frozen=True)
@@ -86,10 +87,17 @@ class RiskWorldConfig:
         ego_width: ego footprint width, metres.
         ego_lidar_offset: footprint centre ahead of the lidar origin along the heading, metres.
         visual: visual frontend, one of `VISUAL_MODES`. Default ``none``.
-        visual_channels: C_v of the precomputed BEV features (0 with ``none``).
+        visual_channels: C_v of the BEV features (precomputed, or the camera encoder's output; 0
+            with ``none``).
         visual_extent: (x_min, x_max, y_min, y_max) of the visual grid in the planning frame,
             metres (None with ``none``).
         visual_shape: (H_v, W_v) of the visual grid (None with ``none``).
+        camera_backbone: the camera encoder's image backbone (`riskworld_model.camera.BACKBONES`):
+            ``resnet18`` for ``tiny``, ``resnet50`` (the paper's) for ``paper``.
+        camera_size: (width, height) of the camera images the encoder reads. Default (352, 128)
+            (``tiny``); ``paper`` 704 x 256.
+        camera_depth_bins: D, depth bins of the lift-splat view transform over 1-60 m. Default
+            32 (``tiny``); ``paper`` 48.
         fusion_gain: g in (0, 1), the residual gain inside risk coverage (eq:risk_visual_fusion).
             Default 0.5.
         flow_scale: s_F, the bound of the per-step displacement in metres (eq:shared_transport);
@@ -150,6 +158,9 @@ class RiskWorldConfig:
     visual_channels: int = 0
     visual_extent: tuple[float, float, float, float] | None = None
     visual_shape: tuple[int, int] | None = None
+    camera_backbone: str = "resnet18"
+    camera_size: tuple[int, int] = (352, 128)
+    camera_depth_bins: int = 32
 
     fusion_gain: float = 0.5
     flow_scale: float = 8.0
@@ -194,11 +205,11 @@ class RiskWorldConfig:
                     f"{name} ({width}) must be divisible by attention_heads "
                     f"({self.attention_heads})"
                 )
-        if self.visual == "precomputed" and (
+        if self.visual != "none" and (
             self.visual_extent is None or self.visual_shape is None or self.visual_channels < 1
         ):
             raise InputError(
-                "visual='precomputed' needs visual_channels, visual_extent and visual_shape"
+                f"visual={self.visual!r} needs visual_channels, visual_extent and visual_shape"
             )
         if not 0.0 < self.fusion_gain < 1.0:
             raise InputError(f"fusion_gain g must lie in (0, 1), got {self.fusion_gain}")
@@ -241,7 +252,14 @@ class RiskWorldConfig:
         """
         if size not in SIZES:
             raise InputError(f"unknown size {size!r} (known: {', '.join(SIZES)})")
-        return cls(**{**SIZES[size], **spec_geometry(spec), **overrides})
+        fields = {**SIZES[size], **spec_geometry(spec), **overrides}
+        if fields.get("visual") == "camera":  # default visual grid: the risk extent, feature stride
+            s = fields["feature_stride"]
+            g = spec.grid
+            fields.setdefault("visual_channels", CAMERA_CHANNELS)
+            fields.setdefault("visual_extent", (g.x_min, g.x_max, g.y_min, g.y_max))
+            fields.setdefault("visual_shape", (g.height // s, g.width // s))
+        return cls(**fields)
 
     def replace(self, **changes: Any) -> RiskWorldConfig:
         """A copy with some fields changed (validated again)."""
@@ -323,8 +341,12 @@ SIZES: dict[str, dict[str, Any]] = {
         query_spacing=0.8,
     ),
     # The paper's input scale (128 x 128 risk grid, T_h = 4, T = 6, K = 12); it does not publish
-    # module widths, so these are ours. The visual frontend (GeoBEV) is not part of this count.
+    # module widths, so these are ours. The camera frontend uses the paper's ResNet-50 backbone
+    # (its GeoBEV view transform is replaced by lift-splat: riskworld_model.camera).
     "paper": dict(
+        camera_backbone="resnet50",
+        camera_size=(704, 256),
+        camera_depth_bins=48,
         encoder_widths=(96, 192, 384),
         attention_heads=8,
         temporal_layers=2,
@@ -341,6 +363,9 @@ SIZES: dict[str, dict[str, Any]] = {
     ),
 }
 """Named module widths (nanoGPT style). `RiskWorldConfig.from_spec` adds the data geometry."""
+
+CAMERA_CHANNELS = 32
+"""Default C_v of the camera encoder's BEV features (``visual = "camera"``)."""
 
 
 def spec_geometry(spec: CacheSpec) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from riskprep.errors import InputError
 from riskprep.schema import QUANTIZED, dequantize
 from riskprep.store.reader import RiskCache
 from riskworld_model.cameras import CameraLoader
+from riskworld_model.visual import PrecomputedBEV
 
 CAMERA_SIZE = (704, 256)
 """Default (width, height) of loaded camera images: BEVDet's 0.44 x nuScenes' 1600 x 900, the
@@ -50,6 +51,16 @@ def _camera_loader(
         return None
     stored = cache.stored_images if stored_images else None
     return CameraLoader(cache.cameras, camera_root, camera_size, stored)
+
+
+def _extras(
+    cache: RiskCache, cameras: CameraLoader | None, visual: PrecomputedBEV | None, row: int
+) -> dict[str, np.ndarray]:
+    """The camera images and precomputed BEV features of one row (those asked for)."""
+    out = cameras.load(row) if cameras is not None else {}
+    if visual is not None:
+        out["visual"] = visual[str(cache.columns["token"][row])]
+    return out
 
 
 def _rows(
@@ -76,6 +87,8 @@ class RiskCacheDataset(Dataset):
         camera_size: (width, height) of the loaded images.
         stored_images: read the images from the JPEG bytes the cache stores
             (``cameras.store_images``) instead of a dataroot (camera_root must then be None).
+        visual_store: a precomputed BEV feature store (`riskworld_model.visual`): each sample
+            also holds its ``visual`` (C_v, H_v, W_v) float32, by sample token.
     """
 
     def __init__(
@@ -88,18 +101,20 @@ class RiskCacheDataset(Dataset):
         camera_root: str | os.PathLike | None = None,
         camera_size: tuple[int, int] = CAMERA_SIZE,
         stored_images: bool = False,
+        visual_store: str | os.PathLike | None = None,
     ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
         self.cameras = _camera_loader(self.cache, camera_root, camera_size, stored_images)
+        self.visual = None if visual_store is None else PrecomputedBEV(visual_store)
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         row = int(self.rows[i])
-        images = self.cameras.load(row) if self.cameras is not None else {}
-        return {**self.cache[row], **images, "row": np.int64(row)}
+        extras = _extras(self.cache, self.cameras, self.visual, row)
+        return {**self.cache[row], **extras, "row": np.int64(row)}
 
     def __getitems__(self, indices: list[int]) -> Batch:
         """A whole batch at once (the DataLoader calls this when it exists): every chunk is decoded
@@ -123,6 +138,9 @@ class RiskCacheDataset(Dataset):
                 t = torch.empty((len(rows), *shape), dtype=dtype)
                 data[name] = t.share_memory_() if shared else t
             self.cameras.load_into(rows, *(data[n].numpy() for n in shapes))
+        if self.visual is not None:
+            tokens = self.cache.columns["token"][rows]
+            data["visual"] = self.visual.load([str(t) for t in tokens])
         data["row"] = torch.from_numpy(rows.copy())
         return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()})
 
@@ -145,7 +163,7 @@ class StreamingRiskDataset(IterableDataset):
 
     Args:
         path, fields, split, scenes, full_future: as `RiskCacheDataset`.
-        camera_root, camera_size, stored_images: as `RiskCacheDataset`.
+        camera_root, camera_size, stored_images, visual_store: as `RiskCacheDataset`.
         shuffle: shuffle shards and samples; False streams rows in ascending order per consumer.
         buffer_size: samples held for the shuffle.
         seed: base seed.
@@ -164,10 +182,12 @@ class StreamingRiskDataset(IterableDataset):
         camera_root: str | os.PathLike | None = None,
         camera_size: tuple[int, int] = CAMERA_SIZE,
         stored_images: bool = False,
+        visual_store: str | os.PathLike | None = None,
     ) -> None:
         self.cache = RiskCache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
         self.cameras = _camera_loader(self.cache, camera_root, camera_size, stored_images)
+        self.visual = None if visual_store is None else PrecomputedBEV(visual_store)
         self.shuffle, self.buffer_size, self.seed, self.epoch = shuffle, buffer_size, seed, 0
         s = self.cache.spec.store.shard_size
         self.shards = np.unique(self.rows // s)
@@ -198,9 +218,9 @@ class StreamingRiskDataset(IterableDataset):
             for k, row in enumerate(self.cache.shard_rows(int(shard))):
                 if row not in selected:
                     continue
-                images = self.cameras.load(row) if self.cameras is not None else {}
+                extras = _extras(self.cache, self.cameras, self.visual, row)
                 sample = {n: v[k] for n, v in data.items()}
-                buffer.append({**sample, **images, "row": np.int64(row)})
+                buffer.append({**sample, **extras, "row": np.int64(row)})
                 if self.shuffle and len(buffer) >= self.buffer_size:
                     yield buffer.pop(int(rng.integers(len(buffer))))
                 elif not self.shuffle:

@@ -32,8 +32,9 @@ With ``write_preds`` every scored selection is also written as a predictions par
 (``bcs.parquet``, ``oracle.parquet``), so that ``riskprep eval-plan`` or any other implementation
 of a metric can rescore each row.
 
-Every number except the timings is deterministic for a checkpoint, cache and request. Only
-risk-only checkpoints (``visual = "none"``) are supported: a request names no visual store.
+Every number except the timings is deterministic for a checkpoint, cache and request. Visual
+checkpoints read their visual input from the request's ``visual`` source (camera images
+from a dataroot or the cache, or a precomputed store).
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ from riskworld_model.model import (
 )
 from riskworld_model.report import FigureSample, format_markdown, write_figures
 from riskworld_model.stages import INPUTS
+from riskworld_model.visual import VisualSource
 
 EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
 """Cache arrays an evaluation pass reads (the inputs, the oracle's errors, the GT occupancy, the
@@ -102,6 +104,11 @@ class EvalRequest:
         out: folder for report.json, report.md and the figures, or None.
         seed: seed of the history derangements, the cross-scene feature shuffle and the bootstrap.
         write_preds: folder for one predictions parquet per scored selection, or None.
+        visual, camera_root, stored_images: the visual input (`riskworld_model.visual.
+            VisualSource`): ``none`` for a risk-only checkpoint, ``camera`` for a camera
+            checkpoint (images from ``camera_root`` or the cache), ``precomputed:PATH`` for a
+            precomputed one, or for a camera checkpoint fed exported features instead (its
+            camera encoder is then not used).
     """
 
     cache: str
@@ -117,11 +124,19 @@ class EvalRequest:
     out: str | None = None
     seed: int = 0
     write_preds: str | None = None
+    visual: str = "none"
+    camera_root: str | None = None
+    stored_images: bool = False
 
     def __post_init__(self) -> None:
         check_choices(self)
         if self.batch < 1:
             raise InputError(f"batch must be >= 1, got {self.batch}")
+        VisualSource.parse(self.visual, self.camera_root, self.stored_images)  # fails early
+
+    @property
+    def visual_source(self) -> VisualSource:
+        return VisualSource.parse(self.visual, self.camera_root, self.stored_images)
 
 
 @dataclass(frozen=True)
@@ -507,12 +522,8 @@ def _figure_samples(passes: _Passes, es: EvalSet) -> list[FigureSample]:
 def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     """The evaluation report of a checkpoint on a cache split (keys in the module docstring, plus
     ``command``, ``seed``, ``cache``, ``checkpoint`` and, with ``out``, ``figures``)."""
-    model, ckpt = load_model(req.ckpt, req.device)
-    if model.config.visual != "none":
-        raise InputError(
-            f"{req.ckpt}: visual={model.config.visual!r} needs a visual store; evaluate supports "
-            "risk-only checkpoints"
-        )
+    source = req.visual_source
+    model, ckpt = load_model(req.ckpt, req.device, source.mode)
     cache = RiskCache(req.cache)
     mismatch = model.config.mismatch(cache.spec)
     if mismatch is not None:
@@ -521,7 +532,9 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     for line in warnings:
         print(f"riskworld eval: warning: {line}", file=sys.stderr)
     es = load_eval_set(cache, req.split)
-    dataset = RiskCacheDataset(req.cache, EVAL_FIELDS, split=req.split)
+    dataset = RiskCacheDataset(
+        req.cache, EVAL_FIELDS, split=req.split, **source.dataset_kwargs(model.config)
+    )
     passes = _Passes(model, dataset, es, req, cache.columns["scene"][dataset.rows])
     main = passes.run(req.variant, req.risk_features)
     if not np.array_equal(cache.columns["token"][main.rows], es.tokens):

@@ -40,7 +40,7 @@ class RiskVisualFusion(nn.Module):
         super().__init__()
         self.config = config
         d = config.world_width
-        if config.visual == "precomputed":
+        if config.visual != "none":
             self.visual_proj = nn.Conv2d(config.visual_channels, d, 1)
             self.residual = nn.Sequential(ConvBlock(4 * d + 1, d), nn.Conv2d(d, d, 3, padding=1))
 
@@ -65,8 +65,8 @@ class RiskVisualFusion(nn.Module):
 
         Args:
             risk: (B, world_width, H_f, W_f) RiskExpert features on the feature grid.
-            visual: (B, C_v, H_v, W_v) precomputed BEV features on the visual grid, or None with
-                ``visual = "none"``.
+            visual: (B, C_v, H_v, W_v) BEV features on the visual grid (precomputed, or the camera
+                encoder's), or None with ``visual = "none"``.
 
         Returns:
             W0 (B, world_width, H_w, W_w), R on the world grid (same shape) and the coverage M
@@ -78,7 +78,7 @@ class RiskVisualFusion(nn.Module):
                 raise ValueError("inputs['visual'] given but the config has visual='none'")
             return risk, risk, risk.new_ones(1, 1, *risk.shape[2:])
         if visual is None:
-            raise ValueError("the config has visual='precomputed' but inputs['visual'] is missing")
+            raise ValueError(f"the config has visual={cfg.visual!r} but no visual features")
         expected = (cfg.visual_channels, *cfg.visual_shape)
         if tuple(visual.shape[1:]) != expected:
             raise ValueError(

@@ -2,8 +2,10 @@
 
 Every loss returns ``(total, components)`` with scalar tensors; components are detached floats
 for the metrics log. Targets on the risk grid (``occ``, ``flow``, ``source``, ``sink``) meet the
-world-grid outputs through `to_world`. Masks: a future step counts only where its keyframe exists
-(``ego_fut_mask``); prefix- and decision-level terms use samples with a complete future only.
+world-grid outputs through `to_world`; world cells outside the risk grid (a visual grid larger
+than the risk extent) have no target and are masked out by the model's ``coverage``. Masks: a
+future step counts only where its keyframe exists (``ego_fut_mask``); prefix- and decision-level
+terms use samples with a complete future only.
 
 * ``expert``: RiskExpert's future risk-field reconstruction, BCE on the soft targets ``risk_fut``.
 * ``scorer``: fusion and current-world scoring: BCE of the BCS and CSR collision logits on
@@ -130,6 +132,7 @@ def scorer_loss(
     m = collision_label_mask(batch)
     hm = _horizon_mask(batch, config)[:, None, :]
     occ0 = to_world(batch["occ"][:, 0].float(), config, "mean")  # soft occupancy on the world grid
+    covered = out["coverage"][:, 0].expand_as(occ0)  # world cells with a target (risk grid)
     parts = {
         "bcs_bce": masked_mean(
             F.binary_cross_entropy_with_logits(out["bcs_logits"], y, reduction="none"), m
@@ -143,22 +146,26 @@ def scorer_loss(
         "csr_err": masked_mean(
             F.smooth_l1_loss(out["pred_errors"], batch["cand_err"], reduction="none"), hm
         ),
-        "occ0_bce": F.binary_cross_entropy_with_logits(out["occ0_logits"], occ0),
+        "occ0_bce": masked_mean(
+            F.binary_cross_entropy_with_logits(out["occ0_logits"], occ0, reduction="none"),
+            covered,
+        ),
     }
     return sum(parts.values()), _logged(parts)
 
 
 def _evolution_parts(out: dict[str, Tensor], batch, config: RiskWorldConfig) -> dict[str, Tensor]:
     valid = batch["ego_fut_mask"].bool()  # (B, T): future step t exists
+    covered = out["coverage"][0, 0].bool()  # world cells inside the risk grid, where targets are
     occ = to_world(batch["occ"][:, 1:].float(), config, "mean")  # soft occupancy on the world grid
-    occ_t = masked_mean(_bce_prob(out["occ"][:, 1:], occ), valid[:, :, None, None])
+    occ_t = masked_mean(_bce_prob(out["occ"][:, 1:], occ), valid[:, :, None, None] & covered)
     fmask = batch["flow_mask"].float()
     fsum = to_world(batch["flow"] * fmask[:, :, None], config, "mean")
     fcnt = to_world(fmask, config, "mean")[:, :, None]
     flow_target = fsum / fcnt.clamp_min(1e-6)
-    flow_valid = (fcnt > 0) & valid[:, :, None, None, None]
+    flow_valid = (fcnt > 0) & valid[:, :, None, None, None] & covered
     flow = masked_mean(F.smooth_l1_loss(out["flow"], flow_target, reduction="none"), flow_valid)
-    steps = valid[:, :, None, None]
+    steps = valid[:, :, None, None] & covered
     source = _balanced_bce(
         out["source_logits"], to_world(batch["source"].float(), config, "max"), steps
     )

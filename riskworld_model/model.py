@@ -15,6 +15,9 @@ ego_hist        (B, T_h, 6)             ego states (EGO_FEATURES)
 command         (B,)                    long: 0 right, 1 left, 2 straight
 candidates      (B, K, T, 3)            x, y (m), heading (rad, CCW from +x); any K >= 1
 visual          (B, C_v, H_v, W_v)      only with ``visual = "precomputed"``
+images          (B, 6, 3, H_i, W_i)     uint8, only with ``visual = "camera"`` (W_i x H_i =
+                                        ``camera_size``), with ``cam_intrinsic`` (B, 6, 3, 3)
+                                        and ``cam_to_plan`` (B, 6, 4, 4) (`riskworld_model.data`)
 =============== ======================= ==================================================
 
 and returns a dict of tensors (world grid ``H_w x W_w``: `RiskWorldConfig.world_grid`; J = 4 risk
@@ -52,6 +55,7 @@ import math
 import typing
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -86,6 +90,15 @@ class RiskWorld(nn.Module):
         super().__init__()
         self.config = config
         self.risk_expert = RiskExpert(config)
+        if config.visual == "camera":
+            from riskworld_model.camera import CameraEncoder
+
+            self.camera = CameraEncoder(
+                config.camera_backbone,
+                config.world_grid,
+                config.visual_channels,
+                depth_bins=config.camera_depth_bins,
+            )
         self.fusion = RiskVisualFusion(config)
         self.current = CurrentState(config)
         self.evolution = OccupancyEvolution(config)
@@ -125,6 +138,13 @@ class RiskWorld(nn.Module):
             "command": (b,),
             "candidates": (b, None, cfg.future, 3),
         }
+        if cfg.visual == "camera":
+            w, h = cfg.camera_size
+            expected |= {
+                "images": (b, None, 3, h, w),
+                "cam_intrinsic": (b, None, 3, 3),
+                "cam_to_plan": (b, None, 4, 4),
+            }
         for key, shape in expected.items():
             if key not in inputs:
                 raise ValueError(f"inputs[{key!r}] is missing")
@@ -160,7 +180,10 @@ class RiskWorld(nn.Module):
             risk = torch.zeros_like(risk)
         elif risk_features == "shuffle":
             risk = self.risk_expert(*(donor[key] for key in EXPERT_INPUTS))[0]
-        world, risk_on_world, coverage = self.fusion(risk, inputs.get("visual"))
+        visual = inputs.get("visual")
+        if self.config.visual == "camera":
+            visual = self.camera(inputs["images"], inputs["cam_intrinsic"], inputs["cam_to_plan"])
+        world, risk_on_world, coverage = self.fusion(risk, visual)
         scene, occ0_logits = self.current(world)
         return {
             "risk_features": risk_on_world,
@@ -354,4 +377,34 @@ def synthetic_inputs(
     }
     if cfg.visual == "precomputed":
         inputs["visual"] = torch.randn(batch, cfg.visual_channels, *cfg.visual_shape, generator=gen)
+    if cfg.visual == "camera":
+        w, h = cfg.camera_size
+        intrinsic, cam_to_plan = nuscenes_rig(cfg.camera_size)
+        inputs["images"] = torch.randint(0, 256, (batch, 6, 3, h, w), generator=gen).to(torch.uint8)
+        inputs["cam_intrinsic"] = intrinsic.expand(batch, -1, -1, -1)
+        inputs["cam_to_plan"] = cam_to_plan.expand(batch, -1, -1, -1)
     return {key: value.to(device) for key, value in inputs.items()}
+
+
+def nuscenes_rig(size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """The real nuScenes camera rig (`riskprep.synthetic.cameras.RIG`, `CAMERAS` order) for images
+    loaded at ``size``: intrinsics (6, 3, 3) after the loader's resize and crop and camera ->
+    planning transforms (6, 4, 4) with the nominal LIDAR_TOP calibration, float32."""
+    from riskprep.cameras import CAMERAS, homogeneous
+    from riskprep.geometry import quat_to_matrix
+    from riskprep.images import adjust_intrinsic, fit_geometry
+    from riskprep.synthetic.cameras import NATIVE_SIZE, RIG
+    from riskprep.synthetic.tables import LIDAR_TRANSLATION, yaw_quaternion
+
+    g = fit_geometry(NATIVE_SIZE, size)
+    lidar = homogeneous(
+        quat_to_matrix(np.array(yaw_quaternion(-math.pi / 2))), np.array(LIDAR_TRANSLATION)
+    )
+    ks, poses = [], []
+    for channel in CAMERAS:
+        t, q, (f, cx, cy) = RIG[channel]
+        ks.append(adjust_intrinsic(np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]]), g))
+        poses.append(np.linalg.inv(lidar) @ homogeneous(quat_to_matrix(np.array(q)), np.array(t)))
+    return torch.tensor(np.stack(ks), dtype=torch.float32), torch.tensor(
+        np.stack(poses), dtype=torch.float32
+    )

@@ -12,7 +12,7 @@ stage          trains (parameter-name prefixes)      loss (`riskworld_model.loss
 =============  ====================================  ==========================================
 expert         ``risk_expert.``                      future risk-field reconstruction
 scorer         ``fusion.``, ``bcs.``, ``csr.``,      BCS / CSR collision BCE and prefix-error
-               ``current.``                          smooth-L1, O_0 BCE on ``occ[0]``
+               ``current.`` (and ``camera.``)        smooth-L1, O_0 BCE on ``occ[0]``
 evolution      ``evolution.``                        O_t BCE, masked flow, source/sink BCE
 calibration    ``intervention.bridge.``              L_cal, event-balanced batches (held-out
                                                      scenes with ``holdout_every``)
@@ -27,6 +27,10 @@ current-world scoring, supervised by ``occ[0]``, and is frozen afterwards: nothi
 after the scorer stage (tested). The evolution stage starts from that fixed (S_0, O_0) and learns
 the motion context f_C, the flow, the ConvGRU and the source/sink heads; the persistence reference
 of PRI, which repeats (O_0, S_0), is fixed too.
+
+**The camera encoder** (``visual = "camera"``) trains with fusion and current-world scoring, the
+stage where the paper's visual features first meet the risk representation, and is frozen
+afterwards like fusion: the evolution stage and calibration read fixed visual features.
 
 **The evidence encoder.** The paper names no loss that trains it and freezes it in calibration.
 By default it keeps its seeded initialization (a fixed random projection of the query patches; the
@@ -73,6 +77,8 @@ class Stage:
         balanced: draw event-balanced batches (samples with a collision label make half of each).
         heldout: with ``holdout_every`` (`riskworld_model.train.TrainConfig`), train on the held-out
             scenes of the train split only; the other stages then never see them.
+        optional: prefixes that train too when the model has that module (the camera encoder
+            ``camera.`` of ``visual = "camera"``).
     """
 
     name: str
@@ -82,6 +88,12 @@ class Stage:
     until: str = "selection"
     balanced: bool = False
     heldout: bool = False
+    optional: tuple[str, ...] = ()
+
+    def prefixes(self, model) -> tuple[str, ...]:
+        """`trains` plus the `optional` prefixes of the modules ``model`` has."""
+        children = dict(model.named_children())
+        return self.trains + tuple(p for p in self.optional if p.rstrip(".") in children)
 
 
 _SCORING = ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask")
@@ -103,6 +115,7 @@ STAGES: dict[str, Stage] = {
             scorer_loss,
             (*_SCORING, "occ"),
             until="scores",
+            optional=("camera.",),
         ),
         Stage("evolution", ("evolution.",), evolution_loss, _EVOLUTION, until="forecast"),
         Stage(

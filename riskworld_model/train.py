@@ -48,6 +48,7 @@ from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.model import RiskWorld
 from riskworld_model.stages import INPUTS, STAGES, Stage, stage_table
+from riskworld_model.visual import VisualSource
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,13 @@ class TrainConfig:
         progress: show a progress bar (rank 0).
         pri_bce: train PRI in the evolution stage with a BCE of p^F (`riskworld_model.stages`;
             not in the paper). Default False.
+        visual: the visual input of a new run: ``none``, ``camera`` (the built-in encoder on the
+            six images, from ``camera_root`` or the cache's ``stored_images``) or
+            ``precomputed:PATH`` (`riskworld_model.visual.VisualSource`); a resumed run keeps
+            its checkpoint's.
+        camera_root, stored_images: where ``camera`` images come from.
+        camera_size: (width, height) of the images a new camera model reads (default: the
+            size's, `riskworld_model.config.SIZES`).
         holdout_every: hold every k-th scene of the train split out of the stages that fit the
             network; the stages marked ``heldout`` (calibration) train on those scenes only, so
             the bridge learns from the scorer's errors on scenes it has not fitted
@@ -94,7 +102,15 @@ class TrainConfig:
     resume: bool = False
     progress: bool = True
     pri_bce: bool = False
+    visual: str = "none"
+    camera_root: str | None = None
+    stored_images: bool = False
+    camera_size: tuple[int, int] | None = None
     holdout_every: int = 0
+
+    @property
+    def visual_source(self) -> VisualSource:
+        return VisualSource.parse(self.visual, self.camera_root, self.stored_images)
 
 
 class StepBatches(Sampler[list[int]]):
@@ -183,7 +199,12 @@ def _model_config(
 ) -> RiskWorldConfig:
     if ckpt is not None:
         return checkpoint_config(Path(cfg.out) / "checkpoint.pt", ckpt)
-    return RiskWorldConfig.from_spec(cache.spec, cfg.size)
+    overrides = cfg.visual_source.config_overrides()
+    if cfg.camera_size is not None:
+        if cfg.visual != "camera":
+            raise InputError("camera_size needs visual camera")
+        overrides["camera_size"] = tuple(cfg.camera_size)
+    return RiskWorldConfig.from_spec(cache.spec, cfg.size, **overrides)
 
 
 def _check(cfg: TrainConfig) -> None:
@@ -213,6 +234,7 @@ def _check(cfg: TrainConfig) -> None:
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run the stages of ``cfg``; returns a summary (first and last loss per stage, model path)."""
     _check(cfg)
+    source = cfg.visual_source  # an unusable --visual fails here, before any work
     rank, world, local_rank = _distributed()
     if cfg.batch % world:
         raise InputError(f"batch {cfg.batch} does not divide over {world} ranks")
@@ -256,7 +278,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         start = done.get(name, 0)
         if start >= cfg.steps:
             continue
-        model.set_trainable(stage.trains)
+        model.set_trainable(stage.prefixes(model))
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         if start > 0 and ckpt is not None and ckpt["stage"] == name:
@@ -266,7 +288,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if world > 1
             else model
         )
-        dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + stage.reads, split="train")
+        # RiskExpert's pretraining reads no visual input
+        visual = {} if stage.until == "reconstruction" else source.dataset_kwargs(model.config)
+        dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + stage.reads, split="train", **visual)
         held = holdout_scenes(cache.columns["scene"][dataset.rows], cfg.holdout_every)
         pool = (
             np.flatnonzero(held == stage.heldout) if cfg.holdout_every else np.arange(len(dataset))

@@ -1,5 +1,5 @@
-"""Visual frontends: ``none`` (risk only) or ``precomputed`` per-sample BEV features from a zarr
-folder.
+"""Visual inputs: ``precomputed`` per-sample BEV features from a zarr folder, and `VisualSource`,
+where a run's visual input comes from (``none``, ``camera`` images, or a ``precomputed`` store).
 
 A precomputed store (for example GeoBEV exports) is a zarr v3 group holding one array per sample,
 named by the sample token, of shape (C_v, H_v, W_v). The group attributes describe the grid:
@@ -17,7 +17,8 @@ the grid.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,9 @@ import numpy as np
 import torch
 import zarr
 
+from riskprep.choices import check_choices
 from riskprep.errors import InputError, UnknownSampleError
+from riskworld_model.config import Visual
 from riskworld_model.grid import Grid
 
 
@@ -95,25 +98,116 @@ class PrecomputedBEV:
 
 def write_precomputed(
     path: str | Path,
-    features: Mapping[str, np.ndarray],
+    features: Mapping[str, np.ndarray] | Iterable[tuple[str, np.ndarray]],
     extent: tuple[float, float, float, float],
     dtype: str = "float16",
-) -> None:
+) -> int:
     """Write a precomputed BEV store: one array per sample token, all of one shape (C_v, H_v, W_v).
 
     Args:
         path: the zarr v3 folder to create (overwritten).
-        features: sample token -> (C_v, H_v, W_v) features in the raster convention.
+        features: sample token -> (C_v, H_v, W_v) features in the raster convention, as a mapping
+            or as (token, array) pairs (written as they come: an exporter holds one batch).
         extent: (x_min, x_max, y_min, y_max) of the grid in the planning frame, metres.
         dtype: stored dtype.
+
+    Returns:
+        The number of samples written.
     """
-    shapes = {np.shape(a) for a in features.values()}
-    if len(shapes) != 1 or len(next(iter(shapes))) != 3:
-        raise InputError(f"all features must share one (C, H, W) shape, got {sorted(shapes)}")
-    (shape,) = shapes
-    root = zarr.open_group(str(path), mode="w", zarr_format=3)
-    root.attrs.update({"extent": [float(v) for v in extent], "shape": list(shape)})
-    for token, array in features.items():
-        root.create_array(token, shape=shape, dtype=dtype, chunks=shape)[...] = np.asarray(
-            array, dtype=dtype
-        )
+    pairs = iter(features.items() if isinstance(features, Mapping) else features)
+    root, shape, n = None, None, 0
+    for token, array in pairs:
+        array = np.asarray(array)
+        if shape is None:
+            shape = array.shape
+            if len(shape) != 3:
+                raise InputError(f"features must be (C, H, W), got {shape} for {token!r}")
+            root = zarr.open_group(str(path), mode="w", zarr_format=3)
+            root.attrs.update({"extent": [float(v) for v in extent], "shape": list(shape)})
+        elif array.shape != shape:
+            raise InputError(
+                f"all features must share one (C, H, W) shape: {token!r} is {array.shape}, "
+                f"the first {shape}"
+            )
+        root.create_array(token, shape=shape, dtype=dtype, chunks=shape)[...] = array.astype(dtype)
+        n += 1
+    if root is None:
+        raise InputError("no features to write")
+    return n
+
+
+@dataclass(frozen=True)
+class VisualSource:
+    """Where a run's visual input comes from (``riskworld train`` / ``eval`` ``--visual``).
+
+    Attributes:
+        mode: ``none`` (risk only), ``camera`` (the built-in encoder on the six images) or
+            ``precomputed`` (BEV features from a store, e.g. `riskworld features` or a GeoBEV
+            export).
+        store: the precomputed store's folder (``precomputed`` only).
+        camera_root: the nuScenes dataroot of the images (``camera``, unless ``stored_images``).
+        stored_images: read the images the cache stores (``cameras.store_images``).
+    """
+
+    mode: Visual = "none"
+    store: str | None = None
+    camera_root: str | None = None
+    stored_images: bool = False
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+        if (self.mode == "precomputed") != (self.store is not None):
+            raise InputError("a precomputed visual source needs its store (precomputed:PATH)")
+        images = self.camera_root is not None or self.stored_images
+        if self.mode == "camera" and (self.camera_root is not None) == self.stored_images:
+            raise InputError(
+                "visual camera reads the images from --camera-root DATAROOT or from the cache's "
+                "stored images (--stored-images): give exactly one"
+            )
+        if self.mode != "camera" and images:
+            raise InputError(
+                f"--camera-root / --stored-images need --visual camera, not {self.mode}"
+            )
+
+    @classmethod
+    def parse(
+        cls, text: str, camera_root: str | None = None, stored_images: bool = False
+    ) -> VisualSource:
+        """``none``, ``camera`` or ``precomputed:PATH``."""
+        mode, _, store = text.partition(":")
+        return cls(mode, store or None, camera_root, stored_images)
+
+    def config_overrides(self) -> dict[str, Any]:
+        """The `RiskWorldConfig` fields of a new model reading this source."""
+        if self.mode == "camera":
+            return {"visual": "camera"}
+        if self.mode == "precomputed":
+            return PrecomputedBEV(self.store).config_overrides()
+        return {}
+
+    def dataset_kwargs(self, config) -> dict[str, Any]:
+        """The `riskworld_model.data.RiskCacheDataset` arguments that give a model of ``config``
+        its visual input.
+
+        Raises:
+            InputError: the model reads another visual input than this source gives.
+        """
+        if config.visual != self.mode:
+            hint = {
+                "camera": "--visual camera with --camera-root DATAROOT or --stored-images",
+                "precomputed": "--visual precomputed:PATH",
+                "none": "no --visual",
+            }[config.visual]
+            raise InputError(
+                f"the model reads visual={config.visual!r} but the visual source is "
+                f"{self.mode!r}: give {hint}"
+            )
+        if self.mode == "camera":
+            return {
+                "camera_root": self.camera_root,
+                "stored_images": self.stored_images,
+                "camera_size": tuple(config.camera_size),
+            }
+        if self.mode == "precomputed":
+            return {"visual_store": self.store}
+        return {}

@@ -178,6 +178,43 @@ def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     return once_per_run(tmp_path_factory, "toy_cache", build, encode=str, decode=str)
 
 
+CAMERA_SIZE = (176, 64)
+"""Image size of the camera model tests (a small model input: BEVDet's crop at a quarter)."""
+
+
+@pytest.fixture(scope="session")
+def camera_cache(tmp_path_factory) -> tuple[Path, str]:
+    """A 4-scene synthetic town with cameras rendered at 176 x 99 and its mini cache (160
+    samples: 3 train scenes, 1 val): (dataroot, cache)."""
+    from riskprep.build import BuildRequest, build_cache
+    from riskprep.synthetic import SynthConfig, write_dataroot
+
+    def build(out: Path) -> list[str]:
+        config = SynthConfig(scenes=4, density=0.4, cameras=True, camera_size=(176, 99))
+        write_dataroot(out / "synth", config)
+        cache = build_cache(
+            BuildRequest(
+                spec_path=SPECS / "mini.toml",
+                dataroot=out / "synth",
+                version=config.version,
+                out=str(out),
+                workers=1,
+                progress=False,
+            )
+        ).cache
+        return [str(out / "synth"), cache]
+
+    return tuple(
+        once_per_run(
+            tmp_path_factory,
+            "camera_cache",
+            build,
+            encode=list,
+            decode=lambda v: (Path(v[0]), v[1]),
+        )
+    )
+
+
 SHARD4 = 'inherit = "{base}"\nname = "tiny4"\n[store]\nshard_size = 4\n'
 
 

@@ -33,9 +33,11 @@ def test_records_refuse_a_name_outside_their_closed_set():
     with pytest.raises(InputError, match=r"EvalRequest\.protocol must be one of vad, sparsedrive"):
         EvalRequest("cache", "model.pt", protocol="stp3")
     with pytest.raises(
-        InputError, match=r"RiskWorldConfig\.visual must be one of none, precomputed"
+        InputError, match=r"RiskWorldConfig\.visual must be one of none, precomputed, camera"
     ):
-        RiskWorldConfig.from_spec(CacheSpec(), "tiny", visual="camera")
+        RiskWorldConfig.from_spec(CacheSpec(), "tiny", visual="geobev")
+    with pytest.raises(InputError, match=r"VisualSource\.mode must be one of none, precomputed"):
+        EvalRequest("cache", "model.pt", visual="geobev")
     # every name of the set is accepted
     for backend in ("loky", "dask"):
         assert BuildRequest(Path("s.toml"), None, "v", "out", backend=backend).backend == backend
@@ -67,4 +69,4 @@ def test_the_command_lines_offer_exactly_the_literal_names():
     assert VISUAL_MODES == typing.get_args(Visual)
     assert VARIANTS == ("full", "csr", "no_transport")
     assert RISK_FEATURES == ("normal", "zero", "shuffle")
-    assert VISUAL_MODES == ("none", "precomputed")
+    assert VISUAL_MODES == ("none", "precomputed", "camera")
