@@ -163,6 +163,12 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         help="with --visual camera: image size of a new model (default: the size's, "
         "352x128 tiny, 704x256 paper)",
     )
+    p.add_argument(
+        "--backbone-weights",
+        default=None,
+        help="with --visual camera: a local torchvision ResNet state dict for the camera "
+        "backbone of a new model (nothing downloads; default random weights)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -189,6 +195,7 @@ def _run_train(args: argparse.Namespace) -> int:
             camera_root=args.camera_root,
             stored_images=args.stored_images,
             camera_size=args.camera_size,
+            backbone_weights=args.backbone_weights,
             holdout_every=args.holdout_every,
         )
     )

@@ -125,8 +125,9 @@ class RiskWorld(nn.Module):
         for name, param in self.named_parameters():
             param.requires_grad_(name.startswith(tuple(prefixes)))
 
-    def check_inputs(self, inputs: dict[str, Tensor]) -> None:
-        """Raise ValueError naming the first missing or mis-shaped input."""
+    def check_inputs(self, inputs: dict[str, Tensor], visual: bool = True) -> None:
+        """Raise ValueError naming the first missing or mis-shaped input (the camera inputs only
+        with ``visual``: RiskExpert's reconstruction reads none)."""
         cfg = self.config
         b = inputs["risk_hist"].shape[0] if "risk_hist" in inputs else None
         expected = {
@@ -138,7 +139,7 @@ class RiskWorld(nn.Module):
             "command": (b,),
             "candidates": (b, None, cfg.future, 3),
         }
-        if cfg.visual == "camera":
+        if cfg.visual == "camera" and visual:
             w, h = cfg.camera_size
             expected |= {
                 "images": (b, None, 3, h, w),
@@ -231,7 +232,7 @@ class RiskWorld(nn.Module):
         scores); ``"selection"`` everything.
         """
         cfg = self.config
-        self.check_inputs(inputs)
+        self.check_inputs(inputs, visual=until != "reconstruction")
         if until not in OUTPUTS:
             raise ValueError(f"until must be one of {OUTPUTS}, got {until!r}")
         if until == "reconstruction":

@@ -37,6 +37,7 @@ from tqdm import tqdm
 from riskprep.errors import CheckpointError, InputError
 from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
+from riskworld_model.camera import load_backbone_weights
 from riskworld_model.checkpoint import (
     cache_identity,
     checkpoint_config,
@@ -80,6 +81,9 @@ class TrainConfig:
         camera_root, stored_images: where ``camera`` images come from.
         camera_size: (width, height) of the images a new camera model reads (default: the
             size's, `riskworld_model.config.SIZES`).
+        backbone_weights: a local torchvision state dict of the camera backbone (for example
+            ImageNet ResNet weights) loaded into a new camera model (``weights_only=True``;
+            nothing downloads); None starts from random weights.
         holdout_every: hold every k-th scene of the train split out of the stages that fit the
             network; the stages marked ``heldout`` (calibration) train on those scenes only, so
             the bridge learns from the scorer's errors on scenes it has not fitted
@@ -106,6 +110,7 @@ class TrainConfig:
     camera_root: str | None = None
     stored_images: bool = False
     camera_size: tuple[int, int] | None = None
+    backbone_weights: str | None = None
     holdout_every: int = 0
 
     @property
@@ -267,6 +272,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         torch.set_rng_state(ckpt["rng"])
+    elif cfg.backbone_weights is not None:
+        if model.config.visual != "camera":
+            raise InputError("backbone_weights needs visual camera")
+        load_backbone_weights(model.camera.backbone, cfg.backbone_weights)
     model.to(device)
     table = stage_table(cfg.pri_bce)
     names = list(table) if cfg.stage == "all" else [cfg.stage]

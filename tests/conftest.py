@@ -178,19 +178,19 @@ def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     return once_per_run(tmp_path_factory, "toy_cache", build, encode=str, decode=str)
 
 
-CAMERA_SIZE = (176, 64)
-"""Image size of the camera model tests (a small model input: BEVDet's crop at a quarter)."""
+CAMERA_SIZE = (192, 64)
+"""Image size of the camera model tests (a small model input; multiples of 32)."""
 
 
 @pytest.fixture(scope="session")
 def camera_cache(tmp_path_factory) -> tuple[Path, str]:
-    """A 4-scene synthetic town with cameras rendered at 176 x 99 and its mini cache (160
+    """A 4-scene synthetic town with cameras rendered at 192 x 108 and its mini cache (160
     samples: 3 train scenes, 1 val): (dataroot, cache)."""
     from riskprep.build import BuildRequest, build_cache
     from riskprep.synthetic import SynthConfig, write_dataroot
 
     def build(out: Path) -> list[str]:
-        config = SynthConfig(scenes=4, density=0.4, cameras=True, camera_size=(176, 99))
+        config = SynthConfig(scenes=4, density=0.4, cameras=True, camera_size=(192, 108))
         write_dataroot(out / "synth", config)
         cache = build_cache(
             BuildRequest(

@@ -53,8 +53,8 @@ def test_a_few_steps_reduce_the_scorer_loss_and_train_the_camera_encoder(camera_
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
-    assert losses[-1] < 0.8 * losses[0], losses
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.9 * losses[0] and losses[-1] == min(losses), losses
     moved = [n for n, p in model.camera.named_parameters() if not torch.equal(p, before[n])]
     assert len(moved) > 0.9 * len(before)  # the encoder trains with fusion and scoring
 

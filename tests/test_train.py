@@ -186,7 +186,13 @@ def test_resume_continues_the_same_run(toy_cache, tmp_path):
 
 
 @pytest.mark.ddp
-def test_ddp_two_cpu_processes_on_gloo(toy_cache, tmp_path):
+@pytest.mark.parametrize("visual", ["none", "camera"])
+def test_ddp_two_cpu_processes_on_gloo(visual, request, tmp_path):
+    if visual == "camera":  # the camera model: images from the synthetic town's dataroot
+        root, cache = request.getfixturevalue("camera_cache")
+        extra = ["--visual", "camera", "--camera-root", str(root), "--camera-size", "192x64"]
+    else:
+        cache, extra = request.getfixturevalue("toy_cache"), []
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -205,7 +211,7 @@ def test_ddp_two_cpu_processes_on_gloo(toy_cache, tmp_path):
         "riskworld_model.cli",
         "train",
         "--cache",
-        toy_cache,
+        cache,
         "--stage",
         "scorer",
         "--steps",
@@ -217,6 +223,7 @@ def test_ddp_two_cpu_processes_on_gloo(toy_cache, tmp_path):
         "--out",
         str(tmp_path / "ddp"),
         "--no-progress",
+        *extra,
     ]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr[-2000:]
