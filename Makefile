@@ -51,10 +51,10 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 export NPY_DISABLE_CPU_FEATURES ?= AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install lint test test-fast demo synth extract cache train eval bench repro clean
+.PHONY: help install lint test test-fast demo demo-camera synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | install | clean   (see README.md)"
+	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | install | clean   (see README.md)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -107,6 +107,29 @@ demo: cache
 	$(VENV)/bin/riskworld eval --cache $(CACHE) --ckpt $(RUN)/model.pt --out $(REPORT) --device $(DEVICE) $(EVAL_FLAGS)
 	@echo "report: $(REPORT)/report.md"
 
+# The camera demo: the synthetic town with its six cameras, one cache, a risk-only model and a
+# camera model trained on the same schedule, both evaluated with Table II's RiskExpert switches,
+# side by side in $(CAMERA_REPORT)/compare.md (about 10 minutes on 2 CPU cores).
+CAMERA_OUT ?= $(OUT)/camera
+CAMERA_REPORT ?= report-camera
+CAMERA_STEPS ?= 120
+CAMERA_BATCH ?= 8
+CAMERA_SIZE ?= 192x64
+CAMERA_RENDER ?= 192x108
+CAMERA_CACHE = $(CAMERA_OUT)/$$($(VENV)/bin/riskprep spec $(SPEC) --dirname)
+CAMERA_TRAIN = --cache $(CAMERA_CACHE) --stage all --steps $(CAMERA_STEPS) --batch $(CAMERA_BATCH) --lr $(LR) --workers $(WORKERS) --device $(DEVICE) --resume --no-progress
+CAMERA_EVAL = --cache $(CAMERA_CACHE) --device $(DEVICE) --no-experiments
+.PHONY: demo-camera
+demo-camera: $(STAMP)
+	test -f $(CAMERA_OUT)/synth/$(VERSION)/scene.json || $(VENV)/bin/riskprep synth --out $(CAMERA_OUT)/synth --scenes $(SCENES) --density $(DENSITY) --version $(VERSION) --cameras --camera-size $(CAMERA_RENDER)
+	$(VENV)/bin/riskprep build --dataroot $(CAMERA_OUT)/synth --version $(VERSION) --spec $(SPEC) --out $(CAMERA_OUT) --workers $(WORKERS)
+	$(VENV)/bin/riskworld train $(CAMERA_TRAIN) --out $(CAMERA_OUT)/run-risk
+	$(VENV)/bin/riskworld train $(CAMERA_TRAIN) --out $(CAMERA_OUT)/run-camera --visual camera --camera-root $(CAMERA_OUT)/synth --camera-size $(CAMERA_SIZE)
+	$(VENV)/bin/riskworld eval $(CAMERA_EVAL) --ckpt $(CAMERA_OUT)/run-risk/model.pt --out $(CAMERA_REPORT)/risk
+	$(VENV)/bin/riskworld eval $(CAMERA_EVAL) --ckpt $(CAMERA_OUT)/run-camera/model.pt --out $(CAMERA_REPORT)/camera --visual camera --camera-root $(CAMERA_OUT)/synth
+	$(VENV)/bin/riskworld compare risk=$(CAMERA_REPORT)/risk/report.json camera=$(CAMERA_REPORT)/camera/report.json --out $(CAMERA_REPORT)/compare.md
+	@echo "report: $(CAMERA_REPORT)/compare.md"
+
 # a benchmark that fails fails `make bench` (its output still goes through tee)
 bench: SHELL := /bin/bash
 bench: .SHELLFLAGS := -o pipefail -c
@@ -133,4 +156,4 @@ repro: $(STAMP)
 	$(VENV)/bin/riskworld repro --profile $(PROFILE) --out $(OUT)/repro-$(PROFILE) --report $(REPORT) --device $(DEVICE)
 
 clean:
-	rm -rf $(OUT) $(REPORT) .cache .pytest_cache
+	rm -rf $(OUT) $(REPORT) $(CAMERA_REPORT) .cache .pytest_cache

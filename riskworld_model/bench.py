@@ -11,6 +11,13 @@ Every figure of `bench_model` is one JSON-ready dict:
 * ``model_k_scaling``: the K = max / K = min ratio of both medians against the target 1.05
   (paper: 44.16 -> 45.20 ms total, 13.76 -> 13.87 ms world from K = 1 to 24).
 
+With ``frontend=True`` (``riskworld bench --frontend``) the model is ``visual = "camera"`` and
+the inputs carry six images at the size's ``camera_size``: ``model_params`` then count the camera
+encoder too (``camera`` and its parts ``camera.backbone``, ``camera.neck``, ``camera.depth_head``,
+``camera.bev``; paper: 90.81 M in all with its GeoBEV frontend), and ``model_fps`` gives the
+batch-1 frames per second of the full forward, images to selection, at the cache's K (the
+paper's 11.5 FPS protocol); the K-scaling figures exclude the frontend as the paper's do.
+
 The K values are timed round-robin (one call of each per round) so that drift of the machine
 affects them alike.
 
@@ -35,6 +42,7 @@ from torch import Tensor
 
 from riskprep.errors import InputError
 from riskprep.spec import CacheSpec
+from riskworld_model.camera import parameter_counts as camera_parameter_counts
 from riskworld_model.config import SIZES, RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset
 from riskworld_model.model import RiskWorld, parameter_counts, synthetic_inputs
@@ -113,6 +121,7 @@ def bench_model(
     warmup: int = 5,
     precisions: tuple[str, ...] = ("fp32", "bf16"),
     seed: int = 0,
+    frontend: bool = False,
 ) -> Iterator[dict]:
     """Yield the benchmark figures (see the module docstring).
 
@@ -125,19 +134,26 @@ def bench_model(
         warmup: untimed calls per K and precision first.
         precisions: ``fp32`` and / or ``bf16`` (bfloat16 autocast).
         seed: seed of the weights and the synthetic inputs.
+        frontend: time the camera model, images included (module docstring).
     """
     unknown = [p for p in precisions if p not in ("fp32", "bf16")]
     if unknown:
         raise InputError(f"unknown precision {unknown[0]!r} (fp32, bf16)")
+    visual = {"visual": "camera"} if frontend else {}
     for name in SIZES:
-        counts = parameter_counts(RiskWorld(RiskWorldConfig.from_spec(spec, name)))
+        net = RiskWorld(RiskWorldConfig.from_spec(spec, name, **visual))
+        counts = parameter_counts(net)
+        if frontend:
+            counts |= {f"camera.{k}": n for k, n in camera_parameter_counts(net.camera).items()}
         for module, n in counts.items():
             yield {"bench": "model_params", "size": name, "module": module, "params": n}
 
     dev = torch.device(device)
     torch.manual_seed(seed)
-    config = RiskWorldConfig.from_spec(spec, size)
+    config = RiskWorldConfig.from_spec(spec, size, **visual)
     model = RiskWorld(config).to(dev).eval()
+    if frontend:
+        ks = (config.candidates,)
     inputs = {k: synthetic_inputs(config, batch=1, candidates=k, seed=seed, device=dev) for k in ks}
     common = {
         "size": size,
@@ -146,6 +162,8 @@ def bench_model(
         "batch": 1,
         "grid": [config.grid_height, config.grid_width],
         "world_grid": [config.world_grid.height, config.world_grid.width],
+        "frontend": frontend,
+        **({"camera_size": list(config.camera_size)} if frontend else {}),
     }
     for precision in precisions:
         autocast = (
@@ -165,6 +183,17 @@ def bench_model(
                 "forward_ms": round(medians[k][0], 3),
                 "world_ms": round(medians[k][1], 3),
             }
+        if frontend:
+            forward = medians[config.candidates][0]
+            yield {
+                "bench": "model_fps",
+                **common,
+                "precision": precision,
+                "K": config.candidates,
+                "forward_ms": round(forward, 3),
+                "fps": round(1e3 / forward, 2),
+            }
+            continue
         lo, hi = min(ks), max(ks)
         ratio = medians[hi][0] / medians[lo][0]
         yield {

@@ -59,6 +59,12 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
         help="untimed warm-up calls per K and precision (default 5)",
     )
     p.add_argument(
+        "--frontend",
+        action="store_true",
+        help="time the camera model with its image frontend (six images; FPS at the cache's K) "
+        "and count the camera encoder's parameters",
+    )
+    p.add_argument(
         "--precisions", default="fp32,bf16", help="comma-separated: fp32, bf16 (default fp32,bf16)"
     )
     p.add_argument(
@@ -78,7 +84,15 @@ def _run_bench(args: argparse.Namespace) -> int:
     spec = CacheSpec() if args.spec is None else load_spec(args.spec)
     precisions = tuple(p.strip() for p in args.precisions.split(",") if p.strip())
     for line in bench_model(
-        spec, args.size, args.device, args.ks, args.iters, args.warmup, precisions, args.seed
+        spec,
+        args.size,
+        args.device,
+        args.ks,
+        args.iters,
+        args.warmup,
+        precisions,
+        args.seed,
+        args.frontend,
     ):
         print_json_line(line)
     return 0
@@ -387,6 +401,37 @@ def _run_features(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "reports",
+        nargs="+",
+        metavar="NAME=REPORT_JSON",
+        help="evaluation reports (riskworld eval --out DIR writes DIR/report.json), named",
+    )
+    p.add_argument("--out", type=Path, default=None, help="markdown file to write (default: print)")
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    import json
+
+    from riskprep.errors import InputError
+    from riskworld_model.report import compare_markdown
+
+    reports = {}
+    for item in args.reports:
+        name, sep, path = item.partition("=")
+        if not sep or not name:
+            raise InputError(f"expected NAME=REPORT_JSON, got {item!r}")
+        reports[name] = json.loads(Path(path).read_text())
+    text = compare_markdown(reports)
+    if args.out is None:
+        print(text, end="")
+    else:
+        args.out.write_text(text)
+        print(f"comparison: {args.out}")
+    return 0
+
+
 COMMANDS: dict[str, Command] = {
     "bench": (
         "network parameter counts and forward latency vs candidate count (JSON lines)",
@@ -407,6 +452,11 @@ COMMANDS: dict[str, Command] = {
         "export a camera model's BEV features of every sample (for --visual precomputed:FEATS)",
         _add_features,
         _run_features,
+    ),
+    "compare": (
+        "evaluation reports of several models side by side (Table II rows, markdown)",
+        _add_compare,
+        _run_compare,
     ),
     "repro": (
         "the reproduction benchmark: seeds, Tables II and III, paired bootstrap CIs, "

@@ -364,3 +364,21 @@ def format_markdown(report: dict[str, Any]) -> str:
             "## Figures\n\n" + "\n".join(f"![{name}]({name})" for name in report["figures"])
         )
     return "\n\n".join(parts) + "\n"
+
+
+def compare_markdown(reports: dict[str, dict[str, Any]]) -> str:
+    """Reports of several models on one split side by side (``riskworld compare``): per model
+    and RiskExpert-feature switch (normal, zero, shuffle: Table II), L2 and CR per horizon and
+    averaged, and the share PRI replaced, with each model's checkpoint named."""
+    header = ["model", "RiskExpert features", *METRIC_HEADER, "replaced"]
+    rows, named = [], []
+    for name, report in reports.items():
+        named.append(f"- {name}: {report['checkpoint']['path']} on {report['cache']['path']}")
+        rows += [
+            [name, r["risk_features"], *_metrics(r), _f(r["replaced"])]
+            for r in report.get("risk_features", [])
+            if "L2" in r
+        ]
+    table = [f"| {' | '.join(header)} |", f"|{'|'.join('---' for _ in header)}|"]
+    table += [f"| {' | '.join(r)} |" for r in rows]
+    return "# Models side by side\n\n" + "\n".join(named) + "\n\n" + "\n".join(table) + "\n"

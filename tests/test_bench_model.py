@@ -109,3 +109,26 @@ def test_pipeline_script_help(monkeypatch, capsys):
     with pytest.raises(SystemExit) as done:  # as `python pipelines/bench_model.py --help`
         runpy.run_path(str(script), run_name="__main__")
     assert done.value.code == 0 and "candidate" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_bench_frontend_counts_the_camera_encoder_and_times_images_to_selection(capsys):
+    from riskworld_model.camera import parameter_counts as camera_counts
+
+    rc = main(
+        ["bench", "--spec", str(MINI), "--frontend", "--iters", "1", "--warmup", "0"]
+        + ["--precisions", "fp32", "--size", "tiny"]
+    )
+    assert rc == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    params = {(d["size"], d["module"]): d["params"] for d in lines if d["bench"] == "model_params"}
+    net = RiskWorld(RiskWorldConfig.from_spec(load_spec(MINI), "tiny", visual="camera"))
+    assert params[("tiny", "total")] == sum(p.numel() for p in net.parameters())
+    assert params[("tiny", "camera")] == sum(camera_counts(net.camera).values())
+    # torchvision's published totals less the classifier
+    assert params[("tiny", "camera.backbone")] == 11_689_512 - 513_000
+    assert params[("paper", "camera.backbone")] == 25_557_032 - 2_049_000
+    (fps,) = [d for d in lines if d["bench"] == "model_fps"]
+    assert fps["frontend"] and fps["camera_size"] == [352, 128] and fps["K"] == 12
+    assert fps["fps"] == pytest.approx(1e3 / fps["forward_ms"], rel=1e-2)
+    assert not [d for d in lines if d["bench"] == "model_k_scaling"]  # without the frontend only

@@ -114,3 +114,49 @@ def test_a_camera_checkpoint_without_images_is_refused_naming_the_option(camera_
         evaluate_checkpoint(EvalRequest(cache_dir, str(run), ablations=False, experiments=False))
     with pytest.raises(InputError, match="exactly one"):
         EvalRequest(cache_dir, str(run), visual="camera")
+
+
+def test_world_cells_outside_the_risk_grid_carry_no_target_loss():
+    """A visual grid wider than the risk extent: whatever the forecast says in the cells the risk
+    grid does not cover, the occupancy, flow and source / sink losses are the same."""
+    from riskprep.spec import CacheSpec
+    from riskworld_model.losses import evolution_loss
+    from riskworld_model.model import synthetic_inputs
+
+    spec = CacheSpec()
+    g = spec.grid
+    cfg = RiskWorldConfig.from_spec(
+        spec,
+        "tiny",
+        visual="precomputed",
+        visual_channels=4,
+        visual_extent=(g.x_min - 16, g.x_max + 16, g.y_min, g.y_max + 16),
+        visual_shape=(40, 48),
+    )
+    torch.manual_seed(0)
+    model = RiskWorld(cfg).eval()
+    inputs = synthetic_inputs(cfg, batch=2)
+    t, h, w = cfg.future, g.height, g.width
+    batch = {
+        **inputs,
+        "occ": (torch.rand(2, t + 1, h, w) < 0.1).float(),
+        "flow": torch.randn(2, t, 2, h, w),
+        "flow_mask": (torch.rand(2, t, h, w) < 0.1).float(),
+        "source": (torch.rand(2, t, h, w) < 0.05).float(),
+        "sink": (torch.rand(2, t, h, w) < 0.05).float(),
+        "ego_fut_mask": torch.ones(2, t),
+    }
+    with torch.no_grad():
+        out = model(inputs, until="forecast")
+    outside = out["coverage"][0, 0] == 0
+    assert 0 < outside.float().mean() < 1
+    base, _ = evolution_loss(out, batch, cfg)
+    noisy = dict(out)
+    for key in ("occ", "flow", "source_logits", "sink_logits"):
+        x = out[key].clone()
+        x[..., outside] = torch.rand_like(x[..., outside]) * 0.8 + 0.1
+        noisy[key] = x
+    again, _ = evolution_loss(noisy, batch, cfg)
+    assert torch.allclose(base, again)
+    inside = dict(out, occ=torch.rand_like(out["occ"]) * 0.8 + 0.1)
+    assert not torch.allclose(evolution_loss(inside, batch, cfg)[0], base)  # the test can fail
