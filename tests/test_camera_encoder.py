@@ -384,7 +384,7 @@ def test_encoder_forward_shape_and_counts():
 def test_encoder_trains():
     torch.manual_seed(0)
     enc = CameraEncoder("resnet18", GRID, channels=8, depth_bins=16, context_channels=16)
-    images, K, T = _inputs(batch=2)
+    images, K, T = _inputs(size=(192, 64), batch=2)
     target = torch.randn(2, 8, 32, 32, generator=torch.Generator().manual_seed(1))
     opt = torch.optim.Adam(enc.parameters(), lr=1e-3)
     losses = []

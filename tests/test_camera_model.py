@@ -83,11 +83,13 @@ def run(camera_cache, tmp_path_factory):
 def test_camera_and_exported_features_give_the_same_selections(camera_cache, run, tmp_path):
     root, cache_dir = camera_cache
     summary = export_features(
-        FeaturesRequest(cache_dir, str(run), str(tmp_path / "feats"), camera_root=str(root))
+        FeaturesRequest(
+            cache_dir, str(run), str(tmp_path / "feats"), camera_root=str(root), split="val"
+        )
     )
     model, _ = load_model(run)
     store = PrecomputedBEV(tmp_path / "feats")
-    assert summary["samples"] == 160 and store.shape == (32, *model.config.visual_shape)
+    assert summary["samples"] == 40 and store.shape == (32, *model.config.visual_shape)
     assert store.extent == model.config.visual_extent
     picks = {}
     for name, visual in (("camera", "camera"), ("precomputed", f"precomputed:{tmp_path}/feats")):

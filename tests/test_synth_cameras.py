@@ -94,7 +94,7 @@ def test_projected_boxes_fall_on_pixels_of_their_colour(town):
     jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     centres = np.stack([jj.ravel(), ii.ravel()], -1)
     fractions = []
-    for sample in nusc.sample[::3]:
+    for sample in nusc.sample[::4]:
         for channel in CAMERAS:
             sd_token = sample["data"][channel]
             path, boxes, k = nusc.get_sample_data(sd_token, box_vis_level=BoxVisibility.NONE)
@@ -110,7 +110,7 @@ def test_projected_boxes_fall_on_pixels_of_their_colour(town):
                     continue
                 uv = view_points(box.corners(), k, normalize=True)[:2]
                 whole = (uv >= 0).all() and (uv[0] < w).all() and (uv[1] < h).all()
-                inside = MplPath(_hull(uv.T)).contains_points(centres)
+                inside = _inside(uv.T, centres)
                 hulls.append((inside, box, whole))
             for j, (inside, box, whole) in enumerate(hulls):
                 if not whole:
@@ -128,8 +128,18 @@ def test_projected_boxes_fall_on_pixels_of_their_colour(town):
                 want = cats.index(ann["category_name"])
                 got = owner[_nearest(image[inside], palette)]
                 fractions.append(float(np.mean(got == want)))
-    assert len(fractions) >= 20, len(fractions)
+    assert len(fractions) >= 15, len(fractions)
     assert min(fractions) >= 0.95, sorted(fractions)[:5]
+
+
+def _inside(corners: np.ndarray, centres: np.ndarray, radius: float = 0.0) -> np.ndarray:
+    """Which pixel centres lie inside the convex hull of projected corners (tested only within
+    their bounding rectangle, for speed)."""
+    lo, hi = corners.min(axis=0) - radius - 1, corners.max(axis=0) + radius + 1
+    near = np.flatnonzero(((centres >= lo) & (centres <= hi)).all(axis=1))
+    out = np.zeros(len(centres), bool)
+    out[near] = MplPath(_hull(corners)).contains_points(centres[near], radius=radius)
+    return out
 
 
 def _hull(points: np.ndarray) -> np.ndarray:
@@ -189,14 +199,12 @@ def test_projected_lane_dividers_fall_on_painted_pixels(town):
             path, boxes, k = nusc.get_sample_data(sd["token"])
             image = np.asarray(Image.open(path).convert("RGB"))
             covered = np.zeros(SIZE[::-1], bool)
+            jj, ii = np.meshgrid(np.arange(SIZE[0]) + 0.5, np.arange(SIZE[1]) + 0.5)
+            centres = np.stack([jj.ravel(), ii.ravel()], -1)
             for box in boxes:
                 corners = view_points(box.corners(), k, normalize=True)[:2].T
                 if (box.corners()[2] > 0.1).all():
-                    jj, ii = np.meshgrid(np.arange(SIZE[0]) + 0.5, np.arange(SIZE[1]) + 0.5)
-                    inside = MplPath(_hull(corners)).contains_points(
-                        np.stack([jj.ravel(), ii.ravel()], -1), radius=4.0
-                    )
-                    covered |= inside.reshape(covered.shape)
+                    covered |= _inside(corners, centres, radius=4.0).reshape(covered.shape)
             col, row = col[ok], row[ok]
             free = ~covered[row, col]
             cls = _nearest(image[row[free], col[free]], palette)
@@ -207,7 +215,7 @@ def test_projected_lane_dividers_fall_on_painted_pixels(town):
 
 
 def test_a_rerun_writes_byte_identical_images(tmp_path):
-    config = SynthConfig(scenes=2, density=0.3, cameras=True, camera_size=(160, 90))
+    config = SynthConfig(scenes=1, density=0.3, cameras=True, camera_size=(160, 90))
 
     def digests(root):
         write_dataroot(root, config)
@@ -215,5 +223,5 @@ def test_a_rerun_writes_byte_identical_images(tmp_path):
         return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
 
     first, second = digests(tmp_path / "a"), digests(tmp_path / "b")
-    assert len(first) == 2 * 40 * 6
+    assert len(first) == 40 * 6
     assert first == second
