@@ -162,3 +162,128 @@ def test_world_cells_outside_the_risk_grid_carry_no_target_loss():
     assert torch.allclose(base, again)
     inside = dict(out, occ=torch.rand_like(out["occ"]) * 0.8 + 0.1)
     assert not torch.allclose(evolution_loss(inside, batch, cfg)[0], base)  # the test can fail
+
+
+def test_a_box_seen_by_a_camera_lifts_onto_its_footprint(camera_cache):
+    """On a rendered sample: the pixels of a box's colour in CAM_FRONT, lifted by `lift_splat` at
+    the box's GT depth with the loaded intrinsics and camera -> planning transform, land within 2
+    cells (1 m) of the box's footprint on the risk grid."""
+    from riskprep.cameras import CAMERAS
+    from riskprep.raster.camera import shaded_colours
+    from riskprep.schema import BOX_FEATURES
+    from riskprep.sources.base import CATEGORIES
+    from riskprep.synthetic.cameras import CATEGORY_COLOURS
+    from riskworld_model.camera import lift_splat
+
+    root, cache_dir = camera_cache
+    ds = RiskCacheDataset(
+        cache_dir,
+        ("fut_boxes", "fut_boxes_mask", "fut_boxes_class"),
+        camera_root=root,
+        camera_size=CAMERA_SIZE,
+    )
+    cfg = _config(ds.cache)
+    grid = cfg.risk_grid
+    c = CAMERAS.index("CAM_FRONT")
+    f = {n: i for i, n in enumerate(BOX_FEATURES)}
+    judged = []
+    for i in range(0, len(ds), 7):
+        item = ds[i]
+        k = torch.tensor(item["cam_intrinsic"][c], dtype=torch.float64)
+        t = torch.tensor(item["cam_to_plan"][c], dtype=torch.float64)
+        image = torch.tensor(item["images"][c]).permute(1, 2, 0).reshape(-1, 3).double()
+        for b in np.flatnonzero(item["fut_boxes_mask"][:, 0]):
+            x, y, yaw, length, width = (
+                float(item["fut_boxes"][b, 0, f[n]]) for n in ("x", "y", "yaw", "length", "width")
+            )
+            centre = torch.linalg.inv(t) @ torch.tensor(
+                [x, y, -1.84 + 0.8, 1.0], dtype=torch.float64
+            )
+            if not 6.0 < centre[2] < 25.0:
+                continue
+            u, v = (k @ centre[:3] / centre[2])[:2].tolist()
+            if not (0 <= u < CAMERA_SIZE[0] and 0 <= v < CAMERA_SIZE[1]):
+                continue
+            # the box's projected bounding rectangle (corners from the ground to 1.5 m up)
+            cs, sn = np.cos(yaw), np.sin(yaw)
+            corners = torch.tensor(
+                [
+                    [
+                        x + a * cs * length / 2 - e * sn * width / 2,
+                        y + a * sn * length / 2 + e * cs * width / 2,
+                        z,
+                        1.0,
+                    ]
+                    for a in (-1, 1)
+                    for e in (-1, 1)
+                    for z in (-1.84, -0.34)
+                ],
+                dtype=torch.float64,
+            )
+            cam = (torch.linalg.inv(t) @ corners.T)[:3]
+            if (cam[2] < 0.5).any():
+                continue
+            uv = (k @ cam)[:2] / cam[2]
+            jj, ii = torch.meshgrid(
+                torch.arange(CAMERA_SIZE[0]) + 0.5,
+                torch.arange(CAMERA_SIZE[1]) + 0.5,
+                indexing="xy",
+            )
+            rect = (
+                (jj >= uv[0].min())
+                & (jj <= uv[0].max())
+                & (ii >= uv[1].min())
+                & (ii <= uv[1].max())
+            ).reshape(-1)
+            base = CATEGORY_COLOURS[CATEGORIES[int(item["fut_boxes_class"][b])]]
+            shades = torch.tensor(shaded_colours(np.array(base, np.uint8)), dtype=torch.float64)
+            near = (torch.cdist(image, shades).min(dim=1).values < 20) & rect
+            mask = near.reshape(1, 1, 1, CAMERA_SIZE[1], CAMERA_SIZE[0]).float()
+            if mask.sum() < 20:
+                continue
+            bev = lift_splat(
+                mask,
+                mask,
+                k[None, None].float(),
+                t[None, None].float(),
+                torch.tensor([float(centre[2])]),
+                1,
+                grid,
+                z_range=(-3.0, 2.0),
+            )[0, 0]
+            xy = grid.centres()  # (H, W, 2) cell centres
+            dx, dy = xy[..., 0] - x, xy[..., 1] - y
+            along = dx * np.cos(yaw) + dy * np.sin(yaw)
+            across = -dx * np.sin(yaw) + dy * np.cos(yaw)
+            margin = 2 * grid.res_x
+            inside = (along.abs() <= length / 2 + margin) & (across.abs() <= width / 2 + margin)
+            judged.append(float(bev[inside].sum() / bev.sum().clamp_min(1e-9)))
+    assert len(judged) >= 20, judged
+    assert min(judged) >= 0.9, sorted(judged)[:5]
+
+
+def test_training_reads_a_precomputed_store(toy_cache, tmp_path):
+    """``--visual precomputed:FEATS`` in training: the new model's visual grid is the store's,
+    and a store that lacks a sample is an error naming its token."""
+    from riskprep import RiskCache
+    from riskprep.errors import UnknownSampleError
+    from riskworld_model.visual import write_precomputed
+
+    tokens = [str(t) for t in RiskCache(toy_cache).columns["token"]]
+    rng = np.random.default_rng(0)
+    extent = (-32.0, 32.0, -24.0, 40.0)
+    write_precomputed(
+        tmp_path / "feats", {t: rng.normal(size=(4, 16, 16)) for t in tokens}, extent, "float32"
+    )
+    cfg = dict(cache=toy_cache, stage="scorer", steps=1, batch=2, workers=0, progress=False)
+    train(TrainConfig(out=str(tmp_path / "run"), visual=f"precomputed:{tmp_path}/feats", **cfg))
+    model, _ = load_model(tmp_path / "run" / "model.pt")
+    assert model.config.visual == "precomputed" and model.config.visual_shape == (16, 16)
+    assert model.config.visual_extent == extent and model.config.visual_channels == 4
+    write_precomputed(
+        tmp_path / "partial", {t: rng.normal(size=(4, 16, 16)) for t in tokens[:3]}, extent
+    )
+    with pytest.raises(UnknownSampleError, match="no BEV features for sample token"):
+        train(
+            TrainConfig(out=str(tmp_path / "r2"), visual=f"precomputed:{tmp_path}/partial", **cfg)
+        )
