@@ -58,10 +58,20 @@ def inspect_cache(path: str) -> dict[str, Any]:
         "bytes_per_sample": round(sum(per_array.values()) / max(n, 1), 1),
         "splits": splits,
         "codebook": m["codebook"],
+        "cameras": m["cameras"],
         "source": m["source"],
         "boxes_dropped": m["counts"].get("boxes_dropped", 0),
         "skip_counts": m["skip_counts"],
     }
+
+
+def _cameras_line(c: dict[str, Any]) -> str:
+    if not c["images"]:
+        return "cameras: none (the dataroot has no CAM_* sample_data)"
+    return (
+        f"cameras: {c['images']} images, {c['samples_with_all']} samples with all "
+        f"{len(c['channels'])}; images stored in the cache: {'yes' if c['stored_images'] else 'no'}"
+    )
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -75,6 +85,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"source {r['source']['dataroot']} {r['source']['version']} "
         f"(devkit {r['source']['devkit_version']}); "
         f"codebook {r['codebook']['hash'][:12]} ({r['codebook']['n_train']} train futures)",
+        _cameras_line(r["cameras"]),
         "risk channels: " + ", ".join(r["channels"]["risk"]),
         "map layers:    " + ", ".join(r["channels"]["map"]),
         "future risk:   " + ", ".join(r["channels"]["risk_future"]),

@@ -320,6 +320,11 @@ def test_stored_images_are_deterministic_checked_and_counted(built, tmp_path):
         "stored_images": True,
     }
     assert not (Path(plain) / "images").exists()
+    from riskprep.inspection import format_report, inspect_cache
+
+    assert "cameras: 12 images, 2 samples with all 6; images stored in the cache: yes" in (
+        format_report(inspect_cache(stored))
+    )
     images = Path(stored) / "images" / "0.parquet"
     again = _build(root.parent, spec, Path(plain) / "codebook.json", "again")
     assert (Path(again) / "images" / "0.parquet").read_bytes() == images.read_bytes()
@@ -353,6 +358,11 @@ def test_a_missing_image_names_the_sample_and_the_file(built, tmp_path):
 
 def test_a_cache_without_camera_records_gives_one_clear_error(toy_cache, real_logs, tmp_path):
     assert real_logs.cameras.num_rows == 0  # the real mini fixture has no camera sample_data
+    from riskprep.inspection import format_report, inspect_cache
+
+    assert "cameras: none (the dataroot has no CAM_* sample_data)" in format_report(
+        inspect_cache(toy_cache)
+    )
     with pytest.raises(CacheError, match="no camera records"):
         RiskCacheDataset(toy_cache, camera_root=tmp_path)
 
