@@ -318,6 +318,45 @@ def _run_eval_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_baselines(p: argparse.ArgumentParser) -> None:
+    from riskprep.baselines import BASELINES
+
+    p.add_argument("--cache", required=True, help="risk cache folder")
+    p.add_argument(
+        "--out", required=True, type=Path, help="folder to write <name>.parquet predictions into"
+    )
+    p.add_argument(
+        "--split", default="val", help="split to predict (default val; 'all' for every sample)"
+    )
+    p.add_argument("--train-split", default="train", help="split ego_mlp trains on (default train)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of ego_mlp (default 0)")
+    p.add_argument(
+        "--names",
+        help=f"comma-separated baselines (default all: {','.join(BASELINES)})",
+    )
+    p.add_argument(
+        "--use-command",
+        action="store_true",
+        help="ego_mlp also reads the command (computed from the GT future: privileged)",
+    )
+
+
+def _run_baselines(args: argparse.Namespace) -> int:
+    from riskprep.baselines import run_baselines
+
+    summary = run_baselines(
+        args.cache,
+        args.out,
+        split=args.split,
+        train_split=args.train_split,
+        seed=args.seed,
+        names=None if args.names is None else [n for n in args.names.split(",") if n],
+        use_command=args.use_command,
+    )
+    print_json_line(summary)
+    return 0
+
+
 COMMANDS: dict[str, Command] = {
     "synth": (
         "write the synthetic nuScenes-format town (the embedded default dataset)",
@@ -358,6 +397,12 @@ COMMANDS: dict[str, Command] = {
         "score any planner's trajectories against a cache (VAD, SparseDrive, UniAD protocols)",
         _add_eval_plan,
         _run_eval_plan,
+    ),
+    "baselines": (
+        "reference planners (go straight, constant velocity, CTRV, ego MLP, GT, oracle candidate) "
+        "as eval-plan predictions files",
+        _add_baselines,
+        _run_baselines,
     ),
 }
 
