@@ -178,6 +178,27 @@ def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     return once_per_run(tmp_path_factory, "toy_cache", build, encode=str, decode=str)
 
 
+@pytest.fixture(scope="session")
+def synth_cache(synth_logs_dir, tmp_path_factory) -> str:
+    """The mini cache of the default synthetic town (its canonical logs), built once."""
+    from riskprep.build import BuildRequest, build_cache
+
+    def build(out: Path) -> str:
+        return build_cache(
+            BuildRequest(
+                spec_path=SPECS / "mini.toml",
+                dataroot=None,
+                version="v1.0-trainval",
+                out=str(out),
+                logs=synth_logs_dir,
+                workers=1,
+                progress=False,
+            )
+        ).cache
+
+    return once_per_run(tmp_path_factory, "synth_cache", build, encode=str, decode=str)
+
+
 CAMERA_SIZE = (192, 64)
 """Image size of the camera model tests (a small model input; multiples of 32)."""
 

@@ -202,23 +202,6 @@ def test_cli_writes_six_files_and_a_json_line(toy_cache, tmp_path, capsys):
 # ----------------------------------------------------------------------------- synthetic town
 
 
-@pytest.fixture(scope="module")
-def synth_cache(synth_dataroot, tmp_path_factory) -> str:
-    from riskprep.build import BuildRequest, build_cache
-
-    out = tmp_path_factory.mktemp("synth_cache")
-    return build_cache(
-        BuildRequest(
-            spec_path=SPECS / "mini.toml",
-            dataroot=synth_dataroot[0],
-            version="v1.0-trainval",
-            out=str(out),
-            workers=1,
-            progress=False,
-        )
-    ).cache
-
-
 @pytest.mark.slow
 def test_synth_turns_ctrv_beats_go_straight_which_beats_constant_velocity(synth_cache, tmp_path):
     """On the val samples whose GT turns by more than 20 deg over 3 s, CTRV is closest to the GT,
