@@ -45,7 +45,7 @@ from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
 from riskprep.errors import CacheError
 from riskprep.sample import SamplePipeline
-from riskprep.schema import sample_arrays
+from riskprep.schema import PRIVILEGED_INPUTS, sample_arrays
 from riskprep.sources import open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store.layout import (
@@ -555,6 +555,7 @@ def _write_manifest(
             k: {"shape": list(a.shape), "dtype": a.dtype, "scale": a.scale, "doc": a.doc}
             for k, a in arrays.items()
         },
+        "privileged_inputs": [dict(p) for p in PRIVILEGED_INPUTS],
         "splits": list(req.splits),
         "counts": {
             "samples": int(len(rows)),

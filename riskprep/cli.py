@@ -278,10 +278,18 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
         "--pred",
         required=True,
         type=Path,
-        help="predictions parquet: sample_token (string), traj (12 float64: x1, y1, ..., x6, y6)",
+        nargs="+",
+        help="predictions parquet file(s), one per planner (named by the file stem): "
+        "sample_token (string), traj (12 float64: x1, y1, ..., x6, y6)",
     )
     p.add_argument(
-        "--protocol", choices=sorted(PROTOCOLS), default="vad", help="metric protocol (default vad)"
+        "--protocol",
+        choices=sorted([*PROTOCOLS, "all"]),
+        nargs="+",
+        default=["vad"],
+        metavar="NAME",
+        help="metric protocol(s) (default vad; 'all' for every registered one): "
+        + ", ".join(PROTOCOLS),
     )
     p.add_argument(
         "--split", default="val", help="split to score (default val; 'all' for every sample)"
@@ -292,29 +300,64 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
         help="score only the samples that have a prediction (default: every sample the protocol "
         "scores must have one); reports how many of them were scored",
     )
-    p.add_argument(
+    out = p.add_mutually_exclusive_group()
+    out.add_argument(
         "--json",
         action="store_true",
-        help="print one JSON object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR)",
+        help="print JSON: one object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR) "
+        "for one file and one protocol, else a list with planner, curb and curb_gt too",
+    )
+    out.add_argument(
+        "--markdown",
+        action="store_true",
+        help="print one markdown row per (planner, protocol): L2, CR, curb, n; then the cache's "
+        "privileged inputs",
+    )
+    p.add_argument(
+        "--per-sample",
+        type=Path,
+        metavar="OUT.parquet",
+        help="write every scored sample's token, scene, protocol, planner, l2_1s/2s/3s, "
+        "col_1..col_6 and curb_1..curb_6 to this parquet file",
     )
 
 
 def _run_eval_plan(args: argparse.Namespace) -> int:
-    from riskprep.metrics import evaluate_predictions, format_result
+    import pyarrow.parquet as pq
 
-    result = evaluate_predictions(
+    from riskprep.metrics import (
+        PROTOCOLS,
+        evaluate_many,
+        format_markdown,
+        format_result,
+        json_rows,
+    )
+
+    protocols = list(PROTOCOLS) if "all" in args.protocol else list(dict.fromkeys(args.protocol))
+    ev = evaluate_many(
         args.cache,
         args.pred,
-        args.protocol,
+        protocols,
         None if args.split == "all" else args.split,
         allow_missing=args.allow_missing,
+        per_sample=args.per_sample is not None,
     )
-    if args.json:
+    if args.per_sample is not None:
+        pq.write_table(ev.per_sample, args.per_sample)
+    single = len(ev.results) == 1
+    if args.markdown:
+        print(format_markdown(ev))
+    elif args.json and single:
+        result = ev.results[0]
         print_json_line(
             {k: result[k] for k in ("protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR")}
         )
+    elif args.json:
+        print_json_line(json_rows(ev))
+    elif single:
+        print(format_result(ev.results[0]))
     else:
-        print(format_result(result))
+        print("\n\n".join(f"planner {r['planner']}\n{format_result(r)}" for r in ev.results))
     return 0
 
 
@@ -355,7 +398,7 @@ COMMANDS: dict[str, Command] = {
         _run_codebook,
     ),
     "eval-plan": (
-        "score any planner's trajectories against a cache (VAD, SparseDrive, UniAD protocols)",
+        "score planners' trajectories against a cache (VAD, SparseDrive, UniAD, named protocols)",
         _add_eval_plan,
         _run_eval_plan,
     ),

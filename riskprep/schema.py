@@ -43,6 +43,42 @@ COMMANDS = ("right", "left", "straight")
 else straight."""
 
 
+PRIVILEGED_INPUTS: tuple[dict[str, str], ...] = (
+    {
+        "array": "command",
+        "kind": "gt_future",
+        "why": "computed from the GT future (the VAD rule: x of the last valid GT waypoint)",
+    },
+    {
+        "array": "candidates",
+        "kind": "gt_future",
+        "why": "the codebook group is chosen by the command, hence by the GT future; the speed bin "
+        "and the constant-speed reference use the current speed from past poses only (no CAN bus)",
+    },
+    {
+        "array": "ego_hist",
+        "kind": "ego_status",
+        "why": "ego positions, headings and velocities (pose differences) of past keyframes "
+        "from the localization poses: no CAN bus, no future",
+    },
+    {
+        "array": "risk_hist",
+        "kind": "gt_perception",
+        "why": "DRF of the annotated (GT) boxes of past and current keyframes and the HD map; the "
+        "ttc channel uses the ego velocity from pose differences",
+    },
+    {
+        "array": "actors",
+        "kind": "gt_perception",
+        "why": "annotated (GT) boxes and velocities of past and current keyframes",
+    },
+)
+"""What a planner reading these arrays knows beyond the sensors of the current and past frames
+(the cache manifest's ``privileged_inputs``; ``riskprep eval-plan --markdown`` names them): the
+GT future (``gt_future``), ego status (``ego_status``) or GT perception (``gt_perception``). The
+other stored arrays are training targets or metric GT, not inputs."""
+
+
 QUANTIZED = {"risk_hist": 1.0 / 255.0, "risk_fut": 1.0 / 255.0}
 """Arrays stored as uint8 and their dequantization factor (float value = stored value * factor)."""
 

@@ -59,7 +59,9 @@ def test_the_command_lines_offer_exactly_the_literal_names():
     """The CLIs take their choices from the same Literal the records check, so the two agree."""
     assert tuple(PROTOCOLS) == typing.get_args(Protocol)
     assert _choices(RISKPREP, "build", "--backend") == tuple(sorted(typing.get_args(Backend)))
-    assert _choices(RISKPREP, "eval-plan", "--protocol") == tuple(sorted(typing.get_args(Protocol)))
+    assert _choices(RISKPREP, "eval-plan", "--protocol") == tuple(
+        sorted((*typing.get_args(Protocol), "all"))
+    )
     assert _choices(RISKWORLD, "eval", "--variant") == tuple(sorted(typing.get_args(Variant)))
     assert _choices(RISKWORLD, "eval", "--risk-features") == tuple(
         sorted(typing.get_args(RiskFeatures))
