@@ -267,7 +267,10 @@ def check_sources(
                 f"(sources {current}, built by {', '.join(sorted(str(s) for s in known))}) "
                 "and now build other bytes for "
                 f"shard {k} ({', '.join(changed)}): bump CONTENT_VERSION in riskprep/versions.py "
-                f"(the build then goes to a new folder), or remove {root} and rebuild"
+                f"(the build then goes to a new folder), or remove {root} and rebuild. If only "
+                "float arrays differ and the code did not change what they mean, this numpy may "
+                "run other kernels than the one that built the cache (AVX-512): build with "
+                "NPY_DISABLE_CPU_FEATURES set as the Makefile sets it"
             )
     with writing(f"{root}: {SOURCES}"):
         write_json_atomic(fs, path, sorted(s for s in known | {current} if s))

@@ -474,6 +474,7 @@ def _identity(req: EvalRequest, cache: RiskCache, ckpt: dict[str, Any], n: int) 
             "content_version": cache.content_version,
             "split": req.split,
             "n_split_samples": n,
+            "privileged_inputs": cache.manifest.get("privileged_inputs"),
         },
         "checkpoint": {
             "path": req.ckpt,

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from riskprep.metrics import HORIZONS, PROTOCOLS
+from riskprep.metrics import HORIZONS, PROTOCOLS, format_privileged
 from riskprep.render import axes_grid, draw_ego, render_channels
 from riskprep.spec import CacheSpec
 from riskworld_model.grid import Grid
@@ -335,6 +335,7 @@ def _identity_lines(report: dict[str, Any]) -> list[str]:
         f"checkpoint: {k['path']} (stage {k['stage']}, step {k['step']}; steps done "
         f"{', '.join(f'{s} {n}' for s, n in k['done'].items()) or 'none'}; trained on "
         f"{', '.join(f'{a} {str(v)[:12]}' for a, v in k['trained_on'].items()) or 'unknown'})",
+        format_privileged(c.get("privileged_inputs")),
         *(f"WARNING: {w}" for w in report.get("warnings", [])),
     ]
 

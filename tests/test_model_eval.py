@@ -323,6 +323,7 @@ def test_report_files_and_tables(toy_cache, full):
     main_row = f"| full | normal | {m['params'] / 1e6:.3f} | {m['fps']:.1f} | {m['L2']['1s']:.3f} |"
     assert main_row in md
     assert c["hash12"] in md and c["codebook"]["hash"][:12] in md and "stage none, step 0" in md
+    assert "Privileged inputs (cache manifest): `command` (gt_future" in md  # said out loud
     for row in (
         "| oracle |",
         "| bcs | no | no | - |",
