@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from riskprep.metrics import format_privileged
 from riskprep.schema import COMMANDS
 from riskprep.store.layout import join
 from riskprep.store.reader import RiskCache
@@ -59,6 +60,7 @@ def inspect_cache(path: str) -> dict[str, Any]:
         "splits": splits,
         "codebook": m["codebook"],
         "cameras": m["cameras"],
+        "privileged_inputs": m.get("privileged_inputs"),
         "source": m["source"],
         "boxes_dropped": m["counts"].get("boxes_dropped", 0),
         "skip_counts": m["skip_counts"],
@@ -86,6 +88,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"(devkit {r['source']['devkit_version']}); "
         f"codebook {r['codebook']['hash'][:12]} ({r['codebook']['n_train']} train futures)",
         _cameras_line(r["cameras"]),
+        format_privileged(r["privileged_inputs"]),
         "risk channels: " + ", ".join(r["channels"]["risk"]),
         "map layers:    " + ", ".join(r["channels"]["map"]),
         "future risk:   " + ", ".join(r["channels"]["risk_future"]),

@@ -360,9 +360,9 @@ def test_a_cache_without_camera_records_gives_one_clear_error(toy_cache, real_lo
     assert real_logs.cameras.num_rows == 0  # the real mini fixture has no camera sample_data
     from riskprep.inspection import format_report, inspect_cache
 
-    assert "cameras: none (the dataroot has no CAM_* sample_data)" in format_report(
-        inspect_cache(toy_cache)
-    )
+    text = format_report(inspect_cache(toy_cache))
+    assert "cameras: none (the dataroot has no CAM_* sample_data)" in text
+    assert "Privileged inputs (cache manifest): `command` (gt_future" in text
     with pytest.raises(CacheError, match="no camera records"):
         RiskCacheDataset(toy_cache, camera_root=tmp_path)
 
