@@ -3,7 +3,8 @@
 Every baseline maps the samples of a split to (N, 6, 2) float64 trajectories in the planning frame
 (current LIDAR_TOP: x right, y forward, metres; waypoints at the 6 future keyframes, 0.5 s apart,
 the current lidar origin at (0, 0)), written as an eval-plan predictions file
-(`riskprep.metrics.write_predictions`) ``DIR/<name>.parquet`` covering every sample of the split.
+(`riskprep.predictions.write_predictions`) ``DIR/<name>.parquet`` covering every sample of the
+split.
 
 Kinematic baselines read ``ego_hist`` (`riskprep.schema.EGO_FEATURES`) only: past poses, no CAN
 bus. Its velocity ``(vx, vy)`` at the current frame is the last pose difference (the lidar origin's
@@ -52,7 +53,7 @@ import numpy as np
 
 from riskprep.errors import InputError
 from riskprep.geometry import wrap_angle
-from riskprep.metrics import STEPS, write_predictions
+from riskprep.predictions import STEPS, write_predictions
 from riskprep.store.reader import RiskCache
 
 DT = 0.5

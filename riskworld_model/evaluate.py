@@ -27,7 +27,7 @@ and with ``ablations``:
   (`riskworld_model.diagnostics.pri_diagnostics`).
 
 With ``write_preds`` every scored selection is also written as a predictions parquet
-(`riskprep.metrics.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
+(`riskprep.predictions.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
 ``no_transport.parquet``, ``full_zero.parquet``, ``full_shuffle.parquet``) and by reference
 (``bcs.parquet``, ``oracle.parquet``), so that ``riskprep eval-plan`` or any other implementation
 of a metric can rescore each row.
@@ -52,7 +52,8 @@ from torch import Tensor
 
 from riskprep.choices import check_choices
 from riskprep.errors import CheckpointError, InputError
-from riskprep.metrics import EvalSet, Protocol, load_eval_set, score, write_predictions
+from riskprep.metrics import EvalSet, Protocol, load_eval_set, score
+from riskprep.predictions import write_predictions
 from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.bench import device_name, measure_fps, measure_scalability

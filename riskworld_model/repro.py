@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from riskprep.metrics import HORIZONS, load_eval_set, read_predictions, sample_scores
+from riskprep.metrics import HORIZONS, load_eval_set, sample_scores
+from riskprep.predictions import read_predictions
 from riskprep.store.reader import RiskCache
 
 ROWS = ("bcs", "csr", "no_transport", "full")

@@ -18,7 +18,8 @@ from riskprep.baselines import (
     run_baselines,
 )
 from riskprep.errors import InputError
-from riskprep.metrics import evaluate_predictions, read_predictions
+from riskprep.metrics import evaluate_predictions
+from riskprep.predictions import read_predictions
 from riskprep.store.reader import RiskCache
 
 SPECS = Path(__file__).resolve().parents[1] / "cache_specs"

@@ -475,7 +475,7 @@ ARROW_THREADS = """
 import os, sys
 import numpy as np, torch  # torch loaded is the condition under which Arrow's pool aborts at exit
 from riskprep import RiskCache
-from riskprep.metrics import read_predictions, write_predictions
+from riskprep.predictions import read_predictions, write_predictions
 from riskprep.sources import open_logs
 
 def threads():

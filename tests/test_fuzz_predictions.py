@@ -21,9 +21,9 @@ from riskprep.metrics import (
     load_eval_set,
     sample_scores,
     score,
-    write_predictions,
 )
 from riskprep.parquet import read_table
+from riskprep.predictions import write_predictions
 from riskprep.store.reader import RiskCache
 
 PROTOCOLS = ("vad", "sparsedrive", "uniad")

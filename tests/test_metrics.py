@@ -15,11 +15,10 @@ from riskprep.metrics import (
     PredictionError,
     evaluate_predictions,
     footprint_cells,
-    read_predictions,
     score,
     sparsedrive_headings,
-    write_predictions,
 )
+from riskprep.predictions import read_predictions, write_predictions
 
 STRAIGHT = np.stack([np.zeros(6), 2.0 * np.arange(1, 7)], -1)  # 4 m/s along +y
 LEFT4 = STRAIGHT + [-4.0, 0.0]

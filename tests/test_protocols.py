@@ -31,8 +31,8 @@ from riskprep.metrics import (
     load_eval_set,
     offroad_cells,
     score,
-    write_predictions,
 )
+from riskprep.predictions import write_predictions
 from riskprep.schema import PRIVILEGED_INPUTS
 
 STRAIGHT = np.stack([np.zeros(6), 2.0 * np.arange(1, 7)], -1)  # 4 m/s along +y

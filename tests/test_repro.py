@@ -8,7 +8,8 @@ import copy
 import numpy as np
 import pytest
 
-from riskprep.metrics import load_eval_set, write_predictions
+from riskprep.metrics import load_eval_set
+from riskprep.predictions import write_predictions
 from riskprep.store.reader import RiskCache
 from riskworld_model.repro import (
     CHECKS,
