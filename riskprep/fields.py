@@ -25,7 +25,7 @@ frames at the start of a scene repeat the earliest available keyframe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -49,7 +49,7 @@ from riskprep.sources.base import (
     CanonicalLogs,
     in_groups,
 )
-from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, PairSpec
+from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, NormalizeSpec, PairSpec
 from riskprep.states import ActorStates, EgoStates, ego_states, history_rows
 
 if TYPE_CHECKING:  # riskprep.sample builds the context and imports this module
@@ -260,16 +260,36 @@ def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec
     return _pair_field(pairs, ps, grid)
 
 
+def normalized(raw: np.ndarray, nm: NormalizeSpec) -> np.ndarray:
+    """N(raw) with the parameters of ``nm`` (`normalize_field`): (H, W) float32 in [0, 1]."""
+    return normalize_field(
+        raw, nm.percentile_low, nm.percentile_high, nm.log_scale, nm.degenerate, nm.support_only
+    )
+
+
 @dataclass(frozen=True)
 class MapContext:
-    """What every frame of one sample shares: the map raster and its raw static-map risk."""
+    """What every frame of one sample shares: the map raster and its raw static-map risk.
+
+    Attributes:
+        _normalized: memo of `normalized_static_map` (frames without static objects share it).
+    """
 
     raster: MapRaster
     static_map: np.ndarray
+    _normalized: dict[NormalizeSpec, np.ndarray] = field(
+        default_factory=dict, compare=False, repr=False
+    )
 
     @classmethod
     def build(cls, raster: MapRaster, spec: CacheSpec) -> MapContext:
         return cls(raster, static_map_raw(raster, spec))
+
+    def normalized_static_map(self, nm: NormalizeSpec) -> np.ndarray:
+        """N(static_map), computed once per sample."""
+        if nm not in self._normalized:
+            self._normalized[nm] = normalized(self.static_map, nm)
+        return self._normalized[nm]
 
 
 def frame_channels(
@@ -314,15 +334,10 @@ def frame_channels(
     for k, name in enumerate(channels):
         if name == "occupancy":
             out[k] = raw[name] / nm.occupancy_max
+        elif raw[name] is ctx.static_map:  # static_raw without static objects: the map alone
+            out[k] = ctx.normalized_static_map(nm)
         else:
-            out[k] = normalize_field(
-                raw[name],
-                nm.percentile_low,
-                nm.percentile_high,
-                nm.log_scale,
-                nm.degenerate,
-                nm.support_only,
-            )
+            out[k] = normalized(raw[name], nm)
     return out
 
 

@@ -161,9 +161,26 @@ def normalize_field(
             f"normalization needs 0 <= q_low <= q_high <= 100 and log_scale > 0, "
             f"got q_low={q_low}, q_high={q_high}, log_scale={log_scale}"
         )
-    with np.errstate(invalid="ignore", divide="ignore"):  # negative cells: see _scale_log
-        g = np.log1p(np.ravel(field) * (1.0 / log_scale))  # numpy's vectorized log1p
+    g = _log_compress(np.ravel(field), log_scale)
     return _scale_log(g, q_low, q_high, degenerate, support_only).reshape(np.shape(field))
+
+
+def _log_compress(flat: np.ndarray, log_scale: float) -> np.ndarray:
+    """``log1p(flat / log_scale)`` (numpy's vectorized log1p) wherever `_scale_log` reads it.
+
+    `_scale_log` counts every cell with a raw value <= 0 or NaN as 0, so a sparse field (most
+    potentials) takes the log of its positive cells only and leaves 0 elsewhere, and a dense one
+    takes it everywhere in one pass. Each cell's value is the same either way (an elementwise
+    ufunc), so both give the same bytes.
+    """
+    positive = flat > 0  # False for NaN
+    if 2 * np.count_nonzero(positive) > flat.size:
+        with np.errstate(invalid="ignore", divide="ignore"):  # negative cells: see _scale_log
+            return np.log1p(flat * (1.0 / log_scale))
+    values = np.log1p(flat[positive] * (1.0 / log_scale))
+    g = np.zeros(flat.size, dtype=values.dtype)
+    g[positive] = values
+    return g
 
 
 @njit(cache=True)
