@@ -16,26 +16,9 @@ import argparse
 import time
 from pathlib import Path
 
-from bench_common import DEFAULT_SPEC, add_workdir_option, emit, work_folder
+from bench_common import DEFAULT_SPEC, add_workdir_option, emit, time_loader, work_folder
 
 INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
-
-
-def _samples_per_s(dataset, workers: int = 2, batch: int = 8) -> float:
-    import torch
-
-    from riskworld_model.data import collate
-
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch, num_workers=workers, collate_fn=collate
-    )
-    t0, n = None, 0
-    for b in loader:
-        if t0 is None:  # the clock starts at the first batch: worker start-up left out
-            t0 = time.perf_counter()
-        else:
-            n += len(b)
-    return n / (time.perf_counter() - t0)
 
 
 def main() -> None:
@@ -106,7 +89,7 @@ def main() -> None:
                 stored.cache, fields=INPUTS, stored_images=True, camera_size=(704, 256)
             ),
         }
-        rates = {k: _samples_per_s(ds) for k, ds in loaders.items()}
+        rates = {k: time_loader(ds, 2, 8)["samples_per_s_after_first"] for k, ds in loaders.items()}
         emit(
             {
                 "bench": "camera_loader",
@@ -114,9 +97,9 @@ def main() -> None:
                 "workers": 2,
                 "batch": 8,
                 "samples": len(loaders["none"]),
-                "dataroot_samples_per_s": round(rates["dataroot"], 1),
-                "stored_samples_per_s": round(rates["stored"], 1),
-                "without_images_samples_per_s": round(rates["none"], 1),
+                "dataroot_samples_per_s": rates["dataroot"],
+                "stored_samples_per_s": rates["stored"],
+                "without_images_samples_per_s": rates["none"],
                 "target_samples_per_s": 100,
             }
         )

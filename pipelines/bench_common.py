@@ -260,3 +260,28 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def time_loader(dataset, workers: int, batch: int) -> dict:
+    """One pass of a `DataLoader` over ``dataset``: samples, seconds to the first batch (worker
+    start-up included), samples/s over the pass and after the first batch."""
+    import torch
+
+    from riskworld_model.data import collate
+
+    t0 = time.perf_counter()
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch, num_workers=workers, collate_fn=collate, persistent_workers=False
+    )
+    first, first_n, n = None, 0, 0
+    for b in loader:
+        if first is None:
+            first, first_n = time.perf_counter() - t0, len(b)
+        n += len(b)
+    total = time.perf_counter() - t0
+    return {
+        "samples": n,
+        "first_batch_s": round(first, 3),
+        "samples_per_s": round(n / total, 1),
+        "samples_per_s_after_first": round((n - first_n) / max(total - first, 1e-9), 1),
+    }

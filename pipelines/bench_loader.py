@@ -20,33 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_common import ROOT, emit
+from bench_common import ROOT, emit, time_loader
 
 INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
 """What the network reads at inference (training stages add their targets)."""
-
-
-def _time_loader(dataset, workers: int, batch: int) -> dict:
-    import torch
-
-    from riskworld_model.data import collate
-
-    t0 = time.perf_counter()
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch, num_workers=workers, collate_fn=collate, persistent_workers=False
-    )
-    first, n = None, 0
-    for b in loader:
-        if first is None:
-            first = time.perf_counter() - t0
-        n += len(b)
-    total = time.perf_counter() - t0
-    return {
-        "samples": n,
-        "first_batch_s": round(first, 3),
-        "samples_per_s": round(n / total, 1),
-        "samples_per_s_after_first": round((n - len(b)) / max(total - first, 1e-9), 1),
-    }
 
 
 def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
@@ -118,7 +95,7 @@ def main() -> None:
                 ("streaming", StreamingRiskDataset),
             ):
                 runs = [
-                    _time_loader(kind(cache, fields=fields), args.workers, args.batch)
+                    time_loader(kind(cache, fields=fields), args.workers, args.batch)
                     for _ in range(args.repeats)
                 ]
                 # the median pass
