@@ -74,6 +74,30 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
 REQUIRED = ("model", "config", "cache")
 
 
+def load_weights_only(
+    path: str | os.PathLike, what: str, device: str | torch.device = "cpu"
+) -> Any:
+    """``torch.load(path, weights_only=True)``: tensors and plain containers only, never pickled
+    objects.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: naming the file and ``what`` it should be when torch cannot load it
+            (truncated, another format, pickled objects).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such {what}")
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # every failure of this call is about the file's content
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"{path}: not a readable {what} (truncated, another format, or pickled objects, "
+            f"which are never loaded): {reason}"
+        ) from None
+
+
 def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, Any]:
     """The checkpoint dict, loaded with ``weights_only=True``.
 
@@ -82,17 +106,7 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         CheckpointError: naming the file when torch cannot load it as a weights-only checkpoint
             (truncated, not a torch file, pickled objects) or it lacks the `REQUIRED` keys.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # every failure of this call is about the file's content
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{path}: not a readable RiskWorld checkpoint (truncated, another format, or "
-            f"pickled objects, which are never loaded): {reason}"
-        ) from None
+    ckpt = load_weights_only(path, "RiskWorld checkpoint", device)
     missing = [k for k in REQUIRED if not isinstance(ckpt, dict) or k not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: not a RiskWorld checkpoint (no '{missing[0]}' entry)")

@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from pathlib import Path
 
-import torch
 from torch import Tensor, nn
 
 from riskprep.errors import CheckpointError
+from riskworld_model.checkpoint import load_weights_only
 
 __all__ = ["BACKBONES", "BasicBlock", "Bottleneck", "ResNet", "load_backbone_weights"]
 
@@ -156,17 +155,7 @@ def load_backbone_weights(module: ResNet, path: str | os.PathLike) -> None:
             state dict, or a key is missing or unexpected or a tensor has another shape (the first
             such key is named).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such backbone checkpoint")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # every failure of this call is about the file's content
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{path}: not a readable weights-only torch file (truncated, another format, or "
-            f"pickled objects, which are never loaded): {reason}"
-        ) from None
+    state = load_weights_only(path, "backbone checkpoint (weights-only torch file)")
     if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
         raise CheckpointError(f"{path}: not a state dict (a {type(state).__name__})")
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
