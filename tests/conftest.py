@@ -157,46 +157,29 @@ def synth_logs(synth_logs_dir):
     return open_logs(synth_logs_dir)
 
 
+def _logs_cache(tmp_path_factory, name: str, logs: Path) -> str:
+    """The mini-spec cache of canonical logs, built once per run (one worker)."""
+    from riskprep.build import build_cache
+
+    return once_per_run(
+        tmp_path_factory,
+        name,
+        lambda out: build_cache(build_request(SPECS / "mini.toml", logs, out, workers=1)).cache,
+        encode=str,
+        decode=str,
+    )
+
+
 @pytest.fixture(scope="session")
 def toy_cache(toy_logs_dir, tmp_path_factory) -> str:
     """A risk cache of the toy logs at the mini spec (84 samples: train 60, val 24), built once."""
-    from riskprep.build import BuildRequest, build_cache
-
-    def build(out: Path) -> str:
-        return build_cache(
-            BuildRequest(
-                spec_path=SPECS / "mini.toml",
-                dataroot=None,
-                version="toy",
-                out=str(out),
-                logs=toy_logs_dir,
-                workers=1,
-                progress=False,
-            )
-        ).cache
-
-    return once_per_run(tmp_path_factory, "toy_cache", build, encode=str, decode=str)
+    return _logs_cache(tmp_path_factory, "toy_cache", toy_logs_dir)
 
 
 @pytest.fixture(scope="session")
 def synth_cache(synth_logs_dir, tmp_path_factory) -> str:
     """The mini cache of the default synthetic town (its canonical logs), built once."""
-    from riskprep.build import BuildRequest, build_cache
-
-    def build(out: Path) -> str:
-        return build_cache(
-            BuildRequest(
-                spec_path=SPECS / "mini.toml",
-                dataroot=None,
-                version="v1.0-trainval",
-                out=str(out),
-                logs=synth_logs_dir,
-                workers=1,
-                progress=False,
-            )
-        ).cache
-
-    return once_per_run(tmp_path_factory, "synth_cache", build, encode=str, decode=str)
+    return _logs_cache(tmp_path_factory, "synth_cache", synth_logs_dir)
 
 
 CAMERA_SIZE = (192, 64)
