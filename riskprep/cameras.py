@@ -172,21 +172,30 @@ def stored_images(logs, rows: np.ndarray, first_row: int, size: tuple[int, int],
     dataroot = logs.meta.get("dataroot")
     if not dataroot:
         raise CacheError(f"{logs.root}: cameras.store_images needs logs that name their dataroot")
-    c = logs.cameras
     out = []
     for i, r in enumerate(rows):
-        span = range(logs.cam_start[r], logs.cam_end[r])
-        jpegs = []
-        for j in span:
-            path = Path(dataroot) / c.column("filename")[j].as_py()
-            expect = (c.column("width")[j].as_py(), c.column("height")[j].as_py())
-            channel = c.column("channel")[j].as_py()
-            pixels, _ = decode_image(path, size, logs.sample_tokens[r], channel, expect)
-            jpegs.append(encode_jpeg(pixels, quality))
-        channels = [c.column("channel")[j].as_py() for j in span]
+        cams = logs.cameras.slice(logs.cam_start[r], logs.cam_end[r] - logs.cam_start[r])
+        cams = cams.select(["channel", "filename", "width", "height"]).to_pylist()
+        jpegs = [
+            encode_jpeg(
+                decode_image(
+                    Path(dataroot) / cam["filename"],
+                    size,
+                    logs.sample_tokens[r],
+                    cam["channel"],
+                    (cam["width"], cam["height"]),
+                )[0],
+                quality,
+            )
+            for cam in cams
+        ]
         out.append(
             pa.Table.from_pydict(
-                {"row": [first_row + i] * len(span), "channel": channels, "jpeg": jpegs},
+                {
+                    "row": [first_row + i] * len(cams),
+                    "channel": [cam["channel"] for cam in cams],
+                    "jpeg": jpegs,
+                },
                 schema=IMAGES_SCHEMA,
             )
         )
