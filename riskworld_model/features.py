@@ -54,6 +54,7 @@ def export_features(req: FeaturesRequest) -> dict[str, Any]:
     if cfg.visual != "camera":
         raise CheckpointError(f"{req.ckpt}: visual={cfg.visual!r}, not a camera model")
     source = VisualSource("camera", camera_root=req.camera_root, stored_images=req.stored_images)
+    # the images are all the encoder reads; one tiny array stands for "no cache array"
     dataset = RiskCacheDataset(
         req.cache, ("command",), split=req.split, **source.dataset_kwargs(cfg)
     )

@@ -26,7 +26,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from riskprep.cameras import CAMERAS
+from riskprep.cameras import CAMERAS, homogeneous
+from riskprep.geometry import quat_to_matrix
 from riskprep.images import encode_jpeg
 
 from .annotate import SceneAnnotations, states_at
@@ -311,14 +312,8 @@ def _stripes(crossing: Polygon) -> shapely.Geometry:
 
 def camera_to_world(camera: Camera, pose: tuple[float, float, float]) -> np.ndarray:
     """(4, 4) camera frame -> global frame, for an ego pose (x, y, yaw) on the ground."""
-    from riskprep.geometry import quat_to_matrix
-
-    ego = np.eye(4)
-    ego[:3, :3] = quat_to_matrix(np.asarray(yaw_quaternion(pose[2])))
-    ego[:2, 3] = pose[:2]
-    cal = np.eye(4)
-    cal[:3, :3] = quat_to_matrix(np.asarray(camera.rotation))
-    cal[:3, 3] = camera.translation
+    ego = homogeneous(quat_to_matrix(np.asarray(yaw_quaternion(pose[2]))), np.r_[pose[:2], 0.0])
+    cal = homogeneous(quat_to_matrix(np.asarray(camera.rotation)), np.asarray(camera.translation))
     return ego @ cal
 
 
