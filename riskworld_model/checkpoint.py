@@ -87,7 +87,7 @@ def load_weights_only(
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such {what}")
+        raise FileNotFoundError(f"{path}: no such checkpoint file ({what})")
     try:
         return torch.load(path, map_location=device, weights_only=True)
     except Exception as exc:  # every failure of this call is about the file's content
