@@ -191,7 +191,7 @@ def bench_model(
                 "precision": precision,
                 "K": config.candidates,
                 "forward_ms": round(forward, 3),
-                "fps": round(1e3 / forward, 2),
+                "fps": float(f"{1e3 / forward:.4g}"),  # 4 significant digits: slow CPUs run < 1 FPS
             }
             continue
         lo, hi = min(ks), max(ks)
