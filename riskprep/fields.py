@@ -25,6 +25,7 @@ frames at the start of a scene repeat the earliest available keyframe.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -34,10 +35,11 @@ import numpy as np
 from riskprep.geometry import Frame
 from riskprep.maps import MapIndex, MapRaster, rasterize_map
 from riskprep.raster.boxes import fill_boxes
+from riskprep.raster.compose import weighted_sum
 from riskprep.raster.grid import RasterGrid
 from riskprep.raster.lines import accumulate_tubes
 from riskprep.raster.motion import accumulate_motion
-from riskprep.raster.normalize import normalize_field
+from riskprep.raster.normalize import Scratch, normalize_field, normalize_into
 from riskprep.raster.pairs import closest_approach
 from riskprep.sources.base import (
     CYCLIST,
@@ -74,9 +76,18 @@ def _clean_velocity(v: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(v), v, 0.0)
 
 
-def footprints(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
-    """(H, W) float64 mask of the union of the boxes of ``actors`` (`fill_boxes` with value 1)."""
-    mask = np.zeros((grid.height, grid.width))
+def _fresh(grid: RasterGrid, out: np.ndarray | None) -> np.ndarray:
+    """``out`` zeroed, or new (H, W) float64 zeros when it is None."""
+    if out is None:
+        return np.zeros((grid.height, grid.width))
+    out.fill(0.0)
+    return out
+
+
+def footprints(actors: ActorStates, grid: RasterGrid, out: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) float64 mask of the union of the boxes of ``actors`` (`fill_boxes` with value 1),
+    in ``out`` when given."""
+    mask = _fresh(grid, out)
     fill_boxes(
         mask,
         actors.xy[:, 0],
@@ -108,22 +119,33 @@ def static_map_raw(maps: MapRaster, spec: CacheSpec) -> np.ndarray:
 
 
 def static_raw(
-    static_map: np.ndarray, actors: ActorStates, grid: RasterGrid, spec: CacheSpec
+    static_map: np.ndarray,
+    actors: ActorStates,
+    grid: RasterGrid,
+    spec: CacheSpec,
+    buffers: FrameBuffers | None = None,
 ) -> np.ndarray:
-    """Raw static-map risk of one frame (H, W): the map part plus static-object footprints."""
+    """Raw static-map risk of one frame (H, W): the map part plus static-object footprints
+    (``static_map`` itself when there are none; else in ``buffers`` when given)."""
     static = actors.select(actors.group == STATIC)
     if not len(static.rows) or spec.static.static_object <= 0:
         return static_map
-    return static_map + spec.static.static_object * footprints(static, grid)
+    out, mask = (None, None) if buffers is None else (buffers.raw["static_map"], buffers.mask)
+    fp = footprints(static, grid, mask)
+    out = np.multiply(fp, spec.static.static_object, out=out)
+    return np.add(static_map, out, out=out)
 
 
-def occupancy_raw(actors: ActorStates, grid: RasterGrid) -> np.ndarray:
+def occupancy_raw(
+    actors: ActorStates, grid: RasterGrid, buffers: FrameBuffers | None = None
+) -> np.ndarray:
     """Group-mask sum (H, W) float64 in 0..3: union of footprints within each dynamic group."""
-    out = np.zeros((grid.height, grid.width))
+    out = _fresh(grid, None if buffers is None else buffers.raw["occupancy"])
+    mask = None if buffers is None else buffers.mask
     for g in DYNAMIC:
         a = actors.select(actors.group == g)
         if len(a.rows):
-            out += footprints(a, grid)
+            out += footprints(a, grid, mask)
     return out
 
 
@@ -156,9 +178,11 @@ def motion_raw(
     drivable: np.ndarray,
     grid: RasterGrid,
     spec: CacheSpec,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Sum of motion kernels ``eq:drf_motion_kernel`` over actors of ``groups`` (H, W) float64."""
-    out = np.zeros((grid.height, grid.width))
+    """Sum of motion kernels ``eq:drf_motion_kernel`` over actors of ``groups`` (H, W) float64,
+    in ``out`` when given."""
+    out = _fresh(grid, out)
     a = actors.select(in_groups(actors.group, groups))
     if not len(a.rows):
         return out
@@ -193,9 +217,12 @@ def motion_raw(
 
 
 def _pair_field(
-    seg_peak: tuple[np.ndarray, np.ndarray], ps: PairSpec, grid: RasterGrid
+    seg_peak: tuple[np.ndarray, np.ndarray],
+    ps: PairSpec,
+    grid: RasterGrid,
+    out: np.ndarray | None,
 ) -> np.ndarray:
-    out = np.zeros((grid.height, grid.width))
+    out = _fresh(grid, out)
     seg, peak = seg_peak
     if len(peak):
         accumulate_tubes(out, seg, peak, ps.sigma, ps.truncation, grid.x_min, grid.y_max, grid.res)
@@ -206,8 +233,10 @@ def _pair_weights(ps: PairSpec) -> dict[int, float]:
     return {VEHICLE: ps.vehicle, PEDESTRIAN: ps.pedestrian, CYCLIST: ps.cyclist}
 
 
-def interaction_raw(actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
-    """Actor-actor closest-approach potential (H, W) float64."""
+def interaction_raw(
+    actors: ActorStates, grid: RasterGrid, spec: CacheSpec, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Actor-actor closest-approach potential (H, W) float64 (in ``out`` when given)."""
     ps = spec.interaction
     a = actors.select(in_groups(actors.group, DYNAMIC))
     p, v = a.xy, _clean_velocity(a.velocity)
@@ -229,11 +258,18 @@ def interaction_raw(actors: ActorStates, grid: RasterGrid, spec: CacheSpec) -> n
         ps.time_scale,
         ps.speed_scale,
     )
-    return _pair_field(pairs, ps, grid)
+    return _pair_field(pairs, ps, grid, out)
 
 
-def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec) -> np.ndarray:
-    """Ego-actor closest-approach potential (H, W) float64; the ego is its footprint centre."""
+def ttc_raw(
+    actors: ActorStates,
+    ego: EgoPose,
+    grid: RasterGrid,
+    spec: CacheSpec,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Ego-actor closest-approach potential (H, W) float64; the ego is its footprint centre (in
+    ``out`` when given)."""
     ps = spec.ttc
     a = actors.select(in_groups(actors.group, DYNAMIC))
     centre = ego.xy + spec.ego.lidar_offset * np.array([np.cos(ego.yaw), np.sin(ego.yaw)])
@@ -257,7 +293,7 @@ def ttc_raw(actors: ActorStates, ego: EgoPose, grid: RasterGrid, spec: CacheSpec
         ps.time_scale,
         ps.speed_scale,
     )
-    return _pair_field(pairs, ps, grid)
+    return _pair_field(pairs, ps, grid, out)
 
 
 def normalized(raw: np.ndarray, nm: NormalizeSpec) -> np.ndarray:
@@ -265,6 +301,102 @@ def normalized(raw: np.ndarray, nm: NormalizeSpec) -> np.ndarray:
     return normalize_field(
         raw, nm.percentile_low, nm.percentile_high, nm.log_scale, nm.degenerate, nm.support_only
     )
+
+
+RAW_CHANNELS = ("static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc")
+"""The raw potentials; ``aggregate`` is their weighted sum."""
+
+
+@dataclass(frozen=True)
+class FrameBuffers:
+    """Work arrays for composing frames on one grid, reused frame after frame so that a frame
+    allocates (and page-faults) nothing: one (H, W) float64 array per raw channel and for the
+    aggregate, a footprint mask, and the normalization scratch. One set per thread and grid shape
+    (`thread_buffers`)."""
+
+    raw: dict[str, np.ndarray]
+    mask: np.ndarray
+    scratch: Scratch
+
+    @classmethod
+    def for_grid(cls, grid: RasterGrid) -> FrameBuffers:
+        shape = (grid.height, grid.width)
+        raw = {name: np.zeros(shape) for name in (*RAW_CHANNELS, "aggregate")}
+        return cls(raw, np.zeros(shape), Scratch.of_size(grid.height * grid.width))
+
+
+_LOCAL = threading.local()
+
+
+def thread_buffers(grid: RasterGrid) -> FrameBuffers:
+    """This thread's `FrameBuffers` for the shape of ``grid`` (made on first use)."""
+    if not hasattr(_LOCAL, "buffers"):
+        _LOCAL.buffers = {}
+    key = (grid.height, grid.width)
+    if key not in _LOCAL.buffers:
+        _LOCAL.buffers[key] = FrameBuffers.for_grid(grid)
+    return _LOCAL.buffers[key]
+
+
+def frame_channels(
+    ctx: MapContext,
+    actors: ActorStates,
+    ego: EgoPose,
+    grid: RasterGrid,
+    spec: CacheSpec,
+    channels: tuple[str, ...],
+    out: np.ndarray | None = None,
+    buffers: FrameBuffers | None = None,
+) -> np.ndarray:
+    """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32, written
+    into ``out`` when given. The work arrays are ``buffers`` (default: this thread's,
+    `thread_buffers`)."""
+    buffers = thread_buffers(grid) if buffers is None else buffers
+    buf = buffers.raw
+    drivable = ctx.raster.layer("drivable_area")
+    raw: dict[str, np.ndarray] = {}
+    needed = set(channels) | (set(RAW_CHANNELS) if "aggregate" in channels else set())
+    if "static_map" in needed:
+        raw["static_map"] = static_raw(ctx.static_map, actors, grid, spec, buffers)
+    if "occupancy" in needed:
+        raw["occupancy"] = occupancy_raw(actors, grid, buffers)
+    if "motion_vehicle" in needed:
+        raw["motion_vehicle"] = motion_raw(
+            actors, (VEHICLE,), drivable, grid, spec, buf["motion_vehicle"]
+        )
+    if "motion_vru" in needed:
+        raw["motion_vru"] = motion_raw(
+            actors, (PEDESTRIAN, CYCLIST), drivable, grid, spec, buf["motion_vru"]
+        )
+    if "interaction" in needed:
+        raw["interaction"] = interaction_raw(actors, grid, spec, buf["interaction"])
+    if "ttc" in needed:
+        raw["ttc"] = ttc_raw(actors, ego, grid, spec, buf["ttc"])
+    if "aggregate" in needed:
+        ag = spec.aggregate
+        weights = np.array([ag.static_map, ag.occupancy, ag.motion, ag.interaction, ag.ttc])
+        raw["aggregate"] = buf["aggregate"]
+        weighted_sum(raw["aggregate"], *(raw[name] for name in RAW_CHANNELS), weights)
+    nm = spec.normalize
+    if out is None:
+        out = np.empty((len(channels), grid.height, grid.width), dtype=np.float32)
+    for k, name in enumerate(channels):
+        if name == "occupancy":
+            np.divide(raw[name], nm.occupancy_max, out=out[k])
+        elif raw[name] is ctx.static_map:  # static_raw without static objects: the map alone
+            out[k] = ctx.normalized_static_map(nm)
+        else:
+            normalize_into(
+                out[k].reshape(-1),
+                raw[name].reshape(-1),
+                nm.percentile_low,
+                nm.percentile_high,
+                nm.log_scale,
+                nm.degenerate,
+                nm.support_only,
+                buffers.scratch,
+            )
+    return out
 
 
 @dataclass(frozen=True)
@@ -290,55 +422,6 @@ class MapContext:
         if nm not in self._normalized:
             self._normalized[nm] = normalized(self.static_map, nm)
         return self._normalized[nm]
-
-
-def frame_channels(
-    ctx: MapContext,
-    actors: ActorStates,
-    ego: EgoPose,
-    grid: RasterGrid,
-    spec: CacheSpec,
-    channels: tuple[str, ...],
-) -> np.ndarray:
-    """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32."""
-    drivable = ctx.raster.layer("drivable_area")
-    raw: dict[str, np.ndarray] = {}
-    needed = set(channels) | (
-        {"static_map", "occupancy", "motion_vehicle", "motion_vru", "interaction", "ttc"}
-        if "aggregate" in channels
-        else set()
-    )
-    if "static_map" in needed:
-        raw["static_map"] = static_raw(ctx.static_map, actors, grid, spec)
-    if "occupancy" in needed:
-        raw["occupancy"] = occupancy_raw(actors, grid)
-    if "motion_vehicle" in needed:
-        raw["motion_vehicle"] = motion_raw(actors, (VEHICLE,), drivable, grid, spec)
-    if "motion_vru" in needed:
-        raw["motion_vru"] = motion_raw(actors, (PEDESTRIAN, CYCLIST), drivable, grid, spec)
-    if "interaction" in needed:
-        raw["interaction"] = interaction_raw(actors, grid, spec)
-    if "ttc" in needed:
-        raw["ttc"] = ttc_raw(actors, ego, grid, spec)
-    if "aggregate" in needed:
-        ag = spec.aggregate
-        raw["aggregate"] = (
-            ag.static_map * raw["static_map"]
-            + ag.occupancy * raw["occupancy"]
-            + ag.motion * (raw["motion_vehicle"] + raw["motion_vru"])
-            + ag.interaction * raw["interaction"]
-            + ag.ttc * raw["ttc"]
-        )
-    nm = spec.normalize
-    out = np.empty((len(channels), grid.height, grid.width), dtype=np.float32)
-    for k, name in enumerate(channels):
-        if name == "occupancy":
-            out[k] = raw[name] / nm.occupancy_max
-        elif raw[name] is ctx.static_map:  # static_raw without static objects: the map alone
-            out[k] = ctx.normalized_static_map(nm)
-        else:
-            out[k] = normalized(raw[name], nm)
-    return out
 
 
 class FieldRasterizer:
@@ -373,9 +456,8 @@ class FieldRasterizer:
         )
         for k, r in enumerate(rows):
             pose = EgoPose(ego.xy[k], float(ego.yaw[k]), ego.velocity[k])
-            out[k] = frame_channels(
-                ctx.maps, ctx.actors(self.logs, int(r)), pose, self.grid, self.spec, channels
-            )
+            actors = ctx.actors(self.logs, int(r))
+            frame_channels(ctx.maps, actors, pose, self.grid, self.spec, channels, out[k])
         return out
 
     def sample(self, ctx: SampleContext) -> dict[str, np.ndarray]:

@@ -92,21 +92,52 @@ LINE_CHUNK = 16
 def _tiles(rings: list[list[float]]) -> list[list[np.ndarray]]:
     """A polygon (exterior + holes) as pieces no larger than `TILE`: their union is the polygon.
 
-    Invalid polygons are kept whole (clipping needs valid input; the even-odd fill does not).
+    The pieces are the polygon's intersections with the `TILE` grid's squares (multiples of
+    `TILE` in global metres), found by halving: the polygon is clipped to each half of its tile
+    range, recursively, so each clip works on the part left near its squares (a city-wide
+    drivable-area polygon of 10,000 vertices takes ~0.1 s instead of seconds for one clip per
+    square). Invalid polygons are kept whole (clipping needs valid input; the even-odd fill
+    does not).
     """
     pts = [np.asarray(r, dtype=np.float64).reshape(-1, 2) for r in rings]
     lo, hi = pts[0].min(0), pts[0].max(0)
     polygon = shapely.Polygon(pts[0], pts[1:])
     if np.all(hi - lo <= TILE) or not polygon.is_valid:
         return [pts]
-    pieces = []
-    for x0 in np.arange(np.floor(lo[0] / TILE) * TILE, hi[0], TILE):
-        for y0 in np.arange(np.floor(lo[1] / TILE) * TILE, hi[1], TILE):
-            part = shapely.intersection(polygon, shapely.box(x0, y0, x0 + TILE, y0 + TILE))
-            for poly in getattr(part, "geoms", [part]):
-                if poly.geom_type == "Polygon" and not poly.is_empty:
-                    pieces.append([np.asarray(r.coords) for r in (poly.exterior, *poly.interiors)])
-    return pieces
+    k0 = np.floor(lo / TILE).astype(np.int64)
+    k1 = np.maximum(np.ceil(hi / TILE).astype(np.int64), k0 + 1)
+    pieces: dict[tuple[int, int], list[list[np.ndarray]]] = {}
+    _clip_tiles(polygon, (int(k0[0]), int(k1[0]), int(k0[1]), int(k1[1])), pieces)
+    return [piece for key in sorted(pieces) for piece in pieces[key]]
+
+
+def _clip_tiles(
+    part: shapely.Geometry,
+    tiles: tuple[int, int, int, int],
+    pieces: dict[tuple[int, int], list[list[np.ndarray]]],
+) -> None:
+    """The polygons of ``part`` in each square of the tile range ``tiles`` = (x0, x1, y0, y1),
+    half-open tile indices, into ``pieces`` by square."""
+    if part.is_empty:
+        return
+    x0, x1, y0, y1 = tiles
+    if x1 - x0 == 1 and y1 - y0 == 1:
+        polys = [p for p in getattr(part, "geoms", [part]) if p.geom_type == "Polygon"]
+        pieces[(x0, y0)] = [
+            [np.asarray(r.coords) for r in (p.exterior, *p.interiors)]
+            for p in polys
+            if not p.is_empty
+        ]
+        return
+    if x1 - x0 >= y1 - y0:
+        mid = (x0 + x1) // 2
+        halves = ((x0, mid, y0, y1), (mid, x1, y0, y1))
+    else:
+        mid = (y0 + y1) // 2
+        halves = ((x0, x1, y0, mid), (x0, x1, mid, y1))
+    for a0, a1, b0, b1 in halves:
+        box = shapely.box(a0 * TILE, b0 * TILE, a1 * TILE, b1 * TILE)
+        _clip_tiles(shapely.intersection(part, box), (a0, a1, b0, b1), pieces)
 
 
 def _chunks(ring: list[float]) -> list[list[np.ndarray]]:

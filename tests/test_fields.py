@@ -333,3 +333,54 @@ def test_channel_order_and_shapes_follow_the_spec(logs):
     with pytest.raises(KeyError, match="not in canonical logs"):
         rasterize_sample(logs, "nope", SPEC)
     assert LINE_LAYERS == MAP_LAYERS[6:]
+
+
+def test_tiles_are_the_polygon_cut_by_the_tile_squares():
+    """`_tiles` (clipping by halving) against one intersection per `TILE` square: the same pieces
+    square by square, and their union is the polygon."""
+    from riskprep.maps import TILE, _tiles
+
+    # a 300 m x 200 m block with 4 x 3 holes (a street grid), corners off the tile lines
+    outer = [(3.3, -7.1), (303.3, -7.1), (303.3, 192.9), (3.3, 192.9)]
+    holes = [
+        [(x, y), (x + 50.0, y), (x + 50.0, y + 40.0), (x, y + 40.0)]
+        for x in (20.2, 90.2, 160.2, 230.2)
+        for y in (10.4, 70.4, 130.4)
+    ]
+    polygon = shapely.Polygon(outer, holes)
+    pieces = _tiles([np.ravel(outer).tolist(), *(np.ravel(h).tolist() for h in holes)])
+    got: dict[tuple[int, int], float] = {}
+    for rings in pieces:
+        piece = shapely.Polygon(rings[0], rings[1:])
+        x0, y0, x1, y1 = piece.bounds
+        key = (int(np.floor(x0 / TILE + 1e-9)), int(np.floor(y0 / TILE + 1e-9)))
+        assert x1 <= (key[0] + 1) * TILE + 1e-9 and y1 <= (key[1] + 1) * TILE + 1e-9
+        got[key] = got.get(key, 0.0) + piece.area
+    want = {}
+    for i in range(0, 10):
+        for j in range(-1, 7):
+            square = shapely.box(i * TILE, j * TILE, (i + 1) * TILE, (j + 1) * TILE)
+            area = shapely.intersection(polygon, square).area
+            if area > 0:
+                want[(i, j)] = area
+    assert got.keys() == want.keys()
+    for key, area in want.items():
+        assert got[key] == pytest.approx(area, rel=1e-9), key
+    union = shapely.union_all([shapely.Polygon(r[0], r[1:]) for r in pieces])
+    assert shapely.symmetric_difference(union, polygon).area < 1e-6
+
+
+def test_frames_in_threads_equal_frames_in_turn(synth_logs):
+    """Each thread composes frames in its own work arrays (`thread_buffers`)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from riskprep.sample import rasterize_sample
+
+    tokens = [synth_logs.sample_tokens[r] for r in _sample_rows(synth_logs, 12)]
+    alone = [rasterize_sample(synth_logs, t, SPEC)["risk_hist"] for t in tokens]
+    with ThreadPoolExecutor(4) as pool:
+        threaded = list(
+            pool.map(lambda t: rasterize_sample(synth_logs, t, SPEC)["risk_hist"], tokens)
+        )
+    for a, b in zip(alone, threaded, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -9,10 +9,11 @@ import pytest
 import shapely
 
 from riskprep.raster.boxes import fill_boxes
+from riskprep.raster.compose import weighted_sum
 from riskprep.raster.grid import RasterGrid
 from riskprep.raster.lines import accumulate_tubes, polyline_distance
 from riskprep.raster.motion import accumulate_motion
-from riskprep.raster.normalize import normalize_field, percentile
+from riskprep.raster.normalize import Scratch, normalize_field, normalize_into, percentile
 from riskprep.raster.pairs import closest_approach
 from riskprep.raster.polygons import fill_polygons
 
@@ -370,3 +371,39 @@ def test_normalize_matches_reference_and_edge_cases(case, support_only):
         )
     if case == "one_hot":
         assert out[40, 50] == 1.0 and out.sum() == 1.0
+
+
+def test_normalize_into_reused_scratch_gives_normalize_field_bytes():
+    """A rasterizer reuses one scratch for every field: leftovers of a dense field must not leak
+    into the next (sparse, all-zero, degenerate) ones."""
+    rng = np.random.default_rng(11)
+    n = 64 * 64
+    fields = [
+        rng.exponential(2.0, n),
+        np.where(rng.random(n) < 0.02, rng.uniform(1, 5, n), 0.0),
+        np.zeros(n),
+        np.full(n, 3.0),
+        rng.normal(0, 1, n),
+    ]
+    scratch = Scratch.of_size(n)
+    scratch.g[:] = 7.0  # dirty from an earlier call
+    scratch.support[:] = 9.0
+    for support_only in (True, False):
+        for f in fields:
+            out = np.full(n, -1.0, dtype=np.float32)
+            normalize_into(out, f, 5.0, 95.0, 2.0, 1e-6, support_only, scratch)
+            ref = _normalize_reference(f, support_only, scale=2.0)
+            np.testing.assert_allclose(out, ref, atol=1e-6)
+            np.testing.assert_array_equal(
+                out, normalize_field(f.reshape(64, 64), 5.0, 95.0, 2.0, 1e-6, support_only).ravel()
+            )
+
+
+def test_weighted_sum_is_the_numpy_expression_bit_for_bit():
+    rng = np.random.default_rng(12)
+    static, occ, mv, mvru, inter, ttc = (rng.exponential(1.0, (32, 48)) for _ in range(6))
+    w = np.array([0.7, 1.3, 0.9, 2.1, 0.4])
+    out = np.full((32, 48), np.nan)
+    weighted_sum(out, static, occ, mv, mvru, inter, ttc, w)
+    ref = w[0] * static + w[1] * occ + w[2] * (mv + mvru) + w[3] * inter + w[4] * ttc
+    np.testing.assert_array_equal(out, ref)

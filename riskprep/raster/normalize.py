@@ -4,6 +4,7 @@ scaling, clip."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -146,7 +147,7 @@ def normalize_field(
     [0, 1].
 
     Args:
-        field: (H, W) raw nonnegative potential (float32 or float64).
+        field: (H, W) raw nonnegative potential (computed in float64).
         q_low, q_high: spatial percentiles, over the nonzero cells of g if ``support_only`` else
             over all cells.
         log_scale: scale of the log compression.
@@ -156,60 +157,84 @@ def normalize_field(
     Raises:
         InputError: unless ``0 <= q_low <= q_high <= 100`` and ``log_scale > 0``.
     """
+    flat = np.ascontiguousarray(field, dtype=np.float64).ravel()
+    out = np.empty(flat.size, dtype=np.float32)
+    normalize_into(
+        out, flat, q_low, q_high, log_scale, degenerate, support_only, Scratch.of_size(flat.size)
+    )
+    return out.reshape(np.shape(field))
+
+
+@dataclass(frozen=True)
+class Scratch:
+    """Work buffers of `normalize_into` for fields of ``size`` cells, reusable across calls (a
+    rasterizer keeps one, so normalizing a frame allocates nothing)."""
+
+    g: np.ndarray
+    support: np.ndarray
+
+    @classmethod
+    def of_size(cls, size: int) -> Scratch:
+        return cls(np.empty(size, dtype=np.float64), np.empty(size, dtype=np.float64))
+
+
+def normalize_into(
+    out: np.ndarray,
+    flat: np.ndarray,
+    q_low: float,
+    q_high: float,
+    log_scale: float,
+    degenerate: float,
+    support_only: bool,
+    scratch: Scratch,
+) -> None:
+    """`normalize_field` of the 1-D float64 ``flat`` written into the 1-D float32 ``out``."""
     if not (0.0 <= q_low <= q_high <= 100.0 and log_scale > 0.0):
         raise InputError(
             f"normalization needs 0 <= q_low <= q_high <= 100 and log_scale > 0, "
             f"got q_low={q_low}, q_high={q_high}, log_scale={log_scale}"
         )
-    g = _log_compress(np.ravel(field), log_scale)
-    return _scale_log(g, q_low, q_high, degenerate, support_only).reshape(np.shape(field))
-
-
-def _log_compress(flat: np.ndarray, log_scale: float) -> np.ndarray:
-    """``log1p(flat / log_scale)`` (numpy's vectorized log1p) wherever `_scale_log` reads it.
-
-    `_scale_log` counts every cell with a raw value <= 0 or NaN as 0, so a sparse field (most
-    potentials) takes the log of its positive cells only and leaves 0 elsewhere, and a dense one
-    takes it everywhere in one pass. Each cell's value is the same either way (an elementwise
-    ufunc), so both give the same bytes.
-    """
-    positive = flat > 0  # False for NaN
-    if 2 * np.count_nonzero(positive) > flat.size:
-        with np.errstate(invalid="ignore", divide="ignore"):  # negative cells: see _scale_log
-            return np.log1p(flat * (1.0 / log_scale))
-    values = np.log1p(flat[positive] * (1.0 / log_scale))
-    g = np.zeros(flat.size, dtype=values.dtype)
-    g[positive] = values
-    return g
+    g, support = scratch.g, scratch.support
+    _normalize(out, flat, 1.0 / log_scale, q_low, q_high, degenerate, support_only, g, support)
 
 
 @njit(cache=True)
-def _scale_log(
-    g: np.ndarray, q_low: float, q_high: float, degenerate: float, support_only: bool
-) -> np.ndarray:
-    """Percentile scaling of a log-compressed field g (1-D) to float32 [0, 1].
+def _normalize(
+    out: np.ndarray,
+    flat: np.ndarray,
+    inv_scale: float,
+    q_low: float,
+    q_high: float,
+    degenerate: float,
+    support_only: bool,
+    g: np.ndarray,
+    support: np.ndarray,
+) -> None:
+    """Log compression and percentile scaling of ``flat`` into ``out`` (``g``, ``support``: work
+    buffers of the same size).
 
-    Cells with g <= 0 or NaN (a raw value <= 0) count as 0, which is ``max(field, 0)``, and so do
-    cells with g = +inf (a non-finite raw value, or one that overflows ``field / log_scale``). Only
-    the support is searched: percentiles over all cells follow from those of the support and the
-    number of zeros (the smallest values).
+    ``g = log1p(flat * inv_scale)`` on the support, the cells where it is finite and > 0; every
+    other cell (a raw value <= 0, NaN, +inf, or one whose product overflows) counts as 0, which is
+    ``max(field, 0)``. Only the support is searched: percentiles over all cells follow from those
+    of the support and the number of zeros (the smallest values).
     """
-    n = g.shape[0]
-    support = np.empty(n, dtype=np.float64)
+    n = flat.shape[0]
     m = 0
     gmax = 0.0
     for i in range(n):
-        x = g[i]
-        if 0.0 < x < math.inf:
-            support[m] = x
+        x = flat[i]
+        v = math.log1p(x * inv_scale) if x > 0.0 else 0.0
+        if 0.0 < v < math.inf:
+            support[m] = v
             m += 1
-            if x > gmax:
-                gmax = x
+            if v > gmax:
+                gmax = v
         else:
-            g[i] = 0.0
-    out = np.zeros(n, dtype=np.float32)
+            v = 0.0
+        g[i] = v
     if m == 0:
-        return out
+        out[:] = 0.0
+        return
     lo, hi = _linear_percentiles(support[:m], 0 if support_only else n - m, q_low, q_high)
     if hi - lo <= degenerate:
         inv = 1.0 / gmax
@@ -219,4 +244,3 @@ def _scale_log(
         inv = 1.0 / (hi - lo)
         for i in range(n):
             out[i] = min(max((g[i] - lo) * inv, 0.0), 1.0)
-    return out
