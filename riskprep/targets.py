@@ -63,6 +63,7 @@ def world_targets(
     sink = np.zeros((t_n, h, w), dtype=np.uint8)
     risk_fut = np.zeros((t_n, len(spec.channels.risk_future), h, w), dtype=np.float32)
     states: list[ActorStates | None] = []
+    mask = np.zeros((h, w))  # footprint work array
     for t, r in enumerate(rows):
         if r < 0:
             states.append(None)
@@ -70,12 +71,11 @@ def world_targets(
         everything = ctx.actors(logs, int(r))
         dyn = everything.select(in_groups(everything.group, DYNAMIC))
         states.append(dyn)
-        occ[t] = footprints(dyn, grid) > 0
+        occ[t] = footprints(dyn, grid, mask) > 0
         if t >= 1:
             pose = EgoPose(ego.xy[t - 1], float(ego.yaw[t - 1]), _ego_velocity(ego, t - 1, spec))
-            risk_fut[t - 1] = frame_channels(
-                ctx.maps, everything, pose, grid, spec, spec.channels.risk_future
-            )
+            channels = spec.channels.risk_future
+            frame_channels(ctx.maps, everything, pose, grid, spec, channels, risk_fut[t - 1])
     for t in range(1, t_n + 1):
         now, before = states[t], states[t - 1]
         if now is None or before is None:
