@@ -1,10 +1,15 @@
 """Benchmark: end-to-end cache build on 2 cores, and stored bytes per sample, at the default spec.
 
-Synthetic town at nuScenes density -> canonical logs (timed apart) -> `riskprep build` with 2 loky
-workers. Prints JSON lines: ``extract`` and ``build`` (samples/s end to end, logs -> zarr, including
-worker start-up, JIT cache loading, map indexing, codebook fitting, index and manifest), and
+On each data source of ``--source`` (default both): the synthetic town at nuScenes density, and
+the real nuScenes dataroot of ``--dataroot`` (default the in-repo v1.0-mini fixture: 323 samples,
+all in its one split, train; the build takes the train and val splits, so all of them). Each
+source: dataroot -> canonical logs (timed apart) -> `riskprep build` with 2 loky workers into a
+cache of its own. Prints JSON lines per source, each naming it (``"source": "synthetic"`` /
+``"real"``): ``extract`` and ``build`` (samples/s end to end, logs -> zarr, including worker
+start-up, JIT cache loading, map indexing, codebook fitting, index and manifest), and
 ``cache_size`` (bytes per sample, per array). Targets: >= 100 samples/s, <= 150 KB per sample.
-Add ``--keep DIR`` to keep the cache for `bench_loader.py`.
+Add ``--keep DIR`` to keep the caches (``DIR/caches/<source>/``, named in the ``build`` lines) for
+`bench_loader.py`.
 """
 
 from __future__ import annotations
@@ -13,71 +18,93 @@ import argparse
 import time
 from pathlib import Path
 
-from bench_common import DEFAULT_SPEC, emit, extract_logs, parse_blocks, work_folder, write_town
+from bench_common import (
+    DEFAULT_SPEC,
+    add_source_options,
+    chosen_sources,
+    data_sources,
+    emit,
+    extract_logs,
+    parse_blocks,
+    work_folder,
+    write_town,
+)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--scenes", type=int, default=16)
-    p.add_argument("--density", type=float, default=1.0)
-    p.add_argument("--blocks", default="3x3")
+    p.add_argument("--scenes", type=int, default=16, help="scenes of the synthetic town")
+    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
+    p.add_argument("--blocks", default="3x3", help="synthetic town's intersection grid")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
     p.add_argument("--keep", type=Path, help="write into this folder and keep it")
+    add_source_options(p)
     args = p.parse_args()
+    names = chosen_sources(p, args)
     from riskprep.build import BuildRequest, build_cache
     from riskprep.inspection import inspect_cache
 
     with work_folder(args.keep) as work:
-        town = write_town(work, args.scenes, args.density, parse_blocks(args.blocks))
-        ext, extract_s = extract_logs(town)
-        n = ext.counts["samples"]
-        emit(
-            {
-                "bench": "extract",
-                "samples": n,
-                "seconds": round(extract_s, 2),
-                "samples_per_s": round(n / extract_s, 1),
-            }
-        )
-        t0 = time.perf_counter()
-        summary = build_cache(
-            BuildRequest(
-                spec_path=args.spec,
-                dataroot=town.dataroot,
-                version=town.version,
-                out=str(work / "caches"),
-                logs=town.logs,
-                workers=args.workers,
-                progress=False,
+        for name, data in data_sources(
+            args,
+            names,
+            work,
+            lambda w: write_town(w, args.scenes, args.density, parse_blocks(args.blocks)),
+            logs=False,
+        ):
+            ext, extract_s = extract_logs(data)
+            n = ext.counts["samples"]
+            emit(
+                {
+                    "bench": "extract",
+                    **data.fields,
+                    "samples": n,
+                    "seconds": round(extract_s, 2),
+                    "samples_per_s": round(n / extract_s, 1),
+                }
             )
-        )
-        build_s = time.perf_counter() - t0
-        built = summary.samples * summary.built / summary.shards
-        emit(
-            {
-                "bench": "build",
-                "samples": summary.samples,
-                "workers": args.workers,
-                "seconds": round(build_s, 2),
-                "samples_per_s": round(summary.samples / build_s, 1),
-                "work_units_seconds": round(summary.unit_seconds, 2),
-                "work_units_samples_per_s": round(built / summary.unit_seconds, 1),
-                "target_samples_per_s": 100,
-                "cache": summary.cache if args.keep else None,
-            }
-        )
-        report = inspect_cache(summary.cache)
-        emit(
-            {
-                "bench": "cache_size",
-                "bytes_per_sample": report["bytes_per_sample"],
-                "target_bytes_per_sample": 150_000,
-                "per_array": {k: v["bytes_per_sample"] for k, v in report["arrays"].items()},
-            }
-        )
+            t0 = time.perf_counter()
+            summary = build_cache(
+                BuildRequest(
+                    spec_path=args.spec,
+                    dataroot=data.dataroot,
+                    version=data.version,
+                    out=str(work / "caches" / name),
+                    logs=data.logs,
+                    workers=args.workers,
+                    progress=False,
+                )
+            )
+            build_s = time.perf_counter() - t0
+            built = summary.samples * summary.built / summary.shards
+            emit(
+                {
+                    "bench": "build",
+                    **data.fields,
+                    "samples": summary.samples,
+                    "per_split": summary.per_split,
+                    "workers": args.workers,
+                    "seconds": round(build_s, 2),
+                    "samples_per_s": round(summary.samples / build_s, 1),
+                    "work_units_seconds": round(summary.unit_seconds, 2),
+                    "work_units_samples_per_s": round(built / summary.unit_seconds, 1),
+                    "target_samples_per_s": 100,
+                    "cache": summary.cache if args.keep else None,
+                }
+            )
+            report = inspect_cache(summary.cache)
+            emit(
+                {
+                    "bench": "cache_size",
+                    **data.fields,
+                    "bytes_per_sample": report["bytes_per_sample"],
+                    "target_bytes_per_sample": 150_000,
+                    "per_array": {k: v["bytes_per_sample"] for k, v in report["arrays"].items()},
+                }
+            )
 
 
 if __name__ == "__main__":

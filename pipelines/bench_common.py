@@ -1,5 +1,21 @@
-"""What the benchmark scripts share: the synthetic town and its canonical logs, JSON-line output,
-and the ``machine`` line that `make bench` writes first.
+"""What the benchmark scripts share: the data sources (the synthetic town, the real nuScenes
+fixture) and their canonical logs, JSON-line output, and the ``machine`` line that `make bench`
+writes first.
+
+Data sources: every benchmark with a figure on data runs it on each source that ``--source``
+chooses (`add_source_options`; default ``both``):
+
+- ``synthetic``: the synthetic town of `riskprep.synthetic` (`write_town`), sized by each script's
+  own ``--scenes`` / ``--density`` / ``--blocks``;
+- ``real``: a real nuScenes dataroot, ``--dataroot`` / ``--version`` (default the in-repo fixture
+  ``tests/data/nuscenes_mini_real``, ``v1.0-mini``: 8 scenes, 323 keyframes, four map locations,
+  metadata and vector maps only, no camera images or lidar files; its README says what is exact).
+  Its canonical logs are extracted into the work folder (`real_data`, `extract_logs`).
+
+`data_sources` yields ``(name, data)`` for the chosen ones, ``data`` a `Town` or a `RealData`
+(both have ``dataroot`` / ``version`` / ``logs``), and every JSON line names its source with
+``**data.fields``: ``"source": "synthetic"``, or ``"source": "real"`` with the dataroot's folder
+name and version (``"dataroot": "nuscenes_mini_real", "version": "v1.0-mini"``).
 
 Importing: ``pipelines/`` is not a package. Python puts the folder of the script it runs first on
 ``sys.path``, so ``python pipelines/bench_x.py`` finds this module with a plain
@@ -21,14 +37,16 @@ import datetime
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from typing import ClassVar
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SPEC = ROOT / "cache_specs" / "nuscenes_drf.toml"
@@ -37,6 +55,14 @@ VERSION = "v1.0-trainval"
 """nuScenes version folder of the synthetic town."""
 TOWN_STAMP = "bench_town.json"
 """File in the work folder recording the town written there (and whether its logs exist)."""
+SOURCES = ("synthetic", "real")
+"""The data sources, in the order the benchmarks run them."""
+REAL_DATAROOT = ROOT / "tests" / "data" / "nuscenes_mini_real"
+"""Default dataroot of the ``real`` source: the in-repo nuScenes v1.0-mini fixture."""
+REAL_VERSION = "v1.0-mini"
+"""Default version folder of the ``real`` source."""
+REAL_LOGS = "real_logs"
+"""Folder of the work folder holding the real source's canonical logs, one per dataroot."""
 
 
 def emit(record: dict) -> None:
@@ -80,20 +106,120 @@ class Town:
     seconds: float
     summary: dict | None
 
+    source: ClassVar[str] = "synthetic"
+
     @property
     def reused(self) -> bool:
         return self.summary is None
 
+    @property
+    def fields(self) -> dict:
+        """What names this source in a JSON line."""
+        return {"source": self.source}
+
+
+@dataclass(frozen=True)
+class RealData:
+    """A real nuScenes dataroot and the folder of its canonical logs in the work folder.
+
+    Attributes:
+        dataroot: the dataroot (resolved).
+        version: its version folder.
+        logs: the canonical logs folder (``WORK/real_logs/<dataroot name>-<version>``; absent
+            until `extract_logs`).
+    """
+
+    dataroot: Path
+    version: str
+    logs: Path
+
+    source: ClassVar[str] = "real"
+
+    @property
+    def fields(self) -> dict:
+        """What names this source in a JSON line: the dataroot's folder name and version."""
+        return {"source": self.source, "dataroot": self.dataroot.name, "version": self.version}
+
+
+def add_source_options(parser: argparse.ArgumentParser) -> None:
+    """``--source {synthetic,real,both}`` (default both), ``--dataroot`` and ``--version`` (the
+    real source; default the in-repo fixture). Check them with `chosen_sources`."""
+    g = parser.add_argument_group("data sources")
+    g.add_argument(
+        "--source",
+        choices=(*SOURCES, "both"),
+        default="both",
+        help="the synthetic town, the real nuScenes dataroot, or both (default: both)",
+    )
+    g.add_argument(
+        "--dataroot",
+        type=Path,
+        default=REAL_DATAROOT,
+        help="the real source: a nuScenes dataroot with its metadata tables and "
+        f"maps/expansion (default: the in-repo fixture {REAL_DATAROOT.relative_to(ROOT)}, "
+        "nuScenes v1.0-mini, 8 scenes, no camera images)",
+    )
+    g.add_argument(
+        "--version",
+        default=REAL_VERSION,
+        help=f"version folder of --dataroot (default: {REAL_VERSION})",
+    )
+
+
+def chosen_sources(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, ...]:
+    """The sources ``args.source`` names, in `SOURCES` order; exits with a usage error (status 2)
+    naming what is missing when the real source is chosen and ``--dataroot`` / ``--version`` is
+    not a nuScenes dataroot with vector maps."""
+    names = SOURCES if args.source == "both" else (args.source,)
+    if "real" in names:
+        from riskprep.errors import RiskprepError
+        from riskprep.sources.nuscenes import check_dataroot, version_splits
+
+        where = f"--dataroot {args.dataroot} --version {args.version}"
+        try:
+            check_dataroot(args.dataroot, args.version)
+            version_splits(args.version)
+        except RiskprepError as exc:
+            parser.error(f"{where}: not a nuScenes dataroot: {exc}")
+        if not (args.dataroot / "maps" / "expansion").is_dir():
+            parser.error(f"{where}: no maps/expansion folder (the vector maps the benchmarks read)")
+    return names
+
+
+def real_data(work: Path, dataroot: Path, version: str) -> RealData:
+    """The real source ``dataroot`` / ``version`` with its logs folder in ``work``."""
+    dataroot = Path(dataroot).resolve()
+    return RealData(dataroot, version, work / REAL_LOGS / f"{dataroot.name}-{version}")
+
+
+def data_sources(
+    args: argparse.Namespace,
+    names: tuple[str, ...],
+    work: Path,
+    town: Callable[[Path], Town],
+    logs: bool = True,
+) -> Iterator[tuple[str, Town | RealData]]:
+    """``(name, data)`` for each source of ``names`` (`chosen_sources`), in order: the synthetic
+    town ``town(work)`` (e.g. a `write_town` or `synthetic_logs` call) and the real dataroot of
+    ``args.dataroot`` / ``args.version``. With ``logs``, their canonical logs are extracted first
+    (untimed; reused when ``work`` holds them already, e.g. with ``--workdir``)."""
+    for name in names:
+        data = town(work) if name == "synthetic" else real_data(work, args.dataroot, args.version)
+        if logs:
+            extract_logs(data, reuse=True)
+        yield name, data
+
 
 def add_workdir_option(parser: argparse.ArgumentParser) -> None:
-    """``--workdir``: the folder of the town and its logs, reused by `synthetic_logs` when its
-    settings match (default: a temporary folder, `work_folder`)."""
+    """``--workdir``: the folder of the synthetic town and of both sources' canonical logs, reused
+    by `synthetic_logs` / `data_sources` when their settings match (default: a temporary folder,
+    `work_folder`)."""
     parser.add_argument(
         "--workdir",
         type=Path,
         default=None,
-        help="folder of the town and its logs, reused when its settings match "
-        "(default: a temporary folder)",
+        help="folder of the synthetic town and of both sources' canonical logs, reused when "
+        "their settings match (default: a temporary folder)",
     )
 
 
@@ -145,25 +271,40 @@ def write_town(
     return Town(root, VERSION, work / "logs", seconds, summary)
 
 
-def extract_logs(town: Town, reuse: bool = False):
-    """Canonical logs of ``town`` into ``town.logs`` (``riskprep extract``, in this process).
+def extract_logs(data: Town | RealData, reuse: bool = False):
+    """Canonical logs of ``data`` (the town or the real dataroot) into ``data.logs``
+    (``riskprep extract``, in this process).
 
     Returns ``(ExtractSummary, seconds)``, or ``(None, 0.0)`` when ``reuse`` and the logs of this
-    very town are there already and open (current extractor version)."""
+    very town or dataroot are there already and open (current extractor version)."""
     from riskprep.errors import RiskprepError
     from riskprep.sources import open_logs
     from riskprep.sources.nuscenes import NuScenesSource
 
-    work = town.dataroot.parent
+    if isinstance(data, RealData):
+        if reuse:
+            try:
+                meta = open_logs(data.logs).meta
+                if meta.get("dataroot") == str(data.dataroot) and meta.get("version") == (
+                    data.version
+                ):
+                    return None, 0.0
+            except RiskprepError:
+                pass
+        shutil.rmtree(data.logs, ignore_errors=True)  # no map tables of another extraction
+        t0 = time.perf_counter()
+        summary = NuScenesSource(data.dataroot, data.version).extract(data.logs, progress=False)
+        return summary, time.perf_counter() - t0
+    work = data.dataroot.parent
     stamp = _read_stamp(work)
     if reuse and stamp.get("logs"):
         try:
-            open_logs(town.logs)
+            open_logs(data.logs)
             return None, 0.0
         except RiskprepError:
             pass
     t0 = time.perf_counter()
-    summary = NuScenesSource(town.dataroot, town.version).extract(town.logs, progress=False)
+    summary = NuScenesSource(data.dataroot, data.version).extract(data.logs, progress=False)
     seconds = time.perf_counter() - t0
     if stamp.get("town"):
         (work / TOWN_STAMP).write_text(json.dumps({**stamp, "logs": True}))

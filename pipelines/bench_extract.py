@@ -1,19 +1,32 @@
-"""Benchmark: canonical-log extraction on the synthetic town at nuScenes density.
+"""Benchmark: canonical-log extraction, on each data source of ``--source`` (default both).
 
-Prints JSON lines: synthetic dataroot generation, the nuscenes-devkit table load alone, and the
-whole ``riskprep extract`` (devkit load + conversion + parquet), each timed in its own fresh
-process with its peak RSS, so that the ratio extract / devkit-load is measured in one run.
+Sources: the synthetic town at nuScenes density, and the real nuScenes dataroot of ``--dataroot``
+(default the in-repo v1.0-mini fixture: 8 scenes, 323 samples, four maps, metadata only). Prints
+JSON lines, each naming its source (``"source": "synthetic"`` / ``"real"``): the synthetic
+dataroot's generation (``synth``, synthetic only), then per source the nuscenes-devkit table load
+alone (``devkit_table_load``) and the whole ``riskprep extract`` (devkit load + conversion + map
+tables + parquet; ``extract``), each timed in its own fresh process with its peak RSS, so that the
+ratio extract / devkit-load is measured in one run on the same dataroot.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-from bench_common import emit, parse_blocks, work_folder, write_town
+from bench_common import (
+    add_source_options,
+    chosen_sources,
+    data_sources,
+    emit,
+    parse_blocks,
+    work_folder,
+    write_town,
+)
 
 DEVKIT_LOAD = """
 import json, resource, sys, time
@@ -47,46 +60,61 @@ def _child(code: str, *args: str) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--scenes", type=int, default=40)
-    p.add_argument("--density", type=float, default=1.0)
-    p.add_argument("--blocks", default="6x4")
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--scenes", type=int, default=40, help="scenes of the synthetic town")
+    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
+    p.add_argument("--blocks", default="6x4", help="synthetic town's intersection grid")
     p.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
+    add_source_options(p)
     args = p.parse_args()
+    names = chosen_sources(p, args)
 
     with work_folder(args.workdir) as work:
-        town = write_town(work, args.scenes, args.density, parse_blocks(args.blocks))
-        root, version = town.dataroot, town.version
-        emit(
-            {
-                "bench": "synth",
-                "scenes": args.scenes,
-                "density": args.density,
-                "blocks": args.blocks,
-                "seconds": round(town.seconds, 3),
-                "summary": town.summary,
-            }
-        )
-        load = _child(DEVKIT_LOAD, str(root), version)
-        emit(
-            {
-                "bench": "devkit_table_load",
-                **{k: round(v, 3) if isinstance(v, float) else v for k, v in load.items()},
-            }
-        )
-        ext = _child(EXTRACT, str(root), version, str(town.logs))
-        samples = ext["counts"]["samples"]
-        emit(
-            {
-                "bench": "extract",
-                "seconds": round(ext["wall_s"], 3),
-                "samples": samples,
-                "boxes": ext["counts"]["boxes"],
-                "samples_per_s": round(samples / ext["wall_s"], 1),
-                "peak_rss_mb": round(ext["peak_rss_mb"], 1),
-                "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2),
-            }
-        )
+        for name, data in data_sources(
+            args,
+            names,
+            work,
+            lambda w: write_town(w, args.scenes, args.density, parse_blocks(args.blocks)),
+            logs=False,
+        ):
+            if name == "synthetic":
+                emit(
+                    {
+                        "bench": "synth",
+                        **data.fields,
+                        "scenes": args.scenes,
+                        "density": args.density,
+                        "blocks": args.blocks,
+                        "seconds": round(data.seconds, 3),
+                        "summary": data.summary,
+                    }
+                )
+            root, version = data.dataroot, data.version
+            load = _child(DEVKIT_LOAD, str(root), version)
+            emit(
+                {
+                    "bench": "devkit_table_load",
+                    **data.fields,
+                    **{k: round(v, 3) if isinstance(v, float) else v for k, v in load.items()},
+                }
+            )
+            shutil.rmtree(data.logs, ignore_errors=True)  # a fresh extraction
+            ext = _child(EXTRACT, str(root), version, str(data.logs))
+            samples = ext["counts"]["samples"]
+            emit(
+                {
+                    "bench": "extract",
+                    **data.fields,
+                    "seconds": round(ext["wall_s"], 3),
+                    "samples": samples,
+                    "boxes": ext["counts"]["boxes"],
+                    "samples_per_s": round(samples / ext["wall_s"], 1),
+                    "peak_rss_mb": round(ext["peak_rss_mb"], 1),
+                    "ratio_to_devkit_load": round(ext["wall_s"] / load["load_s"], 2),
+                }
+            )
 
 
 if __name__ == "__main__":

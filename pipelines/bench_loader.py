@@ -4,10 +4,15 @@ Prints JSON lines for the map-style `RiskCacheDataset` and the `StreamingRiskDat
 network inputs (what inference reads, ~0.6 MB raw per sample) and all 21 stored arrays (~1.7 MB raw
 per sample): samples/s over one pass and the time to the first batch (DataLoader start included),
 the median of ``--repeats`` passes.
-Targets: >= 1,000 samples/s, first batch < 2 s. Builds a cache with `bench_build.py` settings
-unless ``--cache`` is given. A last line times the integrity check of every read: reading every
-sample against checking the crc32c of the same chunks alone, in the same run; ``ratio`` = read
-time / (read time - crc time), what the check costs (target: at most 5%).
+Targets: >= 1,000 samples/s, first batch < 2 s. A last line times the integrity check of every
+read: reading every sample against checking the crc32c of the same chunks alone, in the same run;
+``ratio`` = read time / (read time - crc time), what the check costs (target: at most 5%).
+
+One cache per data source of ``--source`` (default both), each built by `bench_build.py` with its
+settings: the synthetic town, and the real nuScenes dataroot of ``--dataroot`` (default the in-repo
+v1.0-mini fixture, 323 samples). Every line names its source (``"source": "synthetic"`` /
+``"real"``). ``--cache`` times an existing cache instead; then ``--source`` must name the one it
+was built from (``synthetic`` or ``real``, with its ``--dataroot`` / ``--version``).
 """
 
 from __future__ import annotations
@@ -20,10 +25,48 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_common import ROOT, emit, time_loader
+from bench_common import (
+    ROOT,
+    add_source_options,
+    chosen_sources,
+    emit,
+    real_data,
+    time_loader,
+)
 
 INPUTS = ("risk_hist", "map_layers", "actors", "actors_mask", "ego_hist", "command", "candidates")
 """What the network reads at inference (training stages add their targets)."""
+
+
+def _source_fields(name: str, args: argparse.Namespace) -> dict:
+    """The ``source`` fields of a JSON line (`bench_common`'s ``data.fields``)."""
+    if name == "synthetic":
+        return {"source": "synthetic"}
+    return real_data(Path(), args.dataroot, args.version).fields
+
+
+def _build(args: argparse.Namespace, names: tuple[str, ...], tmp: str) -> dict[str, str]:
+    """The cache of each source, built by `bench_build.py` into ``tmp``: source -> cache."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "pipelines" / "bench_build.py"),
+            "--keep",
+            tmp,
+            "--source",
+            names[0] if len(names) == 1 else "both",
+            "--dataroot",
+            str(args.dataroot),
+            "--version",
+            args.version,
+        ],
+        capture_output=True,
+        text=True,
+    )
+    if out.returncode != 0:
+        sys.exit(f"bench_loader: bench_build.py failed ({out.returncode}):\n{out.stderr}")
+    lines = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+    return {line["source"]: line["cache"] for line in lines if line["bench"] == "build"}
 
 
 def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
@@ -69,49 +112,52 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--cache", help="an existing cache (default: build one)")
+    p.add_argument(
+        "--cache",
+        help="an existing cache, built from the one source --source names "
+        "(default: build one per source)",
+    )
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument(
         "--repeats", type=int, default=3, help="passes per setting; the median is reported"
     )
+    add_source_options(p)
     args = p.parse_args()
+    if args.cache is not None and args.source == "both":
+        p.error("--cache: name the source the cache was built from, --source synthetic or real")
+    names = chosen_sources(p, args)
     from riskworld_model.data import RiskCacheDataset, StreamingRiskDataset
 
     with tempfile.TemporaryDirectory() as tmp:
-        cache = args.cache
-        if cache is None:
-            out = subprocess.run(
-                [sys.executable, str(ROOT / "pipelines" / "bench_build.py"), "--keep", tmp],
-                check=True,
-                capture_output=True,
-                text=True,
-            )
-            build = next(line for line in out.stdout.splitlines() if '"build"' in line)
-            cache = json.loads(build)["cache"]
-        for fields_name, fields in (("network_inputs", INPUTS), ("all_arrays", None)):
-            for name, kind in (
-                ("map_style", RiskCacheDataset),
-                ("streaming", StreamingRiskDataset),
-            ):
-                runs = [
-                    time_loader(kind(cache, fields=fields), args.workers, args.batch)
-                    for _ in range(args.repeats)
-                ]
-                # the median pass
-                best = sorted(runs, key=lambda r: r["samples_per_s"])[len(runs) // 2]
-                emit(
-                    {
-                        "bench": f"loader_{name}",
-                        "fields": fields_name,
-                        "workers": args.workers,
-                        "batch": args.batch,
-                        **best,
-                        "target_samples_per_s": 1000,
-                        "target_first_batch_s": 2.0,
-                    }
-                )
-        emit(_checksum_cost(cache))
+        caches = {names[0]: args.cache} if args.cache else _build(args, names, tmp)
+        for source in names:
+            cache, fields_of_source = caches[source], _source_fields(source, args)
+            for fields_name, fields in (("network_inputs", INPUTS), ("all_arrays", None)):
+                for name, kind in (
+                    ("map_style", RiskCacheDataset),
+                    ("streaming", StreamingRiskDataset),
+                ):
+                    runs = [
+                        time_loader(kind(cache, fields=fields), args.workers, args.batch)
+                        for _ in range(args.repeats)
+                    ]
+                    # the median pass
+                    best = sorted(runs, key=lambda r: r["samples_per_s"])[len(runs) // 2]
+                    emit(
+                        {
+                            "bench": f"loader_{name}",
+                            **fields_of_source,
+                            "fields": fields_name,
+                            "workers": args.workers,
+                            "batch": args.batch,
+                            **best,
+                            "target_samples_per_s": 1000,
+                            "target_first_batch_s": 2.0,
+                        }
+                    )
+            line = _checksum_cost(cache)
+            emit({"bench": line.pop("bench"), **fields_of_source, **line})
 
 
 if __name__ == "__main__":

@@ -1,14 +1,23 @@
 """Benchmark: DRF tensor + map layers per frame vs nuscenes-devkit get_map_mask + cv2 boxes.
 
-One core (the process is pinned), default spec (128 x 128 at 0.5 m), the synthetic town at
-nuScenes density on the large map. Prints JSON lines:
+One core (the process is pinned), default spec (128 x 128 at 0.5 m), on each data source of
+``--source`` (default both): the synthetic town at nuScenes density on the large map, and the real
+nuScenes dataroot of ``--dataroot`` (default the in-repo v1.0-mini fixture, four map locations).
+``--samples`` samples evenly spread over the source's samples are timed. Prints JSON lines, each
+naming its source (``"source": "synthetic"`` / ``"real"``, with ``dataroot`` and ``version``):
 
 - ``raster_sample``: risk_hist (T_h frames, all channels) + map layers per sample, and per frame
-  amortized over the T_h history frames of a sample;
+  amortized over the T_h history frames of a sample; ``map_vertices`` counts the vertices of the
+  map index of every location the timed samples lie in, summed over those locations (one map on
+  the synthetic town), ``map_vertices_per_location`` splits it;
 - ``raster_frame``: one frame alone (map layers + every channel of the current frame);
-- ``devkit_frame``: the devkit path for the same frames: ``NuScenesMap.get_map_mask`` of the eight
-  devkit layers (it has no road_edge) at the same patch and resolution, plus ``cv2.fillPoly`` of the
-  same actors' boxes into the three occupancy group masks; ``speedup`` = devkit / ours;
+- ``devkit_frame``: the devkit baseline, measured in the same run on the same source's maps and
+  frames: ``NuScenesMap.get_map_mask`` of the eight devkit layers (it has no road_edge) at the same
+  patch and resolution, with one ``NuScenesMap`` per location (each frame uses the map of its
+  sample's location), plus ``cv2.fillPoly`` of the same actors' boxes into the three occupancy
+  group masks; ``speedup`` = devkit / ours. Under Shapely 2 the devkit's ``mask_for_lines``
+  raises on a divider clipped into several pieces (real maps); for the timing it draws each piece
+  as the devkit means to (`devkit_lines_fix`);
 - ``jit``: first-call time in a fresh process with a cold numba cache (compile) and with the warm
   cache (load), each in its own subprocess.
 """
@@ -16,6 +25,7 @@ nuScenes density on the large map. Prints JSON lines:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
@@ -27,7 +37,10 @@ import numpy as np
 from bench_common import (
     DEFAULT_SPEC,
     ROOT,
+    add_source_options,
     add_workdir_option,
+    chosen_sources,
+    data_sources,
     emit,
     parse_blocks,
     synthetic_logs,
@@ -78,6 +91,30 @@ def _median_of(repeats: int, fn) -> float:
     return float(np.median(times))
 
 
+@contextlib.contextmanager
+def devkit_lines_fix():
+    """The devkit's ``NuScenesMapExplorer.mask_for_lines`` with ``MultiLineString.geoms``: under
+    Shapely 2 the devkit iterates the multi-line itself, which raises ``TypeError`` (a divider
+    clipped into several pieces by the patch, as on the real maps). Each piece is drawn as the
+    devkit draws a line (``cv2.polylines``, 2 px), so the timed work is the devkit's."""
+    import cv2
+    from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+
+    original = NuScenesMapExplorer.__dict__["mask_for_lines"]
+
+    def mask_for_lines(lines, mask: np.ndarray) -> np.ndarray:
+        for line in getattr(lines, "geoms", (lines,)):
+            coords = np.asarray(list(line.coords), np.int32).reshape((-1, 2))
+            cv2.polylines(mask, [coords], False, 1, 2)
+        return mask
+
+    NuScenesMapExplorer.mask_for_lines = staticmethod(mask_for_lines)
+    try:
+        yield
+    finally:
+        NuScenesMapExplorer.mask_for_lines = original
+
+
 def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
     import cv2
 
@@ -100,109 +137,135 @@ def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
             cv2.fillPoly(mask, polys, 1)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("--scenes", type=int, default=6)
-    p.add_argument("--density", type=float, default=1.0)
-    p.add_argument("--blocks", default="6x4")
-    p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
-    p.add_argument("--samples", type=int, default=60, help="samples timed")
-    p.add_argument("--repeats", type=int, default=5, help="timed passes; the median is reported")
-    add_workdir_option(p)
-    args = p.parse_args()
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> None:
+    """The four lines of one data source (`bench_common.data_sources`)."""
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     from riskprep.fields import EgoPose, MapContext, frame_channels
     from riskprep.sample import SamplePipeline
     from riskprep.sources import open_logs
-    from riskprep.spec import MAP_LAYERS, load_spec
+    from riskprep.spec import MAP_LAYERS
     from riskprep.states import actor_states, ego_states, planning_frame
+
+    logs = open_logs(data.logs)
+    pipeline = SamplePipeline(logs, spec)
+    fr = pipeline.rasterizer
+
+    def rasterize(r: int) -> dict:
+        return pipeline.rasterize(pipeline.context(r))
+
+    rows = np.linspace(0, len(logs.sample_tokens) - 1, samples).astype(int)
+    locations = sorted({logs.sample_location(int(r)) for r in rows})
+    # map index of every location (built once, as a build's work unit does), then JIT warm-up
+    vertices = {loc: len(fr.map_index(loc).packed.xy) for loc in locations}
+    rasterize(int(rows[0]))
+    n_actors = np.mean(
+        [len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows]
+    )
+
+    per_sample = _median_of(repeats, lambda: [rasterize(int(r)) for r in rows]) / len(rows)
+    emit(
+        {
+            "bench": "raster_sample",
+            **data.fields,
+            "samples": len(rows),
+            "ms_per_sample": round(per_sample * 1e3, 3),
+            "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
+            "history": spec.time.history,
+            "channels": len(spec.channels.risk),
+            "grid": [spec.grid.height, spec.grid.width],
+            "actors_per_frame": round(float(n_actors), 1),
+            "map_vertices": sum(vertices.values()),
+            "map_vertices_per_location": vertices,
+            "target_ms_per_frame": 2.0,
+        }
+    )
+
+    contexts = []
+    for r in rows:
+        frame = planning_frame(logs, int(r))
+        ego = ego_states(logs, np.array([r]), frame)
+        contexts.append(
+            (
+                int(r),
+                frame,
+                actor_states(logs, int(r), frame),
+                EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0]),
+            )
+        )
+
+    def one_frame() -> None:
+        for r, frame, actors, pose in contexts:
+            ctx = MapContext.build(fr.map_raster(r, frame), spec)
+            frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
+
+    ours = _median_of(repeats, one_frame) / len(contexts)
+    emit(
+        {
+            "bench": "raster_frame",
+            **data.fields,
+            "ms_per_frame": round(ours * 1e3, 3),
+            "target_ms": 2.0,
+            "what": "map layers + every channel of one frame, nothing shared",
+        }
+    )
+
+    # the devkit baseline on the same frames, each with the map of its sample's location
+    nmaps = {loc: NuScenesMap(dataroot=str(data.dataroot), map_name=loc) for loc in locations}
+    devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
+    frames = [(nmaps[logs.sample_location(r)], f, a) for r, f, a, _ in contexts]
+    with devkit_lines_fix():
+        for loc in locations:  # warm-up: each map's first call
+            nmap, f, a = next(c for c in frames if c[0] is nmaps[loc])
+            _devkit_frame(nmap, f, fr.grid, a, devkit_layers)
+        devkit = _median_of(
+            repeats,
+            lambda: [_devkit_frame(m, f, fr.grid, a, devkit_layers) for m, f, a in frames],
+        ) / len(frames)
+    emit(
+        {
+            "bench": "devkit_frame",
+            **data.fields,
+            "ms_per_frame": round(devkit * 1e3, 3),
+            "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
+            "maps": len(nmaps),
+            "speedup": round(devkit / ours, 1),
+            "target_speedup": 20,
+        }
+    )
+
+    with tempfile.TemporaryDirectory() as cache:
+        cold = _first_call(data.logs, spec_path, cache)
+        warm = _first_call(data.logs, spec_path, cache)
+    emit({"bench": "jit", **data.fields, "cold_cache": cold, "warm_cache": warm})
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--scenes", type=int, default=6, help="scenes of the synthetic town")
+    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
+    p.add_argument("--blocks", default="6x4", help="synthetic town's intersection grid")
+    p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
+    p.add_argument("--samples", type=int, default=60, help="samples timed per source")
+    p.add_argument("--repeats", type=int, default=5, help="timed passes; the median is reported")
+    add_workdir_option(p)
+    add_source_options(p)
+    args = p.parse_args()
+    names = chosen_sources(p, args)
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    from riskprep.spec import load_spec
 
     spec = load_spec(args.spec)
     with work_folder(args.workdir) as work:
-        town = synthetic_logs(work, args.scenes, args.density, parse_blocks(args.blocks))
-        root, logs_dir = town.dataroot, town.logs
-        logs = open_logs(logs_dir)
-        pipeline = SamplePipeline(logs, spec)
-        fr = pipeline.rasterizer
-
-        def rasterize(r: int) -> dict:
-            return pipeline.rasterize(pipeline.context(r))
-
-        rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int)
-        rasterize(int(rows[0]))  # JIT warm-up and map index
-        n_actors = np.mean(
-            [len(actor_states(logs, int(r), planning_frame(logs, int(r))).rows) for r in rows]
-        )
-        map_vertices = len(fr.map_index(logs.sample_location(0)).packed.xy)
-
-        per_sample = _median_of(args.repeats, lambda: [rasterize(int(r)) for r in rows]) / len(rows)
-        emit(
-            {
-                "bench": "raster_sample",
-                "ms_per_sample": round(per_sample * 1e3, 3),
-                "ms_per_frame_amortized": round(per_sample * 1e3 / spec.time.history, 3),
-                "history": spec.time.history,
-                "channels": len(spec.channels.risk),
-                "grid": [spec.grid.height, spec.grid.width],
-                "actors_per_frame": round(float(n_actors), 1),
-                "map_vertices": map_vertices,
-                "target_ms_per_frame": 2.0,
-            }
-        )
-
-        contexts = []
-        for r in rows:
-            frame = planning_frame(logs, int(r))
-            ego = ego_states(logs, np.array([r]), frame)
-            contexts.append(
-                (
-                    int(r),
-                    frame,
-                    actor_states(logs, int(r), frame),
-                    EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0]),
-                )
-            )
-
-        def one_frame() -> None:
-            for r, frame, actors, pose in contexts:
-                ctx = MapContext.build(fr.map_raster(r, frame), spec)
-                frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
-
-        ours = _median_of(args.repeats, one_frame) / len(contexts)
-        emit(
-            {
-                "bench": "raster_frame",
-                "ms_per_frame": round(ours * 1e3, 3),
-                "target_ms": 2.0,
-                "what": "map layers + every channel of one frame, nothing shared",
-            }
-        )
-
-        nmap = NuScenesMap(dataroot=str(root), map_name=logs.sample_location(0))
-        devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
-        _devkit_frame(nmap, contexts[0][1], fr.grid, contexts[0][2], devkit_layers)
-        devkit = _median_of(
-            args.repeats,
-            lambda: [_devkit_frame(nmap, f, fr.grid, a, devkit_layers) for _, f, a, _ in contexts],
-        ) / len(contexts)
-        emit(
-            {
-                "bench": "devkit_frame",
-                "ms_per_frame": round(devkit * 1e3, 3),
-                "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
-                "speedup": round(devkit / ours, 1),
-                "target_speedup": 20,
-            }
-        )
-
-        with tempfile.TemporaryDirectory() as cache:
-            cold = _first_call(logs_dir, args.spec, cache)
-            warm = _first_call(logs_dir, args.spec, cache)
-        emit({"bench": "jit", "cold_cache": cold, "warm_cache": warm})
+        for _, data in data_sources(
+            args,
+            names,
+            work,
+            lambda w: synthetic_logs(w, args.scenes, args.density, parse_blocks(args.blocks)),
+        ):
+            bench_source(data, spec, args.spec, args.samples, args.repeats)
 
 
 if __name__ == "__main__":
