@@ -130,7 +130,9 @@ demo-camera: $(STAMP)
 	$(VENV)/bin/riskworld compare risk=$(CAMERA_REPORT)/risk/report.json camera=$(CAMERA_REPORT)/camera/report.json --out $(CAMERA_REPORT)/compare.md
 	@echo "report: $(CAMERA_REPORT)/compare.md"
 
-# a benchmark that fails fails `make bench` (its output still goes through tee)
+# a benchmark that fails fails `make bench` (its output still goes through tee); each data benchmark
+# runs on both sources (the scripts' default --source both): the synthetic town and the real
+# nuScenes v1.0-mini fixture tests/data/nuscenes_mini_real, one JSON line per figure and source
 bench: SHELL := /bin/bash
 bench: .SHELLFLAGS := -o pipefail -c
 bench: $(STAMP)

@@ -174,7 +174,11 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--scenes", type=int, default=4, help="scenes of the town (default 4)")
-    add_workdir_option(p)
+    add_workdir_option(
+        p,
+        "folder of the synthetic town (written afresh), its caches, and the real source's "
+        "canonical logs (reused when they are that dataroot's) (default: a temporary folder)",
+    )
     add_source_options(p)
     args = p.parse_args()
     names = chosen_sources(p, args)

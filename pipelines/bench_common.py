@@ -210,15 +210,16 @@ def data_sources(
         yield name, data
 
 
-def add_workdir_option(parser: argparse.ArgumentParser) -> None:
+def add_workdir_option(parser: argparse.ArgumentParser, help_text: str | None = None) -> None:
     """``--workdir``: the folder of the synthetic town and of both sources' canonical logs, reused
     by `synthetic_logs` / `data_sources` when their settings match (default: a temporary folder,
-    `work_folder`)."""
+    `work_folder`); ``help_text`` replaces the option's help where a script reuses less."""
     parser.add_argument(
         "--workdir",
         type=Path,
         default=None,
-        help="folder of the synthetic town and of both sources' canonical logs, reused when "
+        help=help_text
+        or "folder of the synthetic town and of both sources' canonical logs, reused when "
         "their settings match (default: a temporary folder)",
     )
 

@@ -4,7 +4,17 @@ Reads one or more ``bench.jsonl`` files. A file may hold several runs: each run 
 ``machine`` line (`bench_common.py`, the first line `make bench` writes); lines before the first
 one form a run of their own. With one run the table shows that run's figures; with several, each
 figure is the range over the runs (min-max). The paragraph above the table names the runs, the
-machine and the CPU where the lines carry them.
+machine and the CPU where the lines carry them, and the figures a run has no line for.
+
+Data sources: each line of a data figure names its source (`bench_common.py`): ``"source":
+"synthetic"`` (the synthetic town) or ``"real"`` with its ``dataroot`` folder name and
+``version``. Every data figure has a row per source the runs hold, synthetic first; the network
+benchmark has no data source and one row. When a real source is among them, each data row starts
+with its source (``synthetic town:``, ``real `nuscenes_mini_real` v1.0-mini:``). Lines without a
+``source`` key (written before the lines named it) are synthetic lines, and a run none of whose
+lines names a source is expected to have synthetic figures only; any other run is expected to
+have every figure on both sources. Lines with ``"skipped"`` (a benchmark that cannot run on a
+source, e.g. the cameras of a dataroot without images) fill no row.
 
     python pipelines/bench_report.py out/bench.jsonl                    # print the block
     python pipelines/bench_report.py docs/results/bench.jsonl --write README.md
@@ -26,11 +36,50 @@ import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from readme_tables import add_block_options, display_path, emit
 
 BLOCK = "bench-table"
 """Name of the README block this script generates."""
+
+
+class Source(NamedTuple):
+    """A data source of the lines: ``synthetic``, or ``real`` with its dataroot folder name and
+    version (both None in `REAL`, the real source `missing` names for a run without one)."""
+
+    kind: str
+    dataroot: str | None = None
+    version: str | None = None
+
+    @property
+    def label(self) -> str:
+        """How the table names the source (``synthetic town``, ``real `X` v1.0-mini``)."""
+        if self.kind == "synthetic":
+            return "synthetic town"
+        return " ".join(
+            s for s in (self.kind, f"`{self.dataroot}`" if self.dataroot else "", self.version) if s
+        )
+
+
+SYNTHETIC = Source("synthetic")
+REAL = Source("real")
+"""The real source of a run that has no real line (named in `missing`)."""
+
+
+def source_of(line: dict) -> Source | None:
+    """The data source of a line: None for the network benchmark's (``model_*``, no data),
+    `SYNTHETIC` for a line without ``source`` (written before lines named it)."""
+    if str(line.get("bench")).startswith("model_"):
+        return None
+    kind = line.get("source", "synthetic")
+    if kind == "synthetic":
+        return SYNTHETIC
+    return Source(str(kind), line.get("dataroot"), line.get("version"))
+
+
+def _source_order(source: Source) -> tuple:
+    return (source.kind != "synthetic", source.kind, source.dataroot or "", source.version or "")
 
 
 @dataclass
@@ -41,12 +90,25 @@ class Run:
     machine: dict | None = None
     lines: list[dict] = field(default_factory=list)
 
-    def figures(self) -> dict[str, dict]:
-        """The lines by figure: the bench name, with ``extract`` split into the extraction
-        benchmark's line (``extract_town``, it counts boxes) and `bench_build.py`'s, loader lines
-        by their fields (``loader_map_style:all_arrays``), model lines by precision and K."""
+    @property
+    def sourced(self) -> bool:
+        """Whether its lines name their data source (`bench_common.py` since issue 17)."""
+        return any("source" in line for line in self.lines)
+
+    def sources(self) -> list[Source]:
+        """The data sources of its lines, synthetic first."""
+        found = {source_of(line) for line in self.lines} - {None}
+        return sorted(found, key=_source_order)
+
+    def figures(self, source: Source | None = SYNTHETIC) -> dict[str, dict]:
+        """The lines of ``source`` (None: the network benchmark's) by figure: the bench name, with
+        ``extract`` split into the extraction benchmark's line (``extract_town``, it counts boxes)
+        and `bench_build.py`'s, loader lines by their fields (``loader_map_style:all_arrays``),
+        model lines by precision and K. ``"skipped"`` lines are no figure."""
         out: dict[str, dict] = {}
         for line in self.lines:
+            if "skipped" in line or source_of(line) != source:
+                continue
             name = line.get("bench")
             if name == "extract" and "boxes" in line:
                 name = "extract_town"
@@ -90,11 +152,14 @@ Value = tuple[object, str | None]
 
 @dataclass(frozen=True)
 class Row:
-    """One table row: ``values`` takes a run's figures to named values (KeyError: the run lacks
-    the figure), ``render`` the combined strings to (figure, measured, target)."""
+    """One table row: ``values`` takes a run's figures of one source to named values (KeyError:
+    the run lacks the figure), ``render`` the combined strings (and ``kind``, the source's kind)
+    to (figure, measured, target). A ``data`` row is repeated per data source; the others (the
+    network benchmark) read the lines of no data source."""
 
     values: Callable[[dict[str, dict]], dict[str, Value]]
     render: Callable[[dict[str, str]], tuple[str, str, str]]
+    data: bool = True
 
 
 def _combine(values: list[Value]) -> str:
@@ -113,6 +178,7 @@ def _raster(f: dict[str, dict]) -> dict[str, Value]:
         "w": (s["grid"][1], "d"),
         "actors": (s["actors_per_frame"], ".0f"),
         "vertices": (s["map_vertices"], ",d"),
+        "maps": (len(s.get("map_vertices_per_location") or [None]), "d"),
         "history": (s["history"], "d"),
         "amortized": (s["ms_per_frame_amortized"], ".2f"),
         "frame": (one["ms_per_frame"], ".2f"),
@@ -181,7 +247,7 @@ ROWS: tuple[Row, ...] = (
         _raster,
         lambda v: (
             f"DRF + map layers per frame, {v['h']} x {v['w']}, {v['actors']} actors/frame, "
-            f"{v['vertices']} map vertices",
+            f"{v['vertices']} map vertices" + ("" if v["maps"] == "1" else f" in {v['maps']} maps"),
             f"{v['amortized']} ms amortized over a sample's {v['history']} frames; "
             f"{v['frame']} ms for a lone frame",
             f"<= {v['target']} ms",
@@ -263,7 +329,7 @@ ROWS: tuple[Row, ...] = (
             f"<= {v['target']} %",
         ),
     ),
-    Row(_model, _model_render),
+    Row(_model, _model_render, data=False),
     Row(
         lambda f: {
             "samples": (f["extract_town"]["samples"], ",d"),
@@ -273,7 +339,7 @@ ROWS: tuple[Row, ...] = (
             "devkit": (f["devkit_table_load"]["load_s"], ".1f"),
         },
         lambda v: (
-            f"extraction of {v['samples']} synthetic samples ({v['kboxes']} k boxes)",
+            f"extraction of {v['samples']} {v['kind']} samples ({v['kboxes']} k boxes)",
             f"{v['seconds']} s, {v['rss']} MB peak; devkit table load alone {v['devkit']} s",
             "",
         ),
@@ -281,22 +347,35 @@ ROWS: tuple[Row, ...] = (
 )
 
 
+def table_sources(runs: list[Run]) -> list[Source]:
+    """The data sources of ``runs``, synthetic first."""
+    return sorted({s for r in runs for s in r.sources()}, key=_source_order)
+
+
 def table_rows(runs: list[Run]) -> list[tuple[str, str, str]]:
-    """(figure, measured, target) of every row that at least one run has."""
-    figures = [r.figures() for r in runs]
+    """(figure, measured, target) of every row that at least one run has: each data row once per
+    data source (`table_sources`), its figure starting with the source's label when a source other
+    than the synthetic town is in the table."""
+    sources = table_sources(runs)
+    labelled = any(s != SYNTHETIC for s in sources)
     rows = []
     for row in ROWS:
-        per_run = []
-        for f in figures:
-            try:
-                per_run.append(row.values(f))
-            except KeyError:
+        for source in sources if row.data else [None]:
+            per_run = []
+            for r in runs:
+                try:
+                    per_run.append(row.values(r.figures(source)))
+                except KeyError:
+                    continue
+            if not per_run:
                 continue
-        if not per_run:
-            continue
-        names = dict.fromkeys(k for values in per_run for k in values)
-        combined = {k: _combine([v[k] for v in per_run if k in v]) for k in names}
-        rows.append(row.render(combined))
+            names = dict.fromkeys(k for values in per_run for k in values)
+            combined = {k: _combine([v[k] for v in per_run if k in v]) for k in names}
+            combined["kind"] = source.kind if source else ""
+            figure, measured, target = row.render(combined)
+            if labelled and source is not None:
+                figure = f"{source.label}: {figure}"
+            rows.append((figure, measured, target))
     return rows
 
 
@@ -315,13 +394,32 @@ EXPECTED = (
     "extract_town",
     "devkit_table_load",
 )
-"""The figures of a whole `make bench` (`Run.figures` names); the paragraph names those missing."""
+"""The figures of a whole `make bench` (`Run.figures` names); the paragraph names those missing.
+The ``model_*`` ones have no data source; the others are expected on each (`expected_sources`)."""
 
 
-def missing(run: Run) -> list[str]:
-    """The `EXPECTED` figures ``run`` has no line for."""
-    have = run.figures()
-    return [name for name in EXPECTED if name not in have]
+def expected_sources(run: Run) -> list[Source]:
+    """The data sources ``run`` should have figures of: the synthetic town alone for a run whose
+    lines name no source (written before they did), else the synthetic town and its real sources
+    (`REAL` when it has none)."""
+    if not run.sourced:
+        return [SYNTHETIC]
+    real = [s for s in run.sources() if s != SYNTHETIC]
+    return [SYNTHETIC, *(real or [REAL])]
+
+
+def missing(run: Run) -> list[tuple[Source | None, str]]:
+    """The `EXPECTED` figures ``run`` has no line for: (source, figure), source None for the
+    network benchmark's, in `expected_sources` then `EXPECTED` order."""
+    out = []
+    for source in [*expected_sources(run), None]:
+        have = run.figures(source)
+        out += [
+            (source, name)
+            for name in EXPECTED
+            if name.startswith("model_") == (source is None) and name not in have
+        ]
+    return out
 
 
 def _figure_name(name: str) -> str:
@@ -329,11 +427,31 @@ def _figure_name(name: str) -> str:
     return f"`{bench}` ({part})" if part else f"`{bench}`"
 
 
-def _missing_text(run: Run) -> str:
+def _missing_phrases(run: Run) -> str:
+    """``no line for `a`, `b` (bf16)`` (a run whose lines name no source: one list in `EXPECTED`
+    order), or per source: ``no line for <network figures>; no real `X` v1.0-mini line for ...``,
+    ``no line of the real source`` (none of its figures)."""
     gone = missing(run)
-    if not gone:
-        return ""
-    return " It has no line for " + ", ".join(_figure_name(n) for n in gone) + "."
+    if not run.sourced:
+        names = sorted((n for _, n in gone), key=EXPECTED.index)
+        return "no line for " + ", ".join(map(_figure_name, names)) if names else ""
+    phrases = []
+    for source in [None, *expected_sources(run)]:
+        names = [n for s, n in gone if s == source]
+        if not names:
+            continue
+        if source is None:
+            phrases.append("no line for " + ", ".join(map(_figure_name, names)))
+        elif len(names) == sum(not n.startswith("model_") for n in EXPECTED):
+            phrases.append(f"no line of the {source.label} source")
+        else:
+            phrases.append(f"no {source.label} line for " + ", ".join(map(_figure_name, names)))
+    return "; ".join(phrases)
+
+
+def _missing_text(run: Run) -> str:
+    phrases = _missing_phrases(run)
+    return f" It has {phrases}." if phrases else ""
 
 
 def _machine_text(run: Run) -> str:
@@ -367,6 +485,22 @@ def _run_text(run: Run) -> str:
     return f"`{run.source}`" + (f" ({when})" if when else "")
 
 
+FIXTURE = "nuscenes_mini_real"
+"""Folder name of the in-repo real fixture (``tests/data/nuscenes_mini_real``)."""
+
+
+def source_text(source: Source) -> str:
+    """What the paragraph says of ``source``."""
+    if source.kind == "synthetic":
+        return "the synthetic town of `riskprep.synthetic` at nuScenes density"
+    if source.dataroot == FIXTURE:
+        return (
+            f"the in-repo real nuScenes fixture `tests/data/{FIXTURE}` "
+            "(metadata and vector maps only)"
+        )
+    return f"the real nuScenes dataroot {source.label.removeprefix('real ')} of `--dataroot`"
+
+
 def report(runs: list[Run], command: str) -> str:
     """The README block: a generated-by comment, the paragraph naming the runs, the table."""
     if not runs:
@@ -379,12 +513,19 @@ def report(runs: list[Run], command: str) -> str:
     else:
         items = "; ".join(
             f"{_run_text(r)} {_machine_text(r)}"
-            + (f" (no line for {', '.join(map(_figure_name, missing(r)))})" if missing(r) else "")
+            + (f" ({_missing_phrases(r)})" if missing(r) else "")
             for r in runs
         )
         head = (
             f"Measured by {len(runs)} `make bench` runs: {items}. "
             "Each figure is the range over the runs (min-max)."
+        )
+    sources = table_sources(runs)
+    if any(s != SYNTHETIC for s in sources):
+        head += (
+            " Data rows name their source: "
+            + "; ".join(f'"{s.label}" is {source_text(s)}' for s in sources)
+            + "."
         )
     wrap = textwrap.TextWrapper(100, break_long_words=False, break_on_hyphens=False)
     lines = [

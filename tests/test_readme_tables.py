@@ -64,9 +64,15 @@ def test_readme_bench_table_matches_committed_run(pipelines):
         "README.md's benchmark table differs from docs/results/bench.jsonl; regenerate it with: "
         f"{bench_report.command_for([BENCH])}"
     )
-    # the committed run is a whole `make bench`: every row of the table is there
+    # the committed run is a whole `make bench`: every row of the table is there, each data row
+    # once per data source (a run whose lines name no source is a synthetic one)
     assert len(runs) == 1 and runs[0].machine is not None
-    assert len(bench_report.table_rows(runs)) == len(bench_report.ROWS)
+    sources = bench_report.table_sources(runs)
+    assert sources == bench_report.expected_sources(runs[0])
+    assert len(bench_report.table_rows(runs)) == sum(
+        len(sources) if row.data else 1 for row in bench_report.ROWS
+    )
+    assert not [(s, n) for s, n in bench_report.missing(runs[0]) if s is not None]
 
 
 def _line(**kw) -> str:
@@ -118,6 +124,128 @@ def test_bench_report_runs_ranges_and_check(pipelines, tmp_path):
     jsonl.write_text("not json\n")
     done = subprocess.run(script, capture_output=True, text=True)
     assert done.returncode == 1 and "bench.jsonl:1: not a JSON line" in done.stderr
+
+
+REAL = {"source": "real", "dataroot": "nuscenes_mini_real", "version": "v1.0-mini"}
+
+
+def _source_lines(fields: dict, speedup: float, ms: float, vertices: dict, samples: int) -> list:
+    """The raster, devkit and extraction lines of one source."""
+    return [
+        _line(
+            bench="raster_sample",
+            **fields,
+            grid=[128, 128],
+            actors_per_frame=45.2,
+            map_vertices=sum(vertices.values()),
+            map_vertices_per_location=vertices,
+            history=4,
+            ms_per_frame_amortized=ms,
+            target_ms_per_frame=2.0,
+        ),
+        _line(bench="raster_frame", **fields, ms_per_frame=ms * 1.2),
+        _line(bench="devkit_frame", **fields, speedup=speedup, target_speedup=20),
+        _line(
+            bench="extract",
+            **fields,
+            samples=samples,
+            boxes=samples * 43,
+            seconds=samples / 150,
+            peak_rss_mb=300.4,
+        ),
+        _line(bench="devkit_table_load", **fields, load_s=0.21),
+    ]
+
+
+def test_bench_report_rows_per_source(pipelines, tmp_path):
+    _, _, bench_report = pipelines
+    synthetic = {"source": "synthetic"}
+    real_vertices = {"boston-seaport": 19_429, "singapore-onenorth": 13_293}
+    lines = [
+        _line(bench="machine", cpu="Test CPU", logical_cpus=2, usable_cpus=2),
+        *_source_lines(synthetic, 50.2, 4.217, {"boston-seaport": 19_200}, 1600),
+        *_source_lines(REAL, 16.1, 3.714, real_vertices, 323),
+        _line(bench="camera_cache", **REAL, skipped="no camera images"),
+        _line(
+            bench="model_k_scaling",
+            precision="fp32",
+            K=[1, 24],
+            size="tiny",
+            batch=1,
+            device="cpu",
+            target=1.05,
+            forward_ratio=1.0471,
+            world_ratio=0.9973,
+        ),
+    ]
+    jsonl = tmp_path / "bench.jsonl"
+    jsonl.write_text("\n".join(lines) + "\n")
+    [run] = bench_report.read_runs([jsonl])
+    parsed = [json.loads(t) for t in lines]
+    by = {(ln.get("source"), ln["bench"]): ln for ln in parsed}
+    real = bench_report.Source("real", "nuscenes_mini_real", "v1.0-mini")
+    assert run.sourced and run.sources() == [bench_report.SYNTHETIC, real]
+    # a skipped line is no figure; model lines belong to no source
+    assert "camera_cache" not in run.figures(real)
+    assert list(run.figures(None)) == ["model_k_scaling:fp32"]
+    assert run.figures(real)["extract_town"] == by[("real", "extract")]
+
+    rows = {
+        figure: (measured, target) for figure, measured, target in bench_report.table_rows([run])
+    }
+    label = "real `nuscenes_mini_real` v1.0-mini"
+    for source, name in (("synthetic", "synthetic town"), ("real", label)):
+        s = by[(source, "raster_sample")]
+        maps = len(s["map_vertices_per_location"])
+        figure = (
+            f"{name}: DRF + map layers per frame, 128 x 128, {s['actors_per_frame']:.0f} "
+            f"actors/frame, {s['map_vertices']:,d} map vertices"
+            + (f" in {maps} maps" if maps > 1 else "")
+        )
+        assert rows[figure][0].startswith(f"{s['ms_per_frame_amortized']:.2f} ms amortized")
+        speedup = by[(source, "devkit_frame")]["speedup"]
+        devkit = f"{name}: vs devkit `get_map_mask` (8 layers) + cv2 boxes, same frames"
+        assert rows[devkit] == (f"{speedup:.0f}x faster", ">= 20x")
+        e = by[(source, "extract")]
+        extraction = f"{name}: extraction of {e['samples']:,d} {source} samples"
+        assert rows[f"{extraction} ({e['boxes'] / 1000:.0f} k boxes)"][0].startswith(
+            f"{e['seconds']:.1f} s, {e['peak_rss_mb']:.0f} MB peak"
+        )
+    # one row of the network benchmark, and it names no source
+    assert sum(f.startswith("network K") for f in rows) == 1
+
+    # missing figures per source: the real source's labels, the synthetic town's too
+    gone = bench_report.missing(run)
+    assert (real, "labels") in gone and (bench_report.SYNTHETIC, "labels") in gone
+    assert (real, "raster_sample") not in gone and (None, "model_k_scaling:bf16") in gone
+    text = " ".join(bench_report.report([run], "CMD").split())
+    assert "no line for `model_k_scaling` (bf16); no synthetic town line for `labels`" in text
+    assert f"no {label} line for `labels`" in text
+    assert f'"{label}" is the in-repo real nuScenes fixture' in text
+
+    # a run naming only the synthetic source lacks the whole real source
+    synthetic_only = [t for t in lines if '"real"' not in t]
+    jsonl.write_text("\n".join(synthetic_only) + "\n")
+    [run] = bench_report.read_runs([jsonl])
+    assert bench_report.expected_sources(run) == [bench_report.SYNTHETIC, bench_report.REAL]
+    text = " ".join(bench_report.report([run], "CMD").split())
+    assert "no line of the real source" in text
+    # its rows name no source when the synthetic town is the only one in the table
+    assert all(not f.startswith("synthetic town") for f, _, _ in bench_report.table_rows([run]))
+
+    # lines without "source" (before lines named it) are synthetic, and their run expects no
+    # real figure
+    legacy = [t.replace('"source": "synthetic", ', "") for t in synthetic_only]
+    jsonl.write_text("\n".join(legacy) + "\n")
+    [run] = bench_report.read_runs([jsonl])
+    assert not run.sourced and run.sources() == [bench_report.SYNTHETIC]
+    assert {s for s, _ in bench_report.missing(run)} == {bench_report.SYNTHETIC, None}
+    assert run.figures()["devkit_frame"] == json.loads(legacy[3])
+    text = " ".join(bench_report.report([run], "CMD").split())
+    assert "real" not in text
+    # one list in `EXPECTED` order, as before lines named their source
+    names = [n for n in bench_report.EXPECTED if n not in run.figures() | run.figures(None)]
+    assert f"It has no line for {', '.join(map(bench_report._figure_name, names))}." in text
 
 
 def test_markers_must_be_unique(pipelines):
