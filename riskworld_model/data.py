@@ -12,6 +12,19 @@
 Samples stay in their storage dtypes (uint8 fields, float16 flow) until `Batch.to`, so that the
 bytes that cross process and device boundaries are the small ones.
 
+What is read: by default (``fields=None``) `DEFAULT_FIELDS`, the network inputs
+(`riskworld_model.stages.INPUTS`) and every array a training stage's loss or the evaluator reads,
+among the arrays the cache stores; that leaves out the evaluation-protocol GT no loss reads
+(``ego_fut``, ``fut_boxes``, ``fut_boxes_mask``, ``fut_boxes_class``, what `riskprep.metrics` reads
+through `riskprep.store.reader.RiskCache`). ``fields=ALL`` (``"all"``) reads every stored array;
+a tuple reads exactly those arrays (one the cache lacks raises `CacheError` naming it).
+
+Speed: a DataLoader batch is decoded straight into its tensors (`RiskCacheDataset.__getitems__`).
+Inside DataLoader workers those tensors are views of one shared-memory block per batch, taken from a
+small per-worker pool and reused once the main process has dropped every tensor of the batch
+(`Batch`), since allocating, first touching and unmapping fresh shared memory costs more than
+decoding the sample.
+
 Camera images: with ``camera_root=DATAROOT`` (the nuScenes dataroot the cache was built from),
 or ``stored_images=True`` for a cache that stores its images, each sample also holds the six
 camera images (`riskprep.cameras.CAMERAS` order), decoded from the JPEGs and resized and cropped
@@ -23,8 +36,9 @@ Images stay uint8 on the device too (the encoder normalizes them).
 
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -34,11 +48,46 @@ from riskprep.errors import InputError
 from riskprep.schema import QUANTIZED, dequantize
 from riskprep.store.reader import RiskCache
 from riskworld_model.cameras import CameraLoader
+from riskworld_model.stages import DEFAULT_FIELDS
 from riskworld_model.visual import PrecomputedBEV
+
+__all__ = [
+    "ALL",
+    "CAMERA_SIZE",
+    "DEFAULT_FIELDS",
+    "Batch",
+    "RiskCacheDataset",
+    "StreamingRiskDataset",
+    "collate",
+    "open_cache",
+]
+
+ALL = "all"
+"""``fields=ALL`` reads every array the cache stores."""
 
 CAMERA_SIZE = (704, 256)
 """Default (width, height) of loaded camera images: BEVDet's 0.44 x nuScenes' 1600 x 900, the
 bottom 256 rows."""
+
+
+def open_cache(path: str | os.PathLike, fields: tuple[str, ...] | str | None = None) -> RiskCache:
+    """The cache at ``path`` opened to read ``fields``: None, `DEFAULT_FIELDS` among the arrays the
+    cache stores (in storage order); `ALL`, every stored array; a tuple, exactly those arrays.
+
+    Raises:
+        CacheError: an array of an explicit tuple is not stored (naming it).
+        InputError: ``fields`` is another string.
+    """
+    if isinstance(fields, str) and fields != ALL:
+        raise InputError(
+            f"fields={fields!r}: give a tuple of array names, None (DEFAULT_FIELDS) or {ALL!r}"
+        )
+    if fields is None or fields == ALL:
+        cache = RiskCache(path)
+        if fields is None:
+            cache.restrict(tuple(n for n in cache.arrays if n in DEFAULT_FIELDS))
+        return cache
+    return RiskCache(path, tuple(fields))
 
 
 def _camera_loader(
@@ -80,7 +129,9 @@ class RiskCacheDataset(Dataset):
 
     Args:
         path: cache folder (local path or fsspec URL).
-        fields: arrays to read (default all); fewer fields read faster.
+        fields: arrays to read (`open_cache`): None (the default) reads `DEFAULT_FIELDS`, what the
+            network and every training stage and the evaluator read, among the stored arrays;
+            `ALL` reads every stored array; a tuple reads exactly those. Fewer fields read faster.
         split, scenes, full_future: filters on the cache index (`RiskCache.select`).
         camera_root: the dataroot holding the images of the cache's camera records; None (the
             default) reads no image. A cache without camera records raises `CacheError` here.
@@ -94,7 +145,7 @@ class RiskCacheDataset(Dataset):
     def __init__(
         self,
         path: str | os.PathLike,
-        fields: tuple[str, ...] | None = None,
+        fields: tuple[str, ...] | str | None = None,
         split: str | None = None,
         scenes: list[str] | None = None,
         full_future: bool | None = None,
@@ -103,7 +154,7 @@ class RiskCacheDataset(Dataset):
         stored_images: bool = False,
         visual_store: str | os.PathLike | None = None,
     ) -> None:
-        self.cache = RiskCache(path, fields)
+        self.cache = open_cache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
         self.cameras = _camera_loader(self.cache, camera_root, camera_size, stored_images)
         self.visual = None if visual_store is None else PrecomputedBEV(visual_store)
@@ -118,31 +169,37 @@ class RiskCacheDataset(Dataset):
 
     def __getitems__(self, indices: list[int]) -> Batch:
         """A whole batch at once (the DataLoader calls this when it exists): every chunk is decoded
-        straight into the batch tensors, which live in shared memory inside DataLoader workers so
-        that handing the batch to the main process copies nothing."""
+        straight into the batch tensors, which inside DataLoader workers are views of one pooled
+        shared-memory block (`Batch`), so that handing the batch to the main process copies
+        nothing."""
         rows = self.rows[np.asarray(indices, dtype=np.int64)]
-        shared = get_worker_info() is not None
-        data = {}
-        for name, a in self.cache.arrays.items():
-            t = torch.empty((len(rows), *a.shape), dtype=_TORCH[a.dtype])
-            data[name] = t.share_memory_() if shared else t
-        self.cache.read_into(rows, {name: t.numpy() for name, t in data.items()})
+        n = len(rows)
+        specs = {name: ((n, *a.shape), _TORCH[a.dtype]) for name, a in self.cache.arrays.items()}
         if self.cameras is not None:
             c, (w, h) = len(self.cameras.records.channels), self.cameras.size
-            shapes = {
-                "images": ((c, 3, h, w), torch.uint8),
-                "cam_intrinsic": ((c, 3, 3), torch.float32),
-                "cam_to_plan": ((c, 4, 4), torch.float32),
-            }
-            for name, (shape, dtype) in shapes.items():
-                t = torch.empty((len(rows), *shape), dtype=dtype)
-                data[name] = t.share_memory_() if shared else t
-            self.cameras.load_into(rows, *(data[n].numpy() for n in shapes))
+            specs["images"] = ((n, c, 3, h, w), torch.uint8)
+            specs["cam_intrinsic"] = ((n, c, 3, 3), torch.float32)
+            specs["cam_to_plan"] = ((n, c, 4, 4), torch.float32)
+        visual = None
         if self.visual is not None:
             tokens = self.cache.columns["token"][rows]
-            data["visual"] = self.visual.load([str(t) for t in tokens])
-        data["row"] = torch.from_numpy(rows.copy())
-        return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()})
+            visual = [np.asarray(self.visual[str(t)]) for t in tokens]
+            specs["visual"] = ((n, *visual[0].shape), _torch_dtype(visual[0].dtype))
+        specs["row"] = ((n,), torch.int64)
+        data, slot = _batch_tensors(specs)
+        try:
+            self.cache.read_into(rows, {name: data[name].numpy() for name in self.cache.arrays})
+            if self.cameras is not None:
+                self.cameras.load_into(
+                    rows, *(data[k].numpy() for k in ("images", "cam_intrinsic", "cam_to_plan"))
+                )
+            if visual is not None:
+                np.stack(visual, out=data["visual"].numpy())
+            data["row"].numpy()[:] = rows
+        except BaseException:
+            _release(slot)
+            raise
+        return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()}, slot)
 
 
 def _rank_world() -> tuple[int, int]:
@@ -159,7 +216,8 @@ class StreamingRiskDataset(IterableDataset):
     sample is read exactly once per epoch across all of them. Each consumer streams its shards
     through an in-memory buffer of ``buffer_size`` samples from which it draws at random
     (seeded by seed, epoch and consumer), so the order is deterministic for a given seed, epoch,
-    world size and worker count. Call `set_epoch` before each epoch.
+    world size and worker count. Call `set_epoch` before each epoch. Each shard file is read whole,
+    once; the buffer holds the samples' compressed chunks and a sample is decoded when drawn.
 
     Args:
         path, fields, split, scenes, full_future: as `RiskCacheDataset`.
@@ -172,7 +230,7 @@ class StreamingRiskDataset(IterableDataset):
     def __init__(
         self,
         path: str | os.PathLike,
-        fields: tuple[str, ...] | None = None,
+        fields: tuple[str, ...] | str | None = None,
         split: str | None = None,
         scenes: list[str] | None = None,
         full_future: bool | None = None,
@@ -184,7 +242,7 @@ class StreamingRiskDataset(IterableDataset):
         stored_images: bool = False,
         visual_store: str | os.PathLike | None = None,
     ) -> None:
-        self.cache = RiskCache(path, fields)
+        self.cache = open_cache(path, fields)
         self.rows = _rows(self.cache, split, scenes, full_future)
         self.cameras = _camera_loader(self.cache, camera_root, camera_size, stored_images)
         self.visual = None if visual_store is None else PrecomputedBEV(visual_store)
@@ -212,34 +270,65 @@ class StreamingRiskDataset(IterableDataset):
             np.random.default_rng([self.seed, self.epoch]).shuffle(order)
         rng = np.random.default_rng([self.seed, self.epoch, me])
         selected = set(self.rows.tolist())
-        buffer: list[dict[str, np.ndarray]] = []
+        # the buffer holds (row, shard, position, the shard's compressed files): a sample is
+        # decoded when it is drawn, so that the buffer costs its compressed bytes only
+        buffer: list[tuple[int, int, int, dict]] = []
+        reader = self.cache.reader
         for shard in order[me::total]:
-            data = self.cache.read_shard(int(shard))
-            for k, row in enumerate(self.cache.shard_rows(int(shard))):
+            shard = int(shard)
+            files = {name: reader.load_shard(name, shard) for name in self.cache.arrays}
+            for k, row in enumerate(self.cache.shard_rows(shard)):
                 if row not in selected:
                     continue
-                extras = _extras(self.cache, self.cameras, self.visual, row)
-                sample = {n: v[k] for n, v in data.items()}
-                buffer.append({**sample, **extras, "row": np.int64(row)})
+                buffer.append((row, shard, k, files))
                 if self.shuffle and len(buffer) >= self.buffer_size:
-                    yield buffer.pop(int(rng.integers(len(buffer))))
+                    yield self._sample(*buffer.pop(int(rng.integers(len(buffer)))))
                 elif not self.shuffle:
-                    yield buffer.pop()
+                    yield self._sample(*buffer.pop())
         while buffer:
-            yield buffer.pop(int(rng.integers(len(buffer))) if self.shuffle else 0)
+            yield self._sample(*buffer.pop(int(rng.integers(len(buffer))) if self.shuffle else 0))
+
+    def _sample(self, row: int, shard: int, k: int, files: dict) -> dict[str, np.ndarray]:
+        sample = {}
+        for name, a in self.cache.arrays.items():
+            sample[name] = np.empty(a.shape, dtype=a.dtype)
+            self.cache.reader.decode_chunks(name, shard, files[name], [k], sample[name])
+        extras = _extras(self.cache, self.cameras, self.visual, row)
+        return {**sample, **extras, "row": np.int64(row)}
 
 
 @dataclass
 class Batch:
     """A collated batch: name -> tensor with a leading batch axis, in storage dtypes until `to`.
 
+    Made inside a DataLoader worker, the tensors are views of one block of the worker's pool of
+    shared memory (``slot``): pickling the batch for the main process sends that block once (one
+    file descriptor) and the views' layout, and the main process rebuilds the views on it (tensors
+    backed by a `_Lease`). When the main process has dropped every tensor of the batch, the lease
+    marks the block free and the worker reuses it for a later batch; a block the main process still
+    holds is never reused. A batch made in the main process holds plain tensors.
+
     Attributes:
         data: the tensors; ``row`` holds the cache rows.
         scales: name -> dequantization factor of quantized fields (None for others).
+        slot: the pooled shared-memory block (uint8) the tensors are views of, or None.
     """
 
     data: dict[str, torch.Tensor]
     scales: dict[str, float | None]
+    slot: torch.Tensor | None = field(default=None, repr=False, compare=False)
+
+    def __reduce__(self):
+        if self.slot is None:
+            return (Batch, (self.data, self.scales))
+        base = self.slot.untyped_storage().data_ptr()
+        entries = []
+        for name, t in self.data.items():
+            if t.device.type == "cpu" and t.untyped_storage().data_ptr() == base:
+                entries.append((name, (t.dtype, t.storage_offset(), t.shape, t.stride())))
+            else:  # not in the block (added later): pickled on its own
+                entries.append((name, t))
+        return (_rebuild_batch, (self.slot, entries, self.scales, os.getpid()))
 
     def __getitem__(self, name: str) -> torch.Tensor:
         return self.data[name]
@@ -281,6 +370,123 @@ _TORCH = {
 }
 
 
+def _torch_dtype(dtype: np.dtype) -> torch.dtype:
+    return torch.from_numpy(np.empty(0, dtype=dtype)).dtype
+
+
+_HEADER = 64
+"""Bytes before the tensors in a pooled block; byte 0 is 1 while the block is leased (filled by
+the worker, in flight or held by the main process), 0 when free."""
+
+_ALIGN = 64
+_POOL: list[torch.Tensor] = []
+"""This process's pooled shared-memory blocks (uint8; only DataLoader workers have any)."""
+
+_POOL_FREE = 4
+"""Free blocks a worker keeps for reuse; it unmaps the others."""
+
+_POOL_MADE = [0]
+"""Blocks this process has made (a diagnostic: a worker reusing its blocks makes a few)."""
+
+_POOL_MAX = 16
+"""Blocks a worker's pool holds at most: past that it forgets the oldest leased ones (freed when
+the main process drops them, never reused), so that a batch whose lease never comes back (say a
+collate_fn that returns ``collate(samples).data``) costs a fresh block, as without the pool."""
+
+
+def _slot(nbytes: int) -> torch.Tensor:
+    """A leased shared-memory block of at least ``nbytes`` bytes after the header: the smallest
+    free one of the pool that fits, else a new one."""
+    free = [t for t in _POOL if int(t[0]) == 0]
+    fits = [t for t in free if t.numel() >= nbytes + _HEADER]
+    slot = min(fits, key=torch.Tensor.numel) if fits else None
+    spare = sorted((t for t in free if t is not slot), key=torch.Tensor.numel)
+    for t in spare[: max(len(spare) - _POOL_FREE, 0)]:  # the smallest spare blocks go first
+        _POOL.remove(t)
+    if slot is None:
+        storage = torch.UntypedStorage._new_shared(nbytes + _HEADER)
+        slot = torch.empty(0, dtype=torch.uint8).set_(storage)
+        _POOL.append(slot)
+        _POOL_MADE[0] += 1
+        while len(_POOL) > _POOL_MAX:
+            _POOL.pop(0)
+    slot[0] = 1
+    return slot
+
+
+def _release(slot: torch.Tensor | None) -> None:
+    if slot is not None:
+        slot[0] = 0
+
+
+def _batch_tensors(
+    specs: dict[str, tuple[tuple[int, ...], torch.dtype]],
+) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+    """Uninitialized tensors of the given (shape, dtype): inside a DataLoader worker views of one
+    leased pooled block (returned too), else plain tensors (and None)."""
+    if get_worker_info() is None:
+        return {n: torch.empty(shape, dtype=dtype) for n, (shape, dtype) in specs.items()}, None
+    offsets, end = {}, _HEADER
+    for name, (shape, dtype) in specs.items():
+        offsets[name] = end
+        nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        end += -(-nbytes // _ALIGN) * _ALIGN
+    slot = _slot(end - _HEADER)
+    data = {}
+    for name, (shape, dtype) in specs.items():
+        size = torch.empty((), dtype=dtype).element_size()
+        data[name] = torch.empty(0, dtype=dtype).set_(
+            slot.untyped_storage(), offsets[name] // size, shape, _contiguous_strides(shape)
+        )
+    return data, slot
+
+
+def _contiguous_strides(shape: tuple[int, ...]) -> tuple[int, ...]:
+    strides, step = [], 1
+    for d in reversed(shape):
+        strides.append(step)
+        step *= max(d, 1)
+    return tuple(reversed(strides))
+
+
+class _Lease:
+    """The main process's hold on a pooled block: the base (through numpy's array interface) of the
+    storage every tensor of a received batch views, so it is freed, and the block marked free for
+    its worker, exactly when the last of those tensors is."""
+
+    def __init__(self, slot: torch.Tensor) -> None:
+        self.slot = slot
+        self.__array_interface__ = {
+            "data": (slot.data_ptr(), False),
+            "shape": (slot.numel(),),
+            "typestr": "|u1",
+            "version": 3,
+        }
+
+    def __del__(self) -> None:
+        try:
+            self.slot[0] = 0
+        except Exception:  # interpreter shutdown
+            pass
+
+
+def _rebuild_batch(
+    slot: torch.Tensor, entries: list, scales: dict[str, float | None], pid: int
+) -> Batch:
+    """Unpickling of a pooled `Batch`: the views rebuilt on the received block, through a
+    `_Lease` (in the process that made it, a copy, still pooled: no lease)."""
+    own = pid == os.getpid()
+    storage = (slot if own else torch.from_numpy(np.asarray(_Lease(slot)))).untyped_storage()
+    data = {}
+    for name, e in entries:
+        if isinstance(e, torch.Tensor):
+            data[name] = e
+        else:
+            dtype, offset, shape, stride = e
+            data[name] = torch.empty(0, dtype=dtype).set_(storage, offset, shape, stride)
+    return Batch(data, scales, slot if own else None)
+
+
 def collate(
     samples: list[dict[str, np.ndarray]] | Batch, scales: dict[str, float | None] | None = None
 ) -> Batch:
@@ -292,6 +498,13 @@ def collate(
     """
     if isinstance(samples, Batch):
         return samples
-    names = samples[0].keys()
-    data = {n: torch.from_numpy(np.stack([np.asarray(s[n]) for s in samples])) for n in names}
-    return Batch(data, {n: (scales or QUANTIZED).get(n) for n in names})
+    first = {n: np.asarray(v) for n, v in samples[0].items()}
+    specs = {n: ((len(samples), *v.shape), _torch_dtype(v.dtype)) for n, v in first.items()}
+    data, slot = _batch_tensors(specs)
+    try:
+        for n in first:
+            np.stack([np.asarray(s[n]) for s in samples], out=data[n].numpy())
+    except BaseException:
+        _release(slot)
+        raise
+    return Batch(data, {n: (scales or QUANTIZED).get(n) for n in first}, slot)

@@ -71,12 +71,8 @@ from riskworld_model.model import (
     parameter_counts,
 )
 from riskworld_model.report import FigureSample, format_markdown, write_figures
-from riskworld_model.stages import INPUTS
+from riskworld_model.stages import EVAL_FIELDS  # the arrays an evaluation pass reads
 from riskworld_model.visual import VisualSource
-
-EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
-"""Cache arrays an evaluation pass reads (the inputs, the oracle's errors, the GT occupancy, the
-collision labels of the PRI diagnostics)."""
 
 HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
 """Inputs with a history axis (oldest frame first) and its position."""

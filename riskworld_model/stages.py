@@ -142,3 +142,20 @@ PRI_BCE_EVOLUTION = Stage(
 def stage_table(pri_bce: bool = False) -> dict[str, Stage]:
     """`STAGES`, with `PRI_BCE_EVOLUTION` as the evolution stage when ``pri_bce``."""
     return {**STAGES, "evolution": PRI_BCE_EVOLUTION} if pri_bce else dict(STAGES)
+
+
+EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
+"""Cache arrays an evaluation pass reads (`riskworld_model.evaluate`: the inputs, the oracle's
+errors, the GT occupancy, the collision labels of the PRI diagnostics)."""
+
+DEFAULT_FIELDS = tuple(
+    dict.fromkeys(
+        INPUTS
+        + tuple(n for s in (*STAGES.values(), PRI_BCE_EVOLUTION) for n in s.reads)
+        + EVAL_FIELDS
+    )
+)
+"""The arrays `riskworld_model.data.RiskCacheDataset` reads by default: `INPUTS`, the `Stage.reads`
+of every training stage (`PRI_BCE_EVOLUTION` included) and `EVAL_FIELDS`, so that training and
+evaluation never miss an array. Of the stored arrays it leaves out only the evaluation-protocol GT
+that no loss reads (``ego_fut``, ``fut_boxes``, ``fut_boxes_mask``, ``fut_boxes_class``)."""

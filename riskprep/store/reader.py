@@ -8,20 +8,28 @@ compressed bytes, zarr's ``crc32c`` codec), so a truncated file or any flipped b
 raise `CacheError` naming the file, never return other numbers (without the chunk checksum, 98% of
 single-bit flips in a zstd frame decode silently to different values). Opening a cache checks the
 manifest's own digest and the sha256 of the index; `RiskCache.verify` rechecks every file.
+
+Speed: `RiskCache.read_into` reads each array's chunks of consecutive rows with one ``pread`` (the
+chunks of a shard lie back to back) and decodes every chunk with one reused zstd context straight
+into the caller's buffer (`ZstdDecoder`); the per-chunk checks stay. The bytes read are the same.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
+import threading
 from functools import cached_property
 from typing import Any
 
 import fsspec
+import google_crc32c
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from fsspec.implementations.local import LocalFileSystem
 from numcodecs import Zstd
 
 from riskprep.cameras import CameraRecords, camera_records
@@ -64,6 +72,90 @@ def first_bad_file(
     return None
 
 
+class ZstdDecoder:
+    """zstd frames decoded straight into a buffer with one decompression context per thread.
+
+    numcodecs' ``Zstd.decode`` creates a context per call and validates its arguments in Python:
+    about 10 us per call, most of the time of a cache's small chunks (a sample has 21). numcodecs'
+    zstd extension also exports libzstd's C API, so this calls ``ZSTD_decompressDCtx`` on it through
+    ctypes with a context kept per thread (contexts are not thread-safe; a forked DataLoader worker
+    gets its own copy). Where those symbols are not exported it falls back to ``Zstd.decode``: same
+    results, slower. Frames are the ones numcodecs wrote (content size in the header).
+    """
+
+    def __init__(self) -> None:
+        self._local = threading.local()
+        self._lib = self._load()
+        self._fallback = Zstd()
+
+    @staticmethod
+    def _load():
+        try:
+            import numcodecs.zstd
+
+            lib = ctypes.CDLL(numcodecs.zstd.__file__)
+            lib.ZSTD_createDCtx.restype = ctypes.c_void_p
+            lib.ZSTD_createDCtx.argtypes = []
+            lib.ZSTD_decompressDCtx.restype = ctypes.c_size_t
+            lib.ZSTD_decompressDCtx.argtypes = [ctypes.c_void_p] + [
+                ctypes.c_void_p,
+                ctypes.c_size_t,
+            ] * 2
+            lib.ZSTD_isError.restype = ctypes.c_uint
+            lib.ZSTD_isError.argtypes = [ctypes.c_size_t]
+            lib.ZSTD_getErrorName.restype = ctypes.c_char_p
+            lib.ZSTD_getErrorName.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            return None
+        return lib
+
+    @property
+    def fast(self) -> bool:
+        """Whether the ctypes path is available (else numcodecs' ``Zstd.decode``)."""
+        return self._lib is not None
+
+    def decode_addr(self, src: int, src_len: int, dst: int, dst_len: int) -> None:
+        """Decode the frame of ``src_len`` bytes at address ``src`` into the ``dst_len`` bytes at
+        ``dst``, which it must fill exactly (only where `fast`).
+
+        Raises:
+            ValueError: the frame is invalid or does not decode to ``dst_len`` bytes.
+        """
+        dctx = getattr(self._local, "dctx", None)
+        if dctx is None:
+            dctx = self._local.dctx = self._lib.ZSTD_createDCtx()
+            if not dctx:
+                raise MemoryError("ZSTD_createDCtx failed")
+        n = self._lib.ZSTD_decompressDCtx(dctx, dst, dst_len, src, src_len)
+        if n != dst_len:
+            if self._lib.ZSTD_isError(n):
+                raise ValueError(f"zstd: {self._lib.ZSTD_getErrorName(n).decode()}")
+            raise ValueError(f"zstd: decoded {n} bytes, expected {dst_len}")
+
+    def decode_into(self, src: memoryview, out: np.ndarray) -> None:
+        """Decode the frame ``src`` into the C-contiguous ``out``, which it must fill exactly.
+
+        Raises:
+            ValueError: the frame is invalid or does not decode to ``out.nbytes`` bytes.
+        """
+        if self._lib is None:
+            try:
+                self._fallback.decode(src, out=out.reshape(-1).view(np.uint8))
+            except RuntimeError as exc:
+                raise ValueError(str(exc)) from None
+            return
+        src = np.frombuffer(src, dtype=np.uint8)
+        if not out.flags.c_contiguous:
+            raise ValueError("out must be C-contiguous")
+        self.decode_addr(src.ctypes.data if len(src) else 0, len(src), out.ctypes.data, out.nbytes)
+
+
+ZSTD = ZstdDecoder()
+"""The process's decoder (`ZstdDecoder`)."""
+
+_EMPTY = int(EMPTY)
+
+
 class ShardReader:
     """Direct chunk reads from zarr v3 shard files, with each shard's index read once.
 
@@ -79,8 +171,8 @@ class ShardReader:
         self.shard_size = shard_size
         self._fs_path: tuple[fsspec.AbstractFileSystem, str] | None = None
         self._index: dict[tuple[str, int], np.ndarray] = {}
+        self._paths: dict[tuple[str, int], str] = {}
         self._fds: dict[str, int] = {}
-        self._codec = Zstd()
 
     def __del__(self) -> None:
         for fd in getattr(self, "_fds", {}).values():
@@ -98,9 +190,25 @@ class ShardReader:
             self._fs_path = filesystem(self.cache_url)
         return self._fs_path
 
+    @property
+    def local(self) -> bool:
+        """Whether the cache is on the local file system (read with ``os.pread``)."""
+        return isinstance(self.fs[0], LocalFileSystem)
+
     def path(self, name: str, shard: int) -> str:
-        fs, root = self.fs
-        return join(root, shard_file(name, len(self.arrays[name].shape) + 1, shard))
+        key = (name, shard)
+        path = self._paths.get(key)
+        if path is None:
+            _, root = self.fs
+            ndim = len(self.arrays[name].shape) + 1
+            path = self._paths[key] = join(root, shard_file(name, ndim, shard))
+        return path
+
+    def _fd(self, path: str) -> int:
+        fd = self._fds.get(path)
+        if fd is None:
+            fd = self._fds[path] = os.open(path, os.O_RDONLY)
+        return fd
 
     def shard_index(self, name: str, shard: int) -> np.ndarray:
         """(S, 2) uint64 (offset, nbytes) of the shard's chunks; EMPTY marks unwritten chunks.
@@ -110,17 +218,23 @@ class ShardReader:
                 fails.
         """
         key = (name, shard)
-        if key not in self._index:
-            fs, _ = self.fs
+        index = self._index.get(key)
+        if index is None:
             path = self.path(name, shard)
             tail = 16 * self.shard_size + 4
             try:
-                size = fs.size(path)
-                raw = fs.cat_file(path, start=max(size - tail, 0), end=size)
+                if self.local:
+                    fd = self._fd(path)
+                    size = os.fstat(fd).st_size
+                    raw = os.pread(fd, min(tail, size), max(size - tail, 0))
+                else:
+                    fs, _ = self.fs
+                    size = fs.size(path)
+                    raw = fs.cat_file(path, start=max(size - tail, 0), end=size)
             except FileNotFoundError:
                 raise CacheError(f"{path}: shard {shard} of '{name}' is missing") from None
-            self._index[key] = self._parse_index(name, shard, raw, size)
-        return self._index[key]
+            index = self._index[key] = self._parse_index(name, shard, raw, size)
+        return index
 
     def _parse_index(self, name: str, shard: int, raw: bytes, size: int) -> np.ndarray:
         """The checked (S, 2) index from the last ``16 S + 4`` bytes ``raw`` of a ``size``-byte
@@ -139,56 +253,115 @@ class ShardReader:
             )
         return index
 
-    def _decode(
-        self, name: str, shard: int, raw: bytes, out: np.ndarray | None = None
-    ) -> np.ndarray:
-        a = self.arrays[name]
-        raw = memoryview(raw)
-        if len(raw) < 4 or crc32c(raw[:-4]) != raw[-4:]:
-            raise CacheError(
-                f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted (chunk checksum)"
-            )
-        raw = raw[:-4]
-        try:
-            if out is not None:  # decode in place (``out`` is C-contiguous, little-endian)
-                self._codec.decode(raw, out=out.reshape(-1).view(np.uint8))
-                return out
-            data = self._codec.decode(raw)
-            return np.frombuffer(data, dtype=np.dtype(a.dtype).newbyteorder("<")).reshape(a.shape)
-        except (RuntimeError, ValueError) as exc:
-            raise CacheError(
-                f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted ({exc})"
-            ) from None
+    def _corrupted(self, name: str, shard: int, why: str) -> CacheError:
+        return CacheError(
+            f"{self.path(name, shard)}: shard {shard} of '{name}' is corrupted ({why})"
+        )
+
+    def _decode_run(
+        self,
+        name: str,
+        shard: int,
+        data: bytes,
+        start: int,
+        chunks: list[tuple[int, int, int]],
+        out: np.ndarray,
+    ) -> None:
+        """Check and decode chunks ``(i, offset, nbytes)`` of shard file bytes ``data`` (which
+        begin at file offset ``start``) into ``out[i]`` (``out`` C-contiguous, little-endian, one
+        sample per row along its first axis)."""
+        view = memoryview(data)
+        per = out.nbytes // len(out) if len(out) else 0
+        fast = ZSTD.fast
+        if fast:
+            src = np.frombuffer(data, dtype=np.uint8).ctypes.data if len(data) else 0
+            dst = out.ctypes.data
+        for i, offset, nbytes in chunks:
+            lo = offset - start
+            hi = lo + nbytes
+            if nbytes < 4 or hi > len(data):
+                raise self._corrupted(name, shard, "chunk checksum")
+            if google_crc32c.value(view[lo : hi - 4]) != int.from_bytes(
+                view[hi - 4 : hi], "little"
+            ):
+                raise self._corrupted(name, shard, "chunk checksum")
+            try:
+                if fast:
+                    ZSTD.decode_addr(src + lo, nbytes - 4, dst + i * per, per)
+                else:
+                    ZSTD.decode_into(view[lo : hi - 4], out[i])
+            except ValueError as exc:
+                raise self._corrupted(name, shard, str(exc)) from None
 
     def _bytes(self, path: str, start: int, stop: int) -> bytes:
         """Bytes [start, stop) of a file: ``os.pread`` on a cached descriptor for local files."""
-        from fsspec.implementations.local import LocalFileSystem
-
-        fs, _ = self.fs
-        if not isinstance(fs, LocalFileSystem):
+        if not self.local:
+            fs, _ = self.fs
             return fs.cat_file(path, start=start, end=stop)
-        fd = self._fds.get(path)
-        if fd is None:
-            fd = self._fds[path] = os.open(path, os.O_RDONLY)
-        return os.pread(fd, stop - start, start)
+        return os.pread(self._fd(path), stop - start, start)
 
     def read(self, name: str, row: int, out: np.ndarray | None = None) -> np.ndarray:
-        """One sample of one array: freshly decoded (read-only), or into ``out`` if given."""
-        shard, k = divmod(row, self.shard_size)
-        offset, nbytes = self.shard_index(name, shard)[k]
+        """One sample of one array: freshly decoded, or into ``out`` if given."""
         a = self.arrays[name]
-        if offset == EMPTY:
-            if out is None:
-                return np.zeros(a.shape, dtype=a.dtype)
-            out[...] = 0
-            return out
-        return self._decode(
-            name, shard, self._bytes(self.path(name, shard), int(offset), int(offset + nbytes)), out
-        )
+        if out is None:
+            target = np.empty((1, *a.shape), dtype=a.dtype)
+        elif out.flags.c_contiguous:
+            target = out.reshape(1, *a.shape)  # a view
+        else:
+            raise ValueError(f"'{name}': out must be C-contiguous")
+        self.read_into(name, np.array([row], dtype=np.int64), target)
+        return target[0] if out is None else out
 
-    def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
-        """The first ``count`` samples of a shard, from one read of the whole file:
-        (count, *shape)."""
+    def read_into(self, name: str, rows: np.ndarray, out: np.ndarray) -> None:
+        """Samples ``rows`` of array ``name`` decoded into ``out[i]`` (C-contiguous
+        ``(len(rows), *shape)`` of the array's dtype; rows past the written ones read as zeros).
+
+        The chunks of rows that follow each other in one shard lie back to back in its file: each
+        such run is one read.
+        """
+        a = self.arrays[name]
+        if out.shape != (len(rows), *a.shape) or out.dtype != np.dtype(a.dtype):
+            raise ValueError(
+                f"'{name}': out is {out.dtype}{out.shape}, not {a.dtype}{(len(rows), *a.shape)}"
+            )
+        if not out.flags.c_contiguous:
+            raise ValueError(f"'{name}': out must be C-contiguous")
+        if len(rows) == 0:
+            return
+        flat = out.reshape(len(rows), -1)
+        s = self.shard_size
+        run: list[tuple[int, int, int]] = []
+        run_shard = -1
+        for i, row in enumerate(rows.tolist()):
+            shard, k = divmod(row, s)
+            offset, nbytes = self.shard_index(name, shard)[k].tolist()
+            if offset == _EMPTY:
+                flat[i] = 0
+                continue
+            if run and (shard != run_shard or offset != run[-1][1] + run[-1][2]):
+                self._read_run(name, run_shard, run, flat)
+                run = []
+            run.append((i, offset, nbytes))
+            run_shard = shard
+        if run:
+            self._read_run(name, run_shard, run, flat)
+
+    def _read_run(self, name: str, shard: int, run: list[tuple[int, int, int]], out: np.ndarray):
+        start, stop = run[0][1], run[-1][1] + run[-1][2]
+        path = self.path(name, shard)
+        try:
+            data = self._bytes(path, start, stop)
+        except FileNotFoundError:
+            raise CacheError(f"{path}: shard {shard} of '{name}' is missing") from None
+        if len(data) != stop - start:
+            raise CacheError(
+                f"{path}: shard {shard} of '{name}' is truncated (chunks beyond the data)"
+            )
+        self._decode_run(name, shard, data, start, run, out)
+
+    def load_shard(self, name: str, shard: int) -> tuple[bytes, np.ndarray]:
+        """A shard's whole file (one read) and its checked index (`shard_index`), for decoding its
+        chunks with `decode_chunks`."""
         fs, _ = self.fs
         path = self.path(name, shard)
         try:
@@ -200,13 +373,35 @@ class ShardReader:
             self._index[key] = self._parse_index(
                 name, shard, data[-(16 * self.shard_size + 4) :], len(data)
             )
-        index = self._index[key]
+        return data, self._index[key]
+
+    def decode_chunks(
+        self,
+        name: str,
+        shard: int,
+        loaded: tuple[bytes, np.ndarray],
+        ks: list[int],
+        out: np.ndarray,
+    ) -> None:
+        """Samples ``ks`` (positions in the shard) of a `load_shard` result decoded into
+        ``out[i]`` (C-contiguous, first axis ``len(ks)``; unwritten chunks read as zeros)."""
+        data, index = loaded
+        flat = out.reshape(len(ks), -1)
+        chunks = []
+        for i, k in enumerate(ks):
+            offset, nbytes = index[k].tolist()
+            if offset == _EMPTY:
+                flat[i] = 0
+            else:
+                chunks.append((i, offset, nbytes))
+        self._decode_run(name, shard, data, 0, chunks, flat)
+
+    def read_shard(self, name: str, shard: int, count: int) -> np.ndarray:
+        """The first ``count`` samples of a shard, from one read of the whole file:
+        (count, *shape)."""
         a = self.arrays[name]
-        out = np.zeros((count, *a.shape), dtype=a.dtype)
-        for k in range(count):
-            offset, nbytes = index[k]
-            if offset != EMPTY:
-                out[k] = self._decode(name, shard, data[int(offset) : int(offset + nbytes)])
+        out = np.empty((count, *a.shape), dtype=a.dtype)
+        self.decode_chunks(name, shard, self.load_shard(name, shard), list(range(count)), out)
         return out
 
 
@@ -289,6 +484,21 @@ class RiskCache:
         self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
         self._image_groups: dict[int, dict[int, int]] = {}  # shard -> cache row -> row group
 
+    def restrict(self, fields: tuple[str, ...]) -> None:
+        """Read only ``fields`` (opened arrays, in that order) from now on; an empty tuple reads
+        none.
+
+        Raises:
+            CacheError: naming the first of ``fields`` that is not an opened array.
+        """
+        unknown = [f for f in fields if f not in self.arrays]
+        if unknown:
+            raise CacheError(
+                f"{self.url}: no array '{unknown[0]}' (arrays: {', '.join(self.arrays)})"
+            )
+        self.arrays = {k: self.arrays[k] for k in fields}
+        self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
+
     @property
     def content_version(self) -> int:
         """`riskprep.versions.CONTENT_VERSION` of the code that built the cache."""
@@ -313,18 +523,18 @@ class RiskCache:
     def __getitem__(self, row: int) -> dict[str, np.ndarray]:
         if not 0 <= row < len(self):
             raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
-        return {name: self.reader.read(name, row) for name in self.arrays}
+        return {name: self.reader.read(name, int(row)) for name in self.arrays}
 
     def read_into(self, rows: np.ndarray, out: dict[str, np.ndarray]) -> None:
         """Decode samples ``rows`` straight into ``out[name][i]`` (C-contiguous (len(rows), *shape)
         arrays of the storage dtypes, e.g. views of pinned or shared-memory tensors): no extra
         copy."""
-        for i, row in enumerate(rows):
-            if not 0 <= row < len(self):
-                raise IndexError(f"row {row} out of range for a cache of {len(self)} samples")
-            for name in out:
-                # a view, also for 0-d samples
-                self.reader.read(name, int(row), out[name][i : i + 1])
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        bad = rows[(rows < 0) | (rows >= len(self))]
+        if len(bad):
+            raise IndexError(f"row {int(bad[0])} out of range for a cache of {len(self)} samples")
+        for name in out:
+            self.reader.read_into(name, rows, out[name])
 
     @cached_property
     def cameras(self) -> CameraRecords:
