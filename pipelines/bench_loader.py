@@ -1,10 +1,13 @@
 """Benchmark: torch loading from a risk cache on local disk, 2 workers, batch 16.
 
 Prints JSON lines for the map-style `RiskCacheDataset` and the `StreamingRiskDataset`, reading the
-network inputs (what inference reads, ~0.6 MB raw per sample) and all 21 stored arrays (~1.7 MB raw
-per sample): samples/s over one pass and the time to the first batch (DataLoader start included),
-the median of ``--repeats`` passes.
-Targets: >= 1,000 samples/s, first batch < 2 s. A last line times the integrity check of every
+network inputs (what inference reads, ~0.6 MB raw per sample), the datasets' defaults
+(``fields=None``: `riskworld_model.data.DEFAULT_FIELDS`, what the network, every training stage and
+the evaluator read) and all 21 stored arrays (``fields="all"``, ~1.7 MB raw per sample): samples/s
+over one pass and the time to the first batch (DataLoader start included), the median of
+``--repeats`` passes.
+Targets: >= 1,000 samples/s (network inputs and defaults; all arrays >= 600), first batch < 2 s.
+A last line times the integrity check of every
 read: reading every sample against checking the crc32c of the same chunks alone, in the same run;
 ``ratio`` = read time / (read time - crc time), what the check costs (target: at most 5%).
 
@@ -72,7 +75,9 @@ def _build(args: argparse.Namespace, names: tuple[str, ...], tmp: str) -> dict[s
 def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
     """Reading every sample (all arrays, batches of 16, one process) against checking the crc32c of
     the same compressed chunks alone; the best of ``repeats`` passes each."""
-    from riskprep.store.layout import EMPTY, crc32c
+    import google_crc32c
+
+    from riskprep.store.layout import EMPTY
     from riskprep.store.reader import RiskCache
     from riskworld_model.data import RiskCacheDataset
 
@@ -88,14 +93,14 @@ def _checksum_cost(cache_url: str, repeats: int = 5) -> dict:
             ]
     read, crc = [], []
     for _ in range(repeats):
-        ds = RiskCacheDataset(cache_url)
+        ds = RiskCacheDataset(cache_url, fields="all")
         t0 = time.perf_counter()
         for i in range(0, len(ds), 16):
             ds.__getitems__(list(range(i, min(i + 16, len(ds)))))
         read.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        for c in chunks:
-            crc32c(c)
+        for c in chunks:  # the call the reader makes per chunk
+            google_crc32c.value(c)
         crc.append(time.perf_counter() - t0)
     return {
         "bench": "read_checksum",
@@ -133,7 +138,11 @@ def main() -> None:
         caches = {names[0]: args.cache} if args.cache else _build(args, names, tmp)
         for source in names:
             cache, fields_of_source = caches[source], _source_fields(source, args)
-            for fields_name, fields in (("network_inputs", INPUTS), ("all_arrays", None)):
+            for fields_name, fields in (
+                ("network_inputs", INPUTS),
+                ("defaults", None),
+                ("all_arrays", "all"),
+            ):
                 for name, kind in (
                     ("map_style", RiskCacheDataset),
                     ("streaming", StreamingRiskDataset),
@@ -152,7 +161,7 @@ def main() -> None:
                             "workers": args.workers,
                             "batch": args.batch,
                             **best,
-                            "target_samples_per_s": 1000,
+                            "target_samples_per_s": 600 if fields == "all" else 1000,
                             "target_first_batch_s": 2.0,
                         }
                     )

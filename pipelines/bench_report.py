@@ -187,25 +187,44 @@ def _raster(f: dict[str, dict]) -> dict[str, Value]:
 
 
 def _loader(f: dict[str, dict]) -> dict[str, Value]:
-    lines = {k: f[f"loader_{k}"] for k in _LOADERS}
+    """The loader figures; ``defaults`` lines are optional (runs before the datasets' default
+    read set have none)."""
+    lines = {k: f[f"loader_{k}"] for k in _LOADERS if k.split(":")[1] != "defaults"}
+    lines |= {k: f[f"loader_{k}"] for k in _LOADERS if f"loader_{k}" in f}
     first = [v["first_batch_s"] for v in lines.values()]
+    inputs, every = lines["map_style:network_inputs"], lines["map_style:all_arrays"]
     return {
         **{k: (v["samples_per_s"], ",.0f") for k, v in lines.items()},
-        "workers": (lines["map_style:network_inputs"]["workers"], "d"),
-        "batch": (lines["map_style:network_inputs"]["batch"], "d"),
-        "target": (lines["map_style:network_inputs"]["target_samples_per_s"], ",d"),
+        "workers": (inputs["workers"], "d"),
+        "batch": (inputs["batch"], "d"),
+        "target": (inputs["target_samples_per_s"], ",d"),
+        "target_all": (every["target_samples_per_s"], ",d"),
         "first_lo": (min(first), ".2f"),
         "first_hi": (max(first), ".2f"),
-        "first_target": (lines["map_style:network_inputs"]["target_first_batch_s"], "g"),
+        "first_target": (inputs["target_first_batch_s"], "g"),
     }
 
 
-_LOADERS = (
-    "map_style:network_inputs",
-    "map_style:all_arrays",
-    "streaming:network_inputs",
-    "streaming:all_arrays",
-)
+_FIELDS = {"network_inputs": "network inputs", "defaults": "defaults", "all_arrays": "all arrays"}
+"""The read sets of `bench_loader.py`, and their names in the table."""
+
+_LOADERS = tuple(f"{kind}:{fields}" for kind in ("map_style", "streaming") for fields in _FIELDS)
+
+
+def _loader_render(v: dict[str, str]) -> tuple[str, str, str]:
+    fields = [k for k in _FIELDS if f"map_style:{k}" in v]
+    rates = {
+        kind: " / ".join(v[f"{kind}:{k}"] for k in fields) for kind in ("map_style", "streaming")
+    }
+    target = f">= {v['target']}"
+    if v["target_all"] != v["target"]:
+        target += f" (all arrays >= {v['target_all']})"
+    return (
+        f"loader, {v['workers']} workers, batch {v['batch']}, "
+        + " / ".join(_FIELDS[k] for k in fields),
+        f"map-style {rates['map_style']}, streaming {rates['streaming']} samples/s",
+        target,
+    )
 
 
 def _model(f: dict[str, dict]) -> dict[str, Value]:
@@ -301,19 +320,11 @@ ROWS: tuple[Row, ...] = (
             f"<= {v['target']} KB",
         ),
     ),
+    Row(_loader, _loader_render),
     Row(
         _loader,
         lambda v: (
-            f"loader, {v['workers']} workers, batch {v['batch']}, network inputs / all arrays",
-            f"map-style {v['map_style:network_inputs']} / {v['map_style:all_arrays']}, "
-            f"streaming {v['streaming:network_inputs']} / {v['streaming:all_arrays']} samples/s",
-            f">= {v['target']}",
-        ),
-    ),
-    Row(
-        _loader,
-        lambda v: (
-            "time to first batch (those four loaders)",
+            "time to first batch (those loaders)",
             f"{v['first_lo']}-{v['first_hi']} s",
             f"< {v['first_target']} s",
         ),
