@@ -15,7 +15,9 @@ naming its source (``"source": "synthetic"`` / ``"real"``, with ``dataroot`` and
   frames: ``NuScenesMap.get_map_mask`` of the eight devkit layers (it has no road_edge) at the same
   patch and resolution, with one ``NuScenesMap`` per location (each frame uses the map of its
   sample's location), plus ``cv2.fillPoly`` of the same actors' boxes into the three occupancy
-  group masks; ``speedup`` = devkit / ours. Under Shapely 2 the devkit's ``mask_for_lines``
+  group masks; ``speedup`` = devkit / our lone frame (``raster_frame``), ``speedup_amortized`` =
+  devkit / our frame amortized over a sample (``raster_sample``, what `rasterize_sample` costs per
+  frame). Under Shapely 2 the devkit's ``mask_for_lines``
   raises on a divider clipped into several pieces (real maps); for the timing it draws each piece
   as the devkit means to (`devkit_lines_fix`);
 - ``jit``: first-call time in a fresh process with a cold numba cache (compile) and with the warm
@@ -164,6 +166,7 @@ def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> Non
     )
 
     per_sample = _median_of(repeats, lambda: [rasterize(int(r)) for r in rows]) / len(rows)
+    amortized = per_sample / spec.time.history
     emit(
         {
             "bench": "raster_sample",
@@ -230,6 +233,7 @@ def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> Non
             "what": "get_map_mask(8 layers) + cv2.fillPoly occupancy of the same actors",
             "maps": len(nmaps),
             "speedup": round(devkit / ours, 1),
+            "speedup_amortized": round(devkit / amortized, 1),
             "target_speedup": 20,
         }
     )

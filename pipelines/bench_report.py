@@ -186,6 +186,26 @@ def _raster(f: dict[str, dict]) -> dict[str, Value]:
     }
 
 
+def _devkit(f: dict[str, dict]) -> dict[str, Value]:
+    """The devkit speed-ups; ``speedup_amortized`` is optional (older runs have none)."""
+    line = f["devkit_frame"]
+    out = {"speedup": (line["speedup"], ".0f"), "target": (line["target_speedup"], "g")}
+    if "speedup_amortized" in line:
+        out["amortized"] = (line["speedup_amortized"], ".0f")
+    return out
+
+
+def _devkit_render(v: dict[str, str]) -> tuple[str, str, str]:
+    measured = f"{v['speedup']}x faster"
+    if "amortized" in v:
+        measured += f" than a lone frame, {v['amortized']}x than a frame of a sample"
+    return (
+        "vs devkit `get_map_mask` (8 layers) + cv2 boxes, same frames",
+        measured,
+        f">= {v['target']}x",
+    )
+
+
 def _loader(f: dict[str, dict]) -> dict[str, Value]:
     """The loader figures; ``defaults`` lines are optional (runs before the datasets' default
     read set have none)."""
@@ -272,17 +292,7 @@ ROWS: tuple[Row, ...] = (
             f"<= {v['target']} ms",
         ),
     ),
-    Row(
-        lambda f: {
-            "speedup": (f["devkit_frame"]["speedup"], ".0f"),
-            "target": (f["devkit_frame"]["target_speedup"], "g"),
-        },
-        lambda v: (
-            "vs devkit `get_map_mask` (8 layers) + cv2 boxes, same frames",
-            f"{v['speedup']}x faster",
-            f">= {v['target']}x",
-        ),
-    ),
+    Row(_devkit, _devkit_render),
     Row(
         lambda f: {
             "plain": (f["labels"]["ms_per_sample"], ".1f"),

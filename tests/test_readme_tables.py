@@ -129,8 +129,10 @@ def test_bench_report_runs_ranges_and_check(pipelines, tmp_path):
 REAL = {"source": "real", "dataroot": "nuscenes_mini_real", "version": "v1.0-mini"}
 
 
-def _source_lines(fields: dict, speedup: float, ms: float, vertices: dict, samples: int) -> list:
-    """The raster, devkit and extraction lines of one source."""
+def _source_lines(
+    fields: dict, speedup: float, ms: float, vertices: dict, samples: int, **devkit
+) -> list:
+    """The raster, devkit and extraction lines of one source (``devkit``: more devkit fields)."""
     return [
         _line(
             bench="raster_sample",
@@ -144,7 +146,7 @@ def _source_lines(fields: dict, speedup: float, ms: float, vertices: dict, sampl
             target_ms_per_frame=2.0,
         ),
         _line(bench="raster_frame", **fields, ms_per_frame=ms * 1.2),
-        _line(bench="devkit_frame", **fields, speedup=speedup, target_speedup=20),
+        _line(bench="devkit_frame", **fields, speedup=speedup, target_speedup=20, **devkit),
         _line(
             bench="extract",
             **fields,
@@ -164,7 +166,7 @@ def test_bench_report_rows_per_source(pipelines, tmp_path):
     lines = [
         _line(bench="machine", cpu="Test CPU", logical_cpus=2, usable_cpus=2),
         *_source_lines(synthetic, 50.2, 4.217, {"boston-seaport": 19_200}, 1600),
-        *_source_lines(REAL, 16.1, 3.714, real_vertices, 323),
+        *_source_lines(REAL, 16.1, 3.714, real_vertices, 323, speedup_amortized=23.6),
         _line(bench="camera_cache", **REAL, skipped="no camera images"),
         _line(
             bench="model_k_scaling",
@@ -203,9 +205,14 @@ def test_bench_report_rows_per_source(pipelines, tmp_path):
             + (f" in {maps} maps" if maps > 1 else "")
         )
         assert rows[figure][0].startswith(f"{s['ms_per_frame_amortized']:.2f} ms amortized")
-        speedup = by[(source, "devkit_frame")]["speedup"]
+        d = by[(source, "devkit_frame")]
         devkit = f"{name}: vs devkit `get_map_mask` (8 layers) + cv2 boxes, same frames"
-        assert rows[devkit] == (f"{speedup:.0f}x faster", ">= 20x")
+        measured = f"{d['speedup']:.0f}x faster"
+        if "speedup_amortized" in d:  # only the real lines have it: older runs lack it
+            measured += (
+                f" than a lone frame, {d['speedup_amortized']:.0f}x than a frame of a sample"
+            )
+        assert rows[devkit] == (measured, ">= 20x")
         e = by[(source, "extract")]
         extraction = f"{name}: extraction of {e['samples']:,d} {source} samples"
         assert rows[f"{extraction} ({e['boxes'] / 1000:.0f} k boxes)"][0].startswith(
