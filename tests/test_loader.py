@@ -30,16 +30,18 @@ GT_ONLY = {"ego_fut", "fut_boxes", "fut_boxes_mask", "fut_boxes_class"}
 """The stored arrays no loss and no evaluation pass reads (riskprep.metrics reads them itself)."""
 
 
-def _zarr(cache: str):
+def _zarr(cache: str) -> dict[str, np.ndarray]:
+    """Every array of the cache as zarr reads it (whole, once: zarr's per-read cost is ms)."""
     import zarr
 
-    return zarr.open_group(str(Path(cache) / "arrays.zarr"), mode="r")
+    group = zarr.open_group(str(Path(cache) / "arrays.zarr"), mode="r")
+    return {name: group[name][:] for name in group.array_keys()}
 
 
-def _assert_rows(got: dict, group, rows, names) -> None:
+def _assert_rows(got: dict, group: dict[str, np.ndarray], rows, names) -> None:
     """``got[name][i]`` equals zarr's ``group[name][rows[i]]`` for every name."""
     for name in names:
-        want = np.stack([group[name][int(r)] for r in rows])
+        want = group[name][np.asarray(rows, dtype=np.int64)]
         value = got[name]
         value = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
         np.testing.assert_array_equal(value, want, err_msg=name)
