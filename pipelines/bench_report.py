@@ -335,7 +335,8 @@ ROWS: tuple[Row, ...] = (
         _loader,
         lambda v: (
             "time to first batch (those loaders)",
-            f"{v['first_lo']}-{v['first_hi']} s",
+            # over several runs: the lowest of the minima to the highest of the maxima
+            f"{v['first_lo'].split('-')[0]}-{v['first_hi'].split('-')[-1]} s",
             f"< {v['first_target']} s",
         ),
     ),

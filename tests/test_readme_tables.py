@@ -64,15 +64,16 @@ def test_readme_bench_table_matches_committed_run(pipelines):
         "README.md's benchmark table differs from docs/results/bench.jsonl; regenerate it with: "
         f"{bench_report.command_for([BENCH])}"
     )
-    # the committed run is a whole `make bench`: every row of the table is there, each data row
+    # each committed run is a whole `make bench`: every row of the table is there, each data row
     # once per data source (a run whose lines name no source is a synthetic one)
-    assert len(runs) == 1 and runs[0].machine is not None
+    assert runs and all(run.machine is not None for run in runs)
     sources = bench_report.table_sources(runs)
-    assert sources == bench_report.expected_sources(runs[0])
+    assert all(sources == bench_report.expected_sources(run) for run in runs)
     assert len(bench_report.table_rows(runs)) == sum(
         len(sources) if row.data else 1 for row in bench_report.ROWS
     )
-    assert not [(s, n) for s, n in bench_report.missing(runs[0]) if s is not None]
+    for run in runs:
+        assert not [(s, n) for s, n in bench_report.missing(run) if s is not None]
 
 
 def _line(**kw) -> str:
