@@ -96,8 +96,8 @@ def _tiles(rings: list[list[float]]) -> list[list[np.ndarray]]:
     `TILE` in global metres), found by halving: the polygon is clipped (GEOS rectangle clipping) to
     each half of its tile range, recursively, so each clip works on the part left near its squares
     (a city-wide drivable-area polygon of 10,000 vertices takes ~0.05 s instead of ~2.5 s for one
-    overlay per square). Invalid polygons are kept whole (clipping needs valid input; the even-odd fill
-    does not).
+    overlay per square). Invalid polygons are kept whole (clipping needs valid input; the even-odd
+    fill does not).
     """
     pts = [np.asarray(r, dtype=np.float64).reshape(-1, 2) for r in rings]
     lo, hi = pts[0].min(0), pts[0].max(0)
