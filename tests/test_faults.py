@@ -238,10 +238,18 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
         time.sleep(0.02)
     workers = psutil.Process(proc.pid).children(recursive=True)
     assert workers, "the build runs its units in worker processes"
+    # the workers are paused while the signal arrives, so that the build is surely mid-way (the
+    # toy units take milliseconds: the rest of them could otherwise finish before the signal)
+    for w in workers:
+        w.suspend()
     if signame == "SIGINT":  # Ctrl-C: the terminal signals the whole foreground process group
         os.killpg(proc.pid, signal.SIGINT)
     else:  # a service manager or `kill`: the main process only
         proc.send_signal(signal.SIGTERM)
+    time.sleep(0.5)
+    for w in workers:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            w.resume()
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == status, err[-2000:]
     assert (
