@@ -233,13 +233,14 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
         text=True,
         start_new_session=True,
     )
+    # the workers are paused as soon as the first unit is recorded and while the signal arrives,
+    # so that the build is surely mid-way: a toy unit takes milliseconds, and once the JIT code is
+    # loaded the rest of them could finish before a slower look or the signal
     deadline = time.time() + 120
-    while time.time() < deadline and len(list(units.glob("*.json"))) < 3:
-        time.sleep(0.02)
+    while time.time() < deadline and not any(units.glob("[0-9]*.json")):
+        time.sleep(0.001)
     workers = psutil.Process(proc.pid).children(recursive=True)
     assert workers, "the build runs its units in worker processes"
-    # the workers are paused while the signal arrives, so that the build is surely mid-way (the
-    # toy units take milliseconds: the rest of them could otherwise finish before the signal)
     for w in workers:
         w.suspend()
     if signame == "SIGINT":  # Ctrl-C: the terminal signals the whole foreground process group
@@ -261,7 +262,7 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
     assert not alive, f"workers still running: {alive}"
     assert not (tmp_path / name / LOCK).exists()
     done = _recorded_units_verify(tmp_path / name)
-    assert 3 <= len(done) < 21
+    assert 1 <= len(done) < 21
     resumed = build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert resumed.skipped == len(done)
     _assert_same_cache(resumed.cache, built.cache)
