@@ -232,12 +232,14 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        # a Ctrl-C reaches a build started by a shell that ignores SIGINT (a background job does)
+        # only if it is not ignored: Python installs its handler only then
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    # the workers are paused as soon as the first unit is recorded and while the signal arrives,
-    # so that the build is surely mid-way: a toy unit takes milliseconds, and once the JIT code is
-    # loaded the rest of them could finish before a slower look or the signal
+    # the workers are paused once three units are recorded and while the signal arrives, so that
+    # the build is surely mid-way (a toy unit takes milliseconds)
     deadline = time.time() + 120
-    while time.time() < deadline and not any(units.glob("[0-9]*.json")):
+    while time.time() < deadline and len(list(units.glob("[0-9]*.json"))) < 3:
         time.sleep(0.001)
     workers = psutil.Process(proc.pid).children(recursive=True)
     assert workers, "the build runs its units in worker processes"
@@ -262,7 +264,7 @@ def test_sigterm_and_ctrl_c_stop_the_workers_release_the_lock_and_resume(
     assert not alive, f"workers still running: {alive}"
     assert not (tmp_path / name / LOCK).exists()
     done = _recorded_units_verify(tmp_path / name)
-    assert 1 <= len(done) < 21
+    assert 3 <= len(done) < 21
     resumed = build_cache(build_request(spec4, toy_logs_dir, tmp_path, workers=1))
     assert resumed.skipped == len(done)
     _assert_same_cache(resumed.cache, built.cache)
