@@ -102,7 +102,8 @@ class ArraySpec:
 
 def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
     """Storage form of an array (`ArraySpec` ``dtype`` and ``scale``): ``floor(clip(x / scale) +
-    0.5)`` as uint8 for quantized fields (round half up, one pass), a cast otherwise."""
+    0.5)`` as uint8 for quantized fields (round half up, one pass), a cast otherwise (``value``
+    itself when it has the dtype already)."""
     value = np.asarray(value)
     if scale is not None:
         if dtype != "uint8":
@@ -110,7 +111,7 @@ def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
         from riskprep.raster.quantize import to_uint8  # numba: only writers need it, not readers
 
         return to_uint8(np.ascontiguousarray(value, dtype=np.float32), 1.0 / scale)
-    return value.astype(dtype)
+    return value.astype(dtype, copy=False)
 
 
 def dequantize(stored: Any, scale: float | None) -> Any:
