@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
+from functools import cache
 
 import numpy as np
 import torch
@@ -174,7 +175,9 @@ class RiskCacheDataset(Dataset):
         nothing."""
         rows = self.rows[np.asarray(indices, dtype=np.int64)]
         n = len(rows)
-        specs = {name: ((n, *a.shape), _TORCH[a.dtype]) for name, a in self.cache.arrays.items()}
+        specs = {
+            name: ((n, *a.shape), _torch_dtype(a.dtype)) for name, a in self.cache.arrays.items()
+        }
         if self.cameras is not None:
             c, (w, h) = len(self.cameras.records.channels), self.cameras.size
             specs["images"] = ((n, c, 3, h, w), torch.uint8)
@@ -361,16 +364,9 @@ class Batch:
         return Batch(out, {k: None for k in self.scales})
 
 
-_TORCH = {
-    "uint8": torch.uint8,
-    "int16": torch.int16,
-    "float16": torch.float16,
-    "float32": torch.float32,
-    "float64": torch.float64,
-}
-
-
-def _torch_dtype(dtype: np.dtype) -> torch.dtype:
+@cache
+def _torch_dtype(dtype: np.dtype | str) -> torch.dtype:
+    """The torch dtype of a numpy dtype (or its name)."""
     return torch.from_numpy(np.empty(0, dtype=dtype)).dtype
 
 
@@ -429,24 +425,14 @@ def _batch_tensors(
     offsets, end = {}, _HEADER
     for name, (shape, dtype) in specs.items():
         offsets[name] = end
-        nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-        end += -(-nbytes // _ALIGN) * _ALIGN
+        end += -(-math.prod(shape) * dtype.itemsize // _ALIGN) * _ALIGN
     slot = _slot(end - _HEADER)
-    data = {}
-    for name, (shape, dtype) in specs.items():
-        size = torch.empty((), dtype=dtype).element_size()
-        data[name] = torch.empty(0, dtype=dtype).set_(
-            slot.untyped_storage(), offsets[name] // size, shape, _contiguous_strides(shape)
-        )
+    storage = slot.untyped_storage()
+    data = {  # set_ without strides: contiguous
+        name: torch.empty(0, dtype=dtype).set_(storage, offsets[name] // dtype.itemsize, shape)
+        for name, (shape, dtype) in specs.items()
+    }
     return data, slot
-
-
-def _contiguous_strides(shape: tuple[int, ...]) -> tuple[int, ...]:
-    strides, step = [], 1
-    for d in reversed(shape):
-        strides.append(step)
-        step *= max(d, 1)
-    return tuple(reversed(strides))
 
 
 class _Lease:
