@@ -19,7 +19,7 @@ naming its source (``"source": "synthetic"`` / ``"real"``, with ``dataroot`` and
   devkit / our frame amortized over a sample (``raster_sample``, what `rasterize_sample` costs per
   frame). Under Shapely 2 the devkit's ``mask_for_lines``
   raises on a divider clipped into several pieces (real maps); for the timing it draws each piece
-  as the devkit means to (`devkit_lines_fix`);
+  as the devkit means to (`riskprep.maps.devkit_line_masks`);
 - ``jit``: first-call time in a fresh process with a cold numba cache (compile) and with the warm
   cache (load), each in its own subprocess.
 """
@@ -27,7 +27,6 @@ naming its source (``"source": "synthetic"`` / ``"real"``, with ``dataroot`` and
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import subprocess
 import sys
@@ -93,30 +92,6 @@ def _median_of(repeats: int, fn) -> float:
     return float(np.median(times))
 
 
-@contextlib.contextmanager
-def devkit_lines_fix():
-    """The devkit's ``NuScenesMapExplorer.mask_for_lines`` with ``MultiLineString.geoms``: under
-    Shapely 2 the devkit iterates the multi-line itself, which raises ``TypeError`` (a divider
-    clipped into several pieces by the patch, as on the real maps). Each piece is drawn as the
-    devkit draws a line (``cv2.polylines``, 2 px), so the timed work is the devkit's."""
-    import cv2
-    from nuscenes.map_expansion.map_api import NuScenesMapExplorer
-
-    original = NuScenesMapExplorer.__dict__["mask_for_lines"]
-
-    def mask_for_lines(lines, mask: np.ndarray) -> np.ndarray:
-        for line in getattr(lines, "geoms", (lines,)):
-            coords = np.asarray(list(line.coords), np.int32).reshape((-1, 2))
-            cv2.polylines(mask, [coords], False, 1, 2)
-        return mask
-
-    NuScenesMapExplorer.mask_for_lines = staticmethod(mask_for_lines)
-    try:
-        yield
-    finally:
-        NuScenesMapExplorer.mask_for_lines = original
-
-
 def _devkit_frame(nmap, frame, grid, actors, layers) -> None:
     import cv2
 
@@ -144,6 +119,7 @@ def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> Non
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     from riskprep.fields import EgoPose, MapContext, frame_channels
+    from riskprep.maps import devkit_line_masks
     from riskprep.sample import SamplePipeline
     from riskprep.sources import open_logs
     from riskprep.spec import MAP_LAYERS
@@ -217,7 +193,7 @@ def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> Non
     nmaps = {loc: NuScenesMap(dataroot=str(data.dataroot), map_name=loc) for loc in locations}
     devkit_layers = [m for m in MAP_LAYERS if m != "road_edge"]
     frames = [(nmaps[logs.sample_location(r)], f, a) for r, f, a, _ in contexts]
-    with devkit_lines_fix():
+    with devkit_line_masks():
         for loc in locations:  # warm-up: each map's first call
             nmap, f, a = next(c for c in frames if c[0] is nmaps[loc])
             _devkit_frame(nmap, f, fr.grid, a, devkit_layers)

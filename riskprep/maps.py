@@ -10,6 +10,8 @@ layers by the exact cell-centre rule, line layers as cells whose centre lies wit
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -286,3 +288,30 @@ def devkit_patch(frame: Frame, grid: RasterGrid) -> tuple[tuple[float, float, fl
         grid.y_max - grid.y_min,
         grid.x_max - grid.x_min,
     ), angle
+
+
+@contextlib.contextmanager
+def devkit_line_masks() -> Iterator[None]:
+    """nuscenes-devkit's ``NuScenesMapExplorer.mask_for_lines`` made to work under Shapely 2, for
+    as long as the block runs: the devkit iterates a ``MultiLineString`` itself (a divider clipped
+    into several pieces by the patch, as on real maps), which raises ``TypeError``; here each piece
+    is drawn as the devkit draws a line (``cv2.polylines``, 2 px; empty pieces skipped). For the
+    devkit comparisons of the tests and the benchmarks (riskprep itself never calls the devkit's
+    map rasterizer)."""
+    import cv2
+    from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+
+    def mask_for_lines(lines, mask: np.ndarray) -> np.ndarray:
+        for line in getattr(lines, "geoms", (lines,)):
+            if line.is_empty or line.geom_type != "LineString":
+                continue
+            coords = np.asarray(list(line.coords), np.int32).reshape((-1, 2))
+            cv2.polylines(mask, [coords], False, 1, 2)
+        return mask
+
+    original = NuScenesMapExplorer.__dict__["mask_for_lines"]
+    NuScenesMapExplorer.mask_for_lines = staticmethod(mask_for_lines)
+    try:
+        yield
+    finally:
+        NuScenesMapExplorer.mask_for_lines = original

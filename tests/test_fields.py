@@ -35,7 +35,7 @@ from riskprep.fields import (
     occupancy_raw,
 )
 from riskprep.geometry import box_corners_xy
-from riskprep.maps import MapIndex, devkit_patch, rasterize_map
+from riskprep.maps import MapIndex, devkit_line_masks, devkit_patch, rasterize_map
 from riskprep.raster.grid import RasterGrid
 from riskprep.sample import SamplePipeline
 from riskprep.sources import open_logs
@@ -159,22 +159,11 @@ def test_map_layers_match_cell_centre_oracle(logs, map_index):
 
 
 @pytest.fixture()
-def devkit_line_patch(monkeypatch):
-    """Work around the devkit's Shapely-2 crash on MultiLineString dividers (draw each part as it
-    does)."""
-    import cv2
-    from nuscenes.map_expansion.map_api import NuScenesMapExplorer
-
-    def mask_for_lines(lines, mask):
-        parts = getattr(lines, "geoms", [lines])
-        for line in parts:
-            if line.is_empty or line.geom_type != "LineString":
-                continue
-            coords = np.asarray(list(line.coords), np.int32).reshape((-1, 2))
-            cv2.polylines(mask, [coords], False, 1, 2)
-        return mask
-
-    monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(mask_for_lines))
+def devkit_line_patch():
+    """The devkit's Shapely-2 crash on MultiLineString dividers worked around
+    (`riskprep.maps.devkit_line_masks`)."""
+    with devkit_line_masks():
+        yield
 
 
 @pytest.mark.xdist_group("map_layers")
