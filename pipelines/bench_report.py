@@ -147,7 +147,8 @@ def read_runs(paths: list[Path]) -> list[Run]:
 
 
 Value = tuple[object, str | None]
-"""A figure's value and its format spec (None: a string, shown as is)."""
+"""A figure's value (or a list of values, for a range) and its format spec (None: a string, shown
+as is)."""
 
 
 @dataclass(frozen=True)
@@ -163,10 +164,11 @@ class Row:
 
 
 def _combine(values: list[Value]) -> str:
-    """One value, or ``min-max`` of the runs' values when they differ once formatted."""
+    """One value, or ``min-max`` of the runs' values (list values: all their items) when they
+    differ once formatted."""
     if values[0][1] is None:
         return " / ".join(dict.fromkeys(str(v) for v, _ in values))
-    nums = sorted(v for v, _ in values)
+    nums = sorted(x for v, _ in values for x in (v if isinstance(v, list) else [v]))
     lo, hi = (format(nums[0], values[0][1]), format(nums[-1], values[0][1]))
     return lo if lo == hi else f"{lo}-{hi}"
 
@@ -209,9 +211,9 @@ def _devkit_render(v: dict[str, str]) -> tuple[str, str, str]:
 def _loader(f: dict[str, dict]) -> dict[str, Value]:
     """The loader figures; ``defaults`` lines are optional (runs before the datasets' default
     read set have none)."""
-    lines = {k: f[f"loader_{k}"] for k in _LOADERS if k.split(":")[1] != "defaults"}
-    lines |= {k: f[f"loader_{k}"] for k in _LOADERS if f"loader_{k}" in f}
-    first = [v["first_batch_s"] for v in lines.values()]
+    lines = {
+        k: f[f"loader_{k}"] for k in _LOADERS if f"loader_{k}" in f or not k.endswith(":defaults")
+    }
     inputs, every = lines["map_style:network_inputs"], lines["map_style:all_arrays"]
     return {
         **{k: (v["samples_per_s"], ",.0f") for k, v in lines.items()},
@@ -219,8 +221,7 @@ def _loader(f: dict[str, dict]) -> dict[str, Value]:
         "batch": (inputs["batch"], "d"),
         "target": (inputs["target_samples_per_s"], ",d"),
         "target_all": (every["target_samples_per_s"], ",d"),
-        "first_lo": (min(first), ".2f"),
-        "first_hi": (max(first), ".2f"),
+        "first": ([v["first_batch_s"] for v in lines.values()], ".2f"),
         "first_target": (inputs["target_first_batch_s"], "g"),
     }
 
@@ -335,8 +336,7 @@ ROWS: tuple[Row, ...] = (
         _loader,
         lambda v: (
             "time to first batch (those loaders)",
-            # over several runs: the lowest of the minima to the highest of the maxima
-            f"{v['first_lo'].split('-')[0]}-{v['first_hi'].split('-')[-1]} s",
+            f"{v['first']} s",
             f"< {v['first_target']} s",
         ),
     ),

@@ -127,6 +127,51 @@ def test_bench_report_runs_ranges_and_check(pipelines, tmp_path):
     assert done.returncode == 1 and "bench.jsonl:1: not a JSON line" in done.stderr
 
 
+def _loader_lines(rate: float, firsts: list[float], defaults: bool) -> list[str]:
+    """The loader lines of one run: rates ``rate`` + k, first batches ``firsts`` in line order."""
+    fields = ["network_inputs", *(["defaults"] if defaults else []), "all_arrays"]
+    settings = [(kind, f) for kind in ("map_style", "streaming") for f in fields]
+    return [
+        _line(
+            bench=f"loader_{kind}",
+            fields=f,
+            workers=2,
+            batch=16,
+            samples_per_s=rate + k,
+            first_batch_s=first,
+            target_samples_per_s=600 if f == "all_arrays" else 1000,
+            target_first_batch_s=2.0,
+        )
+        for k, ((kind, f), first) in enumerate(zip(settings, firsts, strict=True))
+    ]
+
+
+def test_bench_report_loader_rows_over_runs(pipelines, tmp_path):
+    _, _, bench_report = pipelines
+    old = [0.31, 0.12, 0.45, 0.2]  # a run from before the defaults read set: four loaders
+    new = [0.08, 0.05, 0.9, 0.3, 0.07, 0.11]
+    jsonl = tmp_path / "bench.jsonl"
+    lines = [
+        _line(bench="machine", cpu="A", logical_cpus=2, usable_cpus=2),
+        *_loader_lines(700.0, old, defaults=False),
+        _line(bench="machine", cpu="A", logical_cpus=2, usable_cpus=2),
+        *_loader_lines(1500.0, new, defaults=True),
+    ]
+    jsonl.write_text("\n".join(lines) + "\n")
+    rows = {a: (b, c) for a, b, c in bench_report.table_rows(bench_report.read_runs([jsonl]))}
+    # each figure ranges over the runs that have it; the first batch over every loader of both
+    measured, target = rows["loader, 2 workers, batch 16, network inputs / defaults / all arrays"]
+    assert measured == (
+        "map-style 700-1,500 / 1,501 / 701-1,502, streaming 702-1,503 / 1,504 / 703-1,505 samples/s"
+    )
+    assert target == ">= 1,000 (all arrays >= 600)"
+    first = min(old + new), max(old + new)
+    assert rows["time to first batch (those loaders)"] == (
+        f"{first[0]:.2f}-{first[1]:.2f} s",
+        "< 2 s",
+    )
+
+
 REAL = {"source": "real", "dataroot": "nuscenes_mini_real", "version": "v1.0-mini"}
 
 
