@@ -21,13 +21,12 @@ from pathlib import Path
 from bench_common import (
     DEFAULT_SPEC,
     add_source_options,
+    add_town_options,
     chosen_sources,
     data_sources,
     emit,
     extract_logs,
-    parse_blocks,
     work_folder,
-    write_town,
 )
 
 
@@ -35,9 +34,7 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--scenes", type=int, default=16, help="scenes of the synthetic town")
-    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
-    p.add_argument("--blocks", default="3x3", help="synthetic town's intersection grid")
+    add_town_options(p, 16, "3x3")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
     p.add_argument("--keep", type=Path, help="write into this folder and keep it")
@@ -52,7 +49,6 @@ def main() -> None:
             args,
             names,
             work,
-            lambda w: write_town(w, args.scenes, args.density, parse_blocks(args.blocks)),
             logs=False,
         ):
             ext, extract_s = extract_logs(data)

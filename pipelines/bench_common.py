@@ -42,7 +42,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -193,26 +193,48 @@ def real_data(work: Path, dataroot: Path, version: str) -> RealData:
 
 
 def data_sources(
-    args: argparse.Namespace,
-    names: tuple[str, ...],
-    work: Path,
-    town: Callable[[Path], Town],
-    logs: bool = True,
+    args: argparse.Namespace, names: tuple[str, ...], work: Path, logs: bool = True
 ) -> Iterator[tuple[str, Town | RealData]]:
     """``(name, data)`` for each source of ``names`` (`chosen_sources`), in order: the synthetic
-    town ``town(work)`` (e.g. a `write_town` or `synthetic_logs` call) and the real dataroot of
-    ``args.dataroot`` / ``args.version``. With ``logs``, their canonical logs are extracted first
-    (untimed; reused when ``work`` holds them already, e.g. with ``--workdir``)."""
+    town of the `add_town_options` and the real dataroot of ``args.dataroot`` / ``args.version``.
+    With ``logs`` (setup the script does not time) both come with their canonical logs, reused
+    when ``work`` holds them already (e.g. with ``--workdir``); without, the town is written afresh
+    and the logs are left to the script (which times them)."""
     for name in names:
-        data = town(work) if name == "synthetic" else real_data(work, args.dataroot, args.version)
+        if name == "synthetic":
+            data = write_town(work, args.scenes, args.density, args.blocks, reuse=logs)
+        else:
+            data = real_data(work, args.dataroot, args.version)
         if logs:
             extract_logs(data, reuse=True)
         yield name, data
 
 
+def add_town_options(parser: argparse.ArgumentParser, scenes: int, blocks: str = "2x2") -> None:
+    """``--scenes``, ``--density`` and ``--blocks`` (parsed to a pair) of the synthetic town."""
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        default=scenes,
+        help=f"scenes of the synthetic town (default {scenes})",
+    )
+    parser.add_argument(
+        "--density",
+        type=float,
+        default=1.0,
+        help="synthetic town's actor density (default 1.0, nuScenes-like)",
+    )
+    parser.add_argument(
+        "--blocks",
+        type=parse_blocks,
+        default=parse_blocks(blocks),
+        help=f"synthetic town's intersection grid COLSxROWS (default {blocks})",
+    )
+
+
 def add_workdir_option(parser: argparse.ArgumentParser, help_text: str | None = None) -> None:
     """``--workdir``: the folder of the synthetic town and of both sources' canonical logs, reused
-    by `synthetic_logs` / `data_sources` when their settings match (default: a temporary folder,
+    by `data_sources` when their settings match (default: a temporary folder,
     `work_folder`); ``help_text`` replaces the option's help where a script reuses less."""
     parser.add_argument(
         "--workdir",
@@ -310,21 +332,6 @@ def extract_logs(data: Town | RealData, reuse: bool = False):
     if stamp.get("town"):
         (work / TOWN_STAMP).write_text(json.dumps({**stamp, "logs": True}))
     return summary, seconds
-
-
-def synthetic_logs(
-    work: Path,
-    scenes: int,
-    density: float,
-    blocks: tuple[int, int] = (2, 2),
-    seed: int = 0,
-    reuse: bool = True,
-) -> Town:
-    """`write_town` then `extract_logs`, for the benchmarks that time neither: the town with
-    its canonical logs in ``town.logs``, reused from an earlier run in ``work`` when it fits."""
-    town = write_town(work, scenes, density, blocks, seed, reuse=reuse)
-    extract_logs(town, reuse=reuse)
-    return town
 
 
 def _cpu_model() -> str:

@@ -20,12 +20,11 @@ from pathlib import Path
 
 from bench_common import (
     add_source_options,
+    add_town_options,
     chosen_sources,
     data_sources,
     emit,
-    parse_blocks,
     work_folder,
-    write_town,
 )
 
 DEVKIT_LOAD = """
@@ -63,9 +62,7 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--scenes", type=int, default=40, help="scenes of the synthetic town")
-    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
-    p.add_argument("--blocks", default="6x4", help="synthetic town's intersection grid")
+    add_town_options(p, 40, "6x4")
     p.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
     add_source_options(p)
     args = p.parse_args()
@@ -76,7 +73,6 @@ def main() -> None:
             args,
             names,
             work,
-            lambda w: write_town(w, args.scenes, args.density, parse_blocks(args.blocks)),
             logs=False,
         ):
             if name == "synthetic":

@@ -22,11 +22,11 @@ import numpy as np
 from bench_common import (
     DEFAULT_SPEC,
     add_source_options,
+    add_town_options,
     add_workdir_option,
     chosen_sources,
     data_sources,
     emit,
-    synthetic_logs,
     work_folder,
 )
 
@@ -43,8 +43,7 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--scenes", type=int, default=6, help="scenes of the synthetic town")
-    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
+    add_town_options(p, 6)
     p.add_argument("--samples", type=int, default=120, help="samples timed per source")
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
     add_workdir_option(p)
@@ -59,9 +58,7 @@ def main() -> None:
 
     spec = load_spec(args.spec)
     with work_folder(args.workdir) as work:
-        for _, data in data_sources(
-            args, names, work, lambda w: synthetic_logs(w, args.scenes, args.density)
-        ):
+        for _, data in data_sources(args, names, work):
             logs = open_logs(data.logs)
             codebook = fit_codebook(logs, spec)
             rows = np.linspace(0, len(logs.sample_tokens) - 1, args.samples).astype(int).tolist()

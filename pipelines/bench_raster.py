@@ -39,12 +39,11 @@ from bench_common import (
     DEFAULT_SPEC,
     ROOT,
     add_source_options,
+    add_town_options,
     add_workdir_option,
     chosen_sources,
     data_sources,
     emit,
-    parse_blocks,
-    synthetic_logs,
     work_folder,
 )
 
@@ -224,9 +223,7 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--scenes", type=int, default=6, help="scenes of the synthetic town")
-    p.add_argument("--density", type=float, default=1.0, help="synthetic town's actor density")
-    p.add_argument("--blocks", default="6x4", help="synthetic town's intersection grid")
+    add_town_options(p, 6, "6x4")
     p.add_argument("--spec", type=Path, default=DEFAULT_SPEC)
     p.add_argument("--samples", type=int, default=60, help="samples timed per source")
     p.add_argument("--repeats", type=int, default=5, help="timed passes; the median is reported")
@@ -243,7 +240,6 @@ def main() -> None:
             args,
             names,
             work,
-            lambda w: synthetic_logs(w, args.scenes, args.density, parse_blocks(args.blocks)),
         ):
             bench_source(data, spec, args.spec, args.samples, args.repeats)
 
