@@ -76,10 +76,8 @@ def test_real_source_logs_in_the_work_folder_are_reused(bench_common, real_mini,
     args = p.parse_args(["--source", "real", "--dataroot", str(real_mini)])
     names = bench_common.chosen_sources(p, args)
 
-    def no_town(work):
-        raise AssertionError("the synthetic town is not chosen")
-
-    [(name, data)] = list(bench_common.data_sources(args, names, tmp_path, no_town))
+    # the parser has no town options: making the synthetic town would fail
+    [(name, data)] = list(bench_common.data_sources(args, names, tmp_path))
     assert name == "real" and isinstance(data, bench_common.RealData)
     assert data.fields == {
         "source": "real",
