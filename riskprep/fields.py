@@ -346,12 +346,10 @@ def frame_channels(
     spec: CacheSpec,
     channels: tuple[str, ...],
     out: np.ndarray | None = None,
-    buffers: FrameBuffers | None = None,
 ) -> np.ndarray:
     """The requested DRF channels of one frame, normalized: (len(channels), H, W) float32, written
-    into ``out`` when given. The work arrays are ``buffers`` (default: this thread's,
-    `thread_buffers`)."""
-    buffers = thread_buffers(grid) if buffers is None else buffers
+    into ``out`` when given; the work arrays are this thread's (`thread_buffers`)."""
+    buffers = thread_buffers(grid)
     buf = buffers.raw
     drivable = ctx.raster.layer("drivable_area")
     raw: dict[str, np.ndarray] = {}
