@@ -45,12 +45,7 @@ def main() -> None:
     from riskprep.inspection import inspect_cache
 
     with work_folder(args.keep) as work:
-        for name, data in data_sources(
-            args,
-            names,
-            work,
-            logs=False,
-        ):
+        for name, data in data_sources(args, names, work, logs=False):
             ext, extract_s = extract_logs(data)
             n = ext.counts["samples"]
             emit(

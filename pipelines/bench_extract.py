@@ -69,12 +69,7 @@ def main() -> None:
     names = chosen_sources(p, args)
 
     with work_folder(args.workdir) as work:
-        for name, data in data_sources(
-            args,
-            names,
-            work,
-            logs=False,
-        ):
+        for name, data in data_sources(args, names, work, logs=False):
             if name == "synthetic":
                 emit(
                     {

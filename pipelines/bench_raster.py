@@ -236,11 +236,7 @@ def main() -> None:
 
     spec = load_spec(args.spec)
     with work_folder(args.workdir) as work:
-        for _, data in data_sources(
-            args,
-            names,
-            work,
-        ):
+        for _, data in data_sources(args, names, work):
             bench_source(data, spec, args.spec, args.samples, args.repeats)
 
 
