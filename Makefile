@@ -131,8 +131,9 @@ demo-camera: $(STAMP)
 	@echo "report: $(CAMERA_REPORT)/compare.md"
 
 # a benchmark that fails fails `make bench` (its output still goes through tee); each data benchmark
-# runs on both sources (the scripts' default --source both): the synthetic town and the real
-# nuScenes v1.0-mini fixture tests/data/nuscenes_mini_real, one JSON line per figure and source
+# runs on both sources (the scripts' default --source both): the synthetic town and a real nuScenes
+# v1.0-mini ($RISKWORLD_REAL_MINI, else ../shared/data/nuscenes_mini_real beside the checkout; without
+# one, a "skipped" line says so), one JSON line per figure and source
 bench: SHELL := /bin/bash
 bench: .SHELLFLAGS := -o pipefail -c
 bench: $(STAMP)

@@ -1,8 +1,9 @@
 """Benchmark: end-to-end cache build on 2 cores, and stored bytes per sample, at the default spec.
 
 On each data source of ``--source`` (default both): the synthetic town at nuScenes density, and
-the real nuScenes dataroot of ``--dataroot`` (default the in-repo v1.0-mini fixture: 323 samples,
-all in its one split, train; the build takes the train and val splits, so all of them). Each
+the real nuScenes dataroot of ``--dataroot`` (default the reference v1.0-mini dataroot beside the
+checkout, `bench_common.REAL_DATAROOT`: 323 samples, all in its one split, train; the build takes
+the train and val splits, so all of them). Each
 source: dataroot -> canonical logs (timed apart) -> `riskprep build` with 2 loky workers into a
 cache of its own. Prints JSON lines per source, each naming it (``"source": "synthetic"`` /
 ``"real"``): ``extract`` and ``build`` (samples/s end to end, logs -> zarr, including worker

@@ -11,9 +11,9 @@ same run (after the first batch: worker start-up excluded; target >= 100 samples
 
 Every line names its source (``"source": "synthetic"`` / ``"real"``, `bench_common`). The
 synthetic town's cameras are rendered at 800 x 450. On the real source (``--dataroot``, default
-the in-repo v1.0-mini fixture) ``camera_render`` is always a ``"skipped"`` line (its images are
+the reference v1.0-mini dataroot) ``camera_render`` is always a ``"skipped"`` line (its images are
 recorded, not rendered), and ``camera_cache`` / ``camera_loader`` run on the dataroot's own
-images when its tables name camera keyframes whose files are all there; otherwise (the fixture:
+images when its tables name camera keyframes whose files are all there; otherwise (the reference:
 metadata and vector maps only) they too are ``"skipped"`` lines that say why. Canonical logs are
 extracted before the builds, untimed: ``build_s`` is the cache build alone.
 """

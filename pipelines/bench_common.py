@@ -7,10 +7,13 @@ chooses (`add_source_options`; default ``both``):
 
 - ``synthetic``: the synthetic town of `riskprep.synthetic` (`write_town`), sized by each script's
   own ``--scenes`` / ``--density`` / ``--blocks``;
-- ``real``: a real nuScenes dataroot, ``--dataroot`` / ``--version`` (default the in-repo fixture
-  ``tests/data/nuscenes_mini_real``, ``v1.0-mini``: 8 scenes, 323 keyframes, four map locations,
-  metadata and vector maps only, no camera images or lidar files; its README says what is exact).
-  Its canonical logs are extracted into the work folder (`real_data`, `extract_logs`).
+- ``real``: a real nuScenes dataroot, ``--dataroot`` / ``--version`` (default: the v1.0-mini that
+  `reference_data.NUSCENES_MINI` finds, ``RISKWORLD_REAL_MINI`` or the reference dataroot
+  ``../shared/data/nuscenes_mini_real`` beside the checkout: 8 scenes, 323 keyframes, four map
+  locations, metadata and vector maps only, no camera images or lidar files; its README says what
+  is exact). None ships in this repository: without one, ``--source both`` writes one
+  ``"skipped"`` line for the real source and ``--source real`` is a usage error. Its canonical logs
+  are extracted into the work folder (`real_data`, `extract_logs`).
 
 `data_sources` yields ``(name, data)`` for the chosen ones, ``data`` a `Town` or a `RealData`
 (both have ``dataroot`` / ``version`` / ``logs``), and every JSON line names its source with
@@ -48,6 +51,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import ClassVar
 
+from reference_data import NUSCENES_MINI
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SPEC = ROOT / "cache_specs" / "nuscenes_drf.toml"
 """The default spec of the benchmarks (the paper defaults, 128 x 128 at 0.5 m)."""
@@ -57,8 +62,9 @@ TOWN_STAMP = "bench_town.json"
 """File in the work folder recording the town written there (and whether its logs exist)."""
 SOURCES = ("synthetic", "real")
 """The data sources, in the order the benchmarks run them."""
-REAL_DATAROOT = ROOT / "tests" / "data" / "nuscenes_mini_real"
-"""Default dataroot of the ``real`` source: the in-repo nuScenes v1.0-mini fixture."""
+REAL_DATAROOT = NUSCENES_MINI.find()
+"""Default dataroot of the ``real`` source: ``RISKWORLD_REAL_MINI``, else the reference dataroot
+beside the checkout, else None (`reference_data`)."""
 REAL_VERSION = "v1.0-mini"
 """Default version folder of the ``real`` source."""
 REAL_LOGS = "real_logs"
@@ -143,7 +149,7 @@ class RealData:
 
 def add_source_options(parser: argparse.ArgumentParser) -> None:
     """``--source {synthetic,real,both}`` (default both), ``--dataroot`` and ``--version`` (the
-    real source; default the in-repo fixture). Check them with `chosen_sources`."""
+    real source; default `REAL_DATAROOT`). Check them with `chosen_sources`."""
     g = parser.add_argument_group("data sources")
     g.add_argument(
         "--source",
@@ -156,8 +162,8 @@ def add_source_options(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=REAL_DATAROOT,
         help="the real source: a nuScenes dataroot with its metadata tables and "
-        f"maps/expansion (default: the in-repo fixture {REAL_DATAROOT.relative_to(ROOT)}, "
-        "nuScenes v1.0-mini, 8 scenes, no camera images)",
+        f"maps/expansion (default: ${NUSCENES_MINI.env}, else the reference dataroot "
+        f"{NUSCENES_MINI.folder} in ../shared/data beside the checkout; now: {REAL_DATAROOT})",
     )
     g.add_argument(
         "--version",
@@ -169,8 +175,15 @@ def add_source_options(parser: argparse.ArgumentParser) -> None:
 def chosen_sources(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, ...]:
     """The sources ``args.source`` names, in `SOURCES` order; exits with a usage error (status 2)
     naming what is missing when the real source is chosen and ``--dataroot`` / ``--version`` is
-    not a nuScenes dataroot with vector maps."""
+    not a nuScenes dataroot with vector maps. Without a real dataroot (none given, none found),
+    ``--source both`` leaves the real source out after one ``"skipped"`` line saying how to
+    provide one; ``--source real`` is a usage error."""
     names = SOURCES if args.source == "both" else (args.source,)
+    if "real" in names and args.dataroot is None:
+        if args.source == "real":
+            parser.error(NUSCENES_MINI.missing)
+        emit({"bench": Path(parser.prog).stem, "source": "real", "skipped": NUSCENES_MINI.missing})
+        names = tuple(n for n in names if n != "real")
     if "real" in names:
         from riskprep.errors import RiskprepError
         from riskprep.sources.nuscenes import check_dataroot, version_splits

@@ -1,12 +1,13 @@
 """Benchmark: canonical-log extraction, on each data source of ``--source`` (default both).
 
 Sources: the synthetic town at nuScenes density, and the real nuScenes dataroot of ``--dataroot``
-(default the in-repo v1.0-mini fixture: 8 scenes, 323 samples, four maps, metadata only). Prints
-JSON lines, each naming its source (``"source": "synthetic"`` / ``"real"``): the synthetic
-dataroot's generation (``synth``, synthetic only), then per source the nuscenes-devkit table load
-alone (``devkit_table_load``) and the whole ``riskprep extract`` (devkit load + conversion + map
-tables + parquet; ``extract``), each timed in its own fresh process with its peak RSS, so that the
-ratio extract / devkit-load is measured in one run on the same dataroot.
+(default the reference v1.0-mini dataroot beside the checkout, `bench_common.REAL_DATAROOT`: 8
+scenes, 323 samples, four maps, metadata only). Prints JSON lines, each naming its source
+(``"source": "synthetic"`` / ``"real"``): the synthetic dataroot's generation (``synth``, synthetic
+only), then per source the nuscenes-devkit table load alone (``devkit_table_load``) and the whole
+``riskprep extract`` (devkit load + conversion + map tables + parquet; ``extract``), each timed in
+its own fresh process with its peak RSS, so that the ratio extract / devkit-load is measured in one
+run on the same dataroot.
 """
 
 from __future__ import annotations

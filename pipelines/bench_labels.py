@@ -1,7 +1,8 @@
 """Benchmark: planning labels and world-model targets per sample, one core, default spec.
 
 On each data source of ``--source`` (default both): the synthetic town at nuScenes density and
-the real nuScenes dataroot of ``--dataroot`` (default the in-repo v1.0-mini fixture); the codebook
+the real nuScenes dataroot of ``--dataroot`` (default
+the reference v1.0-mini dataroot beside the checkout, `bench_common.REAL_DATAROOT`); the codebook
 is fitted on the source's own logs, ``--samples`` samples evenly spread over them are timed.
 Prints JSON lines per source, each naming it (``"source": "synthetic"`` / ``"real"``):
 ``labels`` (everything `Labeller.label` computes: ego history / future / command, candidates,

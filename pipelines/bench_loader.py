@@ -12,8 +12,8 @@ read: reading every sample against checking the crc32c of the same chunks alone,
 ``ratio`` = read time / (read time - crc time), what the check costs (target: at most 5%).
 
 One cache per data source of ``--source`` (default both), each built by `bench_build.py` with its
-settings: the synthetic town, and the real nuScenes dataroot of ``--dataroot`` (default the in-repo
-v1.0-mini fixture, 323 samples). Every line names its source (``"source": "synthetic"`` /
+settings: the synthetic town, and the real nuScenes dataroot of ``--dataroot`` (default the
+reference v1.0-mini dataroot, 323 samples). Every line names its source (``"source": "synthetic"`` /
 ``"real"``). ``--cache`` times an existing cache instead; then ``--source`` must name the one it
 was built from (``synthetic`` or ``real``, with its ``--dataroot`` / ``--version``).
 """

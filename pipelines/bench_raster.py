@@ -2,7 +2,8 @@
 
 One core (the process is pinned), default spec (128 x 128 at 0.5 m), on each data source of
 ``--source`` (default both): the synthetic town at nuScenes density on the large map, and the real
-nuScenes dataroot of ``--dataroot`` (default the in-repo v1.0-mini fixture, four map locations).
+nuScenes dataroot of ``--dataroot`` (default the reference v1.0-mini dataroot beside the
+checkout, `bench_common.REAL_DATAROOT`, four map locations).
 ``--samples`` samples evenly spread over the source's samples are timed. Prints JSON lines, each
 naming its source (``"source": "synthetic"`` / ``"real"``, with ``dataroot`` and ``version``):
 

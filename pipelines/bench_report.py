@@ -507,18 +507,21 @@ def _run_text(run: Run) -> str:
     return f"`{run.source}`" + (f" ({when})" if when else "")
 
 
-FIXTURE = "nuscenes_mini_real"
-"""Folder name of the in-repo real fixture (``tests/data/nuscenes_mini_real``)."""
+REFERENCE = "nuscenes_mini_real"
+"""Folder name of the reference real dataroot (``../shared/data/nuscenes_mini_real`` beside the
+checkout; not in the repository)."""
 
 
 def source_text(source: Source) -> str:
     """What the paragraph says of ``source``."""
     if source.kind == "synthetic":
         return "the synthetic town of `riskprep.synthetic` at nuScenes density"
-    if source.dataroot == FIXTURE:
+    if source.dataroot == REFERENCE:
         return (
-            f"the in-repo real nuScenes fixture `tests/data/{FIXTURE}` "
-            "(metadata and vector maps only)"
+            f"the reference nuScenes v1.0-mini dataroot `{REFERENCE}` (its 8 `mini_train` scenes, "
+            "metadata and vector maps only), read from `../shared/data` beside the checkout "
+            "(`RISKWORLD_REAL_MINI` or `--dataroot` name another; no nuScenes data ships in "
+            "this repository)"
         )
     return f"the real nuScenes dataroot {source.label.removeprefix('real ')} of `--dataroot`"
 

@@ -7,6 +7,7 @@ import fcntl
 import json
 import os
 import shutil
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,11 +20,13 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL_MINI = Path(
-    os.environ.get("RISKWORLD_REAL_MINI", ROOT / "tests" / "data" / "nuscenes_mini_real")
-)
-"""Real nuScenes v1.0-mini scenes (its README says what is exact); ``RISKWORLD_REAL_MINI``
-overrides."""
+sys.path.insert(0, str(ROOT / "pipelines"))  # reference_data: one rule for tests and benchmarks
+from reference_data import NUSCENES_MINI  # noqa: E402
+
+REAL_MINI = NUSCENES_MINI.find()
+"""A real nuScenes v1.0-mini dataroot: ``RISKWORLD_REAL_MINI``, else the reference dataroot in
+``../shared/data`` beside the checkout, else None (the real-data tests are skipped). Third-party
+data is read from where it lives, never copied into the repository."""
 SPECS = ROOT / "cache_specs"
 
 
@@ -68,9 +71,18 @@ def pytest_collection_modifyitems(items) -> None:
 
 @pytest.fixture(scope="session")
 def real_mini() -> Path:
-    """The real v1.0-mini dataroot (mini_train scenes), in the repository."""
-    assert (REAL_MINI / "v1.0-mini" / "scene.json").exists(), (
-        f"real mini dataroot missing at {REAL_MINI}"
+    """The real v1.0-mini dataroot (`REAL_MINI`); the test is skipped when there is none, and
+    fails when ``RISKWORLD_REAL_MINI`` names a folder that is not one."""
+    if REAL_MINI is None:
+        pytest.skip(NUSCENES_MINI.missing)
+    missing = [
+        p
+        for p in (REAL_MINI / "v1.0-mini" / "scene.json", REAL_MINI / "maps" / "expansion")
+        if not p.exists()
+    ]
+    assert not missing, (
+        f"{REAL_MINI} is not a nuScenes v1.0-mini dataroot: {', '.join(map(str, missing))} "
+        f"missing ({NUSCENES_MINI.env}={os.environ.get(NUSCENES_MINI.env, '')!r})"
     )
     return REAL_MINI
 

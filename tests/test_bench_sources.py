@@ -31,16 +31,44 @@ def _parser(bench_common) -> argparse.ArgumentParser:
     return p
 
 
-def test_source_options_default_to_both_and_the_fixture(bench_common):
+def test_source_options_default_to_both_and_the_reference_dataroot(bench_common, monkeypatch):
+    from reference_data import NUSCENES_MINI
+
     p = _parser(bench_common)
     args = p.parse_args([])
     assert args.source == "both" and args.version == "v1.0-mini"
-    assert args.dataroot == ROOT / "tests" / "data" / "nuscenes_mini_real"
-    assert bench_common.chosen_sources(p, args) == ("synthetic", "real")
-    assert bench_common.chosen_sources(p, p.parse_args(["--source", "real"])) == ("real",)
+    assert args.dataroot == NUSCENES_MINI.find() == bench_common.REAL_DATAROOT
     # the synthetic source alone does not look at --dataroot
     args = p.parse_args(["--source", "synthetic", "--dataroot", "/no/such/folder"])
     assert bench_common.chosen_sources(p, args) == ("synthetic",)
+    # where the environment names a copy, it is the default
+    monkeypatch.setenv(NUSCENES_MINI.env, "/some/mini")
+    assert NUSCENES_MINI.find() == Path("/some/mini")
+
+
+def test_without_a_real_dataroot_both_skips_it_and_real_is_a_usage_error(bench_common, capsys):
+    from reference_data import NUSCENES_MINI
+
+    p = _parser(bench_common)
+    args = p.parse_args([])
+    args.dataroot = None  # none given, none found
+    capsys.readouterr()
+    assert bench_common.chosen_sources(p, args) == ("synthetic",)
+    [line] = [json.loads(t) for t in capsys.readouterr().out.splitlines()]
+    assert line == {"bench": "bench_x", "source": "real", "skipped": NUSCENES_MINI.missing}
+    assert NUSCENES_MINI.env in line["skipped"] and "shared/data" in line["skipped"]
+    args.source = "real"
+    with pytest.raises(SystemExit) as done:
+        bench_common.chosen_sources(p, args)
+    assert done.value.code == 2 and NUSCENES_MINI.missing in capsys.readouterr().err
+
+
+def test_a_real_dataroot_is_chosen_with_both(bench_common, real_mini):
+    p = _parser(bench_common)
+    args = p.parse_args(["--dataroot", str(real_mini)])
+    assert bench_common.chosen_sources(p, args) == ("synthetic", "real")
+    args = p.parse_args(["--source", "real", "--dataroot", str(real_mini)])
+    assert bench_common.chosen_sources(p, args) == ("real",)
 
 
 def test_bad_dataroot_is_a_usage_error(bench_common, tmp_path, capsys):
@@ -122,8 +150,27 @@ def test_bench_cameras_real_source_lines_say_why_skipped(real_mini, tmp_path):
     assert [line["bench"] for line in lines] == ["camera_render", "camera_cache", "camera_loader"]
     for line in lines:
         assert line["source"] == "real" and line["version"] == "v1.0-mini"
-        assert line["dataroot"] == real_mini.resolve().name and line["skipped"]
-    # the fixture has no camera sensor, so its tables name no camera keyframe
-    sensors = json.loads((real_mini / "v1.0-mini" / "sensor.json").read_text())
-    assert all(s["modality"] != "camera" for s in sensors)
-    assert "no camera images" in lines[1]["skipped"] and lines[1]["skipped"] == lines[2]["skipped"]
+        assert line["dataroot"] == real_mini.resolve().name
+    assert "recorded, not rendered" in lines[0]["skipped"]
+    # the camera keyframe images the dataroot's tables name, and how many of them are absent
+    table = {t: json.loads((real_mini / "v1.0-mini" / f"{t}.json").read_text()) for t in TABLES}
+    cameras = {s["token"] for s in table["sensor"] if s["modality"] == "camera"}
+    calibrations = {c["token"] for c in table["calibrated_sensor"] if c["sensor_token"] in cameras}
+    files = [
+        sd["filename"]
+        for sd in table["sample_data"]
+        if sd["is_key_frame"] and sd["calibrated_sensor_token"] in calibrations
+    ]
+    absent = sum(not (real_mini / f).is_file() for f in files)
+    if not files:  # the reference dataroot: no camera sensor at all
+        assert "no camera images" in lines[1]["skipped"]
+    elif absent:  # a metadata-only download
+        assert lines[1]["skipped"] == (
+            f"camera images missing: {absent} of the {len(files)} files its tables name"
+        )
+    else:  # a download with its images: the cache and loader are timed
+        assert "skipped" not in lines[1] and "skipped" not in lines[2]
+    assert lines[1].get("skipped") == lines[2].get("skipped")
+
+
+TABLES = ("sensor", "calibrated_sensor", "sample_data")

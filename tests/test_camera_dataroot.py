@@ -356,8 +356,7 @@ def test_a_missing_image_names_the_sample_and_the_file(built, tmp_path):
     assert "sample-" in str(err.value)
 
 
-def test_a_cache_without_camera_records_gives_one_clear_error(toy_cache, real_logs, tmp_path):
-    assert real_logs.cameras.num_rows == 0  # the real mini fixture has no camera sample_data
+def test_a_cache_without_camera_records_gives_one_clear_error(toy_cache, tmp_path):
     from riskprep.inspection import format_report, inspect_cache
 
     text = format_report(inspect_cache(toy_cache))

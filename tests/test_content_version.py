@@ -3,8 +3,9 @@ folder does (`riskprep.versions`).
 
 The golden file ``tests/golden/content.json`` holds, per version, the sha256 of every array of the
 toy cache (the toy logs at the mini spec, the `toy_cache` fixture) and of every table of the real
-mini logs. A change to those bytes fails here unless CONTENT_VERSION (or EXTRACTOR_VERSION) was
-bumped in the same change and the new digests recorded::
+mini logs, with the fingerprint of the dataroot they were extracted from. A change to those bytes
+fails here unless CONTENT_VERSION (or EXTRACTOR_VERSION) was bumped in the same change and the new
+digests recorded::
 
     NUMBA_CACHE_DIR=.cache/numba .venv/bin/python tests/test_content_version.py
 """
@@ -84,8 +85,32 @@ def test_toy_cache_bytes_are_those_of_this_content_version(toy_cache):
     _check("toy_cache", "CONTENT_VERSION", CONTENT_VERSION, cache_digests(toy_cache))
 
 
-def test_real_mini_logs_are_those_of_this_extractor_version(real_logs_dir):
-    _check("real_mini_logs", "EXTRACTOR_VERSION", EXTRACTOR_VERSION, logs_digests(real_logs_dir))
+def dataroot_fingerprint(dataroot: Path) -> str:
+    """sha256 over the names and bytes of a v1.0-mini dataroot's metadata tables and vector maps:
+    the dataroot the golden logs digests were recorded on."""
+    digest = hashlib.sha256()
+    files = sorted((dataroot / "v1.0-mini").glob("*.json"))
+    files += sorted((dataroot / "maps" / "expansion").glob("*.json"))
+    for path in files:
+        digest.update(str(path.relative_to(dataroot)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def test_real_mini_logs_are_those_of_this_extractor_version(real_mini, real_logs_dir, tmp_path):
+    """On the dataroot the golden digests were recorded on (the reference dataroot), the logs
+    digests are the golden ones. On any other v1.0-mini (a user's download) there is nothing
+    recorded to compare with: its logs must then at least be reproducible, a second extraction
+    giving the same digests."""
+    digests = logs_digests(real_logs_dir)
+    if dataroot_fingerprint(real_mini) == json.loads(GOLDEN.read_text())["real_mini_logs"].get(
+        "dataroot_sha256"
+    ):
+        _check("real_mini_logs", "EXTRACTOR_VERSION", EXTRACTOR_VERSION, digests)
+        return
+    from riskprep.sources.nuscenes import NuScenesSource
+
+    NuScenesSource(real_mini, "v1.0-mini").extract(tmp_path / "again", progress=False)
+    assert logs_digests(tmp_path / "again") == digests
 
 
 def test_a_resume_over_units_of_another_content_version_refuses(
@@ -192,7 +217,8 @@ def test_a_cache_of_another_content_version_opens_stale_and_evaluation_warns(bui
 
 
 def _record() -> None:
-    """Rebuild the toy cache and extract the real mini logs in a temporary folder; write the
+    """Rebuild the toy cache and extract the real mini logs (of `REAL_MINI`: the reference
+    dataroot, unless ``RISKWORLD_REAL_MINI`` names another) in a temporary folder; write the
     golden."""
     import tempfile
 
@@ -210,7 +236,11 @@ def _record() -> None:
         NuScenesSource(REAL_MINI, "v1.0-mini").extract(real, progress=False)
         golden = {
             "toy_cache": {"version": CONTENT_VERSION, "sha256": cache_digests(cache)},
-            "real_mini_logs": {"version": EXTRACTOR_VERSION, "sha256": logs_digests(real)},
+            "real_mini_logs": {
+                "version": EXTRACTOR_VERSION,
+                "dataroot_sha256": dataroot_fingerprint(REAL_MINI),
+                "sha256": logs_digests(real),
+            },
         }
     GOLDEN.parent.mkdir(exist_ok=True)
     GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")

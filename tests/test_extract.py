@@ -29,13 +29,15 @@ def pair(request, data):
 
 
 def test_counts_equal_devkit(real_logs, real_nusc):
+    """Every record of the dataroot under test is extracted (counts from its devkit tables)."""
     meta = real_logs.meta
-    assert meta["counts"]["scenes"] == len(real_nusc.scene) == 8
-    assert meta["counts"]["samples"] == len(real_nusc.sample) == 323
-    assert meta["counts"]["boxes"] == len(real_nusc.sample_annotation) == 13948
-    assert meta["counts"]["instances"] == len(real_nusc.instance) == 690
+    assert meta["counts"]["scenes"] == len(real_nusc.scene) > 0
+    assert meta["counts"]["samples"] == len(real_nusc.sample) > 0
+    assert meta["counts"]["boxes"] == len(real_nusc.sample_annotation) > 0
+    assert meta["counts"]["instances"] == len(real_nusc.instance) > 0
     assert meta["skip_counts"] == {}
-    assert real_logs.boxes.num_rows == 13948 and real_logs.samples.num_rows == 323
+    assert real_logs.boxes.num_rows == len(real_nusc.sample_annotation)
+    assert real_logs.samples.num_rows == len(real_nusc.sample)
     assert meta["version"] == "v1.0-mini" and meta["devkit_version"] == "1.2.0"
 
 
@@ -63,8 +65,9 @@ def test_splits_and_scene_order(pair):
             "v1.0-trainval": {"train": "train", "val": "val"},
         }[version][split]
         assert name in splits[expected]
-    if version == "v1.0-mini":
-        assert set(names) == set(splits["mini_train"])
+    if version == "v1.0-mini":  # every scene of the dataroot, whichever mini splits it holds
+        assert set(names) == {scene["name"] for scene in nusc.scene}
+        assert set(names) <= set(splits["mini_train"]) | set(splits["mini_val"])
     else:
         assert set(logs.scenes.column("split").to_pylist()) == {"train", "val"}
     # Samples run scene by scene in time order, with their index in the scene.
@@ -213,10 +216,19 @@ def test_map_geometry_matches_devkit_records(real_logs, real_mini):
 
 @pytest.fixture()
 def broken_root(real_mini, tmp_path):
+    """A dataroot to break: writable copies of the metadata tables, links to the map files (a
+    downloaded mini's maps are hundreds of MB; the reference dataroot is read-only)."""
     root = tmp_path / "root"
-    shutil.copytree(real_mini, root)
+    shutil.copytree(real_mini / "v1.0-mini", root / "v1.0-mini")
     for path in root.rglob("*"):
         path.chmod(0o755 if path.is_dir() else 0o644)
+    for src in sorted((real_mini / "maps").rglob("*")):
+        dst = root / src.relative_to(real_mini)
+        if src.is_dir():
+            dst.mkdir(parents=True, exist_ok=True)
+        else:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.symlink_to(src.resolve())
     return root
 
 
@@ -309,13 +321,9 @@ def test_bad_records_are_counted_skips(broken_root, tmp_path):
     )
     logs = open_logs(tmp_path / "logs")
     assert logs.meta["skip_counts"] == counts and len(logs.meta["skips"]) == 5
-    assert set(logs.scenes.column("name").to_pylist()) == {
-        "scene-0061",
-        "scene-0655",
-        "scene-0796",
-        "scene-1077",
-        "scene-1094",
-        "scene-1100",
+    assert set(logs.scenes.column("name").to_pylist()) == set(scenes) - {
+        "scene-0553",
+        "scene-0757",
     }
     tokens = logs.boxes.column("token").to_pylist()
     assert zero_size not in tokens and nan_trans not in tokens
@@ -327,7 +335,7 @@ def test_bad_records_are_counted_skips(broken_root, tmp_path):
     assert "skips:" in summary.format() and "scene-0553" in summary.format()
 
 
-def test_cli_extract_prints_summary(real_mini, tmp_path, capsys):
+def test_cli_extract_prints_summary(real_mini, real_nusc, tmp_path, capsys):
     from riskprep.cli import main
 
     assert (
@@ -346,7 +354,12 @@ def test_cli_extract_prints_summary(real_mini, tmp_path, capsys):
         == 0
     )
     out = capsys.readouterr().out
-    assert "scenes=8, samples=323, boxes=13948, instances=690" in out and "peak RSS" in out
+    nusc = real_nusc
+    counts = (
+        f"scenes={len(nusc.scene)}, samples={len(nusc.sample)}, "
+        f"boxes={len(nusc.sample_annotation)}, instances={len(nusc.instance)}"
+    )
+    assert counts in out and "peak RSS" in out
     assert (
         main(
             [

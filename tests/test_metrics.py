@@ -203,7 +203,24 @@ def test_predictions_file_round_trip_and_errors(tmp_path):
         read_predictions(tmp_path / "bad.parquet")
 
 
-def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
+def _train_keyframes(nusc) -> tuple[int, int]:
+    """(keyframes, keyframes with 6 later keyframes in their scene) of the dataroot's mini_train
+    scenes, counted from the devkit tables."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    train = set(create_splits_scenes(verbose=False)["mini_train"])
+    n = n_full = 0
+    for sample in nusc.sample:
+        if nusc.get("scene", sample["scene_token"])["name"] not in train:
+            continue
+        ahead, record = 0, sample
+        while record["next"] and ahead < 6:
+            record, ahead = nusc.get("sample", record["next"]), ahead + 1
+        n, n_full = n + 1, n_full + (ahead == 6)
+    return n, n_full
+
+
+def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini, real_nusc):
     from riskprep.cli import main
     from riskprep.metrics import load_eval_set
     from riskprep.store.reader import RiskCache
@@ -241,10 +258,11 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
         return json.loads(capsys.readouterr().out)
 
     result = eval_plan_json(tmp_path / "gt.parquet")
+    n, n_full = _train_keyframes(real_nusc)
     assert set(result) == {"protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR"}
-    assert result["protocol"] == "vad" and result["n_samples"] == result["n_protocol"] == 275
+    assert result["protocol"] == "vad" and result["n_samples"] == result["n_protocol"] == n_full
     # samples without a complete future: VAD does not score them
-    assert result["n_ignored"] == 323 - 275
+    assert result["n_ignored"] == n - n_full > 0
     assert (
         result["L2"] == {"1s": 0.0, "2s": 0.0, "3s": 0.0, "avg": 0.0} and result["CR"]["avg"] == 0.0
     )
@@ -258,6 +276,7 @@ def test_cli_scores_the_gt_of_a_cache_as_zero(tmp_path, capsys, real_mini):
     short = {t: g for t, g in zip(es.tokens, es.gt, strict=True) if t != es.tokens[full][-1]}
     write_predictions(tmp_path / "short.parquet", short)
     with pytest.raises(
-        PredictionError, match=f"no prediction for 1 of the 275 samples .*: {es.tokens[full][-1]} "
+        PredictionError,
+        match=f"no prediction for 1 of the {n_full} samples .*: {es.tokens[full][-1]} ",
     ):
         evaluate_predictions(str(cache), tmp_path / "short.parquet", "vad", split="train")

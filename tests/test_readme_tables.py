@@ -274,7 +274,7 @@ def test_bench_report_rows_per_source(pipelines, tmp_path):
     text = " ".join(bench_report.report([run], "CMD").split())
     assert "no line for `model_k_scaling` (bf16); no synthetic town line for `labels`" in text
     assert f"no {label} line for `labels`" in text
-    assert f'"{label}" is the in-repo real nuScenes fixture' in text
+    assert f'"{label}" is the reference nuScenes v1.0-mini dataroot' in text
 
     # a run naming only the synthetic source lacks the whole real source
     synthetic_only = [t for t in lines if '"real"' not in t]
