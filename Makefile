@@ -16,7 +16,7 @@
 #   WORKERS     build workers / DataLoader workers              (2)
 #   DEVICE      torch device for train / eval                   (cpu)
 #   REPORT      evaluation report folder                        (report)
-#   PROFILE     `make repro` profile: cpu (tiny, ~45 min on 2 cores) or gpu (paper size)   (cpu)
+#   PROFILE     `make repro` profile: cpu (tiny, about an hour on 2 cores) or gpu (paper size) (cpu)
 #   NPY_DISABLE_CPU_FEATURES  numpy's AVX-512 features, off so that float bytes agree across x86
 #               machines (see below; empty: numpy uses AVX-512)
 

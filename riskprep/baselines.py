@@ -273,6 +273,56 @@ def _rows(cache: RiskCache, split: str, what: str) -> np.ndarray:
     return rows
 
 
+def _names(names: Sequence[str] | None) -> list[str]:
+    names = list(BASELINES) if names is None else list(names)
+    unknown = [n for n in names if n not in BASELINES]
+    if unknown or not names:
+        raise InputError(
+            f"unknown baseline(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
+            f"known: {', '.join(BASELINES)}"
+        )
+    return names
+
+
+def baseline_context(
+    cache: str | Path | RiskCache,
+    split: str = "val",
+    train_split: str | None = "train",
+    seed: int = 0,
+    use_command: bool = False,
+) -> BaselineContext:
+    """The `BaselineContext` of every sample of ``split`` (``"all"``: every sample), training
+    learned baselines on ``train_split`` (None: no learned baseline will run).
+
+    Raises:
+        InputError: an empty split (naming it), a cache whose future is not the predictions
+            format's 6 steps.
+    """
+    if not isinstance(cache, RiskCache):
+        cache = RiskCache(cache, fields=FIELDS)
+    steps = cache.spec.time.future
+    if steps != STEPS:
+        raise InputError(f"{cache.url}: {steps} future steps; the predictions format has {STEPS}")
+    rows = _rows(cache, split, "split")
+    train_rows = rows[:0] if train_split is None else _rows(cache, train_split, "train split")
+    return BaselineContext(
+        cache,
+        rows,
+        train_rows,
+        seed=seed,
+        use_command=use_command,
+        dt=float(cache.spec.time.keyframe_interval),
+    )
+
+
+def baseline_paths(ctx: BaselineContext, name: str) -> np.ndarray:
+    """(N, 6, 2) float64 trajectories of baseline ``name`` for the rows of ``ctx``, checked."""
+    paths = np.asarray(BASELINES[_names([name])[0]](ctx), dtype=np.float64)
+    if paths.shape != (len(ctx.rows), STEPS, 2) or not np.isfinite(paths).all():
+        raise RuntimeError(f"baseline {name}: {paths.shape} trajectories or non-finite values")
+    return paths
+
+
 def run_baselines(
     cache: str | Path | RiskCache,
     out: str | Path,
@@ -294,33 +344,16 @@ def run_baselines(
         InputError: an unknown baseline name, an empty split (naming it), or no training sample
             with a complete future for ``ego_mlp``.
     """
-    names = list(BASELINES) if names is None else list(names)
-    unknown = [n for n in names if n not in BASELINES]
-    if unknown or not names:
-        raise InputError(
-            f"unknown baseline(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
-            f"known: {', '.join(BASELINES)}"
-        )
-    if not isinstance(cache, RiskCache):
-        cache = RiskCache(cache, fields=FIELDS)
-    steps = cache.spec.time.future
-    if steps != STEPS:
-        raise InputError(f"{cache.url}: {steps} future steps; the predictions format has {STEPS}")
-    rows = _rows(cache, split, "split")
-    train_rows = _rows(cache, train_split, "train split") if "ego_mlp" in names else rows[:0]
-    ctx = BaselineContext(
-        cache,
-        rows,
-        train_rows,
-        seed=seed,
-        use_command=use_command,
-        dt=float(cache.spec.time.keyframe_interval),
+    names = _names(names)
+    ctx = baseline_context(
+        cache, split, train_split if "ego_mlp" in names else None, seed, use_command
     )
-    tokens = cache.columns["token"][rows].tolist()
+    rows = ctx.rows
+    tokens = ctx.cache.columns["token"][rows].tolist()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {
-        "cache": cache.url,
+        "cache": ctx.cache.url,
         "split": split,
         "train_split": train_split if "ego_mlp" in names else None,
         "seed": seed,
@@ -330,9 +363,7 @@ def run_baselines(
     }
     for name in names:
         start = time.perf_counter()
-        paths = np.asarray(BASELINES[name](ctx), dtype=np.float64)
-        if paths.shape != (len(rows), STEPS, 2) or not np.isfinite(paths).all():
-            raise RuntimeError(f"baseline {name}: {paths.shape} trajectories or non-finite values")
+        paths = baseline_paths(ctx, name)
         path = write_predictions(out / f"{name}.parquet", dict(zip(tokens, paths, strict=True)))
         inputs, privileged = baseline_inputs(name, use_command)
         summary["baselines"][name] = {

@@ -682,6 +682,12 @@ def sample_scores(
     return keep, _aggregate(l2, c), _aggregate(col.astype(np.float64), c)
 
 
+def horizon_values(x: np.ndarray, protocol: str) -> np.ndarray:
+    """(n, 6) per-step values (`step_scores`) -> (n, 3) per-sample 1 / 2 / 3 s values, aggregated
+    as ``protocol`` aggregates them (the `sample_scores` of those steps)."""
+    return _aggregate(np.asarray(x, dtype=np.float64), protocol_choice(protocol))
+
+
 def _rates(x: np.ndarray, c: ProtocolChoice) -> dict[str, float]:
     """1s / 2s / 3s / avg percent of (n, 6) step flags under ``c``'s aggregation."""
     agg = _aggregate(x.astype(np.float64), c)

@@ -122,7 +122,7 @@ def _add_visual(p: argparse.ArgumentParser) -> None:
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
-    from riskworld_model.config import SIZES
+    from riskworld_model.config import EVIDENCE_MODES, SIZES
     from riskworld_model.stages import STAGES
 
     p.add_argument("--cache", required=True, help="risk cache to train on (its train split)")
@@ -138,7 +138,31 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--batch", type=int, default=16, help="global batch size over all ranks (default 16)"
     )
-    p.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (default 1e-4)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=1e-4,
+        help="AdamW learning rate of every stage but calibration (default 1e-4)",
+    )
+    p.add_argument(
+        "--calibration-lr",
+        type=float,
+        default=1e-4,
+        help="AdamW learning rate of the calibration stage (default 1e-4, the paper's)",
+    )
+    p.add_argument(
+        "--evidence",
+        choices=EVIDENCE_MODES,
+        default="shared",
+        help="evidence encoder of a new run: shared (CSR reads and trains it, PRI reuses it) or "
+        "random (the ablation: seeded initialization kept, CSR does not read it); default shared",
+    )
+    p.add_argument(
+        "--csr-state-gradient",
+        action="store_true",
+        help="a new run lets CSR's losses reach the current state (O_0, S_0) it reads "
+        "(default: stopped there)",
+    )
     p.add_argument(
         "--size", choices=sorted(SIZES), default="tiny", help="named model size (default tiny)"
     )
@@ -197,6 +221,9 @@ def _run_train(args: argparse.Namespace) -> int:
             steps=args.steps,
             batch=args.batch,
             lr=args.lr,
+            calibration_lr=args.calibration_lr,
+            evidence=args.evidence,
+            csr_state_gradient=args.csr_state_gradient,
             size=args.size,
             seed=args.seed,
             workers=args.workers,
@@ -312,8 +339,8 @@ def _add_repro(p: argparse.ArgumentParser) -> None:
         "--profile",
         choices=sorted(PROFILES),
         default="cpu",
-        help="cpu: tiny model, 48-scene town, 3 seeds, ~45 min on 2 cores; "
-        "gpu: paper size (default cpu)",
+        help="cpu: tiny model, 72-scene town (36 val scenes), 3 seeds, each with the shared and "
+        "the random evidence encoder, about an hour on 2 cores; gpu: paper size (default cpu)",
     )
     p.add_argument(
         "--out",
@@ -337,7 +364,7 @@ def _add_repro(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--pri-bce",
         action="store_true",
-        help="train PRI with the p^F BCE in the evolution stage (not in the paper)",
+        help="train PRI's bridge with the p^F BCE in the evolution stage too (not in the paper)",
     )
 
 

@@ -9,8 +9,9 @@
   at the paper's input scale);
 * **method constants** of the paper's equations (eta, tau_j, delta_mean, delta_prefix, w_max,
   w_avg, beta, alpha, s_F, eps, g), with the defaults documented below. The paper does not publish
-  their values; the defaults are starting points, to be tuned (if at all) on a held-out part of the
-  train split, never on val. ``make repro`` uses them untuned (`riskworld_model.repro`).
+  their values; the defaults are starting points, to be tuned (if at all) on held-out data, never
+  on val. Only the two error slacks were set by measurement (on a development town of another
+  seed, issue 25: `error_mean_slack`); ``make repro`` uses the defaults (`riskworld_model.repro`).
 
 Grids (all in the planning frame, x right, y forward, metres; the README's Frames section):
 
@@ -41,6 +42,11 @@ VISUAL_MODES: tuple[str, ...] = typing.get_args(Visual)
 """Visual frontends: ``none`` (risk only, fusion is the identity), ``precomputed`` BEV features
 (`riskworld_model.visual`), or ``camera``: the built-in camera-to-BEV encoder on the six images
 (`riskworld_model.camera`)."""
+EvidenceMode = Literal["shared", "random"]
+EVIDENCE_MODES: tuple[str, ...] = typing.get_args(EvidenceMode)
+"""The evidence encoder (`riskworld_model.evidence`): ``shared``, CSR reads E^C and trains the
+encoder in the scorer stage, PRI reuses it frozen (the default); ``random``, the encoder keeps its
+seeded initialization and CSR does not read it (the ablation: the reading before issue 25)."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +111,13 @@ class RiskWorldConfig:
         correction_scale: alpha, the bound of the signed occupancy correction
             (eq:occupancy_correction). Default 0.5.
         occupancy_eps: eps of the clipping Pi_eps to [eps, 1 - eps]. Default 1e-3.
+        evidence: the evidence encoder's mode, one of `EVIDENCE_MODES`. Default ``shared``.
+        csr_state_gradient: whether CSR's losses reach the current state (O_0, S_0) they read
+            (directly and through the evidence encoder); False stops their gradient there, so
+            that O_0 is fitted to ``occ[0]`` alone and the persistence reference is not bent
+            toward collision labels. Default False (chosen by measurement on a development town:
+            `riskworld_model.stages`). CSR's losses never reach the BCS trunk (its step
+            embedding is read detached), so BCS stays the base scorer.
         bridge_scale: beta >= 0, scale of the collision-logit correction
             (eq:incoming_risk_calibration). Default 2.0.
         prefix_horizons: the risk and error prefixes in seconds. Default (1, 2, 3).
@@ -113,9 +126,11 @@ class RiskWorldConfig:
         risk_thresholds: tau_j of the trigger rule, one per risk component (the prefixes, then
             the tail). Default (0.1, 0.15, 0.2, 0.25).
         error_mean_slack: delta_mean, metres of allowed increase of the mean predicted error.
-            Default 0.15.
+            Default 0.3 (was 0.15: on the development town of issue 25, 3 seeds, 0.3 / 0.6 gave
+            Full - CSR CR avg -0.072 pp against -0.053 at 0.15 / 0.3, every seed at least as good
+            and L2 0.003 m lower; 0.5 / 1.0 hurt one seed; never measured on a val split).
         error_prefix_slack: delta_prefix, metres of allowed increase of each prefix error.
-            Default 0.3.
+            Default 0.6 (see ``error_mean_slack``).
         objective_max_weight: w_max of eq:selection_objective. Default 1.0.
         objective_mean_weight: w_avg of eq:selection_objective. Default 1.0.
         risk_prefix_weights: weights of the weighted prefix risk r-bar. Default equal.
@@ -162,6 +177,9 @@ class RiskWorldConfig:
     camera_size: tuple[int, int] = (352, 128)
     camera_depth_bins: int = 32
 
+    evidence: EvidenceMode = "shared"
+    csr_state_gradient: bool = False
+
     fusion_gain: float = 0.5
     flow_scale: float = 8.0
     correction_scale: float = 0.5
@@ -170,8 +188,8 @@ class RiskWorldConfig:
     prefix_horizons: tuple[float, ...] = (1.0, 2.0, 3.0)
     risk_margin: float = 0.02
     risk_thresholds: tuple[float, ...] = (0.1, 0.15, 0.2, 0.25)
-    error_mean_slack: float = 0.15
-    error_prefix_slack: float = 0.3
+    error_mean_slack: float = 0.3
+    error_prefix_slack: float = 0.6
     objective_max_weight: float = 1.0
     objective_mean_weight: float = 1.0
     risk_prefix_weights: tuple[float, ...] = (1.0, 1.0, 1.0)

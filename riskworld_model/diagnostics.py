@@ -1,8 +1,10 @@
 """Diagnostics of an evaluation's inference passes: temporal-order AUPRC with its paired bootstrap,
-and why PRI did or did not replace the anchor.
+and why PRI did or did not replace the anchor, and whether the future evidence it reads carries
+information.
 
-Both read `riskworld_model.evaluate.Inference` passes: `temporal_order` a chronological and a
-shuffled-history pass, `pri_diagnostics` the main pass.
+Both read `riskworld_model.inference.Inference` passes: `temporal_order` a chronological and a
+shuffled-history pass, `pri_diagnostics` one pass (the main one, No-Transport, or a model with
+random evidence).
 
 Incoming cells (temporal order): the GT ``occ`` of the risk grid is max-pooled to the world grid by
 ``feature_stride`` (`riskworld_model.losses.to_world`); over the samples with a complete future,
@@ -16,13 +18,13 @@ both orders, `BOOTSTRAP_DRAWS` draws, 2.5 / 97.5 percentiles) and computes the w
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-from sklearn.metrics import average_precision_score
+from sklearn.metrics import average_precision_score, roc_auc_score
 
-if TYPE_CHECKING:  # for the annotations only: evaluate imports this module
-    from riskworld_model.evaluate import Inference
+from riskworld_model.inference import INCOMING, NONE, PERSISTENT, Inference
+from riskworld_model.intervention import CONSTRAINTS
 
 BOOTSTRAP_DRAWS = 1000
 
@@ -144,9 +146,61 @@ def _share(flags: np.ndarray) -> float | None:
     return float(flags.mean()) if flags.size else None
 
 
-def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
-    """Why PRI did or did not replace the CSR anchor in a pass (shares are of all samples unless
-    named).
+QUANTILES = {"p10": 10, "p50": 50, "p90": 90}
+KINDS = {"incoming": INCOMING, "persistent": PERSISTENT, "unresolved": NONE}
+"""The kinds of a colliding anchor, by its first colliding step (`riskworld_model.inference`):
+``unresolved`` where the GT label says it collides but no stored object box meets the footprint
+(an object beyond the cache's ``fut_boxes``)."""
+
+
+def distribution(values: np.ndarray) -> dict[str, float | None]:
+    """Quantiles, mean, maximum and the share > 0 of a flat array (None entries when empty)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if not v.size:
+        return {k: None for k in (*QUANTILES, "mean", "max", "positive")}
+    q = np.percentile(v, list(QUANTILES.values()))
+    return {
+        **{k: float(x) for k, x in zip(QUANTILES, q, strict=True)},
+        "mean": float(v.mean()),
+        "max": float(v.max()),
+        "positive": float((v > 0).mean()),
+    }
+
+
+def ranking(labels: np.ndarray, scores: dict[str, np.ndarray]) -> dict[str, Any]:
+    """AUROC and AUPRC (sklearn) of each score on binary labels (None without both classes)."""
+    both = 0 < labels.sum() < labels.size
+    out: dict[str, Any] = {"steps": int(labels.size), "colliding": int(labels.sum())}
+    for name, s in scores.items():
+        out[name] = {
+            "auroc": float(roc_auc_score(labels, s)) if both else None,
+            "auprc": float(average_precision_score(labels, s)) if both else None,
+        }
+    return out
+
+
+def _funnel(r: Inference, keep: np.ndarray, safer: np.ndarray) -> dict[str, int]:
+    """Counts over the samples ``keep`` (bool (N,)) of how far PRI got with their anchor."""
+    corrected = (r.at("correction", r.anchor) > 0).any(1)
+    eligible = r.eligible.any(1)
+    replaced = r.selected != r.anchor
+    return {
+        "n": int(keep.sum()),
+        "corrected": int((keep & corrected).sum()),
+        "triggered": int((keep & r.triggered).sum()),
+        "eligible": int((keep & r.triggered & eligible).sum()),
+        "replaced": int((keep & replaced).sum()),
+        "replaced_safer": int((keep & replaced & safer).sum()),
+    }
+
+
+def pri_diagnostics(
+    r: Inference,
+    margin: float,
+    vad: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """Why PRI did or did not replace the CSR anchor in a pass, and whether p^F ranks collisions
+    better than p^C (shares are of all samples unless named).
 
     ``triggered``: the trigger rule fired; ``replaced``: it fired and some alternative was eligible
     (the selection then differs from the anchor); ``anchor_corrected``: b > 0 at some anchor step;
@@ -155,28 +209,92 @@ def pri_diagnostics(r: Inference, margin: float) -> dict[str, Any]:
     step, and ``triggered_when_colliding`` the trigger share among those samples; ``rho`` the mean
     rho^F and rho^C of the anchor over its labelled steps that collide and those that do not (PRI
     can only raise the risk where the forecast occupancy exceeds the persistence one).
+
+    ``distributions``: the contrast factor tanh(|dE| / sqrt d), the gain gamma and the correction b
+    over every labelled candidate step; ``ranking``: AUROC and AUPRC of p^F and p^C on those steps'
+    GT collision labels (if p^F does not rank colliding steps better than p^C, PRI cannot help);
+    ``delta_rho``: the distribution of d rho = rho^F - rho^C over the labelled candidate steps that
+    collide and those that do not; ``replaced_anchors``: of the anchors PRI replaced, how many
+    collide (GT labels, and under the ``vad`` protocol where ``vad`` gives per-sample flags
+    ``scored``, ``anchor``, ``selected``) and how many of their replacements do;
+    ``colliding_anchors``: the anchors that collide (GT labels) split by the kind of their first
+    colliding step (`KINDS`), each with how many PRI corrected, triggered on, found an eligible
+    alternative for, replaced, and replaced by a safer one (fewer colliding labelled steps);
+    ``constraints``: of the triggered samples, how many have some alternative meeting each row of
+    eq:replacement_constraints (`CONSTRAINTS`), both risk rows, both error rows, and all four (the
+    eligible ones).
     """
-    hit = r.anchor_collides.any(1)
-    increase = r.anchor_increase.max(1)
-    free = r.anchor_labelled & ~r.anchor_collides
+    anchor_labelled, anchor_collides = r.at("labelled", r.anchor), r.at("collides", r.anchor)
+    hit = anchor_collides.any(1)
+    increase = (r.at("risk_future", r.anchor) - r.at("risk_csr", r.anchor)).max(1)
+    free = anchor_labelled & ~anchor_collides
+    rho_f, rho_c = r.at("rho_future", r.anchor), r.at("rho_persistence", r.anchor)
     rho = {
         name: {
             "steps": int(m.sum()),
-            "future": _share(r.anchor_rho_future[m]),
-            "persistence": _share(r.anchor_rho_persistence[m]),
+            "future": _share(rho_f[m]),
+            "persistence": _share(rho_c[m]),
         }
-        for name, m in (("colliding", r.anchor_collides), ("free", free))
+        for name, m in (("colliding", anchor_collides), ("free", free))
+    }
+    corrected = (r.at("correction", r.anchor) > 0).any(1)
+    replaced = r.selected != r.anchor
+    anchor_steps = anchor_collides.sum(1)
+    selected_steps = r.at("collides", r.selected).sum(1)
+    first = np.where(hit, anchor_collides.argmax(1), 0)
+    kind = np.where(hit, r.anchor_kind[np.arange(len(first)), first], -1)
+    safer = selected_steps < anchor_steps
+    colliding = {name: _funnel(r, hit & (kind == k), safer) for name, k in KINDS.items()}
+    colliding["all"] = _funnel(r, hit, safer)
+    replaced_anchors: dict[str, Any] = {
+        "n": int(replaced.sum()),
+        "anchor_collides": int((replaced & hit).sum()),
+        "replacement_collides": int((replaced & (selected_steps > 0)).sum()),
+    }
+    if vad is not None:
+        scored = vad["scored"] & replaced
+        replaced_anchors["vad"] = {
+            "scored": int(scored.sum()),
+            "anchor_collides": int((scored & vad["anchor"]).sum()),
+            "replacement_collides": int((scored & vad["selected"]).sum()),
+        }
+    m = r.labelled
+    others = np.ones(r.eligible.shape, bool)
+    others[np.arange(len(r.anchor)), r.anchor] = False
+    met = r.constraints & others[..., None]  # (N, K, 4), never at the anchor
+    constraints = {
+        "n_triggered": int(r.triggered.sum()),
+        **{
+            name: int((r.triggered & met[..., i].any(1)).sum())
+            for i, name in enumerate(CONSTRAINTS)
+        },
+        "risk_rows": int((r.triggered & (met[..., 0] & met[..., 1]).any(1)).sum()),
+        "error_rows": int((r.triggered & (met[..., 2] & met[..., 3]).any(1)).sum()),
+        "all": int((r.triggered & met.all(-1).any(1)).sum()),
     }
     return {
         "n_samples": len(r.rows),
         "margin": margin,
         "triggered": _share(r.triggered),
-        "alternative": _share(r.alternative),
-        "replaced": _share(r.triggered & r.alternative),
-        "anchor_corrected": _share(r.anchor_corrected),
+        "alternative": _share(r.eligible.any(1)),
+        "replaced": _share(replaced),
+        "anchor_corrected": _share(corrected),
         "anchor_increase_mean": float(increase.mean()),
         "anchor_increase_max": float(increase.max()),
         "anchor_collides": _share(hit),
         "triggered_when_colliding": _share(r.triggered[hit]),
         "rho": rho,
+        "distributions": {
+            "contrast": distribution(r.contrast[m]),
+            "gain": distribution(r.gain[m]),
+            "correction": distribution(r.correction[m]),
+        },
+        "ranking": ranking(r.collides[m], {"p_csr": r.p_csr[m], "p_future": r.p_future[m]}),
+        "delta_rho": {
+            name: distribution((r.rho_future - r.rho_persistence)[m & flags])
+            for name, flags in (("colliding", r.collides), ("free", ~r.collides))
+        },
+        "replaced_anchors": replaced_anchors,
+        "colliding_anchors": colliding,
+        "constraints": constraints,
     }

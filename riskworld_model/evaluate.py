@@ -23,8 +23,15 @@ and with ``ablations``:
   `riskworld_model.diagnostics.temporal_order`);
 * ``scalability``: batch-1 forward and shared world-prediction milliseconds for K = 1, 6, 12, 24
   (`riskworld_model.bench.measure_scalability`);
-* ``pri``: why PRI did or did not replace the anchor in the main pass
-  (`riskworld_model.diagnostics.pri_diagnostics`).
+* ``pri``: per pass (``full``, ``no_transport``) why PRI did or did not replace the anchor, the
+  distributions of its contrast factor, gain and correction, and whether p^F ranks the GT
+  collision labels better than p^C (`riskworld_model.diagnostics.pri_diagnostics`);
+* ``forecast``: the occupancy forecast O_t at 1 / 2 / 3 s (full and No-Transport) against
+  ``occ[t]``, next to persistence and constant-velocity references from the same cache
+  (`riskworld_model.forecast`);
+* ``baselines``: the reference planners of ``riskprep baselines`` (`BASELINE_ROWS`) scored on the
+  same split and protocol, so that the report shows at once whether the model beats going
+  straight.
 
 With ``write_preds`` every scored selection is also written as a predictions parquet
 (`riskprep.predictions.write_predictions`), named by `pass_name` (``full.parquet``, ``csr.parquet``,
@@ -48,38 +55,41 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
+from riskprep.baselines import baseline_context, baseline_paths
 from riskprep.choices import check_choices
 from riskprep.errors import CheckpointError, InputError
-from riskprep.metrics import EvalSet, Protocol, load_eval_set, score
+from riskprep.metrics import EvalSet, Protocol, load_eval_set, sample_scores, score
 from riskprep.predictions import write_predictions
 from riskprep.store.reader import RiskCache
 from riskprep.versions import CONTENT_VERSION, EXTRACTOR_VERSION
 from riskworld_model.bench import device_name, measure_fps, measure_scalability
 from riskworld_model.checkpoint import cache_identity, load_model
-from riskworld_model.data import RiskCacheDataset, collate
+from riskworld_model.data import RiskCacheDataset
 from riskworld_model.diagnostics import pri_diagnostics, temporal_order
-from riskworld_model.intervention import at_candidate
-from riskworld_model.losses import collision_label_mask, to_world
-from riskworld_model.model import (
-    EXPERT_INPUTS,
-    RISK_FEATURES,
-    RiskFeatures,
-    RiskWorld,
-    Variant,
-    parameter_counts,
+from riskworld_model.forecast import ForecastReferences, forecast_references, forecast_table
+from riskworld_model.inference import (
+    Inference,
+    ShuffleError,
+    cross_scene_donors,
+    derangements,
+    run_inference,
 )
+from riskworld_model.model import RISK_FEATURES, RiskFeatures, RiskWorld, Variant, parameter_counts
 from riskworld_model.report import FigureSample, format_markdown, write_figures
-from riskworld_model.stages import EVAL_FIELDS  # the arrays an evaluation pass reads
+from riskworld_model.stages import DIAGNOSTIC_FIELDS, EVAL_FIELDS
 from riskworld_model.visual import VisualSource
-
-HISTORY_AXES = {"risk_hist": 1, "ego_hist": 1, "actors": 2, "actors_mask": 2}
-"""Inputs with a history axis (oldest frame first) and its position."""
 
 FIGURE_SAMPLES = 3
 VARIANT_ORDER = ("csr", "no_transport", "full")
 """The variants of Table III (``variants``), in row order."""
+FORECAST_FIELDS = ("occ", "actors", "actors_mask", "ego_fut_mask")
+"""The arrays the forecast references read (`riskworld_model.forecast`)."""
+PRI_PASSES = ("full", "no_transport")
+"""The passes whose PRI diagnostics the report gives."""
+BASELINE_ROWS = ("go_straight", "constant_velocity", "ctrv", "ego_mlp", "oracle_candidate")
+"""The reference planners of ``riskprep baselines`` scored beside the model (``ego_mlp`` fitted on
+the train split)."""
 
 
 @dataclass(frozen=True)
@@ -134,188 +144,6 @@ class EvalRequest:
     @property
     def visual_source(self) -> VisualSource:
         return VisualSource.parse(self.visual, self.camera_root, self.stored_images)
-
-
-@dataclass(frozen=True)
-class Inference:
-    """Per-sample results of one pass over a split, in dataset order (ascending cache rows).
-
-    Attributes:
-        rows: (N,) cache rows.
-        selected, anchor, bcs_choice, oracle: (N,) int64 candidate indices: the selection, the CSR
-            anchor k_C, the BCS choice, and the lowest GT 3 s error (``cand_err``).
-        candidates: (N, K, T, 3) float32 x, y (m), heading (rad).
-        pred_last: (N, H_w, W_w) float32 predicted occupancy O_T on the world grid.
-        gt_first, gt_last: (N, H_w, W_w) bool GT occupancy at t = 0 and T pooled to the world grid.
-        triggered: (N,) bool, the trigger rule fired for the anchor.
-        alternative: (N,) bool, some k != k_C satisfies eq:replacement_constraints.
-        anchor_corrected: (N,) bool, the anchor's correction b is positive at some step.
-        anchor_increase: (N, J) float32 r^F - r^C of the anchor per risk component.
-        anchor_labelled: (N, T) bool, the anchor's collision label is valid at that step.
-        anchor_collides: (N, T) bool GT collision label of the anchor (False where not labelled).
-        anchor_rho_future, anchor_rho_persistence: (N, T) float32 rho^F, rho^C of the anchor.
-    """
-
-    rows: np.ndarray
-    selected: np.ndarray
-    anchor: np.ndarray
-    bcs_choice: np.ndarray
-    oracle: np.ndarray
-    candidates: np.ndarray
-    pred_last: np.ndarray
-    gt_first: np.ndarray
-    gt_last: np.ndarray
-    triggered: np.ndarray
-    alternative: np.ndarray
-    anchor_corrected: np.ndarray
-    anchor_increase: np.ndarray
-    anchor_labelled: np.ndarray
-    anchor_collides: np.ndarray
-    anchor_rho_future: np.ndarray
-    anchor_rho_persistence: np.ndarray
-
-    def paths(self, choice: np.ndarray) -> np.ndarray:
-        """(N, T, 2) float64 x, y of the candidate ``choice`` (N,) of every sample."""
-        return self.candidates[np.arange(len(choice)), choice, :, :2].astype(np.float64)
-
-
-# ------------------------------------------------------------------------------------ inference
-
-
-def permute_history(inputs: dict[str, Tensor], order: Tensor) -> dict[str, Tensor]:
-    """Inputs with the earlier history frames of sample b reordered by ``order[b]``, the current
-    frame kept.
-
-    Args:
-        inputs: network inputs (B first); the `HISTORY_AXES` inputs are permuted.
-        order: (B, T_h - 1) long, a permutation of 0..T_h-2 per sample (new frame i = old
-            ``order[b, i]``).
-    """
-    b = torch.arange(order.shape[0], device=order.device)[:, None]
-    n = order.shape[1]
-    out = dict(inputs)
-    for key, axis in HISTORY_AXES.items():
-        x = inputs[key].movedim(axis, 1)
-        out[key] = torch.cat([x[b, order], x[:, n:]], dim=1).movedim(1, axis)
-    return out
-
-
-def derangements(n: int, frames: int, seed: int) -> np.ndarray:
-    """(n, frames) int64: one seeded permutation of 0..frames-1 per sample with no frame in
-    place."""
-    if frames < 2:
-        raise InputError(f"shuffling the history needs >= 2 earlier frames, got {frames}")
-    rng = np.random.default_rng(seed)
-    out = np.empty((n, frames), dtype=np.int64)
-    for i in range(n):
-        p = rng.permutation(frames)
-        while (p == np.arange(frames)).any():
-            p = rng.permutation(frames)
-        out[i] = p
-    return out
-
-
-def _loader(dataset: RiskCacheDataset, batch: int) -> torch.utils.data.DataLoader:
-    return torch.utils.data.DataLoader(dataset, batch_size=batch, shuffle=False, collate_fn=collate)
-
-
-class ShuffleError(InputError):
-    """A split cannot be shuffled across scenes (one scene holds more than half of its samples)."""
-
-
-def cross_scene_donors(scenes: np.ndarray, seed: int) -> np.ndarray:
-    """A seeded permutation of the N samples that never maps a sample to one of its own scene.
-
-    The scenes are laid end to end in a random order, each one's samples in a random order; every
-    sample takes as donor the sample m places further along that ring (m = the size of the largest
-    scene), which lies in another scene as long as no scene holds more than half of the samples.
-
-    Args:
-        scenes: (N,) scene of each sample.
-        seed: the seed.
-
-    Returns:
-        (N,) int64 donor positions.
-    """
-    n = len(scenes)
-    _, inverse, counts = np.unique(scenes, return_inverse=True, return_counts=True)
-    m = int(counts.max()) if n else 0
-    if 2 * m > n:
-        raise ShuffleError(
-            f"a cross-scene shuffle needs every scene to hold at most half of the {n} samples; "
-            f"one holds {m}"
-        )
-    rng = np.random.default_rng(seed)
-    # ring position -> sample
-    ring = np.lexsort((rng.random(n), rng.permutation(len(counts))[inverse]))
-    donors = np.empty(n, dtype=np.int64)
-    donors[ring] = ring[(np.arange(n) + m) % n]
-    return donors
-
-
-def run_inference(
-    model: RiskWorld,
-    dataset: RiskCacheDataset,
-    batch: int,
-    device: str,
-    variant: str = "full",
-    risk_features: str = "normal",
-    history_order: np.ndarray | None = None,
-    donors: np.ndarray | None = None,
-) -> Inference:
-    """Run the network over ``dataset`` in order, under ``torch.inference_mode``.
-
-    Args:
-        model: the network in eval mode on ``device``.
-        dataset: a `RiskCacheDataset` reading at least `EVAL_FIELDS`.
-        batch: samples per forward.
-        device: torch device string.
-        variant, risk_features: the inference switches of `RiskWorld.forward`.
-        history_order: (N, T_h - 1) per-sample permutations of the earlier history frames
-            (`permute_history`), or None for chronological history.
-        donors: (N,) dataset positions whose RiskExpert features each sample receives, needed by
-            (and only by) ``risk_features="shuffle"`` (`cross_scene_donors`).
-    """
-    parts: dict[str, list[np.ndarray]] = {f: [] for f in Inference.__dataclass_fields__}
-    start = 0
-    with torch.inference_mode():
-        for raw in _loader(dataset, batch):
-            b = raw.to(device)
-            inputs = b.data
-            if history_order is not None:
-                order = torch.from_numpy(history_order[start : start + len(b)]).to(device)
-                inputs = permute_history(inputs, order)
-            donor = None
-            if donors is not None:
-                given = dataset.__getitems__(donors[start : start + len(b)].tolist()).to(device)
-                donor = {key: given[key] for key in EXPERT_INPUTS}
-            out = model(inputs, variant, risk_features, donor)
-            gt = to_world(b["occ"][:, [0, -1]], model.config, "max") > 0
-            anchor = out["anchor"]
-            labelled = collision_label_mask(b)
-            values = {
-                "rows": b["row"],
-                "selected": out["selected"],
-                "anchor": out["anchor"],
-                "bcs_choice": out["bcs_choice"],
-                "oracle": b["cand_err"][..., -1].argmin(-1),
-                "candidates": b["candidates"],
-                "pred_last": out["occ"][:, -1].float(),
-                "gt_first": gt[:, 0],
-                "gt_last": gt[:, 1],
-                "triggered": out["triggered"],
-                "alternative": out["eligible"].any(-1),
-                "anchor_corrected": (at_candidate(out["correction"], anchor) > 0).any(-1),
-                "anchor_increase": at_candidate(out["risk_future"] - out["risk_csr"], anchor),
-                "anchor_labelled": at_candidate(labelled, anchor),
-                "anchor_collides": at_candidate(b["cand_coll"].bool() & labelled, anchor),
-                "anchor_rho_future": at_candidate(out["rho_future"], anchor),
-                "anchor_rho_persistence": at_candidate(out["rho_persistence"], anchor),
-            }
-            for k, v in values.items():
-                parts[k].append(v.cpu().numpy())
-            start += len(b)
-    return Inference(**{k: np.concatenate(v) for k, v in parts.items()})
 
 
 # ---------------------------------------------------------------------------------- evaluation
@@ -517,9 +345,67 @@ def _figure_samples(passes: _Passes, es: EvalSet) -> list[FigureSample]:
     ]
 
 
+def model_forecasts(passes: dict[str, Inference]) -> dict[str, np.ndarray]:
+    """The forecast-table rows of the model: ``model`` (the full pass) and ``no_transport``."""
+    return {"model": passes["full"].forecast, "no_transport": passes["no_transport"].forecast}
+
+
+def vad_flags(es: EvalSet, r: Inference) -> dict[str, np.ndarray]:
+    """Per sample (N,) bool under the ``vad`` protocol: ``scored`` (a complete future), and
+    whether the ``anchor`` / the ``selected`` path collides at some step up to 3 s."""
+    out = {"scored": np.zeros(len(r.rows), bool)}
+    for name, choice in (("anchor", r.anchor), ("selected", r.selected)):
+        keep, _, col = sample_scores(es, r.paths(choice), "vad")
+        flags = np.zeros(len(r.rows), bool)
+        flags[keep] = col[:, -1] > 0
+        out[name] = flags
+        out["scored"][keep] = True
+    return out
+
+
+def baseline_rows(cache: str, es: EvalSet, req: EvalRequest) -> dict[str, dict[str, Any]]:
+    """`BASELINE_ROWS` scored like the model's rows (``ego_mlp`` fitted on the train split, seed
+    ``req.seed``); a planner that cannot run (no train split) is a row saying why."""
+    try:
+        ctx = baseline_context(cache, req.split, "train", req.seed)
+    except InputError as exc:  # no train split: the learned baseline cannot run
+        ctx, missing = baseline_context(cache, req.split, None, req.seed), str(exc)
+    if not np.array_equal(ctx.cache.columns["token"][ctx.rows], es.tokens):
+        raise RuntimeError(f"{cache}: baselines and evaluation set disagree on the sample order")
+    rows = {}
+    for name in BASELINE_ROWS:
+        if name == "ego_mlp" and len(ctx.train_rows) == 0:
+            rows[name] = {"selection": name, "unavailable": missing}
+            continue
+        rows[name] = {"selection": name, **score(es, baseline_paths(ctx, name), req.protocol)}
+    return rows
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """An evaluation and what its diagnostics were computed from (for pooling over runs).
+
+    Attributes:
+        report: the report (`evaluate_checkpoint`).
+        passes: `PRI_PASSES` name -> its `Inference` (empty without ``ablations``).
+        vad: `PRI_PASSES` name -> its `vad_flags`.
+        references: the forecast references of the split (None without ``ablations``).
+    """
+
+    report: dict[str, Any]
+    passes: dict[str, Inference]
+    vad: dict[str, dict[str, np.ndarray]]
+    references: ForecastReferences | None
+
+
 def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
     """The evaluation report of a checkpoint on a cache split (keys in the module docstring, plus
     ``command``, ``seed``, ``cache``, ``checkpoint`` and, with ``out``, ``figures``)."""
+    return evaluate(req).report
+
+
+def evaluate(req: EvalRequest) -> Evaluation:
+    """`evaluate_checkpoint`, keeping the passes and references its diagnostics read."""
     source = req.visual_source
     model, ckpt = load_model(req.ckpt, req.device, source.mode)
     cache = RiskCache(req.cache)
@@ -531,7 +417,10 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
         print(f"riskworld eval: warning: {line}", file=sys.stderr)
     es = load_eval_set(cache, req.split)
     dataset = RiskCacheDataset(
-        req.cache, EVAL_FIELDS, split=req.split, **source.dataset_kwargs(model.config)
+        req.cache,
+        EVAL_FIELDS + DIAGNOSTIC_FIELDS,
+        split=req.split,
+        **source.dataset_kwargs(model.config),
     )
     passes = _Passes(model, dataset, es, req, cache.columns["scene"][dataset.rows])
     main = passes.run(req.variant, req.risk_features)
@@ -548,10 +437,21 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
         "device_name": device_name(dev),
     }
     report["references"] = _reference_rows(es, main, req.protocol)
+    report["baselines"] = baseline_rows(req.cache, es, req)
+    kept, vad, references = {}, {}, None
     if req.ablations:
         report["risk_features"] = [_feature_row(passes, rf) for rf in RISK_FEATURES]
         report["variants"] = [passes.row(v) for v in VARIANT_ORDER]
-        report["pri"] = pri_diagnostics(main, model.config.risk_margin)
+        kept = {name: passes.run(name) for name in PRI_PASSES}
+        vad = {name: vad_flags(es, r) for name, r in kept.items()}
+        report["pri"] = {
+            name: pri_diagnostics(r, model.config.risk_margin, vad[name])
+            for name, r in kept.items()
+        }
+        references = forecast_references(
+            RiskCacheDataset(req.cache, FORECAST_FIELDS, split=req.split), model.config
+        )
+        report["forecast"] = forecast_table(references, model_forecasts(kept), kept["full"].occ0)
     if req.ablations and req.experiments:
         report["temporal_order"] = temporal_order(
             passes.run("full"),
@@ -577,4 +477,4 @@ def evaluate_checkpoint(req: EvalRequest) -> dict[str, Any]:
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
         (out / "report.md").write_text(format_markdown(report))
-    return report
+    return Evaluation(report, kept, vad, references)

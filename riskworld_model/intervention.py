@@ -2,13 +2,11 @@
 eq:planning_risk_summary, eq:replacement_constraints, eq:selection_objective).
 
 **Future-risk correction.** Each candidate k at step t queries the forecast (O_t, S_t) and a
-persistence reference that repeats (O_0, S_0), at the same locations: a square patch of points
-centred on the footprint centre and aligned with the current ego frame (`grid.query_patch`), with
-the footprint mask of the candidate's oriented ego rectangle (points inside it and inside the world
-grid are the *valid footprint cells*). One evidence encoder, conditioned identically on the
-candidate pose and step, turns each query into E^F_{k,t}, E^C_{k,t} (width d); rho^F, rho^C are the
-maximum occupancy over the valid footprint cells. The incoming-risk bridge, a GRU over the steps of
-the contrasts (dE, d rho), gives z_{k,t}, and
+persistence reference that repeats (O_0, S_0), at the same locations; the shared evidence encoder
+(`riskworld_model.evidence`, the one CSR reads), conditioned identically on the candidate pose and
+step, turns each query into E^F_{k,t}, E^C_{k,t} (width d); rho^F, rho^C are the maximum occupancy
+over the valid footprint cells. `PersistenceReferencedIntervention` takes those: the incoming-risk
+bridge, a GRU over the steps of the contrasts (dE, d rho), gives z_{k,t}, and
 
     gamma = [softplus(z) - log 2]_+,   b = beta gamma tanh(|dE| / sqrt d) [d rho]_+,
     p^F = sigmoid(c^C + b)  >=  p^C = sigmoid(c^C).
@@ -33,13 +31,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from riskworld_model.config import RiskWorldConfig
-from riskworld_model.grid import query_patch, sample_points
-from riskworld_model.layers import pose_features
 
 
 def incoming_risk_correction(
     csr_logits: Tensor, z: Tensor, delta_evidence: Tensor, delta_rho: Tensor, beta: float
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """eq:incoming_risk_calibration: the nonnegative collision-logit correction b and p^F.
 
     Args:
@@ -50,13 +46,14 @@ def incoming_risk_correction(
         beta: beta >= 0.
 
     Returns:
-        gamma = [softplus(z) - log 2]_+, b = beta gamma tanh(|dE|_2 / sqrt d) [d rho]_+ and
-        p^F = sigmoid(c^C + b), each (B, K, T); b >= 0, so p^F >= sigmoid(c^C).
+        gamma = [softplus(z) - log 2]_+, the contrast factor tanh(|dE|_2 / sqrt d), b = beta gamma
+        tanh(|dE|_2 / sqrt d) [d rho]_+ and p^F = sigmoid(c^C + b), each (B, K, T); b >= 0, so
+        p^F >= sigmoid(c^C).
     """
     gamma = F.relu(F.softplus(z) - math.log(2.0))
     contrast = torch.tanh(delta_evidence.norm(dim=-1) / math.sqrt(delta_evidence.shape[-1]))
     b = beta * gamma * contrast * F.relu(delta_rho)
-    return gamma, b, torch.sigmoid(csr_logits + b)
+    return gamma, contrast, b, torch.sigmoid(csr_logits + b)
 
 
 def planning_risk_summary(p: Tensor, prefix_steps: tuple[int, ...], reduce: str = "mean") -> Tensor:
@@ -138,10 +135,14 @@ def intervention_trigger(
     return (at_candidate(b, anchor) > 0).any(-1) & exceeds.any(-1)
 
 
-def replacement_constraints(
+CONSTRAINTS = ("no_riskier", "strictly_safer", "mean_error", "prefix_errors")
+"""The four rows of eq:replacement_constraints, in order (`constraint_masks`)."""
+
+
+def constraint_masks(
     future_risk: Tensor, errors: Tensor, anchor: Tensor, config: RiskWorldConfig
 ) -> Tensor:
-    """eq:replacement_constraints: which k != k_C are valid alternatives (component-wise).
+    """The rows of eq:replacement_constraints one by one, for every candidate (`CONSTRAINTS`):
 
     r^F_k <= r^F_{k_C}; some j with r^F_{k,j} + eta < r^F_{k_C,j};
     l-bar_k <= l-bar_{k_C} + delta_mean; l_k <= l_{k_C} + delta_prefix.
@@ -152,21 +153,40 @@ def replacement_constraints(
         anchor: k_C, (B,).
 
     Returns:
-        (B, K) bool, False at the anchor.
+        (B, K, 4) bool.
     """
     r_a, l_a = at_candidate(future_risk, anchor)[:, None], at_candidate(errors, anchor)[:, None]
     mean, mean_a = (
         weighted_mean(errors, config.error_prefix_weights),
         weighted_mean(l_a, config.error_prefix_weights),
     )
-    not_anchor = torch.arange(errors.shape[1], device=errors.device)[None] != anchor[:, None]
-    return (
-        not_anchor
-        & (future_risk <= r_a).all(-1)
-        & (future_risk + config.risk_margin < r_a).any(-1)
-        & (mean <= mean_a + config.error_mean_slack)
-        & (errors <= l_a + config.error_prefix_slack).all(-1)
+    return torch.stack(
+        [
+            (future_risk <= r_a).all(-1),
+            (future_risk + config.risk_margin < r_a).any(-1),
+            mean <= mean_a + config.error_mean_slack,
+            (errors <= l_a + config.error_prefix_slack).all(-1),
+        ],
+        dim=-1,
     )
+
+
+def replacement_constraints(
+    future_risk: Tensor, errors: Tensor, anchor: Tensor, config: RiskWorldConfig
+) -> Tensor:
+    """eq:replacement_constraints: which k != k_C are valid alternatives (component-wise): every
+    row of `constraint_masks`.
+
+    Returns:
+        (B, K) bool, False at the anchor.
+    """
+    return _eligible(constraint_masks(future_risk, errors, anchor, config), anchor)
+
+
+def _eligible(masks: Tensor, anchor: Tensor) -> Tensor:
+    """(B, K) the candidates other than the anchor that meet every constraint of ``masks``."""
+    not_anchor = torch.arange(masks.shape[1], device=masks.device)[None] != anchor[:, None]
+    return not_anchor & masks.all(-1)
 
 
 def constrained_replacement(
@@ -181,11 +201,12 @@ def constrained_replacement(
     anchor.
 
     Returns:
-        ``selected`` (B,) long, ``triggered`` (B,) bool, ``eligible`` (B, K) bool and
-        ``objective`` (B, K) J_k on r^F.
+        ``selected`` (B,) long, ``triggered`` (B,) bool, ``eligible`` (B, K) bool, ``constraints``
+        (B, K, 4) bool (`constraint_masks`) and ``objective`` (B, K) J_k on r^F.
     """
     objective = selection_objective(future_risk, errors, config)
-    eligible = replacement_constraints(future_risk, errors, anchor, config)
+    masks = constraint_masks(future_risk, errors, anchor, config)
+    eligible = _eligible(masks, anchor)
     triggered = intervention_trigger(future_risk, csr_risk, b, anchor, config)
     best = objective.masked_fill(~eligible, math.inf).argmin(-1)
     selected = torch.where(triggered & eligible.any(-1), best, anchor)
@@ -193,45 +214,9 @@ def constrained_replacement(
         "selected": selected,
         "triggered": triggered,
         "eligible": eligible,
+        "constraints": masks,
         "objective": objective,
     }
-
-
-class EvidenceEncoder(nn.Module):
-    """Shared evidence encoder: a query patch of [O, S, footprint mask] plus the candidate's pose
-    and step -> E (d). The same conditioning is used for the forecast and the persistence query.
-
-    Each patch point is embedded on its own, then the patch is flattened in raster order (so the
-    layout relative to the footprint is kept) and projected: two matrix products per query, which
-    keeps the per-candidate cost small next to the shared rollout.
-    """
-
-    def __init__(self, config: RiskWorldConfig) -> None:
-        super().__init__()
-        e, n = config.evidence_width, config.query_patch
-        self.point = nn.Linear(config.scene_width + 2, e)
-        self.patch = nn.Linear(n * n * e, e)
-        self.pose = nn.Linear(4, e)
-        self.step = nn.Parameter(0.02 * torch.randn(config.future, e))
-        self.out = nn.Sequential(nn.GELU(), nn.Linear(e, e))
-
-    def condition(self, candidates: Tensor) -> Tensor:
-        """Candidate conditioning (B, K, T, e) from poses (B, K, T, 3)."""
-        return self.pose(pose_features(candidates)) + self.step
-
-    def forward(self, values: Tensor, mask: Tensor, condition: Tensor) -> Tensor:
-        """Encode queries.
-
-        Args:
-            values: (..., n * n, 1 + S) sampled [O, S] at the patch points (raster order).
-            mask: (..., n * n) valid footprint cells.
-            condition: (..., e) from `condition`.
-
-        Returns:
-            (..., e).
-        """
-        points = F.gelu(self.point(torch.cat([values, mask[..., None].to(values.dtype)], dim=-1)))
-        return self.out(self.patch(points.flatten(-2)) + condition)
 
 
 BRIDGE_INIT_Z = 1.0
@@ -261,78 +246,50 @@ class IncomingRiskBridge(nn.Module):
 
 
 class PersistenceReferencedIntervention(nn.Module):
-    """PRI's learned part: evidence queries, contrasts, the bridge and the correction b -> p^F."""
+    """PRI's learned part: the bridge over the contrasts of the shared evidence and the correction
+    b -> p^F (the evidence itself comes from `riskworld_model.evidence`)."""
 
     def __init__(self, config: RiskWorldConfig) -> None:
         super().__init__()
         self.config = config
-        self.evidence = EvidenceEncoder(config)
         self.bridge = IncomingRiskBridge(config)
 
-    def queries(
-        self, occ: Tensor, scene: Tensor, candidates: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """Forecast and persistence queries at matched locations.
-
-        Args:
-            occ: O_0..O_T, (B, T+1, H_w, W_w).
-            scene: S_0..S_T, (B, T+1, S, H_w, W_w).
-            candidates: (B, K, T, 3) poses.
-
-        Returns:
-            forecast and persistence samples of [O, S], each (B, K, T, n * n, 1 + S) (the
-            forecast of step t reads (O_t, S_t), the persistence reads (O_0, S_0)), and the
-            valid-footprint-cell mask (B, K, T, n * n).
-        """
-        cfg = self.config
-        grid = cfg.world_grid
-        b, k, t = candidates.shape[:3]
-        points = query_patch(cfg.footprint.centres(candidates), cfg.query_patch, cfg.query_spacing)
-        mask = cfg.footprint.contains(points, candidates.float()) & grid.contains(points)
-        fields = torch.cat([occ[:, :, None].to(scene.dtype), scene], dim=2)  # (B, T+1, 1+S, H, W)
-        future = sample_points(
-            fields[:, 1:].flatten(0, 1), grid, points.transpose(1, 2).flatten(0, 1)
-        )
-        future = future.unflatten(0, (b, t)).transpose(1, 2)
-        persistence = sample_points(fields[:, 0], grid, points)
-        return future, persistence, mask
-
     def forward(
-        self, occ: Tensor, scene: Tensor, candidates: Tensor, csr_logits: Tensor
+        self,
+        evidence_future: Tensor,
+        rho_future: Tensor,
+        evidence_persistence: Tensor,
+        rho_persistence: Tensor,
+        csr_logits: Tensor,
     ) -> dict[str, Tensor]:
         """Corrections for every candidate and step.
 
         Args:
-            occ: O_0..O_T, (B, T+1, H_w, W_w).
-            scene: S_0..S_T, (B, T+1, S, H_w, W_w).
-            candidates: (B, K, T, 3).
+            evidence_future: E^F, (B, K, T, d): the shared encoder on (O_t, S_t).
+            rho_future: rho^F, (B, K, T).
+            evidence_persistence: E^C, (B, K, T, d): the shared encoder on (O_0, S_0).
+            rho_persistence: rho^C, (B, K, T).
             csr_logits: c^C, (B, K, T).
 
         Returns:
-            ``p_future`` p^F, ``correction`` b, ``gain`` gamma, ``bridge_logits`` z,
-            ``rho_future`` rho^F, ``rho_persistence`` rho^C, ``delta_rho``, ``delta_evidence``
-            (B, K, T, d); all others (B, K, T).
+            ``p_future`` p^F, ``correction`` b, ``gain`` gamma, ``contrast`` tanh(|dE| / sqrt d),
+            ``bridge_logits`` z, ``rho_future`` rho^F, ``rho_persistence`` rho^C, ``delta_rho``,
+            ``delta_evidence`` (B, K, T, d); all others (B, K, T).
         """
-        future, persistence, mask = self.queries(occ, scene, candidates)
-        condition = self.evidence.condition(candidates)
-        both = torch.stack([future, persistence])  # one encoder pass for E^F and E^C
-        e_f, e_c = self.evidence(
-            both, mask.expand(2, *mask.shape), condition.expand(2, *condition.shape)
-        )
-        rho_f = torch.where(mask, future[..., 0], 0.0).amax(-1).float()
-        rho_c = torch.where(mask, persistence[..., 0], 0.0).amax(-1).float()
-        delta_e, delta_rho = (e_f - e_c).float(), rho_f - rho_c
+        delta_e = (evidence_future - evidence_persistence).float()
+        delta_rho = rho_future - rho_persistence
         z = self.bridge(delta_e, delta_rho).float()
-        gamma, b, p_future = incoming_risk_correction(
+        gamma, contrast, b, p_future = incoming_risk_correction(
             csr_logits.float(), z, delta_e, delta_rho, self.config.bridge_scale
         )
         return {
             "p_future": p_future,
             "correction": b,
             "gain": gamma,
+            "contrast": contrast,
             "bridge_logits": z,
-            "rho_future": rho_f,
-            "rho_persistence": rho_c,
+            "rho_future": rho_future,
+            "rho_persistence": rho_persistence,
             "delta_rho": delta_rho,
             "delta_evidence": delta_e,
         }

@@ -60,7 +60,13 @@ import torch
 from torch import Tensor, nn
 
 from riskworld_model.config import RiskWorldConfig
-from riskworld_model.evolution import CurrentState, OccupancyEvolution
+from riskworld_model.evidence import (
+    EvidenceEncoder,
+    FootprintQueries,
+    sample_state,
+    sample_steps,
+)
+from riskworld_model.evolution import CurrentState, OccupancyEvolution, clip_occupancy
 from riskworld_model.fusion import RiskVisualFusion
 from riskworld_model.intervention import (
     PersistenceReferencedIntervention,
@@ -104,11 +110,14 @@ class RiskWorld(nn.Module):
         self.evolution = OccupancyEvolution(config)
         self.bcs = BaseCandidateScorer(config)
         self.csr = CurrentStateRescoring(config)
+        self.evidence = EvidenceEncoder(config)
         self.intervention = PersistenceReferencedIntervention(config)
 
     def set_trainable(self, prefixes: tuple[str, ...]) -> None:
         """Train only the parameters whose names start with one of ``prefixes`` (``("",)``: all);
-        freeze the rest (the stages of `riskworld_model.stages`).
+        freeze the rest (the stages of `riskworld_model.stages`). The modules named by a prefix
+        (and those below them) are put in train mode, every other one in eval mode, so that a
+        frozen module's buffers (BatchNorm statistics of the camera backbone) do not move either.
 
         With only ``intervention.bridge.`` trainable (calibration), the contrasts dE, d rho carry
         no gradient, so none reaches the forecast, the evidence encoder or the scorers.
@@ -124,6 +133,8 @@ class RiskWorld(nn.Module):
             )
         for name, param in self.named_parameters():
             param.requires_grad_(name.startswith(tuple(prefixes)))
+        for name, module in self.named_modules():
+            module.training = f"{name}.".startswith(tuple(prefixes))
 
     def check_inputs(self, inputs: dict[str, Tensor], visual: bool = True) -> None:
         """Raise ValueError naming the first missing or mis-shaped input (the camera inputs only
@@ -239,18 +250,34 @@ class RiskWorld(nn.Module):
             return {"risk_fut_logits": self.risk_expert(*(inputs[key] for key in EXPERT_INPUTS))[1]}
         if until == "scores":
             out = self.current_world(inputs, risk_features, donor)
-            del out["scene0"]
+            scene0 = out.pop("scene0")
         else:
             out = self.predict_world(inputs, variant, risk_features, donor)
             if until == "forecast":
                 return out
+            scene0 = out["scene"][:, 0]
         candidates = inputs["candidates"].float()
         lattice = cfg.footprint.lattice(candidates, *cfg.footprint_lattice)
         hidden, bcs_logits, bcs_errors = self.bcs(
             out["world"], lattice, candidates, inputs["command"].long(), inputs["ego_hist"]
         )
+        # current-state evidence E^C of the shared encoder: what CSR reads and PRI contrasts with.
+        # O_0 clipped by Pi_eps like every O_t, so that d rho = rho^F - rho^C is 0, not up to eps,
+        # where nothing is forecast to arrive.
+        occ0 = clip_occupancy(torch.sigmoid(out["occ0_logits"]), cfg.occupancy_eps)
+        state = torch.cat([occ0[:, None].to(scene0.dtype), scene0], 1)
+        if not cfg.csr_state_gradient:
+            state = state.detach()
+        queries = FootprintQueries.of(cfg, candidates)
+        condition = self.evidence.condition(candidates)
+        persistence = sample_state(state, queries, cfg)
+        evidence_c = self.evidence(persistence, queries.mask, condition)
         csr_logits, errors = self.csr(
-            hidden, lattice, torch.sigmoid(out["occ0_logits"]), inputs["risk_hist"][:, -1]
+            hidden,
+            lattice,
+            state[:, 0],
+            inputs["risk_hist"][:, -1],
+            evidence_c if cfg.evidence == "shared" else torch.zeros_like(evidence_c),
         )
         bcs_logits, bcs_errors, csr_logits, errors = (
             x.float() for x in (bcs_logits, bcs_errors, csr_logits, errors)
@@ -260,7 +287,17 @@ class RiskWorld(nn.Module):
         )
         if until == "scores":
             return out
-        pri = self.intervention(out["occ"], out["scene"], candidates, csr_logits)
+        forecast = torch.cat(
+            [out["occ"][:, 1:, None].to(out["scene"].dtype), out["scene"][:, 1:]], 2
+        )
+        future = sample_steps(forecast, queries, cfg)
+        pri = self.intervention(
+            self.evidence(future, queries.mask, condition),
+            queries.rho(future),
+            evidence_c,
+            queries.rho(persistence),
+            csr_logits,
+        )
         p_csr = torch.sigmoid(csr_logits)
         risk_csr = planning_risk_summary(p_csr, cfg.prefix_steps)
         risk_future = planning_risk_summary(pri["p_future"], cfg.prefix_steps)

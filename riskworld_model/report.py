@@ -233,6 +233,8 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
             "bcs: the BCS choice of the main pass",
         ),
     ]
+    if "baselines" in report:
+        tables.append(baseline_table(report["baselines"], m))
     if "risk_features" in report:
         tables.append(
             (
@@ -267,7 +269,8 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
                 "is not the CSR anchor",
             )
         )
-        tables.append(_pri_table(report["pri"]))
+        tables += [pri_table(name, d) for name, d in report["pri"].items()]
+        tables.append(forecast_table_rows(report["forecast"]))
     if "temporal_order" in report:
         t = report["temporal_order"]
         tables.append(
@@ -295,8 +298,43 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
     return tables
 
 
-def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
-    rho = d["rho"]
+def baseline_table(
+    baselines: dict[str, dict[str, Any]], model: dict[str, Any] | None = None
+) -> tuple[str, list[str], list[list[str]], str]:
+    """Table I's context: the reference planners of ``riskprep baselines`` on the same split and
+    protocol (and the model's main row above them)."""
+    rows = [["RiskWorld (main row)"] + _metrics(model)] if model is not None else []
+    rows += [
+        [name] + (_metrics(r) if "L2" in r else ["n/a"] * len(METRIC_HEADER))
+        for name, r in baselines.items()
+    ]
+    notes = [f"{name}: {r['unavailable']}" for name, r in baselines.items() if "unavailable" in r]
+    return (
+        "Reference planners on the same split (riskprep baselines)",
+        ["planner"] + METRIC_HEADER,
+        rows,
+        "go_straight, constant_velocity, ctrv: kinematic, from the ego history; ego_mlp: an MLP "
+        "on the ego history fitted on the train split; oracle_candidate: the candidate of lowest "
+        "GT 3 s error (privileged)" + "".join(f"; {n}" for n in notes),
+    )
+
+
+def _dist(d: dict[str, float | None]) -> str:
+    return (
+        f"p10 {_f(d['p10'], 4)}, median {_f(d['p50'], 4)}, p90 {_f(d['p90'], 4)}, "
+        f"max {_f(d['max'], 3)}, > 0 on {_f(d['positive'])}"
+    )
+
+
+def _funnel_cell(v: dict[str, int]) -> str:
+    return (
+        f"{v['n']} -> corrected {v['corrected']}, triggered {v['triggered']}, eligible "
+        f"{v['eligible']}, replaced {v['replaced']} (safer {v['replaced_safer']})"
+    )
+
+
+def pri_rows(d: dict[str, Any]) -> list[list[str]]:
+    """(quantity, value) rows of one pass's `riskworld_model.diagnostics.pri_diagnostics`."""
     rows = [
         ["trigger fires", _f(d["triggered"])],
         ["an alternative is eligible", _f(d["alternative"])],
@@ -315,14 +353,103 @@ def _pri_table(d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]
             f"anchor rho^F / rho^C, {name} steps (n = {v['steps']})",
             f"{_f(v['future'])} / {_f(v['persistence'])}",
         ]
-        for name, v in rho.items()
+        for name, v in d["rho"].items()
     ]
+    rows += [
+        [f"{name} over labelled candidate steps", _dist(v)]
+        for name, v in (
+            ("contrast factor tanh(|dE| / sqrt d)", d["distributions"]["contrast"]),
+            ("gain gamma", d["distributions"]["gain"]),
+            ("correction b", d["distributions"]["correction"]),
+        )
+    ]
+    rk = d["ranking"]
+    rows += [
+        [
+            f"AUROC / AUPRC of {name} on GT collisions ({rk['colliding']} of {rk['steps']} steps)",
+            f"{_f(rk[key]['auroc'], 4)} / {_f(rk[key]['auprc'], 4)}",
+        ]
+        for name, key in (("p^C", "p_csr"), ("p^F", "p_future"))
+    ]
+    rows += [
+        [
+            f"d rho = rho^F - rho^C over {name} labelled candidate steps",
+            f"mean {_f(v['mean'], 4)}, median {_f(v['p50'], 4)}, p90 {_f(v['p90'], 4)}",
+        ]
+        for name, v in d["delta_rho"].items()
+    ]
+    ra = d["replaced_anchors"]
+    value = (
+        f"{ra['n']}: anchor collides {ra['anchor_collides']}, "
+        f"replacement collides {ra['replacement_collides']}"
+    )
+    if "vad" in ra:
+        v = ra["vad"]
+        value += (
+            f"; under vad ({v['scored']} scored): anchor {v['anchor_collides']}, replacement "
+            f"{v['replacement_collides']}"
+        )
+    rows.append(["replaced anchors (GT labels)", value])
+    rows += [
+        [f"colliding anchors, {kind}", _funnel_cell(v)]
+        for kind, v in d["colliding_anchors"].items()
+    ]
+    c = d["constraints"]
+    rows.append(
+        [
+            f"triggered samples with an alternative meeting each constraint ({c['n_triggered']})",
+            f"no riskier {c['no_riskier']}, strictly safer {c['strictly_safer']}, mean error "
+            f"{c['mean_error']}, prefix errors {c['prefix_errors']}; risk rows {c['risk_rows']}, "
+            f"error rows {c['error_rows']}, all {c['all']}",
+        ]
+    )
+    return rows
+
+
+PRI_NOTE = (
+    "PRI raises the anchor's risk only where its forecast occupancy rho^F exceeds the persistence "
+    "rho^C; colliding anchors by the kind of their first colliding step: incoming (the object "
+    "arrives after t = 0: PRI's scope), persistent (it stood there at t = 0: CSR's scope), "
+    "unresolved (no stored box meets the footprint); safer: the replacement has fewer colliding "
+    "labelled steps"
+)
+
+
+def pri_table(name: str, d: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
+    """The PRI diagnostics table of pass ``name``."""
     return (
-        "PRI diagnostics (main pass)",
+        f"PRI diagnostics ({name} pass)",
         ["quantity", "value"],
+        pri_rows(d),
+        f"shares of {d['n_samples']} samples; {PRI_NOTE}",
+    )
+
+
+FORECAST_ROWS = ("model", "no_transport", "persistence", "constant_velocity")
+
+
+def forecast_table_rows(f: dict[str, Any]) -> tuple[str, list[str], list[list[str]], str]:
+    """The forecast table: IoU at 0.5 and AUPRC per horizon of each forecast."""
+    labels = list(f["samples"])
+    header = ["forecast"] + [f"{k} {h}" for h in labels for k in ("IoU", "AUPRC")]
+    rows = [
+        [name] + [_f(f[name][h][k], 3) for h in labels for k in ("iou", "auprc")]
+        for name in FORECAST_ROWS
+        if name in f
+    ]
+    counts = ", ".join(
+        f"{h}: {f['samples'][h]} samples, {f['positive_cells'][h]} occupied cells" for h in labels
+    )
+    c = f["current"]
+    return (
+        "Occupancy forecast O_t against occ[t] (world grid)",
+        header,
         rows,
-        f"shares of {d['n_samples']} samples; PRI raises the anchor's risk only where its "
-        "forecast occupancy rho^F exceeds the persistence rho^C",
+        "model: the evolution module's O_t (full pass), no_transport: with F_t = 0; persistence: "
+        "occ[0] repeated; constant_velocity: the current actors moved at their velocity; a world "
+        f"cell is occupied where at least half of it is; {counts}; the current occupancy O_0 "
+        f"(PRI's persistence reference) against occ[0]: IoU {_f(c['iou'])}, AUPRC "
+        f"{_f(c['auprc'])}, BCE {_f(c['bce'], 4)}",
     )
 
 

@@ -2,9 +2,11 @@
 
 Both read fields at a fixed lattice of points inside each candidate's ego footprint at each step
 (`riskworld_model.grid.Footprint.lattice`): BCS samples the current world representation W0, CSR
-adds the current occupancy evidence (the predicted O_0 and the ``occupancy`` channel of the current
-risk frame). Each candidate is scored on its own (no attention across candidates), so a score does
-not depend on which other candidates are in the set and any K works.
+adds current-state evidence: the shared evidence encoder's E^C of (O_0, S_0) at the candidate's
+footprint query (`riskworld_model.evidence`, the very E^C PRI contrasts its forecast with), and
+the lattice samples of the predicted O_0 and of the ``occupancy`` channel of the current risk
+frame. Each candidate is scored on its own (no attention across candidates), so a score does not
+depend on which other candidates are in the set and any K works.
 """
 
 from __future__ import annotations
@@ -82,11 +84,13 @@ class BaseCandidateScorer(nn.Module):
 
 
 class CurrentStateRescoring(nn.Module):
-    """CSR: rescoring with current occupancy evidence -> c^C logits and predicted prefix errors l.
+    """CSR: rescoring with current-state evidence -> c^C logits and predicted prefix errors l.
 
-    The evidence of a step is the lattice samples of O_0 (world grid) and of the current occupancy
-    channel (risk grid, full resolution), each with its maximum over the lattice; it updates the
-    BCS step embedding residually.
+    The evidence of a step is E^C of the shared evidence encoder, and the lattice samples of O_0
+    (world grid) and of the current occupancy channel (risk grid, full resolution), each with its
+    maximum over the lattice; it updates the BCS step embedding residually. The BCS embedding is
+    read detached: CSR's losses train CSR (and what it reads upstream, see
+    `RiskWorldConfig.csr_state_gradient`), never the BCS trunk, so BCS stays the base scorer.
     """
 
     def __init__(self, config: RiskWorldConfig) -> None:
@@ -95,32 +99,35 @@ class CurrentStateRescoring(nn.Module):
         points = config.footprint_lattice[0] * config.footprint_lattice[1]
         fields = 1 if config.occupancy_channel is None else 2
         self.config = config
-        self.evidence = mlp(fields * (points + 1), d, d)
+        self.read = mlp(fields * (points + 1) + config.evidence_width, d, d)
         self.update = mlp(2 * d, 2 * d, d)
         self.norm = nn.LayerNorm(d)
         self.collision = nn.Linear(d, 1)
         self.errors = nn.Linear(d, len(config.prefix_horizons))
 
     def forward(
-        self, hidden: Tensor, lattice: Tensor, occ0: Tensor, risk_now: Tensor
+        self, hidden: Tensor, lattice: Tensor, occ0: Tensor, risk_now: Tensor, evidence: Tensor
     ) -> tuple[Tensor, Tensor]:
         """Rescore.
 
         Args:
-            hidden: (B, K, T, candidate_width) BCS step embeddings.
+            hidden: (B, K, T, candidate_width) BCS step embeddings (read detached).
             lattice: (B, K, T, P, 2) footprint lattice points in metres.
             occ0: O_0, (B, H_w, W_w) predicted current occupancy on the world grid.
             risk_now: (B, C, H, W) the current risk frame (its ``occupancy`` channel is used).
+            evidence: E^C, (B, K, T, evidence_width) (zeros with ``evidence = "random"``: CSR
+                then reads no shared evidence).
 
         Returns:
             c^C logits (B, K, T) and predicted prefix errors l (B, K, n_prefix) in metres.
         """
         cfg = self.config
+        hidden = hidden.detach()
         samples = [sample_points(occ0[:, None], cfg.world_grid, lattice)]
         if cfg.occupancy_channel is not None:
             now = risk_now[:, cfg.occupancy_channel : cfg.occupancy_channel + 1]
             samples.append(sample_points(now, cfg.risk_grid, lattice))
         values = torch.cat(samples, dim=-1).to(hidden.dtype)  # (B, K, T, P, fields)
-        evidence = self.evidence(torch.cat([values.flatten(-2), values.amax(-2)], dim=-1))
-        h = self.norm(hidden + self.update(torch.cat([hidden, evidence], dim=-1)))
+        read = torch.cat([values.flatten(-2), values.amax(-2), evidence.to(hidden.dtype)], dim=-1)
+        h = self.norm(hidden + self.update(torch.cat([hidden, self.read(read)], dim=-1)))
         return self.collision(h)[..., 0], F.softplus(self.errors(h.mean(2)))

@@ -12,11 +12,17 @@ stage          trains (parameter-name prefixes)      loss (`riskworld_model.loss
 =============  ====================================  ==========================================
 expert         ``risk_expert.``                      future risk-field reconstruction
 scorer         ``fusion.``, ``bcs.``, ``csr.``,      BCS / CSR collision BCE and prefix-error
-               ``current.`` (and ``camera.``)        smooth-L1, O_0 BCE on ``occ[0]``
+               ``current.``, ``evidence.`` (shared   smooth-L1, O_0 BCE on ``occ[0]``
+               evidence), and ``camera.``
 evolution      ``evolution.``                        O_t BCE, masked flow, source/sink BCE
 calibration    ``intervention.bridge.``              L_cal, event-balanced batches (held-out
-                                                     scenes with ``holdout_every``)
+                                                     scenes with ``holdout_every``), AdamW at
+                                                     the paper's 1e-4 (``calibration_lr``)
 =============  ====================================  ==========================================
+
+Every module a stage does not train runs in eval mode during that stage (`RiskWorld.
+set_trainable`): the BatchNorm statistics of a frozen camera backbone stay those BCS, CSR and O_0
+were fitted on.
 
 **Where the current state trains (our reading).** CSR rescores with current-state evidence, the
 predicted current occupancy O_0 = sigma(f_O(S_0)), S_0 = f_scene(W0) (`evolution.CurrentState`,
@@ -32,11 +38,22 @@ of PRI, which repeats (O_0, S_0), is fixed too.
 stage where the paper's visual features first meet the risk representation, and is frozen
 afterwards like fusion: the evolution stage and calibration read fixed visual features.
 
-**The evidence encoder.** The paper names no loss that trains it and freezes it in calibration.
-By default it keeps its seeded initialization (a fixed random projection of the query patches; the
-bridge learns which contrasts matter). ``pri_bce=True`` (``riskworld train --pri-bce``) swaps in
-`PRI_BCE_EVOLUTION`: the evolution stage also trains PRI (evidence encoder and bridge) with a BCE
-of p^F on the collision labels, a term the paper does not list.
+**The evidence encoder (our reading, issue 25).** The paper names no loss of its own for it, says
+CSR "updates this evaluation using current-state evidence" and freezes "evidence encoders" in
+calibration. It is CSR's encoder of current-state evidence (`riskworld_model.evidence`): E^C of
+(O_0, S_0) enters CSR, so CSR's losses train it in the scorer stage, and PRI reuses the frozen
+encoder for E^F and E^C. The ablation ``evidence = "random"`` keeps its seeded initialization and
+CSR reads none of it (the reading before issue 25); the scorer stage then leaves ``evidence.``
+frozen. ``pri_bce=True`` (``riskworld train --pri-bce``) swaps in `PRI_BCE_EVOLUTION`: the
+evolution stage also trains the bridge with a BCE of p^F on the collision labels, a term the paper
+does not list (the encoder stays frozen: CSR reads it).
+
+**Gradients into the trunk.** CSR reads the BCS step embedding detached, and by default
+(`RiskWorldConfig.csr_state_gradient` False) the current state (O_0, S_0) too: CSR's losses train
+CSR and the evidence encoder only, the BCS row stays the base scorer's, and O_0 is fitted to
+``occ[0]`` alone (the persistence reference PRI compares with is not bent toward collision
+labels). The default was chosen by measurement on a development town, never on val (README,
+"The method's effect").
 
 **Calibration data (our choice; the paper does not say).** The bridge corrects CSR's collision
 logits, so it can only learn from CSR's errors. On the scenes CSR was fitted on those errors are
@@ -79,6 +96,10 @@ class Stage:
             scenes of the train split only; the other stages then never see them.
         optional: prefixes that train too when the model has that module (the camera encoder
             ``camera.`` of ``visual = "camera"``).
+        evidence: also trains the shared evidence encoder ``evidence.`` when the model's
+            ``evidence`` is ``shared`` (frozen at its initialization with ``random``).
+        lr: the `riskworld_model.train.TrainConfig` field holding the stage's AdamW learning
+            rate: ``lr``, or ``calibration_lr`` (the paper's 1e-4 for the bridge).
     """
 
     name: str
@@ -89,11 +110,19 @@ class Stage:
     balanced: bool = False
     heldout: bool = False
     optional: tuple[str, ...] = ()
+    evidence: bool = False
+    lr: str = "lr"
 
     def prefixes(self, model) -> tuple[str, ...]:
-        """`trains` plus the `optional` prefixes of the modules ``model`` has."""
+        """`trains` plus the `optional` prefixes of the modules ``model`` has, plus ``evidence.``
+        where `evidence` applies."""
         children = dict(model.named_children())
-        return self.trains + tuple(p for p in self.optional if p.rstrip(".") in children)
+        shared = self.evidence and model.config.evidence == "shared"
+        return (
+            self.trains
+            + tuple(p for p in self.optional if p.rstrip(".") in children)
+            + (("evidence.",) if shared else ())
+        )
 
 
 _SCORING = ("cand_coll", "cand_coll_mask", "cand_err", "ego_fut_mask")
@@ -116,6 +145,7 @@ STAGES: dict[str, Stage] = {
             (*_SCORING, "occ"),
             until="scores",
             optional=("camera.",),
+            evidence=True,
         ),
         Stage("evolution", ("evolution.",), evolution_loss, _EVOLUTION, until="forecast"),
         Stage(
@@ -125,6 +155,7 @@ STAGES: dict[str, Stage] = {
             _SCORING,
             balanced=True,
             heldout=True,
+            lr="calibration_lr",
         ),
     )
 }
@@ -136,7 +167,7 @@ PRI_BCE_EVOLUTION = Stage(
     evolution_pri_loss,
     (*_EVOLUTION, "cand_coll", "cand_coll_mask"),
 )
-"""The evolution stage of ``pri_bce=True``: also PRI, with the p^F BCE."""
+"""The evolution stage of ``pri_bce=True``: also PRI's bridge, with the p^F BCE."""
 
 
 def stage_table(pri_bce: bool = False) -> dict[str, Stage]:
@@ -147,6 +178,9 @@ def stage_table(pri_bce: bool = False) -> dict[str, Stage]:
 EVAL_FIELDS = INPUTS + ("cand_err", "occ", "cand_coll", "cand_coll_mask", "ego_fut_mask")
 """Cache arrays an evaluation pass reads (`riskworld_model.evaluate`: the inputs, the oracle's
 errors, the GT occupancy, the collision labels of the PRI diagnostics)."""
+DIAGNOSTIC_FIELDS = ("fut_boxes", "fut_boxes_mask")
+"""What an evaluation pass reads besides `EVAL_FIELDS`: the object boxes that tell an incoming
+collision from a persistent one (`riskworld_model.inference`)."""
 
 DEFAULT_FIELDS = tuple(
     dict.fromkeys(

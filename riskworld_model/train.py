@@ -3,7 +3,8 @@
 Stages in the order of `riskworld_model.stages.STAGES`, the one table of what each stage trains,
 on which loss, from which cache arrays (``pri_bce`` swaps in the evolution stage with the p^F BCE).
 
-AdamW (lr 1e-4 by default), global batch 16 split evenly over the ranks. Batches are drawn per
+AdamW (lr 1e-4 by default; the calibration stage at its own ``calibration_lr``, the paper's 1e-4),
+global batch 16 split evenly over the ranks. Batches are drawn per
 step from a generator seeded by (seed, stage, step): the order does not depend on the process
 count or on where a run was interrupted, so ``resume`` continues the same run exactly. The
 calibration stage samples event-balanced: samples with a collision label among their candidates
@@ -62,7 +63,9 @@ class TrainConfig:
         stage: a stage of `riskworld_model.stages.STAGES`, or ``all`` for every stage in order.
         steps: optimizer steps per stage.
         batch: global batch size (over all ranks; must divide evenly).
-        lr: AdamW learning rate. weight_decay: AdamW weight decay.
+        lr: AdamW learning rate of every stage but calibration. weight_decay: AdamW weight decay.
+        calibration_lr: AdamW learning rate of the calibration stage (the bridge): the paper's
+            1e-4 by default, whatever ``lr`` is.
         size: named model size (`riskworld_model.config.SIZES`) of a new run.
         seed: seed of the initial weights and of the batch order.
         workers: DataLoader worker processes per rank.
@@ -84,6 +87,10 @@ class TrainConfig:
         backbone_weights: a local torchvision state dict of the camera backbone (for example
             ImageNet ResNet weights) loaded into a new camera model (``weights_only=True``;
             nothing downloads); None starts from random weights.
+        evidence: the evidence encoder of a new run (`riskworld_model.config.EVIDENCE_MODES`;
+            a resumed run keeps its checkpoint's). Default ``shared``.
+        csr_state_gradient: a new run lets CSR's losses reach the current state
+            (`riskworld_model.config.RiskWorldConfig.csr_state_gradient`). Default False.
         holdout_every: hold every k-th scene of the train split out of the stages that fit the
             network; the stages marked ``heldout`` (calibration) train on those scenes only, so
             the bridge learns from the scorer's errors on scenes it has not fitted
@@ -97,6 +104,7 @@ class TrainConfig:
     steps: int = 200
     batch: int = 16
     lr: float = 1e-4
+    calibration_lr: float = 1e-4
     weight_decay: float = 0.01
     size: str = "tiny"
     seed: int = 0
@@ -112,6 +120,8 @@ class TrainConfig:
     camera_size: tuple[int, int] | None = None
     backbone_weights: str | None = None
     holdout_every: int = 0
+    evidence: str = "shared"
+    csr_state_gradient: bool = False
 
     @property
     def visual_source(self) -> VisualSource:
@@ -205,6 +215,7 @@ def _model_config(
     if ckpt is not None:
         return checkpoint_config(Path(cfg.out) / "checkpoint.pt", ckpt)
     overrides = cfg.visual_source.config_overrides()
+    overrides |= {"evidence": cfg.evidence, "csr_state_gradient": cfg.csr_state_gradient}
     if cfg.camera_size is not None:
         if cfg.visual != "camera":
             raise InputError("camera_size needs visual camera")
@@ -227,13 +238,13 @@ def _check(cfg: TrainConfig) -> None:
             raise InputError(
                 f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(cfg, name)}"
             )
-    if not (math.isfinite(cfg.lr) and cfg.lr > 0) or not (
-        math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0
-    ):
-        raise InputError(
-            f"--lr must be a finite number > 0 and weight decay >= 0, "
-            f"got {cfg.lr}, {cfg.weight_decay}"
-        )
+    for name in ("lr", "calibration_lr"):
+        if not (math.isfinite(getattr(cfg, name)) and getattr(cfg, name) > 0):
+            raise InputError(
+                f"--{name.replace('_', '-')} must be a finite number > 0, got {getattr(cfg, name)}"
+            )
+    if not (math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0):
+        raise InputError(f"weight decay must be a finite number >= 0, got {cfg.weight_decay}")
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -289,7 +300,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             continue
         model.set_trainable(stage.prefixes(model))
         params = [p for p in model.parameters() if p.requires_grad]
-        optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        lr = getattr(cfg, stage.lr)
+        optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
         if start > 0 and ckpt is not None and ckpt["stage"] == name:
             optimizer.load_state_dict(ckpt["optimizer"])
         net = (
@@ -345,8 +357,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 def _run_stage(
     stage: Stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity
 ) -> dict:
-    net.train()
-    first = last = None
+    first = last = None  # the modes of the modules were set by RiskWorld.set_trainable
     bar = tqdm(
         total=cfg.steps,
         initial=start,

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from riskprep.errors import InputError
-from riskworld_model.checkpoint import load_model
+from riskworld_model.checkpoint import load_model, read_checkpoint
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.evaluate import EvalRequest, evaluate_checkpoint
@@ -60,24 +60,48 @@ def test_a_few_steps_reduce_the_scorer_loss_and_train_the_camera_encoder(camera_
 
 
 @pytest.fixture(scope="module")
-def run(camera_cache, tmp_path_factory):
+def staged(camera_cache, tmp_path_factory):
+    """A camera run trained up to the scorer stage, its state then (weights and buffers), and the
+    same run trained through every stage (`train` resumes exactly)."""
     root, cache_dir = camera_cache
     out = tmp_path_factory.mktemp("camera_run")
-    train(
-        TrainConfig(
-            cache=cache_dir,
-            out=str(out),
-            steps=2,
-            batch=4,
-            lr=1e-3,
-            workers=0,
-            progress=False,
-            visual="camera",
-            camera_root=str(root),
-            camera_size=CAMERA_SIZE,
-        )
+    common = dict(
+        cache=cache_dir,
+        out=str(out),
+        steps=2,
+        batch=4,
+        lr=1e-3,
+        workers=0,
+        progress=False,
+        visual="camera",
+        camera_root=str(root),
+        camera_size=CAMERA_SIZE,
+        resume=True,
     )
-    return out / "model.pt"
+    for stage in ("expert", "scorer"):
+        train(TrainConfig(stage=stage, **common))
+    scored = read_checkpoint(out / "model.pt")["model"]
+    train(TrainConfig(**common))
+    return scored, out / "model.pt"
+
+
+@pytest.fixture(scope="module")
+def run(staged):
+    return staged[1]
+
+
+def test_later_stages_change_no_parameter_and_no_buffer_of_a_frozen_module(staged):
+    """Every module a stage does not train runs in eval mode: after the scorer stage, evolution
+    and calibration move no weight and no BatchNorm statistic of the camera backbone (nor of any
+    other module they do not train)."""
+    scored, final = staged
+    trained = tuple(p for s in ("evolution", "calibration") for p in STAGES[s].trains)
+    after = read_checkpoint(final)["model"]
+    frozen = [n for n in scored if not n.startswith(trained)]
+    assert any("running_mean" in n for n in frozen if n.startswith("camera."))
+    moved = [n for n in frozen if not torch.equal(after[n], scored[n])]
+    assert not moved, moved[:5]
+    assert any(not torch.equal(after[n], scored[n]) for n in scored if n.startswith(trained))
 
 
 def test_camera_and_exported_features_give_the_same_selections(camera_cache, run, tmp_path):

@@ -29,7 +29,7 @@ from test_raster_kernels import (
 from riskprep.errors import InputError
 from riskprep.geometry import box_corners_xy
 from riskprep.raster.boxes import fill_boxes
-from riskprep.raster.collide import footprint_collisions
+from riskprep.raster.collide import collision_kinds, footprint_collisions
 from riskprep.raster.flow import transport_targets
 from riskprep.raster.lines import accumulate_tubes, polyline_distance
 from riskprep.raster.motion import accumulate_motion
@@ -444,6 +444,76 @@ def test_footprint_collisions_match_shapely(waypoints, boxes):
             assert got[0, t] == 1
         elif not shapely.intersects(outer, shapes).any():
             assert got[0, t] == 0  # within 1e-6 m of touching either answer is right
+
+
+@FUZZ
+@given(
+    waypoints=rows([coords(20), coords(20), YAW], spoilers(3), 8),
+    boxes=rows(
+        [coords(20), coords(20), YAW, SIZE, SIZE, coords(3), coords(3), st.sampled_from([0, 1])],
+        spoilers(8, sizes=(3, 4)),
+        10,
+    ),
+)
+def test_collision_kinds_match_shapely(waypoints, boxes):
+    """Each box stands at (x, y) at t = 0 and moves by (dx, dy) per step (columns 5, 6); column 7
+    says whether it exists at t = 0 (it always does later). A footprint step meets the boxes of
+    that step; a met object is persistent where its t = 0 box meets the same footprint."""
+    length, width, offset = EGO
+    t_n = len(waypoints)
+    xy, yaw = waypoints[None, :, :2].copy(), waypoints[None, :, 2].copy()
+    steps = np.arange(t_n + 1)
+    box_steps = np.repeat(boxes[:, None, :5], t_n + 1, axis=1).copy()
+    with np.errstate(invalid="ignore"):  # an infinite step times t = 0: NaN, an invalid box
+        box_steps[..., 0] += boxes[:, None, 5] * steps
+        box_steps[..., 1] += boxes[:, None, 6] * steps
+    mask = np.ones((len(boxes), t_n + 1), np.uint8)
+    mask[:, 0] = np.nan_to_num(boxes[:, 7]) > 0
+    got = collision_kinds(xy, yaw, length, width, offset, box_steps, mask)
+    assert got.dtype == np.uint8 and got.shape == (1, t_n)
+    # the kind agrees with footprint_collisions on whether anything is met
+    met = footprint_collisions(xy, yaw, length, width, offset, box_steps[:, 1:], mask[:, 1:])
+    np.testing.assert_array_equal(got > 0, met > 0)
+    ok = finite_rows(box_steps[:, 0, :5], 3, 4)
+    for t in np.flatnonzero(np.isfinite(waypoints).all(axis=1)):
+        x, y, h = waypoints[t]
+        cx, cy = x + offset * math.cos(h), y + offset * math.sin(h)
+        inner, outer = rectangles(
+            cx, cy, h, [length - 2e-6, length + 2e-6], [width - 2e-6, width + 2e-6]
+        )
+        # the valid boxes present at t = 0, at step t and at t = 0
+        now, then = box_steps[ok & (mask[:, 0] > 0), t + 1], box_steps[ok & (mask[:, 0] > 0), 0]
+
+        def meets(shape, b):
+            return shapely.intersects(shape, rectangles(*b.T))
+
+        surely = meets(inner, now) & meets(inner, then)
+        maybe = meets(outer, now) & meets(outer, then)
+        if surely.any():
+            assert got[0, t] == 2
+        elif not maybe.any() and got[0, t] > 0:
+            assert got[0, t] == 1  # within 1e-6 m of touching either answer is right
+
+
+def test_collision_kinds_of_a_parked_and_an_arriving_car():
+    """The ego drives up +y at 5 m/s; a car parked at y = 10 is met from step 2 on (persistent);
+    a car arriving from the left at 5 m/s reaches x = 0, y = 5 at step 1 (incoming) and is past
+    by step 2; nothing is met at step 3 of a trajectory that stops short."""
+    length, width, offset = EGO
+    xy = np.array([[[0.0, 2.5], [0.0, 7.5], [0.0, 30.0]]])
+    yaw = np.full((1, 3), math.pi / 2)
+    car = (4.5, 1.9)
+    boxes = np.zeros((2, 4, 5))
+    boxes[0, :] = (0.0, 10.5, math.pi / 2, *car)  # parked
+    boxes[1, :, 0] = -5.0 + 5.0 * np.arange(4)  # arriving: x = -5, 0, 5, 10 at t = 0..3
+    boxes[1, :, 1:] = (3.0, 0.0, *car)
+    mask = np.ones((2, 4), np.uint8)
+    got = collision_kinds(xy, yaw, length, width, offset, boxes, mask)
+    np.testing.assert_array_equal(got, [[1, 2, 0]])
+    mask[0, 0] = 0  # the parked car not annotated at t = 0: it counts as arriving
+    np.testing.assert_array_equal(
+        collision_kinds(xy, yaw, length, width, offset, boxes, mask), [[1, 1, 0]]
+    )
 
 
 # the reference's math.sqrt refuses w < 0

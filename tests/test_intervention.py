@@ -31,7 +31,7 @@ def test_correction_hand_value():
     z = torch.tensor([[[2.0]]])
     d_e = torch.tensor([[[[3.0, 4.0]]]])  # |dE| = 5, d = 2
     d_rho = torch.tensor([[[0.5]]])
-    gamma, b, p_f = incoming_risk_correction(c, z, d_e, d_rho, beta=2.0)
+    gamma, _, b, p_f = incoming_risk_correction(c, z, d_e, d_rho, beta=2.0)
     gamma_ref = math.log1p(math.exp(2.0)) - math.log(2.0)
     b_ref = 2.0 * gamma_ref * math.tanh(5.0 / math.sqrt(2.0)) * 0.5
     assert abs(gamma.item() - gamma_ref) < 1e-6
@@ -48,7 +48,7 @@ def test_correction_is_nonnegative_and_needs_an_occupancy_increase(seed, beta, s
     d_e = scale * torch.randn(2, 5, 6, 8, generator=g)
     d_rho = torch.rand(2, 5, 6, generator=g) * 2 - 1
     d_rho[0, 0] = 0.0
-    gamma, b, p_f = incoming_risk_correction(c, z, d_e, d_rho, beta)
+    gamma, _, b, p_f = incoming_risk_correction(c, z, d_e, d_rho, beta)
     assert (gamma >= 0).all() and (b >= 0).all()
     assert (p_f >= torch.sigmoid(c)).all()
     assert (b[d_rho <= 0] == 0).all()
@@ -81,6 +81,10 @@ def test_objective_and_anchor_hand_values():
     torch.testing.assert_close(
         selection_objective(risk, errors, weighted), torch.tensor([[0.1 + 0.9, 0.0 + 3.0]])
     )
+
+
+HAND = CFG.replace(error_mean_slack=0.15, error_prefix_slack=0.3)
+"""The slacks delta_mean = 0.15 m, delta_prefix = 0.3 m the hand-built case is laid out for."""
 
 
 def _case():
@@ -116,7 +120,7 @@ def _case():
 
 def test_eligibility_hand_built():
     r_f, errors = _case()
-    eligible = replacement_constraints(r_f, errors, torch.tensor([0]), CFG)
+    eligible = replacement_constraints(r_f, errors, torch.tensor([0]), HAND)
     assert eligible.tolist() == [[False, False, True, False, False, False, True]]
 
 
@@ -127,12 +131,12 @@ def test_selection_replaces_with_least_objective_eligible():
     r_c[0, 0] = torch.tensor([0.40, 0.40, 0.40, 0.40])
     b = torch.zeros(1, 7, 6)
     b[0, 0, 3] = 0.7
-    out = constrained_replacement(r_f, r_c, errors, b, torch.tensor([0]), CFG)
+    out = constrained_replacement(r_f, r_c, errors, b, torch.tensor([0]), HAND)
     assert out["triggered"].tolist() == [True]
     assert out["selected"].tolist() == [6]
     # without 6 the next best eligible is 2
     r_f2, r_c2, err2 = r_f[:, :6], r_c[:, :6], errors[:, :6]
-    assert constrained_replacement(r_f2, r_c2, err2, b[:, :6], torch.tensor([0]), CFG)[
+    assert constrained_replacement(r_f2, r_c2, err2, b[:, :6], torch.tensor([0]), HAND)[
         "selected"
     ].tolist() == [2]
 
@@ -143,17 +147,17 @@ def test_anchor_kept_without_trigger_or_eligible_alternative():
     b = torch.zeros(1, 7, 6)
     b[0, 0, 3] = 0.7
     # no component exceeds: r^F == r^C at the anchor and no threshold is crossed
-    out = constrained_replacement(r_f, r_f.clone(), errors, b, anchor, CFG)
+    out = constrained_replacement(r_f, r_f.clone(), errors, b, anchor, HAND)
     assert out["triggered"].tolist() == [False] and out["selected"].tolist() == [0]
     # risk rises, but the anchor's correction is zero at every step
     r_c = r_f.clone()
     r_c[0, 0] = 0.4
-    out = constrained_replacement(r_f, r_c, errors, torch.zeros(1, 7, 6), anchor, CFG)
+    out = constrained_replacement(r_f, r_c, errors, torch.zeros(1, 7, 6), anchor, HAND)
     assert out["triggered"].tolist() == [False] and out["selected"].tolist() == [0]
     # triggered, but nothing is eligible
     keep = [0, 1, 3, 4, 5]
     out = constrained_replacement(
-        r_f[:, keep], r_c[:, keep], errors[:, keep], b[:, :5], anchor, CFG
+        r_f[:, keep], r_c[:, keep], errors[:, keep], b[:, :5], anchor, HAND
     )
     assert (
         out["triggered"].tolist() == [True]

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from riskprep.spec import CacheSpec, load_spec
 from riskworld_model.config import RiskWorldConfig
+from riskworld_model.evidence import EvidenceEncoder
 from riskworld_model.model import EXPERT_INPUTS, RiskWorld, synthetic_inputs
 from riskworld_model.stages import STAGES
 
@@ -192,7 +193,7 @@ def test_outputs_deterministic_under_seed(inputs, full):
 
 
 def test_csr_variant_returns_the_anchor_and_nothing_else_changes(inputs):
-    model = build(0, CFG.replace(bridge_scale=10.0))  # strong corrections: PRI replaces some anchor
+    model = build(0, CFG.replace(bridge_scale=30.0))  # strong corrections: PRI replaces some anchor
     with torch.no_grad():
         full = model(inputs)
         out = model(inputs, variant="csr")
@@ -311,3 +312,23 @@ def test_a_fresh_bridge_has_a_live_gain(seed, inputs):
     assert live.float().mean() > 0.9
     out["correction"].sum().backward()
     assert model.intervention.bridge.head.bias.grad.abs() > 0
+
+
+@pytest.mark.parametrize("mode", ["shared", "random"])
+def test_one_evidence_encoder_is_read_by_csr_and_pri(inputs, mode):
+    """One `EvidenceEncoder` in the model: with shared evidence, CSR's scores and PRI's contrasts
+    both move when its weights do (the same weights); with random evidence only PRI reads it, and
+    the scorer stage leaves it at its initialization."""
+    model = build(0, CFG.replace(evidence=mode))
+    encoders = [name for name, m in model.named_modules() if isinstance(m, EvidenceEncoder)]
+    assert encoders == ["evidence"]
+    with torch.no_grad():
+        before = model(inputs)
+        for p in model.evidence.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        after = model(inputs)
+    assert not torch.equal(after["delta_evidence"], before["delta_evidence"])
+    assert torch.equal(after["csr_logits"], before["csr_logits"]) == (mode == "random")
+    prefixes = STAGES["scorer"].prefixes(model)
+    assert ("evidence." in prefixes) == (mode == "shared")
+    assert not any("evidence." in s.prefixes(model) for n, s in STAGES.items() if n != "scorer")

@@ -20,19 +20,18 @@ from riskworld_model.cli import main
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset
 from riskworld_model.diagnostics import RankedCells, pri_diagnostics, temporal_order
-from riskworld_model.evaluate import (
-    EVAL_FIELDS,
-    EvalRequest,
+from riskworld_model.evaluate import BASELINE_ROWS, EvalRequest, evaluate_checkpoint
+from riskworld_model.inference import (
     Inference,
     ShuffleError,
     cross_scene_donors,
     derangements,
-    evaluate_checkpoint,
     permute_history,
     run_inference,
 )
 from riskworld_model.model import RiskWorld
 from riskworld_model.report import format_report
+from riskworld_model.stages import DIAGNOSTIC_FIELDS, EVAL_FIELDS
 
 # one worker runs the module: `full` is built once
 pytestmark = pytest.mark.xdist_group("model_eval")
@@ -143,7 +142,7 @@ def test_oracle_row_equals_the_cand_err_minimum(toy_cache, full):
 @pytest.mark.slow
 def test_csr_selects_the_anchor_and_its_row_scores_the_anchors(toy_cache, ckpt, full):
     model, _ = load_model(ckpt)
-    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split="val")
+    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS + DIAGNOSTIC_FIELDS, split="val")
     csr, full_pass = (run_inference(model, ds, 8, "cpu", v) for v in ("csr", "full"))
     assert (full_pass.selected != full_pass.anchor).any()  # PRI replaces: CSR differs from Full
     np.testing.assert_array_equal(csr.selected, csr.anchor)
@@ -176,27 +175,35 @@ def test_average_precision_matches_sklearn_with_ties_and_weights():
 
 
 def _inference(
-    pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray, **pri: np.ndarray
+    pred_last: np.ndarray, gt_first: np.ndarray, gt_last: np.ndarray, k: int = 1, **pri
 ) -> Inference:
+    """An `Inference` of N samples and ``k`` candidates over 6 steps: zeros but for ``pri``."""
     n = len(pred_last)
-    zeros, flags, steps = np.zeros(n, np.int64), np.zeros(n, bool), np.zeros((n, 6), bool)
+    zeros, flags = np.zeros(n, np.int64), np.zeros(n, bool)
+    steps = np.zeros((n, k, 6), np.float32)
     fields = dict(
+        forecast=np.zeros((n, 3, 2, 2), np.float16),
+        occ0=np.zeros((n, 2, 2), np.float16),
         triggered=flags,
-        alternative=flags,
-        anchor_corrected=flags,
-        anchor_increase=np.zeros((n, 4), np.float32),
-        anchor_labelled=steps,
-        anchor_collides=steps,
-        anchor_rho_future=np.zeros((n, 6), np.float32),
-        anchor_rho_persistence=np.zeros((n, 6), np.float32),
+        eligible=np.zeros((n, k), bool),
+        constraints=np.zeros((n, k, 4), bool),
+        p_csr=steps,
+        p_future=steps,
+        correction=steps,
+        gain=steps,
+        contrast=steps,
+        rho_future=steps,
+        rho_persistence=steps,
+        risk_csr=np.zeros((n, k, 4), np.float32),
+        risk_future=np.zeros((n, k, 4), np.float32),
+        labelled=steps > 0,
+        collides=steps > 0,
+        anchor_kind=np.zeros((n, 6), np.uint8),
     )
+    fields |= dict(selected=zeros, anchor=zeros, bcs_choice=zeros, oracle=zeros)
     return Inference(
         rows=np.arange(n),
-        selected=zeros,
-        anchor=zeros,
-        bcs_choice=zeros,
-        oracle=zeros,
-        candidates=np.zeros((n, 1, 6, 3), np.float32),
+        candidates=np.zeros((n, k, 6, 3), np.float32),
         pred_last=pred_last,
         gt_first=gt_first,
         gt_last=gt_last,
@@ -205,30 +212,61 @@ def _inference(
 
 
 def test_pri_diagnostics_by_hand():
+    """Four samples, two candidates (the anchor is candidate 0 but in sample 3), six steps."""
     empty = np.zeros((4, 2, 2))
-    labelled = np.array([[1, 1, 1, 1, 0, 0]] * 4, bool)  # the last two steps have no label
-    collides = np.zeros((4, 6), bool)
-    collides[1, 3] = collides[2, 2] = collides[2, 3] = True
-    rho_f = np.tile(np.arange(6, dtype=np.float32) / 10, (4, 1))  # 0.0 .. 0.5 by step
-    rho_c = np.full((4, 6), 0.2, np.float32)
-    increase = np.array(
-        [[0, 0, 0, 0.01], [0, 0.03, 0, 0], [0, 0, 0, 0], [-0.01, 0, 0, 0.005]], np.float32
-    )
+    anchor = np.array([0, 0, 0, 1])
+    labelled = np.zeros((4, 2, 6), bool)
+    labelled[..., :4] = True  # the last two steps have no label
+    collides = np.zeros((4, 2, 6), bool)
+    collides[1, 0, 3] = collides[2, 0, 2] = collides[2, 0, 3] = True  # anchors of samples 1, 2
+    collides[3, 0, 1] = True  # candidate 0 of sample 3: not its anchor
+    kind = np.zeros((4, 6), np.uint8)
+    kind[1, 3], kind[2, 2], kind[2, 3] = 1, 2, 1  # sample 1 incoming, sample 2 persistent first
+    rho_f = np.tile(np.arange(6, dtype=np.float32) / 10, (4, 2, 1))  # 0.0 .. 0.5 by step
+    rho_c = np.full((4, 2, 6), 0.2, np.float32)
+    risk_c = np.zeros((4, 2, 4), np.float32)
+    risk_f = risk_c.copy()
+    risk_f[0, 0, 3], risk_f[1, 0, 1], risk_f[3, 1, 0] = 0.01, 0.03, 0.005
+    risk_f[3, 0, 0] = 0.9  # not the anchor of sample 3: not counted
+    correction = np.zeros((4, 2, 6), np.float32)
+    correction[0, 0, 2], correction[1, 0, 3], correction[2, 0, 2] = 0.5, 1.0, 0.25
+    p_csr = np.where(collides, 0.6, 0.2).astype(np.float32)
+    p_csr[0, 1, 0] = 0.7  # a free step p^C ranks above every collision; p^F below them
+    p_future = np.where(collides, 0.8, 0.1).astype(np.float32)
+    constraints = np.zeros((4, 2, 4), bool)
+    constraints[1, 1] = [True, True, False, True]  # sample 1: the error-mean row fails
+    constraints[2, 1] = True  # sample 2: candidate 1 eligible
+    constraints[2, 0] = True  # the anchor's own rows never count
     d = pri_diagnostics(
         _inference(
             empty,
             empty > 0,
             empty > 0,
+            k=2,
+            anchor=anchor,
+            selected=np.array([0, 0, 1, 1]),
             triggered=np.array([0, 1, 1, 0], bool),
-            alternative=np.array([1, 1, 0, 0], bool),
-            anchor_corrected=np.array([1, 1, 1, 0], bool),
-            anchor_increase=increase,
-            anchor_labelled=labelled,
-            anchor_collides=collides,
-            anchor_rho_future=rho_f,
-            anchor_rho_persistence=rho_c,
+            eligible=np.array([[0, 1], [0, 0], [0, 1], [0, 0]], bool),
+            constraints=constraints,
+            correction=correction,
+            contrast=np.full((4, 2, 6), 0.5, np.float32),
+            gain=np.full((4, 2, 6), 0.25, np.float32),
+            p_csr=p_csr,
+            p_future=p_future,
+            rho_future=rho_f,
+            rho_persistence=rho_c,
+            risk_csr=risk_c,
+            risk_future=risk_f,
+            labelled=labelled,
+            collides=collides,
+            anchor_kind=kind,
         ),
         margin=0.02,
+        vad={
+            "scored": np.array([1, 1, 1, 0], bool),
+            "anchor": np.array([0, 1, 1, 0], bool),
+            "selected": np.array([0, 1, 0, 0], bool),
+        },
     )
     assert d["n_samples"] == 4 and d["margin"] == 0.02
     assert (d["triggered"], d["alternative"], d["replaced"], d["anchor_corrected"]) == (
@@ -245,9 +283,56 @@ def test_pri_diagnostics_by_hand():
         "future": pytest.approx((0.3 + 0.2 + 0.3) / 3),
         "persistence": pytest.approx(0.2),
     }
-    # free labelled steps: 4 per sample over steps 0..3, minus the three colliding ones
+    # free labelled anchor steps: 4 per sample over steps 0..3, minus the three colliding ones
     assert d["rho"]["free"]["steps"] == 13
     assert d["rho"]["free"]["future"] == pytest.approx((4 * (0 + 0.1 + 0.2 + 0.3) - 0.8) / 13)
+    # over the 32 labelled candidate steps: b > 0 on 3 of them
+    assert d["distributions"]["correction"]["positive"] == pytest.approx(3 / 32)
+    assert d["distributions"]["correction"]["max"] == pytest.approx(1.0)
+    assert d["distributions"]["gain"]["p50"] == pytest.approx(0.25)
+    # 4 colliding of 32: p^F separates them, p^C ranks one free step above them
+    rk = d["ranking"]
+    assert (rk["steps"], rk["colliding"]) == (32, 4)
+    assert rk["p_future"] == {"auroc": 1.0, "auprc": 1.0}
+    assert rk["p_csr"]["auroc"] == pytest.approx(1 - 4 / (4 * 28))
+    assert rk["p_csr"]["auprc"] == pytest.approx(
+        average_precision_score(collides[labelled], p_csr[labelled])
+    )
+    # sample 2 replaced: its anchor collides, its replacement (candidate 1) does not
+    assert d["replaced_anchors"] == {
+        "n": 1,
+        "anchor_collides": 1,
+        "replacement_collides": 0,
+        "vad": {"scored": 1, "anchor_collides": 1, "replacement_collides": 0},
+    }
+    kinds = d["colliding_anchors"]
+    assert kinds["incoming"] == {
+        "n": 1,
+        "corrected": 1,
+        "triggered": 1,
+        "eligible": 0,
+        "replaced": 0,
+        "replaced_safer": 0,
+    }
+    assert kinds["persistent"] == {
+        "n": 1,
+        "corrected": 1,
+        "triggered": 1,
+        "eligible": 1,
+        "replaced": 1,
+        "replaced_safer": 1,
+    }
+    assert kinds["unresolved"]["n"] == 0 and kinds["all"]["n"] == 2
+    assert d["constraints"] == {
+        "n_triggered": 2,
+        "no_riskier": 2,
+        "strictly_safer": 2,
+        "mean_error": 1,
+        "prefix_errors": 2,
+        "risk_rows": 2,
+        "error_rows": 1,
+        "all": 1,
+    }
 
 
 def test_temporal_order_scores_incoming_cells_only():
@@ -314,7 +399,7 @@ def test_repeated_candidates_are_shifted_copies():
 
 
 @pytest.mark.slow
-def test_report_files_and_tables(toy_cache, full):
+def test_report_files_and_tables(toy_cache, full, tmp_path):
     report, out = full
     assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(report))
     md = (out / "report.md").read_text()
@@ -346,10 +431,37 @@ def test_report_files_and_tables(toy_cache, full):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
     assert "Table III: does each stage help?" in format_report(report)
     full_row = next(r for r in report["variants"] if r["variant"] == "full")
-    # the diagnostics agree with the selections
-    assert report["pri"]["replaced"] == full_row["replaced"] > 0
-    assert report["pri"]["n_samples"] == report["cache"]["n_split_samples"]
-    assert "| trigger fires |" in md
+    # the diagnostics agree with the selections, per pass
+    pri = report["pri"]
+    assert set(pri) == {"full", "no_transport"}
+    assert pri["full"]["replaced"] == full_row["replaced"] > 0
+    no_transport = next(r for r in report["variants"] if r["variant"] == "no_transport")
+    assert pri["no_transport"]["replaced"] == no_transport["replaced"]
+    assert pri["full"]["n_samples"] == report["cache"]["n_split_samples"]
+    assert pri["full"]["replaced_anchors"]["n"] == round(full_row["replaced"] * 24)
+    for title in ("PRI diagnostics (full pass)", "PRI diagnostics (no_transport pass)"):
+        assert f"## {title}" in md
+    assert "| trigger fires |" in md and "| colliding anchors, incoming |" in md
+    # the forecast table: the model beside persistence and constant velocity, O_0 below it
+    f = report["forecast"]
+    assert {"model", "no_transport", "persistence", "constant_velocity"} <= set(f)
+    assert set(f["model"]) == {"1s", "2s", "3s"} and 0 <= f["current"]["bce"]
+    assert "| persistence |" in md and "| constant_velocity |" in md
+    # the reference planners: the rows of `riskprep baselines` scored by `riskprep eval-plan`
+    from riskprep.baselines import run_baselines
+    from riskprep.metrics import evaluate_predictions
+
+    assert list(report["baselines"]) == list(BASELINE_ROWS)
+    run_baselines(
+        toy_cache, tmp_path, split="val", names=["go_straight", "ego_mlp"], progress=False
+    )
+    for name in ("go_straight", "ego_mlp"):
+        scored = evaluate_predictions(toy_cache, tmp_path / f"{name}.parquet", "vad")
+        assert (report["baselines"][name]["L2"], report["baselines"][name]["CR"]) == (
+            scored["L2"],
+            scored["CR"],
+        )
+    assert "| go_straight |" in md and "| RiskWorld (main row) |" in md
 
 
 @pytest.mark.slow
@@ -391,12 +503,12 @@ def test_shuffled_features_come_from_the_donor_positions(toy_cache, ckpt):
     model, _ = load_model(ckpt)
     # 44 samples of both splits in 3 scenes of 4, 20 and 20: shuffle-able, the last batch partial
     scenes = ["scene-still", "scene-train-0", "scene-straight"]
-    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS, split=None, scenes=scenes)
+    ds = RiskCacheDataset(toy_cache, EVAL_FIELDS + DIAGNOSTIC_FIELDS, split=None, scenes=scenes)
     assert len(ds) == 44
     normal = run_inference(model, ds, 8, "cpu")
     own = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=np.arange(len(ds)))
     # each batch got its own rows
-    for field in ("selected", "anchor", "bcs_choice", "pred_last", "anchor_increase"):
+    for field in ("selected", "anchor", "bcs_choice", "pred_last", "risk_future", "anchor_kind"):
         np.testing.assert_array_equal(getattr(own, field), getattr(normal, field), err_msg=field)
     donors = cross_scene_donors(RiskCache(toy_cache).columns["scene"][ds.rows], 0)
     shuffled = run_inference(model, ds, 8, "cpu", risk_features="shuffle", donors=donors)

@@ -28,20 +28,24 @@ def test_rescoring_the_gt_and_a_shifted_gt(toy_cache, tmp_path):
     write_predictions(
         tmp_path / "right.parquet", dict(zip(es.tokens.tolist(), es.gt + [1.0, 0.0], strict=True))
     )
-    scores = rescore(toy_cache, tmp_path, ("gt", "right"), "vad")
+    scores = rescore(toy_cache, {n: tmp_path / f"{n}.parquet" for n in ("gt", "right")}, "vad")
     full = int(es.mask.all(1).sum())
     for name, l2 in (("gt", 0.0), ("right", 1.0)):
         assert scores[name][0].shape == scores[name][1].shape == (full, 3)
+        assert scores[name][2].shape == (full, 6) and scores[name][2].dtype == bool
         np.testing.assert_allclose(scores[name][0], l2, atol=1e-12)
-    assert (scores["gt"][1] == 0).all()  # the GT never collides by the GT mask
+    assert (scores["gt"][1] == 0).all() and not scores["gt"][2].any()  # the GT never collides
 
 
 def _seed(rng, n=50):
-    names = ("bcs", "csr", "no_transport", "full", "full_zero", "full_shuffle")
-    return {
-        k: (rng.uniform(0, 3, (n, 3)), (rng.uniform(size=(n, 3)) < 0.1).astype(float))
-        for k in names
-    }
+    """Random per-sample scores of every row, the collision shares made from per-step flags."""
+    names = ("bcs", "csr", "no_transport", "full", "full_random_evidence", "full_zero")
+    out = {}
+    for k in (*names, "full_shuffle"):
+        steps = rng.uniform(size=(n, 6)) < 0.05
+        col = np.stack([steps[:, :h].mean(1) for h in (2, 4, 6)], axis=1)
+        out[k] = (rng.uniform(0, 3, (n, 3)), col, steps)
+    return out
 
 
 def test_pooled_rows_are_the_means_of_the_seed_rows():
@@ -56,8 +60,17 @@ def test_pooled_rows_are_the_means_of_the_seed_rows():
                     assert row[metric][h] == pytest.approx(
                         (one[table][name][metric][h] + two[table][name][metric][h]) / 2
                     )
-    col = seeds[0]["full"][1]
+    col, steps = seeds[0]["full"][1], seeds[0]["full"][2]
     assert one["rows"]["full"]["CR"]["3s"] == pytest.approx(100 * col[:, 2].mean())
+    # the colliding steps a CR rests on: the flagged steps up to each horizon, summed over seeds
+    assert one["rows"]["full"]["colliding_steps"] == {
+        "1s": int(steps[:, :2].sum()),
+        "2s": int(steps[:, :4].sum()),
+        "3s": int(steps.sum()),
+    }
+    assert pooled["rows"]["full"]["colliding_steps"]["3s"] == int(
+        seeds[0]["full"][2].sum() + seeds[1]["full"][2].sum()
+    )
     assert one["risk_features"]["zero"]["L2"]["avg"] == pytest.approx(
         seeds[0]["full_zero"][0].mean()
     )
@@ -92,7 +105,11 @@ def test_confidence_intervals_use_the_seed_mean_of_each_sample():
         100 * (full - csr)[..., 2].mean()
     )
     assert ci["full_minus_csr"]["avg"]["difference"] == pytest.approx(100 * (full - csr).mean())
-    assert set(ci) == {"full_minus_csr", "full_minus_no_transport"}
+    assert set(ci) == {
+        "full_minus_csr",
+        "full_minus_no_transport",
+        "full_minus_full_random_evidence",
+    }
 
 
 def test_ordering_checks_follow_the_numbers():
@@ -106,14 +123,22 @@ def test_ordering_checks_follow_the_numbers():
     better["risk_features"]["zero"]["CR"]["avg"] = (
         pooled["risk_features"]["normal"]["CR"]["avg"] + 1
     )
-    better["rows"]["full"]["CR"]["avg"] = pooled["rows"]["no_transport"]["CR"]["avg"] - 1
+    better["rows"]["full"]["CR"]["avg"] = (
+        min(pooled["rows"][n]["CR"]["avg"] for n in ("no_transport", "full_random_evidence")) - 1
+    )
     better["ci"]["full_minus_csr"]["3s"]["ci95"] = [-2.0, -0.5]
     shown = check_orderings(per_seed, better)
     assert (
         shown["zeroed_features_hurt"]
         and shown["full_beats_no_transport_avg"]
         and shown["full_minus_csr_3s_ci_below_0"]
+        and shown["trained_evidence_beats_random"]
     )
+    tied = copy.deepcopy(better)
+    tied["rows"]["no_transport"]["CR"]["avg"] = tied["rows"]["csr"]["CR"]["avg"]
+    assert check_orderings(per_seed, tied)["no_transport_within_csr"]  # a tie is within
+    tied["rows"]["no_transport"]["CR"]["avg"] += 0.01
+    assert not check_orderings(per_seed, tied)["no_transport_within_csr"]
     worse = copy.deepcopy(better)
     worse["ci"]["full_minus_csr"]["3s"]["ci95"] = [-2.0, 0.1]
     assert not check_orderings(per_seed, worse)["full_minus_csr_3s_ci_below_0"]

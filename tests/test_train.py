@@ -40,7 +40,7 @@ def _model(cache) -> RiskWorld:
 )
 def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache):
     model = _model(toy_cache)
-    model.set_trainable(stage.trains)
+    model.set_trainable(stage.prefixes(model))
     before = {k: v.detach().clone() for k, v in model.named_parameters()}
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     batch = _fixed_batch(toy_cache, stage)
@@ -54,7 +54,7 @@ def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache)
         assert all(np.isfinite(v) for v in parts.values())
     assert losses[-1] < losses[0], losses
     changed = {n for n, p in model.named_parameters() if not torch.equal(p.detach(), before[n])}
-    listed = {n for n, _ in model.named_parameters() if n.startswith(stage.trains)}
+    listed = {n for n, _ in model.named_parameters() if n.startswith(stage.prefixes(model))}
     # no frozen parameter moved, no listed one was left without a gradient
     assert listed and changed == listed
 
@@ -62,21 +62,34 @@ def test_each_stage_lowers_its_loss_and_trains_exactly_its_row(stage, toy_cache)
 def test_nothing_csr_reads_trains_after_the_scorer_stage(toy_cache, tmp_path):
     model = _model(toy_cache)
     batch = _fixed_batch(toy_cache, STAGES["scorer"])
-    named = list(model.named_parameters())
-    grads = torch.autograd.grad(
-        model(batch)["csr_logits"].sum(), [p for _, p in named], allow_unused=True
-    )
-    reads = {
-        n for (n, _), g in zip(named, grads, strict=True) if g is not None and g.abs().sum() > 0
-    }
-    assert any(n.startswith("current.") for n in reads)  # CSR reads the predicted O_0
+    with torch.no_grad():
+        before = model(batch, until="scores")["csr_logits"]
+    # what CSR reads, by value (its gradient stops at the BCS embedding and the current state):
+    # the parameters of every top-level module whose perturbation moves c^C
+    reads = set()
+    for module, _ in model.named_children():
+        params = [(n, p) for n, p in model.named_parameters() if n.startswith(f"{module}.")]
+        saved = [p.detach().clone() for _, p in params]
+        with torch.no_grad():
+            for _, p in params:
+                p.add_(0.1 * torch.randn_like(p))
+            moved = not torch.equal(model(batch, until="scores")["csr_logits"], before)
+            for (_, p), old in zip(params, saved, strict=True):
+                p.copy_(old)
+        reads |= {n for n, _ in params} if moved else set()
+    modules = {n.split(".")[0] for n in reads}
+    # CSR reads the BCS embedding, the predicted O_0 and S_0 and the shared evidence E^C (fusion
+    # is the identity without visual features)
+    assert modules == {"risk_expert", "current", "bcs", "csr", "evidence"}, modules
     order = list(STAGES)
     for pri_bce in (False, True):
         table = stage_table(pri_bce)
-        up_to = tuple(p for s in order[: order.index("scorer") + 1] for p in table[s].trains)
+        up_to = tuple(
+            p for s in order[: order.index("scorer") + 1] for p in table[s].prefixes(model)
+        )
         assert all(n.startswith(up_to) for n in reads)
         for later in order[order.index("scorer") + 1 :]:
-            assert not [n for n in reads if n.startswith(table[later].trains)], later
+            assert not [n for n in reads if n.startswith(table[later].prefixes(model))], later
     # the same, end to end through train(): CSR's parameters after the scorer stage are those of
     # model.pt
     common = dict(

@@ -103,3 +103,59 @@ def footprint_collisions(
                     out[k, t] = 1
                     break
     return out
+
+
+@njit(cache=True)
+def collision_kinds(
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    length: float,
+    width: float,
+    offset: float,
+    boxes: np.ndarray,
+    box_mask: np.ndarray,
+) -> np.ndarray:
+    """Whether the ego footprint at future step t meets an object that arrives there after t = 0
+    (*incoming*) or one that already stood there at t = 0 (*persistent*).
+
+    Args:
+        xy: (K, T, 2) waypoints (lidar origin) at t = 1..T, metres; yaw: (K, T) headings, radians.
+        length, width, offset: the ego footprint as in `footprint_collisions`.
+        boxes: (N, T+1, 5) object boxes ``(x, y, yaw, length, width)`` at t = 0..T.
+        box_mask: (N, T+1) nonzero where the object exists at that time.
+    Returns:
+        (K, T) uint8: 0 where the footprint at step t meets no box at t; 2 (persistent) where some
+        object it meets at t also meets that footprint with its box at t = 0; 1 (incoming) where
+        it meets objects at t none of which was there at t = 0. Invalid boxes and non-finite
+        waypoints meet nothing, as in `footprint_collisions`.
+    """
+    k_n, t_n = yaw.shape
+    out = np.zeros((k_n, t_n), dtype=np.uint8)
+    for k in range(k_n):
+        for t in range(t_n):
+            cx = xy[k, t, 0] + offset * math.cos(yaw[k, t])
+            cy = xy[k, t, 1] + offset * math.sin(yaw[k, t])
+            if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(yaw[k, t])):
+                continue
+            for n in range(boxes.shape[0]):
+                if not _meets(
+                    cx, cy, yaw[k, t], length, width, boxes[n, t + 1], box_mask[n, t + 1]
+                ):
+                    continue
+                out[k, t] = 1
+                if _meets(cx, cy, yaw[k, t], length, width, boxes[n, 0], box_mask[n, 0]):
+                    out[k, t] = 2
+                    break
+    return out
+
+
+@njit(cache=True, inline="always")
+def _meets(
+    cx: float, cy: float, yaw: float, length: float, width: float, box: np.ndarray, present: int
+) -> bool:
+    """Whether the footprint (centre, yaw, size) meets a present, valid box (x, y, yaw, l, w)."""
+    return (
+        present != 0
+        and valid_box(box[0], box[1], box[2], box[3], box[4])
+        and rectangles_intersect(cx, cy, yaw, length, width, box[0], box[1], box[2], box[3], box[4])
+    )
