@@ -54,7 +54,7 @@ export PYTHONUNBUFFERED := 1
 .PHONY: help install lint test test-fast demo demo-camera synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | install | clean   (see README.md)"
+	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | install | clean   (see README.md and docs/)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -148,12 +148,13 @@ bench: $(STAMP)
 	$(PY) pipelines/bench_model.py | tee -a $(OUT)/bench.jsonl
 	$(PY) pipelines/bench_report.py $(OUT)/bench.jsonl
 
-# The README's benchmark table from the last `make bench`: its lines become docs/results/bench.jsonl
+# The benchmark table of docs/benchmarks.md from the last `make bench`: its lines become
+# docs/results/bench.jsonl
 .PHONY: bench-report
 bench-report: $(STAMP)
 	mkdir -p docs/results
 	cp $(OUT)/bench.jsonl docs/results/bench.jsonl
-	$(PY) pipelines/bench_report.py docs/results/bench.jsonl --write README.md
+	$(PY) pipelines/bench_report.py docs/results/bench.jsonl --write docs/benchmarks.md
 
 repro: $(STAMP)
 	$(VENV)/bin/riskworld repro --profile $(PROFILE) --out $(OUT)/repro-$(PROFILE) --report $(REPORT) --device $(DEVICE)

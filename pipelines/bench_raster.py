@@ -118,7 +118,7 @@ def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> Non
     """The four lines of one data source (`bench_common.data_sources`)."""
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    from riskprep.fields import EgoPose, MapContext, frame_channels
+    from riskprep.fields import EgoPose, frame_channels, map_context
     from riskprep.maps import devkit_line_masks
     from riskprep.sample import SamplePipeline
     from riskprep.sources import open_logs
@@ -175,7 +175,7 @@ def bench_source(data, spec, spec_path: Path, samples: int, repeats: int) -> Non
 
     def one_frame() -> None:
         for r, frame, actors, pose in contexts:
-            ctx = MapContext.build(fr.map_raster(r, frame), spec)
+            ctx = map_context(fr.map_raster(r, frame), spec)
             frame_channels(ctx, actors, pose, fr.grid, spec, spec.channels.risk)
 
     ours = _median_of(repeats, one_frame) / len(contexts)

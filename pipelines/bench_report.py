@@ -1,4 +1,5 @@
-"""The README's benchmark table (figure | measured | target) from the JSON lines of `make bench`.
+"""The benchmark table of docs/benchmarks.md (figure | measured | target) from the JSON lines of
+`make bench`.
 
 Reads one or more ``bench.jsonl`` files. A file may hold several runs: each run starts at a
 ``machine`` line (`bench_common.py`, the first line `make bench` writes); lines before the first
@@ -17,14 +18,14 @@ have every figure on both sources. Lines with ``"skipped"`` (a benchmark that ca
 source, e.g. the cameras of a dataroot without images) fill no row.
 
     python pipelines/bench_report.py out/bench.jsonl                    # print the block
-    python pipelines/bench_report.py docs/results/bench.jsonl --write README.md
-    python pipelines/bench_report.py docs/results/bench.jsonl --check README.md
+    python pipelines/bench_report.py docs/results/bench.jsonl --write docs/benchmarks.md
+    python pipelines/bench_report.py docs/results/bench.jsonl --check docs/benchmarks.md
 
 ``--write`` replaces the text between ``<!-- bench-table:begin -->`` and
-``<!-- bench-table:end -->`` of the README; ``--check`` exits 1 when it differs (the test
-``tests/test_readme_tables.py`` checks the README against ``docs/results/bench.jsonl``, the run the
+``<!-- bench-table:end -->`` of docs/benchmarks.md; ``--check`` exits 1 when it differs (the test
+``tests/test_readme_tables.py`` checks the page against ``docs/results/bench.jsonl``, the run the
 committed table came from). `make bench-report` copies ``$(OUT)/bench.jsonl`` there and writes the
-README.
+page.
 """
 
 from __future__ import annotations
@@ -41,7 +42,9 @@ from typing import NamedTuple
 from readme_tables import add_block_options, display_path, emit
 
 BLOCK = "bench-table"
-"""Name of the README block this script generates."""
+"""Name of the block this script generates."""
+PAGE = "docs/benchmarks.md"
+"""The page holding the block."""
 
 
 class Source(NamedTuple):
@@ -527,7 +530,7 @@ def source_text(source: Source) -> str:
 
 
 def report(runs: list[Run], command: str) -> str:
-    """The README block: a generated-by comment, the paragraph naming the runs, the table."""
+    """The page's block: a generated-by comment, the paragraph naming the runs, the table."""
     if not runs:
         raise ValueError("no benchmark lines")
     if len(runs) == 1:
@@ -566,9 +569,9 @@ def report(runs: list[Run], command: str) -> str:
 
 
 def command_for(paths: list[Path]) -> str:
-    """The command that writes the block from ``paths`` into README.md."""
+    """The command that writes the block from ``paths`` into `PAGE`."""
     files = " ".join(display_path(p) for p in paths)
-    return f"python pipelines/bench_report.py {files} --write README.md"
+    return f"python pipelines/bench_report.py {files} --write {PAGE}"
 
 
 def main(argv: list[str] | None = None) -> int:

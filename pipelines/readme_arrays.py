@@ -1,4 +1,5 @@
-"""The README's "Arrays per sample" table (array | shape | dtype | content) from `riskprep.schema`.
+"""The "Arrays per sample" table of docs/cache.md (array | shape | dtype | content) from
+`riskprep.schema`.
 
 Every row comes from `riskprep.schema.sample_arrays`: the name, the stored dtype and its
 dequantization factor, the ``doc`` as the content, and the shape in symbols (H, W, T_h, T, ...).
@@ -8,9 +9,9 @@ returns back to symbols (``T + 1`` -> ``T+1``); the result is checked against th
 ``cache_specs/nuscenes_drf.toml``, whose values the legend lists. The feature orders below the
 table are the schema's tuples.
 
-    python pipelines/readme_arrays.py                      # print the block
-    python pipelines/readme_arrays.py --write README.md    # replace it in the README
-    python pipelines/readme_arrays.py --check README.md    # exit 1 when the README differs
+    python pipelines/readme_arrays.py                          # print the block
+    python pipelines/readme_arrays.py --write docs/cache.md    # replace it in the page
+    python pipelines/readme_arrays.py --check docs/cache.md    # exit 1 when the page differs
 
 The block sits between ``<!-- arrays-table:begin -->`` and ``<!-- arrays-table:end -->``;
 ``tests/test_readme_tables.py`` fails when it differs from the schema.
@@ -27,7 +28,9 @@ from types import SimpleNamespace
 from readme_tables import ROOT, add_block_options, emit
 
 BLOCK = "arrays-table"
-COMMAND = "python pipelines/readme_arrays.py --write README.md"
+PAGE = "docs/cache.md"
+"""The page holding the block."""
+COMMAND = f"python pipelines/readme_arrays.py --write {PAGE}"
 SPEC = ROOT / "cache_specs" / "nuscenes_drf.toml"
 """The spec whose sizes the legend lists (the paper defaults)."""
 
@@ -135,7 +138,7 @@ def _cell(text: str) -> str:
 
 
 def arrays_block() -> str:
-    """The README block: a generated-by comment, the table, the symbols, the feature orders."""
+    """The page's block: a generated-by comment, the table, the symbols, the feature orders."""
     from riskprep import schema
     from riskprep.spec import load_spec
 

@@ -1,6 +1,7 @@
-"""Generated blocks of README.md: the text between ``<!-- NAME:begin -->`` and
-``<!-- NAME:end -->`` is written by a generator (`bench_report.py`, `readme_arrays.py`), never by
-hand; ``--check`` compares it with what the generator gives, ``--write`` replaces it.
+"""Generated blocks of the documentation pages: the text between ``<!-- NAME:begin -->`` and
+``<!-- NAME:end -->`` is written by a generator (`bench_report.py` in docs/benchmarks.md,
+`readme_arrays.py` in docs/cache.md), never by hand; ``--check`` compares it with what the generator
+gives, ``--write`` replaces it.
 
 Imported by its siblings as ``from readme_tables import ...`` (Python puts the folder of the
 script it runs first on ``sys.path``; see `bench_common.py`).

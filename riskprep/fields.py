@@ -1,4 +1,4 @@
-"""DRF channel composition and normalization N (paper sec. III-B, README's DRF channels section).
+"""DRF channel composition and normalization N (paper sec. III-B, docs/cache.md's DRF channels).
 
 Per history frame tau, in the *current* sample's planning frame:
 
@@ -26,12 +26,12 @@ frames at the start of a scene repeat the earliest available keyframe.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from riskprep.context import MapContext, SampleContext
 from riskprep.geometry import Frame
 from riskprep.maps import MapIndex, MapRaster, rasterize_map
 from riskprep.raster.boxes import fill_boxes
@@ -53,9 +53,6 @@ from riskprep.sources.base import (
 )
 from riskprep.spec import MAP_LAYERS, CacheSpec, MotionSpec, NormalizeSpec, PairSpec
 from riskprep.states import ActorStates, EgoStates, ego_states, history_rows
-
-if TYPE_CHECKING:  # riskprep.sample builds the context and imports this module
-    from riskprep.sample import SampleContext
 
 
 @dataclass(frozen=True)
@@ -382,7 +379,7 @@ def frame_channels(
         if name == "occupancy":
             np.divide(raw[name], nm.occupancy_max, out=out[k])
         elif raw[name] is ctx.static_map:  # static_raw without static objects: the map alone
-            out[k] = ctx.normalized_static_map(nm)
+            out[k] = normalized_static_map(ctx, nm)
         else:
             normalize_into(
                 out[k].reshape(-1),
@@ -397,29 +394,16 @@ def frame_channels(
     return out
 
 
-@dataclass(frozen=True)
-class MapContext:
-    """What every frame of one sample shares: the map raster and its raw static-map risk.
+def map_context(raster: MapRaster, spec: CacheSpec) -> MapContext:
+    """The `MapContext` of a sample's map raster: the raster and its raw static-map risk."""
+    return MapContext(raster, static_map_raw(raster, spec))
 
-    Attributes:
-        _normalized: memo of `normalized_static_map` (frames without static objects share it).
-    """
 
-    raster: MapRaster
-    static_map: np.ndarray
-    _normalized: dict[NormalizeSpec, np.ndarray] = field(
-        default_factory=dict, compare=False, repr=False
-    )
-
-    @classmethod
-    def build(cls, raster: MapRaster, spec: CacheSpec) -> MapContext:
-        return cls(raster, static_map_raw(raster, spec))
-
-    def normalized_static_map(self, nm: NormalizeSpec) -> np.ndarray:
-        """N(static_map), computed once per sample."""
-        if nm not in self._normalized:
-            self._normalized[nm] = normalized(self.static_map, nm)
-        return self._normalized[nm]
+def normalized_static_map(maps: MapContext, nm: NormalizeSpec) -> np.ndarray:
+    """N(static_map) of a sample, computed once per sample (memo in ``maps``)."""
+    if nm not in maps.normalized:
+        maps.normalized[nm] = normalized(maps.static_map, nm)
+    return maps.normalized[nm]
 
 
 class FieldRasterizer:

@@ -33,11 +33,10 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from riskprep.codebook import Codebook
+from riskprep.context import SampleContext
 from riskprep.geometry import Frame
 from riskprep.raster.collide import footprint_collisions
 from riskprep.raster.grid import RasterGrid
@@ -54,9 +53,6 @@ from riskprep.states import (
 )
 from riskprep.targets import world_targets
 from riskprep.trajectory import command_of, path_headings, prefix_errors, reference_path
-
-if TYPE_CHECKING:  # riskprep.sample builds the context and imports this module
-    from riskprep.sample import SampleContext
 
 
 def ego_history(logs: CanonicalLogs, row: int, frame: Frame, spec: CacheSpec) -> np.ndarray:

@@ -1,11 +1,11 @@
 """Map geometry per location, with a spatial index, rasterized into a sample's planning frame.
 
-`MapIndex` packs every layer of one location (canonical logs, global metres) into flat vertex
-arrays with ring/polygon offsets and an STRtree over the geometries' bounding boxes, so that a
-query costs O(log n + hits) however large the map is. `rasterize_map` transforms the hits into the
-planning frame and draws the nine binary layers of the README's DRF channels section (polygon
-layers by the exact cell-centre rule, line layers as cells whose centre lies within
-``map.line_half_width`` of a line) plus the truncated distance fields the static-map risk needs.
+`MapIndex` packs every layer of one location (canonical logs, global metres) into flat vertex arrays
+with ring/polygon offsets and an STRtree over the geometries' bounding boxes, so that a query costs
+O(log n + hits) however large the map is. `rasterize_map` transforms the hits into the planning
+frame and draws the nine binary layers of the DRF channels section of docs/cache.md (polygon layers
+by the exact cell-centre rule, line layers as cells whose centre lies within ``map.line_half_width``
+of a line) plus the truncated distance fields the static-map risk needs.
 """
 
 from __future__ import annotations

@@ -7,43 +7,20 @@ first steps for one sample token, with no store involved.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from riskprep.codebook import Codebook
-from riskprep.fields import FieldRasterizer, MapContext
-from riskprep.geometry import Frame
+from riskprep.context import SampleContext
+from riskprep.fields import FieldRasterizer, map_context
 from riskprep.labels import Labeller
-from riskprep.schema import quantize, sample_arrays
+from riskprep.raster.quantize import quantize
+from riskprep.schema import sample_arrays
 from riskprep.sources.base import CanonicalLogs
 from riskprep.spec import CacheSpec
-from riskprep.states import ActorStates, actor_states, planning_frame
-
-
-@dataclass(frozen=True)
-class SampleContext:
-    """Per-sample state shared by the rasterizer and the labeller.
-
-    Attributes:
-        row: the sample's row in the canonical samples table.
-        frame: its planning frame.
-        maps: its map raster and raw static-map risk.
-        _actors: memo of `actors` (history and future keyframes are needed several times).
-    """
-
-    row: int
-    frame: Frame
-    maps: MapContext
-    _actors: dict[int, ActorStates] = field(default_factory=dict, compare=False, repr=False)
-
-    def actors(self, logs: CanonicalLogs, row: int) -> ActorStates:
-        """Every box of keyframe ``row`` in this sample's frame, computed once per sample."""
-        if row not in self._actors:
-            self._actors[row] = actor_states(logs, row, self.frame)
-        return self._actors[row]
+from riskprep.states import planning_frame
 
 
 class SamplePipeline:
@@ -61,7 +38,7 @@ class SamplePipeline:
         """The planning frame and map context of the sample at ``row``."""
         frame = planning_frame(self.logs, row)
         raster = self.rasterizer.map_raster(row, frame)
-        return SampleContext(row, frame, MapContext.build(raster, self.spec))
+        return SampleContext(row, frame, map_context(raster, self.spec))
 
     def rasterize(self, ctx: SampleContext) -> dict[str, np.ndarray]:
         """``risk_hist`` (T_h, C, H, W) float32 in [0, 1] and ``map_layers`` (M, H, W) uint8."""

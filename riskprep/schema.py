@@ -1,4 +1,4 @@
-"""The per-sample array contract of a risk cache (the README's risk-cache section).
+"""The per-sample array contract of a risk cache (docs/cache.md).
 
 `sample_arrays(spec)` lists every array a cache stores for one sample: its shape (without the
 sample axis), its stored dtype and how to dequantize it. The rasterizer and the labeller produce
@@ -98,20 +98,6 @@ class ArraySpec:
     dtype: str
     scale: float | None
     doc: str
-
-
-def quantize(value: np.ndarray, dtype: str, scale: float | None) -> np.ndarray:
-    """Storage form of an array (`ArraySpec` ``dtype`` and ``scale``): ``floor(clip(x / scale) +
-    0.5)`` as uint8 for quantized fields (round half up, one pass), a cast otherwise (``value``
-    itself when it has the dtype already)."""
-    value = np.asarray(value)
-    if scale is not None:
-        if dtype != "uint8":
-            raise ValueError(f"quantized arrays are stored as uint8, not {dtype}")
-        from riskprep.raster.quantize import to_uint8  # numba: only writers need it, not readers
-
-        return to_uint8(np.ascontiguousarray(value, dtype=np.float32), 1.0 / scale)
-    return value.astype(dtype, copy=False)
 
 
 def dequantize(stored: Any, scale: float | None) -> Any:

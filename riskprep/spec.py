@@ -18,8 +18,8 @@ field with a documented range declares it (``_field(ge=..., gt=..., le=..., lt=.
 all fields by `_check_ranges`); the ``validate`` methods add the cross-field rules. Each error is a
 `SpecError` naming the file and the dotted key.
 
-Units: metres, seconds, radians, metres per second. Frames and the raster convention are those
-of the README's Frames section (planning frame = current LIDAR_TOP frame, x right, y forward).
+Units: metres, seconds, radians, metres per second. Frames and the raster convention are those of
+the Frames section of docs/cache.md (planning frame = current LIDAR_TOP frame, x right, y forward).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ RiskChannel = Literal[
 """A DRF channel name (a spec loads only these: `_convert` checks every `Literal`)."""
 
 RISK_CHANNELS: tuple[str, ...] = typing.get_args(RiskChannel)
-"""Every DRF channel the rasterizer can produce, in canonical order (the README's DRF
+"""Every DRF channel the rasterizer can produce, in canonical order (docs/cache.md's DRF
 channels section)."""
 
 MapLayer = Literal[
@@ -536,7 +536,7 @@ class CameraSpec:
         store_images: also store every image in the cache as JPEG bytes at ``stored_size``
             (`riskprep.images.fit_geometry`: scaled to the width, cropped from the top), one
             parquet file per shard: a self-contained store whose images load without the
-            dataroot and decode fast. Default false (the README gives the bytes per sample).
+            dataroot and decode fast. Default false (docs/cameras.md gives the bytes per sample).
         stored_size: (width, height) of stored images, pixels. Default (704, 256), BEVDet's
             input size.
         jpeg_quality: JPEG quality of stored images, 1..100 (4:4:4). Default 90.

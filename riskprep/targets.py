@@ -19,19 +19,15 @@ Future keyframes past the end of the scene are all zero (``ego_fut_mask`` marks 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from riskprep.context import SampleContext
 from riskprep.fields import EgoPose, footprints, frame_channels
 from riskprep.raster.flow import transport_targets
 from riskprep.raster.grid import RasterGrid
 from riskprep.sources.base import DYNAMIC, CanonicalLogs, in_groups
 from riskprep.spec import CacheSpec
 from riskprep.states import ActorStates, EgoFuture, instance_slots
-
-if TYPE_CHECKING:  # riskprep.sample builds the context and imports this module
-    from riskprep.sample import SampleContext
 
 
 def _box_rows(a: ActorStates) -> np.ndarray:

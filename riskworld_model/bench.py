@@ -48,7 +48,7 @@ from riskworld_model.data import RiskCacheDataset
 from riskworld_model.model import RiskWorld, parameter_counts, synthetic_inputs
 
 K_SCALING_TARGET = 1.05
-"""Largest acceptable latency ratio K = 24 / K = 1 (the README's Benchmarks section)."""
+"""Largest acceptable latency ratio K = 24 / K = 1 (docs/benchmarks.md)."""
 
 SCALING_KS = (1, 6, 12, 24)
 JITTER_M = 0.25

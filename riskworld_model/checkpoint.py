@@ -31,6 +31,7 @@ from riskprep.errors import CheckpointError, RiskprepError
 from riskprep.store.reader import RiskCache
 from riskworld_model.config import RiskWorldConfig
 from riskworld_model.model import RiskWorld
+from riskworld_model.weights import load_weights_only
 
 
 def config_to_dict(config: RiskWorldConfig) -> dict[str, Any]:
@@ -72,30 +73,6 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
 
 
 REQUIRED = ("model", "config", "cache")
-
-
-def load_weights_only(
-    path: str | os.PathLike, what: str, device: str | torch.device = "cpu"
-) -> Any:
-    """``torch.load(path, weights_only=True)``: tensors and plain containers only, never pickled
-    objects.
-
-    Raises:
-        FileNotFoundError: no such file.
-        CheckpointError: naming the file and ``what`` it should be when torch cannot load it
-            (truncated, another format, pickled objects).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint file ({what})")
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # every failure of this call is about the file's content
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{path}: not a readable {what} (truncated, another format, or pickled objects, "
-            f"which are never loaded): {reason}"
-        ) from None
 
 
 def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> dict[str, Any]:

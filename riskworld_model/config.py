@@ -13,7 +13,7 @@
   on val. Only the two error slacks were set by measurement (on a development town of another
   seed, issue 25: `error_mean_slack`); ``make repro`` uses the defaults (`riskworld_model.repro`).
 
-Grids (all in the planning frame, x right, y forward, metres; the README's Frames section):
+Grids (all in the planning frame, x right, y forward, metres; the Frames section of docs/cache.md):
 
 * the **risk grid** ``H x W`` of ``risk_hist``, ``map_layers`` and the targets;
 * the **token grid** of RiskExpert, the risk extent at stride

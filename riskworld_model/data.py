@@ -71,9 +71,12 @@ CAMERA_SIZE = (704, 256)
 bottom 256 rows."""
 
 
-def open_cache(path: str | os.PathLike, fields: tuple[str, ...] | str | None = None) -> RiskCache:
+def open_cache(
+    path: str | os.PathLike | RiskCache, fields: tuple[str, ...] | str | None = None
+) -> RiskCache:
     """The cache at ``path`` opened to read ``fields``: None, `DEFAULT_FIELDS` among the arrays the
-    cache stores (in storage order); `ALL`, every stored array; a tuple, exactly those arrays.
+    cache stores (in storage order); `ALL`, every stored array; a tuple, exactly those arrays. An
+    open `RiskCache` is not opened again: its `RiskCache.view` of ``fields`` is returned.
 
     Raises:
         CacheError: an array of an explicit tuple is not stored (naming it).
@@ -83,12 +86,12 @@ def open_cache(path: str | os.PathLike, fields: tuple[str, ...] | str | None = N
         raise InputError(
             f"fields={fields!r}: give a tuple of array names, None (DEFAULT_FIELDS) or {ALL!r}"
         )
-    if fields is None or fields == ALL:
-        cache = RiskCache(path)
-        if fields is None:
-            cache.restrict(tuple(n for n in cache.arrays if n in DEFAULT_FIELDS))
-        return cache
-    return RiskCache(path, tuple(fields))
+    cache = path.view() if isinstance(path, RiskCache) else RiskCache(path)
+    if fields is None:
+        cache.restrict(tuple(n for n in cache.arrays if n in DEFAULT_FIELDS))
+    elif fields != ALL:
+        cache.restrict(tuple(fields))
+    return cache
 
 
 def _camera_loader(
@@ -113,6 +116,10 @@ def _extras(
     return out
 
 
+def _token(cache: RiskCache, row: int) -> str:
+    return str(cache.columns["token"][row])
+
+
 def _rows(
     cache: RiskCache, split: str | None, scenes: list[str] | None, full_future: bool | None
 ) -> np.ndarray:
@@ -126,10 +133,12 @@ def _rows(
 
 class RiskCacheDataset(Dataset):
     """Map-style dataset of one cache: item i is a dict of numpy arrays (storage dtypes) plus
-    ``row``.
+    ``row`` (the cache row) and ``token`` (the sample token, a str: what a predictions file is
+    keyed by; `collate` gathers them into `Batch.tokens`).
 
     Args:
-        path: cache folder (local path or fsspec URL).
+        path: cache folder (local path or fsspec URL), or an open `RiskCache` (a view of it is
+            read: nothing is opened again).
         fields: arrays to read (`open_cache`): None (the default) reads `DEFAULT_FIELDS`, what the
             network and every training stage and the evaluator read, among the stored arrays;
             `ALL` reads every stored array; a tuple reads exactly those. Fewer fields read faster.
@@ -145,7 +154,7 @@ class RiskCacheDataset(Dataset):
 
     def __init__(
         self,
-        path: str | os.PathLike,
+        path: str | os.PathLike | RiskCache,
         fields: tuple[str, ...] | str | None = None,
         split: str | None = None,
         scenes: list[str] | None = None,
@@ -166,7 +175,7 @@ class RiskCacheDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         row = int(self.rows[i])
         extras = _extras(self.cache, self.cameras, self.visual, row)
-        return {**self.cache[row], **extras, "row": np.int64(row)}
+        return {**self.cache[row], **extras, "row": np.int64(row), "token": _token(self.cache, row)}
 
     def __getitems__(self, indices: list[int]) -> Batch:
         """A whole batch at once (the DataLoader calls this when it exists): every chunk is decoded
@@ -202,7 +211,8 @@ class RiskCacheDataset(Dataset):
         except BaseException:
             _release(slot)
             raise
-        return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()}, slot)
+        tokens = [str(t) for t in self.cache.columns["token"][rows]]
+        return Batch(data, {n: a.scale for n, a in self.cache.arrays.items()}, slot, tokens)
 
 
 def _rank_world() -> tuple[int, int]:
@@ -232,7 +242,7 @@ class StreamingRiskDataset(IterableDataset):
 
     def __init__(
         self,
-        path: str | os.PathLike,
+        path: str | os.PathLike | RiskCache,
         fields: tuple[str, ...] | str | None = None,
         split: str | None = None,
         scenes: list[str] | None = None,
@@ -297,7 +307,7 @@ class StreamingRiskDataset(IterableDataset):
             sample[name] = np.empty(a.shape, dtype=a.dtype)
             self.cache.reader.decode_chunks(name, shard, files[name], [k], sample[name])
         extras = _extras(self.cache, self.cameras, self.visual, row)
-        return {**sample, **extras, "row": np.int64(row)}
+        return {**sample, **extras, "row": np.int64(row), "token": _token(self.cache, row)}
 
 
 @dataclass
@@ -315,15 +325,17 @@ class Batch:
         data: the tensors; ``row`` holds the cache rows.
         scales: name -> dequantization factor of quantized fields (None for others).
         slot: the pooled shared-memory block (uint8) the tensors are views of, or None.
+        tokens: the sample tokens of the rows, in batch order (the keys of a predictions file).
     """
 
     data: dict[str, torch.Tensor]
     scales: dict[str, float | None]
     slot: torch.Tensor | None = field(default=None, repr=False, compare=False)
+    tokens: list[str] = field(default_factory=list)
 
     def __reduce__(self):
         if self.slot is None:
-            return (Batch, (self.data, self.scales))
+            return (Batch, (self.data, self.scales, None, self.tokens))
         base = self.slot.untyped_storage().data_ptr()
         entries = []
         for name, t in self.data.items():
@@ -331,7 +343,7 @@ class Batch:
                 entries.append((name, (t.dtype, t.storage_offset(), t.shape, t.stride())))
             else:  # not in the block (added later): pickled on its own
                 entries.append((name, t))
-        return (_rebuild_batch, (self.slot, entries, self.scales, os.getpid()))
+        return (_rebuild_batch, (self.slot, entries, self.scales, os.getpid(), self.tokens))
 
     def __getitem__(self, name: str) -> torch.Tensor:
         return self.data[name]
@@ -343,7 +355,9 @@ class Batch:
         return int(self.data["row"].shape[0])
 
     def pin_memory(self) -> Batch:
-        return Batch({k: v.pin_memory() for k, v in self.data.items()}, self.scales)
+        return Batch(
+            {k: v.pin_memory() for k, v in self.data.items()}, self.scales, None, self.tokens
+        )
 
     def to(self, device: torch.device | str, non_blocking: bool = True) -> Batch:
         """Move to ``device`` and dequantize there: scaled uint8 -> float32 * scale; other uint8
@@ -361,7 +375,7 @@ class Batch:
             elif t.dtype == torch.float16 or (t.dtype == torch.uint8 and name != "images"):
                 t = t.float()
             out[name] = t
-        return Batch(out, {k: None for k in self.scales})
+        return Batch(out, {k: None for k in self.scales}, None, self.tokens)
 
 
 @cache
@@ -457,7 +471,11 @@ class _Lease:
 
 
 def _rebuild_batch(
-    slot: torch.Tensor, entries: list, scales: dict[str, float | None], pid: int
+    slot: torch.Tensor,
+    entries: list,
+    scales: dict[str, float | None],
+    pid: int,
+    tokens: list[str],
 ) -> Batch:
     """Unpickling of a pooled `Batch`: the views rebuilt on the received block, through a
     `_Lease` (in the process that made it, a copy, still pooled: no lease)."""
@@ -470,7 +488,7 @@ def _rebuild_batch(
         else:
             dtype, offset, shape, stride = e
             data[name] = torch.empty(0, dtype=dtype).set_(storage, offset, shape, stride)
-    return Batch(data, scales, slot if own else None)
+    return Batch(data, scales, slot if own else None, tokens)
 
 
 def collate(
@@ -484,7 +502,7 @@ def collate(
     """
     if isinstance(samples, Batch):
         return samples
-    first = {n: np.asarray(v) for n, v in samples[0].items()}
+    first = {n: np.asarray(v) for n, v in samples[0].items() if n != "token"}
     specs = {n: ((len(samples), *v.shape), _torch_dtype(v.dtype)) for n, v in first.items()}
     data, slot = _batch_tensors(specs)
     try:
@@ -493,4 +511,5 @@ def collate(
     except BaseException:
         _release(slot)
         raise
-    return Batch(data, {n: (scales or QUANTIZED).get(n) for n in first}, slot)
+    tokens = [str(s["token"]) for s in samples if "token" in s]
+    return Batch(data, {n: (scales or QUANTIZED).get(n) for n in first}, slot, tokens)

@@ -1,6 +1,6 @@
 """BEV grid geometry in torch: metres <-> normalized grid coordinates, sampling, the ego footprint.
 
-The torch counterpart of `riskprep.raster.grid` (the README's Frames section). A field
+The torch counterpart of `riskprep.raster.grid` (the Frames section of docs/cache.md). A field
 ``[..., H, W]`` covers ``x in [x_min, x_max)`` and ``y in [y_min, y_max)`` of the planning frame
 (x right, y forward, metres); row 0 is the far-forward edge and cell (i, j) has its centre at
 ``x = x_min + (j + 0.5) * res_x``, ``y = y_max - (i + 0.5) * res_y``.

@@ -4,9 +4,9 @@
 same tables of a `riskworld_model.evaluate.evaluate_checkpoint` report: Table I, the references,
 Tables II and III, the PRI diagnostics, temporal order and scalability.
 
-The figures are drawn with matplotlib (Agg). Every panel shows the planning frame of its sample
-(x right, y forward, forward up; the README's Frames section) with the ego footprint at the lidar
-origin:
+The figures are drawn with matplotlib (Agg). Every panel shows the planning frame of its sample (x
+right, y forward, forward up; the Frames section of docs/cache.md) with the ego footprint at the
+lidar origin:
 
 * ``risk_<token>.png``: the current-frame DRF channels and map layers of one sample
   (`riskprep.render.render_channels`);

@@ -14,10 +14,10 @@ PRI diagnostics (`riskworld_model.diagnostics.pri_diagnostics`) of the Full, No-
 random-evidence passes and the forecast table (`riskworld_model.forecast`) are given per seed and
 pooled over the seeds (the passes of every seed concatenated).
 
-Nothing is tuned on the val split: the method constants (eta, tau_j, beta, the deltas, the
-objective weights) are the defaults of `riskworld_model.config.RiskWorldConfig`, the loss weights
-those of `riskworld_model.losses.CalibrationWeights`; where a default was chosen by measurement,
-that measurement was made on a development town of another seed (README, "The method's effect");
+Nothing is tuned on the val split: the method constants (eta, tau_j, beta, the deltas, the objective
+weights) are the defaults of `riskworld_model.config.RiskWorldConfig`, the loss weights those of
+`riskworld_model.losses.CalibrationWeights`; where a default was chosen by measurement, that
+measurement was made on a development town of another seed (docs/model.md, "The method's effect");
 the val split only scores.
 
 ``repro.json``: ``{"profile", "settings", "seeds": {"<seed>": S}, "pooled": S, "checks"}`` with
@@ -113,7 +113,7 @@ PROFILES: dict[str, Profile] = {
         size="tiny",
         # calibration at the paper's 1e-4 needs ten times the 400 steps it had at 1e-3: measured
         # on a development town (seed 1), 400 steps at 1e-4 leave the bridge's gain at its
-        # initialization, 4,000 at 1e-4 and 400 at 1e-3 reach the same bridge (README)
+        # initialization, 4,000 at 1e-4 and 400 at 1e-3 reach the same bridge (docs/model.md)
         steps=(("expert", 300), ("scorer", 600), ("evolution", 400), ("calibration", 4000)),
         lr=1e-3,
         batch=16,

@@ -52,7 +52,7 @@ does not list (the encoder stays frozen: CSR reads it).
 (`RiskWorldConfig.csr_state_gradient` False) the current state (O_0, S_0) too: CSR's losses train
 CSR and the evidence encoder only, the BCS row stays the base scorer's, and O_0 is fitted to
 ``occ[0]`` alone (the persistence reference PRI compares with is not bent toward collision
-labels). The default was chosen by measurement on a development town, never on val (README,
+labels). The default was chosen by measurement on a development town, never on val (docs/model.md,
 "The method's effect").
 
 **Calibration data (our choice; the paper does not say).** The bridge corrects CSR's collision

@@ -8,7 +8,7 @@ named by the sample token, of shape (C_v, H_v, W_v). The group attributes descri
   LIDAR_TOP frame, x right, y forward), metres;
 * ``shape``: [C_v, H_v, W_v].
 
-The arrays follow the raster convention of the README's Frames section (row 0 at the far-forward
+The arrays follow the raster convention of docs/cache.md's Frames section (row 0 at the far-forward
 edge ``y_max``, column 0 at ``x_min``); an exporter whose BEV rows run rearward-to-forward flips
 them before writing. The network reads the features batched as ``inputs["visual"]``
 (B, C_v, H_v, W_v) float; `PrecomputedBEV.config_overrides` gives the config fields that describe

@@ -29,8 +29,8 @@ from conftest import SPECS
 from riskprep.fields import (
     EgoPose,
     FieldRasterizer,
-    MapContext,
     frame_channels,
+    map_context,
     motion_raw,
     occupancy_raw,
 )
@@ -308,7 +308,7 @@ def test_channel_order_and_shapes_follow_the_spec(logs):
     ego = ego_states(logs, np.array([row]), frame)
     pose = EgoPose(ego.xy[0], float(ego.yaw[0]), ego.velocity[0])
     sub = frame_channels(
-        MapContext.build(maps, SPEC), actors, pose, GRID, SPEC, ("occupancy", "aggregate")
+        map_context(maps, SPEC), actors, pose, GRID, SPEC, ("occupancy", "aggregate")
     )
     np.testing.assert_array_equal(sub[0], out["risk_hist"][-1, 1])  # current frame is last
     np.testing.assert_array_equal(sub[1], out["risk_hist"][-1, 6])

@@ -66,9 +66,13 @@ def test_the_default_dataset_reads_exactly_the_default_arrays_with_their_stored_
     reference = RiskCache(built.cache)
     for i in (0, 13, 83):
         item = ds[i]
-        assert set(item) == set(DEFAULT_FIELDS) | {"row"} and int(item["row"]) == i
+        assert set(item) == set(DEFAULT_FIELDS) | {"row", "token"} and int(item["row"]) == i
+        assert item["token"] == reference.columns["token"][i] and isinstance(item["token"], str)
         _assert_rows(
-            {k: v[None] for k, v in item.items() if k != "row"}, group, [i], ds.cache.arrays
+            {k: v[None] for k, v in item.items() if k not in ("row", "token")},
+            group,
+            [i],
+            ds.cache.arrays,
         )
         for name in ds.cache.arrays:
             np.testing.assert_array_equal(item[name], reference[i][name], err_msg=name)
@@ -78,6 +82,10 @@ def test_the_default_dataset_reads_exactly_the_default_arrays_with_their_stored_
     assert set(batch.data) == set(DEFAULT_FIELDS) | {"row"}
     assert batch["row"].tolist() == rows
     _assert_rows(batch.data, group, rows, ds.cache.arrays)
+    # the batch names its samples, in its order, and keeps them on the device and through collate
+    tokens = reference.columns["token"][rows].tolist()
+    assert batch.tokens == tokens == batch.to("cpu").tokens
+    assert collate([ds[i] for i in rows]).tokens == tokens
 
 
 def test_fields_all_an_explicit_tuple_and_the_errors(built):
@@ -91,12 +99,19 @@ def test_fields_all_an_explicit_tuple_and_the_errors(built):
     streamed = StreamingRiskDataset(built.cache, fields="all", shuffle=False)
     assert list(streamed.cache.arrays) == stored
     first = next(iter(streamed))
-    _assert_rows({k: v[None] for k, v in first.items() if k != "row"}, group, [0], stored)
+    _assert_rows(
+        {k: v[None] for k, v in first.items() if k not in ("row", "token")}, group, [0], stored
+    )
     assert list(StreamingRiskDataset(built.cache).cache.arrays) == list(
         RiskCacheDataset(built.cache).cache.arrays
     )
     two = RiskCacheDataset(built.cache, fields=("ego_fut", "occ"))
-    assert list(two.cache.arrays) == ["ego_fut", "occ"] and set(two[1]) == {"ego_fut", "occ", "row"}
+    assert list(two.cache.arrays) == ["ego_fut", "occ"] and set(two[1]) == {
+        "ego_fut",
+        "occ",
+        "row",
+        "token",
+    }
     with pytest.raises(CacheError, match="no array 'nope'"):
         RiskCacheDataset(built.cache, fields=("occ", "nope"))
     with pytest.raises(InputError, match="fields='occ'"):
@@ -107,7 +122,7 @@ def test_the_default_is_intersected_with_the_stored_arrays(built, monkeypatch):
     monkeypatch.setattr(data_module, "DEFAULT_FIELDS", ("not_stored", "occ", "command"))
     ds = RiskCacheDataset(built.cache)
     assert list(ds.cache.arrays) == ["command", "occ"]  # storage order, the unknown one skipped
-    assert set(ds[0]) == {"command", "occ", "row"}
+    assert set(ds[0]) == {"command", "occ", "row", "token"}
 
 
 def test_read_into_equals_zarr_for_runs_repeats_and_the_partial_last_shard(toy_cache):
@@ -184,6 +199,8 @@ def test_worker_batches_hold_the_stored_values_while_blocks_are_reused(built):
             if k % 4 == 0:  # kept while later batches arrive: their blocks must not be reused
                 held.append((batch["row"].clone(), {n: batch[n] for n in ("occ", "risk_hist")}))
             _assert_rows(batch.data, group, batch["row"].tolist(), ds.cache.arrays)
+            # the tokens cross the process boundary with the pooled block
+            assert batch.tokens == ds.cache.columns["token"][batch["row"].numpy()].tolist()
             moved = batch.to("cpu")
             np.testing.assert_allclose(
                 moved["risk_hist"].numpy(), batch["risk_hist"].numpy() / 255.0, rtol=1e-6
@@ -205,6 +222,7 @@ def test_streaming_worker_batches_hold_the_stored_values(toy_cache):
     assert sorted(rows) == list(range(len(RiskCache(toy_cache))))
     for b in batches:
         _assert_rows(b.data, group, b["row"].tolist(), ds.cache.arrays)
+        assert b.tokens == ds.cache.columns["token"][b["row"].numpy()].tolist()
 
 
 def test_a_batch_made_in_the_main_process_is_plain(built):

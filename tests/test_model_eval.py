@@ -555,3 +555,23 @@ def test_written_predictions_rescore_to_the_report_rows(toy_cache, full, capsys)
             row["CR"],
             row["n_samples"],
         ), name
+
+
+@pytest.mark.slow
+def test_an_evaluation_opens_its_cache_once(toy_cache, ckpt, monkeypatch, tmp_path, capsys):
+    """`riskworld eval` opens the cache once and hands views of it to inference, the metrics,
+    the forecast references and the reference planners."""
+    opened = []
+    init = RiskCache.__init__
+
+    def counted(self, path, *args, **kwargs):
+        opened.append(str(path))
+        init(self, path, *args, **kwargs)
+
+    monkeypatch.setattr(RiskCache, "__init__", counted)
+    argv = ["eval", "--cache", toy_cache, "--ckpt", ckpt, "--no-experiments"]
+    assert main([*argv, "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert "baselines" in report and "forecast" in report and "pri" in report  # all of it ran
+    assert opened == [toy_cache]

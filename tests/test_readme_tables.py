@@ -1,10 +1,12 @@
-"""README.md's generated tables equal what their generators give: the "Arrays per sample" table
-from riskprep/schema.py (pipelines/readme_arrays.py) and the benchmark table from the committed
-`make bench` run docs/results/bench.jsonl (pipelines/bench_report.py)."""
+"""The generated tables of the documentation equal what their generators give: the "Arrays per
+sample" table of docs/cache.md from riskprep/schema.py (pipelines/readme_arrays.py) and the
+benchmark table of docs/benchmarks.md from the committed `make bench` run docs/results/bench.jsonl
+(pipelines/bench_report.py); no other page holds a generated block."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +14,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+CACHE_PAGE = ROOT / "docs" / "cache.md"
+BENCH_PAGE = ROOT / "docs" / "benchmarks.md"
 BENCH = ROOT / "docs" / "results" / "bench.jsonl"
 
 
@@ -32,9 +35,10 @@ def test_readme_arrays_table_matches_schema(pipelines):
     from riskprep.schema import sample_arrays
     from riskprep.spec import load_spec
 
-    in_readme = readme_tables.block(README.read_text(), readme_arrays.BLOCK)
+    in_readme = readme_tables.block(CACHE_PAGE.read_text(), readme_arrays.BLOCK)
+    assert CACHE_PAGE == ROOT / readme_arrays.PAGE
     assert in_readme == readme_arrays.arrays_block(), (
-        "README.md's arrays table differs from riskprep/schema.py; regenerate it with: "
+        "docs/cache.md's arrays table differs from riskprep/schema.py; regenerate it with: "
         f"{readme_arrays.COMMAND}"
     )
     # one row per stored array, in storage order
@@ -60,8 +64,10 @@ def test_readme_bench_table_matches_committed_run(pipelines):
     readme_tables, _, bench_report = pipelines
     runs = bench_report.read_runs([BENCH])
     expected = bench_report.report(runs, bench_report.command_for([BENCH]))
-    assert readme_tables.block(README.read_text(), bench_report.BLOCK) == expected, (
-        "README.md's benchmark table differs from docs/results/bench.jsonl; regenerate it with: "
+    assert BENCH_PAGE == ROOT / bench_report.PAGE
+    assert readme_tables.block(BENCH_PAGE.read_text(), bench_report.BLOCK) == expected, (
+        "docs/benchmarks.md's benchmark table differs from docs/results/bench.jsonl; regenerate "
+        "it with: "
         f"{bench_report.command_for([BENCH])}"
     )
     # each committed run is a whole `make bench`: every row of the table is there, each data row
@@ -113,7 +119,7 @@ def test_bench_report_runs_ranges_and_check(pipelines, tmp_path):
     readme.write_text(f"# T\n\nbefore\n\n{begin}\nold\n{end}\n\nafter\n")
     script = [sys.executable, str(ROOT / "pipelines" / "bench_report.py"), str(jsonl)]
     done = subprocess.run([*script, "--check", str(readme)], capture_output=True, text=True)
-    assert done.returncode == 1 and "--write README.md" in done.stdout
+    assert done.returncode == 1 and "--write docs/benchmarks.md" in done.stdout
     done = subprocess.run([*script, "--write", str(readme)], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     written = readme.read_text()
@@ -319,3 +325,31 @@ def test_machine_line(pipelines):
     assert done.returncode == 0, done.stderr
     line = json.loads(done.stdout)
     assert line["bench"] == "machine" and line["cpu"] and line["usable_cpus"] >= 1
+
+
+def test_every_generated_block_is_known_and_current(pipelines):
+    """The blocks of every page are those of a generator, each current; the README holds only
+    the client example (run by tests/test_docs.py), no generated table."""
+    readme_tables, readme_arrays, bench_report = pipelines
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    found = {
+        (page.relative_to(ROOT).as_posix(), name)
+        for page in pages
+        for name in re.findall(r"<!-- ([\w-]+):begin -->", page.read_text())
+    }
+    assert found == {
+        (readme_arrays.PAGE, readme_arrays.BLOCK),
+        (bench_report.PAGE, bench_report.BLOCK),
+        ("README.md", "client-example"),
+    }
+    for command in (
+        ["readme_arrays.py", "--check", readme_arrays.PAGE],
+        ["bench_report.py", str(BENCH), "--check", bench_report.PAGE],
+    ):
+        done = subprocess.run(
+            [sys.executable, str(ROOT / "pipelines" / command[0]), *command[1:]],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        )
+        assert done.returncode == 0, done.stdout + done.stderr

@@ -309,21 +309,24 @@ def test_split_filter_and_batch_dequantization(built):
 READER_ONLY = """
 import sys
 from riskprep import RiskCache
+import riskprep.schema
 import riskprep.store.reader
 assert RiskCache is riskprep.store.reader.RiskCache
-writing = ("riskprep.store.writer", "riskprep.build", "numba", "torch")
+writing = ("riskprep.store.writer", "riskprep.build", "riskprep.raster.quantize", "numba", "torch")
 print(sorted(m for m in writing if m in sys.modules))
 """
 
 
 def test_the_reading_side_imports_nothing_of_the_writing_side():
     # no import of the writer anywhere in the reading modules, also not inside a function
-    for module in ("layout", "reader", "__init__"):
-        tree = ast.parse((ROOT / "riskprep" / "store" / f"{module}.py").read_text())
+    for path in ("store/layout.py", "store/reader.py", "store/__init__.py", "schema.py"):
+        tree = ast.parse((ROOT / "riskprep" / path).read_text())
         imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | {
             a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
         }
-        assert not imported & {"riskprep.store.writer", "riskprep.build"}, module
+        assert not imported & {"riskprep.store.writer", "riskprep.build"}, path
+        # the array contract knows nothing of the writer's kernels
+        assert not [m for m in imported if m and m.startswith("riskprep.raster")], path
     # and a fresh process that opens caches loads neither the writer nor the builder
     out = subprocess.run(
         [sys.executable, "-c", READER_ONLY],
@@ -333,10 +336,27 @@ def test_the_reading_side_imports_nothing_of_the_writing_side():
         check=True,
     ).stdout
     assert out.strip() == "[]", out
+    # nor does the dataset library other projects import (torch, but no numba, no writer)
+    out = subprocess.run(
+        [sys.executable, "-c", DATASETS_ONLY],
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert out.strip() == "[]", out
+
+
+DATASETS_ONLY = """
+import sys
+import riskworld_model.data
+writing = ("riskprep.store.writer", "riskprep.build", "riskprep.raster.quantize", "numba")
+print(sorted(m for m in writing if m in sys.modules))
+"""
 
 
 def test_quantization_rounds_half_up_and_clips():
-    from riskprep.schema import quantize
+    from riskprep.raster.quantize import quantize
 
     x = np.array([-0.1, 0.0, 0.5 / 255, 1.49 / 255, 1.5 / 255, 0.999, 1.0, 1.2], dtype=np.float32)
     np.testing.assert_array_equal(quantize(x, "uint8", 1 / 255), [0, 0, 1, 1, 2, 255, 255, 255])

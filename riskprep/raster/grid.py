@@ -1,5 +1,5 @@
-"""The raster convention (the README's Frames section), the one metres <-> cells helper every
-kernel uses.
+"""The raster convention (the Frames section of docs/cache.md), the one metres <-> cells helper
+every kernel uses.
 
 An array ``[..., H, W]`` covers ``x in [x_min, x_min + W*res)`` and ``y in (y_max - H*res, y_max]``.
 Row 0 is the far-forward edge; cell (i, j) has its centre at ``x = x_min + (j + 0.5) * res``,

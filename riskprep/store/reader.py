@@ -16,6 +16,7 @@ into the caller's buffer (`ZstdDecoder`); the per-chunk checks stay. The bytes r
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import hashlib
 import json
@@ -498,6 +499,18 @@ class RiskCache:
             )
         self.arrays = {k: self.arrays[k] for k in fields}
         self.reader = ShardReader(self.url, self.arrays, self.spec.store.shard_size)
+
+    def view(self, fields: tuple[str, ...] | None = None) -> RiskCache:
+        """The same open cache reading only ``fields`` (None: its opened arrays): the manifest,
+        index and checks of this one are shared, nothing is read or verified again (one
+        evaluation opens its cache once and hands views of it to its readers).
+
+        Raises:
+            CacheError: naming the first of ``fields`` that is not an opened array.
+        """
+        out = copy.copy(self)
+        out.restrict(tuple(self.arrays) if fields is None else tuple(fields))
+        return out
 
     @property
     def content_version(self) -> int:

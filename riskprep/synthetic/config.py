@@ -51,7 +51,7 @@ class SynthConfig:
             like nuScenes).
         cameras: render the six nuScenes cameras at every keyframe (`riskprep.synthetic.cameras`)
             and write them as CAM_* sample_data with JPEGs under ``samples/``; off by default (it
-            is the slow part of a build: see the README for images per second).
+            is the slow part of a build: see docs/cameras.md for images per second).
         camera_size: rendered image size (width, height), pixels; the intrinsics are nuScenes'
             1600 x 900 ones scaled to it (default 800 x 450, half size).
     """

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from torch import Tensor, nn
 
 from riskprep.errors import CheckpointError
-from riskworld_model.checkpoint import load_weights_only
+from riskworld_model.weights import load_weights_only
 
 __all__ = ["BACKBONES", "BasicBlock", "Bottleneck", "ResNet", "load_backbone_weights"]
 
