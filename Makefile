@@ -54,7 +54,7 @@ export PYTHONUNBUFFERED := 1
 .PHONY: help install lint test test-fast demo demo-camera synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | install | clean   (see README.md and docs/)"
+	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | pdms-tables | install | clean   (see README.md and docs/)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -158,6 +158,14 @@ bench-report: $(STAMP)
 
 repro: $(STAMP)
 	$(VENV)/bin/riskworld repro --profile $(PROFILE) --out $(OUT)/repro-$(PROFILE) --report $(REPORT) --device $(DEVICE)
+
+# The PDM-score tables of the README: every reference planner and RiskWorld of the `make repro` run
+# in $(OUT)/repro-$(PROFILE), on its synthetic town and on the real reference mini dataroot
+# (pipelines/pdms_report.py; RISKWORLD_REAL_MINI, else ../shared/data/nuscenes_mini_real)
+.PHONY: pdms-tables
+pdms-tables: $(STAMP)
+	$(PY) pipelines/pdms_report.py score --repro $(OUT)/repro-$(PROFILE) --out $(OUT)/pdms
+	$(PY) pipelines/pdms_report.py render docs/results/pdms-*.json --write README.md
 
 clean:
 	rm -rf $(OUT) $(REPORT) $(CAMERA_REPORT) .cache .pytest_cache

@@ -271,7 +271,7 @@ def _run_codebook(args: argparse.Namespace) -> int:
 
 
 def _add_eval_plan(p: argparse.ArgumentParser) -> None:
-    from riskprep.metrics import PROTOCOLS
+    from riskprep.metrics import PLAN_PROTOCOLS, PROTOCOLS
 
     p.add_argument("--cache", required=True, help="risk cache folder holding the GT")
     p.add_argument(
@@ -284,12 +284,13 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--protocol",
-        choices=sorted([*PROTOCOLS, "all"]),
+        choices=sorted([*PLAN_PROTOCOLS, "all"]),
         nargs="+",
         default=["vad"],
         metavar="NAME",
-        help="metric protocol(s) (default vad; 'all' for every registered one): "
-        + ", ".join(PROTOCOLS),
+        help="metric protocol(s) (default vad; 'all' for every registered L2 / CR one): "
+        + ", ".join(PROTOCOLS)
+        + "; pdms: the NAVSIM-style PDM score and its sub-scores (docs/metrics.md)",
     )
     p.add_argument(
         "--split", default="val", help="split to score (default val; 'all' for every sample)"
@@ -304,21 +305,23 @@ def _add_eval_plan(p: argparse.ArgumentParser) -> None:
     out.add_argument(
         "--json",
         action="store_true",
-        help="print JSON: one object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR) "
-        "for one file and one protocol, else a list with planner, curb and curb_gt too",
+        help="print JSON: one object (protocol, n_samples scored of n_protocol, n_ignored, L2, CR; "
+        "PDMS for pdms) for one file and one protocol, else a list with planner, curb and "
+        "curb_gt too",
     )
     out.add_argument(
         "--markdown",
         action="store_true",
-        help="print one markdown row per (planner, protocol): L2, CR, curb, n; then the cache's "
-        "privileged inputs",
+        help="print one markdown row per (planner, protocol): L2, CR, curb, n, and with pdms the "
+        "planner's PDMS, NC, DAC, TTC, C, EP; then the cache's privileged inputs",
     )
     p.add_argument(
         "--per-sample",
         type=Path,
         metavar="OUT.parquet",
         help="write every scored sample's token, scene, protocol, planner, l2_1s/2s/3s, "
-        "col_1..col_6 and curb_1..curb_6 to this parquet file",
+        "col_1..col_6, curb_1..curb_6 (and nc, dac, ttc, c, ep, pdms for pdms) to this parquet "
+        "file",
     )
 
 
@@ -349,9 +352,9 @@ def _run_eval_plan(args: argparse.Namespace) -> int:
         print(format_markdown(ev))
     elif args.json and single:
         result = ev.results[0]
-        print_json_line(
-            {k: result[k] for k in ("protocol", "n_samples", "n_protocol", "n_ignored", "L2", "CR")}
-        )
+        keys = ("protocol", "n_samples", "n_protocol", "n_ignored")
+        keys += ("PDMS",) if "PDMS" in result else ("L2", "CR")
+        print_json_line({k: result[k] for k in keys})
     elif args.json:
         print_json_line(json_rows(ev))
     elif single:

@@ -245,7 +245,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 def _add_eval(p: argparse.ArgumentParser) -> None:
-    from riskprep.metrics import PROTOCOLS
+    from riskprep.metrics import PROTOCOLS  # the L2 / CR protocols (no pdms)
     from riskworld_model.model import RISK_FEATURES, VARIANTS
 
     p.add_argument("--cache", required=True, help="risk cache holding the evaluation split")

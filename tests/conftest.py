@@ -194,6 +194,13 @@ def synth_cache(synth_logs_dir, tmp_path_factory) -> str:
     return _logs_cache(tmp_path_factory, "synth_cache", synth_logs_dir)
 
 
+@pytest.fixture(scope="session")
+def real_cache(real_logs_dir, tmp_path_factory) -> str:
+    """The mini cache of the real reference dataroot's logs (its 8 mini_train scenes), built
+    once."""
+    return _logs_cache(tmp_path_factory, "real_cache", real_logs_dir)
+
+
 CAMERA_SIZE = (192, 64)
 """Image size of the camera model tests (a small model input; multiples of 32)."""
 

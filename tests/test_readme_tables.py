@@ -1,7 +1,8 @@
 """The generated tables of the documentation equal what their generators give: the "Arrays per
 sample" table of docs/cache.md from riskprep/schema.py (pipelines/readme_arrays.py) and the
 benchmark table of docs/benchmarks.md from the committed `make bench` run docs/results/bench.jsonl
-(pipelines/bench_report.py); no other page holds a generated block."""
+(pipelines/bench_report.py), the PDM-score tables of the README from docs/results/pdms-*.json
+(pipelines/pdms_report.py); no other page holds a generated block."""
 
 from __future__ import annotations
 
@@ -28,6 +29,9 @@ def pipelines(monkeypatch):
     import readme_tables
 
     return readme_tables, readme_arrays, bench_report
+
+
+PDMS_RESULTS = sorted((ROOT / "docs" / "results").glob("pdms-*.json"))
 
 
 def test_readme_arrays_table_matches_schema(pipelines):
@@ -328,8 +332,8 @@ def test_machine_line(pipelines):
 
 
 def test_every_generated_block_is_known_and_current(pipelines):
-    """The blocks of every page are those of a generator, each current; the README holds only
-    the client example (run by tests/test_docs.py), no generated table."""
+    """The blocks of every page are those of a generator, each current; the README holds the
+    client example (run by tests/test_docs.py) and the PDM-score tables."""
     readme_tables, readme_arrays, bench_report = pipelines
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
     found = {
@@ -341,10 +345,12 @@ def test_every_generated_block_is_known_and_current(pipelines):
         (readme_arrays.PAGE, readme_arrays.BLOCK),
         (bench_report.PAGE, bench_report.BLOCK),
         ("README.md", "client-example"),
+        ("README.md", "pdms-tables"),
     }
     for command in (
         ["readme_arrays.py", "--check", readme_arrays.PAGE],
         ["bench_report.py", str(BENCH), "--check", bench_report.PAGE],
+        ["pdms_report.py", "render", *map(str, PDMS_RESULTS), "--check", "README.md"],
     ):
         done = subprocess.run(
             [sys.executable, str(ROOT / "pipelines" / command[0]), *command[1:]],
@@ -353,3 +359,18 @@ def test_every_generated_block_is_known_and_current(pipelines):
             text=True,
         )
         assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_pdms_tables_hold_every_planner_of_both_sources(pipelines):
+    import pdms_report
+
+    results = [json.loads(p.read_text()) for p in PDMS_RESULTS]
+    assert sorted(r["source"] for r in results) == sorted(pdms_report.SOURCES)
+    for r in results:
+        planners = [row["planner"] for row in r["rows"]]
+        assert sorted(planners) == sorted(pdms_report.ORDER) == sorted(r["pdms"])
+        assert all(row["protocol"] == "vad" for row in r["rows"])
+        assert all(p["n_samples"] == r["pdms"]["gt"]["n_samples"] for p in r["pdms"].values())
+    text = pdms_report.render(results)
+    assert text.count("| planner | L2 avg (m) |") == 2
+    assert all(f"| {name} |" in text for name in pdms_report.ORDER)

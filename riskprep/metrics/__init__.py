@@ -66,12 +66,14 @@ The package, one job per module (imported in this order, each only from the ones
   counted collisions;
 - `riskprep.metrics.curb`: the curb rate;
 - `riskprep.metrics.aggregate`: per-step values to per-sample and per-split metrics (`score`);
+- `riskprep.metrics.motion`: the ego along a plan and the agents along their boxes at 10 Hz;
+- `riskprep.metrics.pdms`: the NAVSIM-style PDM score (``pdms``) and its sub-scores;
 - `riskprep.metrics.tables`: many planners and protocols in one evaluation, its tables.
 
-**A next protocol** (a closed-loop-style score such as NAVSIM's PDM score) goes in a module of its
-own beside these, reading the `EvalSet` and the predictions aligned by
-`riskprep.metrics.evalset.align_predictions`, and joins `riskprep.metrics.tables` as a column
-group; an open-loop variant of L2 / CR is a new `ProtocolChoice` axis value instead.
+**A next protocol** that is no L2 / CR variant goes in a module of its own beside these (as the
+PDM score did), scoring the predictions aligned by `riskprep.metrics.evalset.align_predictions`,
+registered in `riskprep.metrics.protocols.PLAN_PROTOCOLS` and joining `riskprep.metrics.tables`
+as a column group; an open-loop variant of L2 / CR is a new `ProtocolChoice` axis value instead.
 """
 
 from __future__ import annotations
@@ -104,6 +106,17 @@ from riskprep.metrics.evalset import (
     offroad_cells,
     scored_rows,
 )
+from riskprep.metrics.motion import AgentTracks, EgoMotion, agent_tracks, ego_motion
+from riskprep.metrics.pdms import (
+    DEVIATIONS,
+    SUBSCORES,
+    PdmsSet,
+    load_pdms_set,
+    pdms_summary,
+    pdms_table,
+    reference_progress,
+    sample_pdms,
+)
 from riskprep.metrics.polygons import (
     box_corners,
     polygon_hits,
@@ -116,6 +129,8 @@ from riskprep.metrics.protocols import (
     EGO_WIDTH,
     HORIZONS,
     NAME_PARTS,
+    PDMS,
+    PLAN_PROTOCOLS,
     PROTOCOL_CHOICES,
     PROTOCOLS,
     UNIAD_CLASSES,
@@ -126,7 +141,9 @@ from riskprep.metrics.protocols import (
     Protocol,
     ProtocolChoice,
     Samples,
+    check_protocol,
     protocol_choice,
+    samples_rule,
 )
 from riskprep.metrics.rasters import (
     FIRST_BIN,
@@ -154,6 +171,22 @@ from riskprep.metrics.tables import (
 
 __all__ = [
     "PredictionError",
+    "AgentTracks",
+    "EgoMotion",
+    "agent_tracks",
+    "ego_motion",
+    "DEVIATIONS",
+    "SUBSCORES",
+    "PdmsSet",
+    "load_pdms_set",
+    "pdms_summary",
+    "pdms_table",
+    "reference_progress",
+    "sample_pdms",
+    "PDMS",
+    "PLAN_PROTOCOLS",
+    "check_protocol",
+    "samples_rule",
     "HORIZONS",
     "EGO_LENGTH",
     "EGO_WIDTH",

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from riskprep.errors import InputError, PredictionError
-from riskprep.metrics.protocols import protocol_choice
+from riskprep.metrics.protocols import samples_rule
 from riskprep.predictions import (
     STEPS,
     first_items,
@@ -118,9 +118,9 @@ def load_eval_set(cache: RiskCache, split: str | None = "val", maps: bool = Fals
 
 def scored_rows(es: EvalSet, protocol: str) -> np.ndarray:
     """(n,) int64 positions of the samples of ``es`` that ``protocol`` scores: those with a
-    complete future (``complete_future``: ``vad``, ``sparsedrive``) or all (``all_gt_masked``:
-    ``uniad``)."""
-    if protocol_choice(protocol).samples == "all_gt_masked":
+    complete future (``complete_future``: ``vad``, ``sparsedrive``, ``pdms``) or all
+    (``all_gt_masked``: ``uniad``)."""
+    if samples_rule(protocol) == "all_gt_masked":
         return np.arange(len(es.tokens))
     return np.flatnonzero(es.mask.all(axis=1))
 

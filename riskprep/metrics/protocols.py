@@ -209,20 +209,43 @@ Protocol = Literal[
 """A planning-metric protocol (the keys of `PROTOCOLS` and `PROTOCOL_CHOICES`)."""
 
 
+PDMS = "pdms"
+"""The NAVSIM-style PDM score (`riskprep.metrics.pdms`): a protocol of ``eval-plan`` that is no
+`ProtocolChoice` (no L2 / CR), scored on the samples with a complete future."""
+
 PROTOCOLS: dict[str, str] = {
     "vad": "VAD / ST-P3 (raster, current boxes propagated, 32-cell footprint)",
     "sparsedrive": "SparseDrive / DiffusionDrive (polygons, every future box with lidar points)",
     "uniad": "UniAD (vehicle raster per future frame, value at the horizon over all samples)",
     **{name: c.describe() for name, c in PROTOCOL_CHOICES.items() if name not in ALIASES},
 }
-"""Protocol name -> one line."""
+"""L2 / CR protocol name -> one line (every `PROTOCOL_CHOICES` entry)."""
+
+PLAN_PROTOCOLS: dict[str, str] = {
+    **PROTOCOLS,
+    PDMS: "NAVSIM-style PDM score: NC x DAC x (5 EP + 5 TTC + 2 C) / 12 at 10 Hz over 3 s",
+}
+"""What ``riskprep eval-plan --protocol`` takes: `PROTOCOLS`, then `PDMS`."""
 
 if tuple(PROTOCOL_CHOICES) != typing.get_args(Protocol):  # the Literal spells the registry out
     raise AssertionError(f"Protocol {typing.get_args(Protocol)} != {tuple(PROTOCOL_CHOICES)}")
 
 
 def protocol_choice(protocol: str) -> ProtocolChoice:
-    """The choices of a registered protocol, or `InputError` listing the names."""
+    """The choices of a registered L2 / CR protocol, or `InputError` listing the names."""
     if protocol not in PROTOCOL_CHOICES:
-        raise InputError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+        known = ", ".join(PROTOCOL_CHOICES)
+        also = f" (and {PDMS}, which has no L2 / CR choices)" if protocol == PDMS else ""
+        raise InputError(f"protocol must be one of {known}{also}, got {protocol!r}")
     return PROTOCOL_CHOICES[protocol]
+
+
+def check_protocol(protocol: str) -> None:
+    """`InputError` unless ``protocol`` is a key of `PLAN_PROTOCOLS`."""
+    if protocol not in PLAN_PROTOCOLS:
+        raise InputError(f"protocol must be one of {', '.join(PLAN_PROTOCOLS)}, got {protocol!r}")
+
+
+def samples_rule(protocol: str) -> str:
+    """Which samples ``protocol`` scores (a `Samples` choice): the complete futures for `PDMS`."""
+    return "complete_future" if protocol == PDMS else protocol_choice(protocol).samples
