@@ -4,8 +4,13 @@
 #   VENV        virtual environment folder                      (.venv)
 #   TORCH       torch requirement installed before the package  (torch==2.13.0: a local CPU build here)
 #   TORCH_INDEX extra pip index for torch, e.g. https://download.pytorch.org/whl/cu128 for CUDA builds
-#   DATAROOT    nuScenes dataroot                               ($(OUT)/synth, the synthetic town)
-#   VERSION     nuScenes version folder                         (v1.0-trainval)
+#   SOURCE      dataset adapter of `make extract` / `make cache` (nuscenes): nuscenes, or av2 for
+#               Argoverse 2 sensor logs (DATAROOT holding sensor/<split>/<log_id>/, every split
+#               folder extracted; a root without a train split, such as the one val log of
+#               ../shared/data/av2, needs a codebook: `riskprep build ... --codebook F`, see
+#               docs/sources.md), e.g. `make cache SOURCE=av2 DATAROOT=/data/av2`
+#   DATAROOT    nuScenes dataroot or AV2 root                   ($(OUT)/synth, the synthetic town)
+#   VERSION     nuScenes version folder (SOURCE=nuscenes)       (v1.0-trainval)
 #   SPEC        cache spec                                      (cache_specs/mini.toml)
 #   OUT         output root for logs, caches, runs              (out)
 #   SCENES, DENSITY   synthetic town size and actor density     (16, 0.7)
@@ -21,6 +26,7 @@
 #               machines (see below; empty: numpy uses AVX-512)
 
 PYTHON ?= python3
+SOURCE ?= nuscenes
 VENV ?= .venv
 TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
@@ -42,6 +48,8 @@ EVAL_FLAGS ?=
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 CACHE = $(OUT)/$$($(VENV)/bin/riskprep spec $(SPEC) --dirname)
+# the version SOURCE extracts: VERSION for nuScenes, every split folder (av2-sensor) for AV2
+SOURCE_VERSION = $(if $(filter av2,$(SOURCE)),av2-sensor,$(VERSION))
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 # numpy's AVX-512 kernels (SVML sin, cos, arctan2, ...) round differently from its AVX2 ones, so a
 # cache built on an AVX-512 machine would differ from one built elsewhere in the last bits of its
@@ -54,7 +62,7 @@ export PYTHONUNBUFFERED := 1
 .PHONY: help install lint test test-fast demo demo-camera synth extract cache train eval bench repro clean
 
 help:
-	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | repro | pdms-tables | install | clean   (see README.md and docs/)"
+	@echo "make demo | demo-camera | test | test-fast | lint | synth | extract | cache | train | eval | bench | bench-report | bench-scale | repro | pdms-tables | gpu-check | install | clean   (see README.md and docs/)"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -83,10 +91,10 @@ $(OUT)/synth/$(VERSION)/scene.json: | $(STAMP)
 synth: $(OUT)/synth/$(VERSION)/scene.json
 
 extract: $(STAMP) $(if $(filter $(DATAROOT),$(OUT)/synth),synth)
-	$(VENV)/bin/riskprep extract --dataroot $(DATAROOT) --version $(VERSION) --out $(OUT)/logs/$(notdir $(DATAROOT))-$(VERSION)
+	$(VENV)/bin/riskprep extract --source $(SOURCE) --dataroot $(DATAROOT) $(if $(filter av2,$(SOURCE)),,--version $(VERSION)) --out $(OUT)/logs/$(notdir $(DATAROOT))-$(SOURCE_VERSION)
 
 cache: $(STAMP) $(if $(filter $(DATAROOT),$(OUT)/synth),synth)
-	$(VENV)/bin/riskprep build --spec $(SPEC) --dataroot $(DATAROOT) --version $(VERSION) --out $(OUT) --workers $(WORKERS)
+	$(VENV)/bin/riskprep build --spec $(SPEC) --source $(SOURCE) --dataroot $(DATAROOT) --version $(SOURCE_VERSION) --out $(OUT) --workers $(WORKERS)
 
 train: $(STAMP)
 	$(VENV)/bin/riskworld train --cache $(CACHE) --stage all --steps $(STEPS) --lr $(LR) --out $(RUN) --workers $(WORKERS) --device $(DEVICE) --resume
@@ -133,7 +141,8 @@ demo-camera: $(STAMP)
 # a benchmark that fails fails `make bench` (its output still goes through tee); each data benchmark
 # runs on both sources (the scripts' default --source both): the synthetic town and a real nuScenes
 # v1.0-mini ($RISKWORLD_REAL_MINI, else ../shared/data/nuscenes_mini_real beside the checkout; without
-# one, a "skipped" line says so), one JSON line per figure and source
+# one, a "skipped" line says so), one JSON line per figure and source; bench_build.py also builds the
+# Argoverse 2 root ($RISKWORLD_AV2_ROOT, else ../shared/data/av2; else a "skipped" line)
 bench: SHELL := /bin/bash
 bench: .SHELLFLAGS := -o pipefail -c
 bench: $(STAMP)
@@ -158,6 +167,21 @@ bench-report: $(STAMP)
 
 repro: $(STAMP)
 	$(VENV)/bin/riskworld repro --profile $(PROFILE) --out $(OUT)/repro-$(PROFILE) --report $(REPORT) --device $(DEVICE)
+
+# Cost against scale: synthetic towns of SCALE_SCENES scenes (850 is nuScenes trainval's size)
+# through every step; the run and its log-log plot go to docs/results/ (about an hour on 2 cores)
+SCALE_SCENES ?= 50,200,850
+.PHONY: bench-scale
+bench-scale: $(STAMP)
+	$(PY) pipelines/bench_scale.py --scenes $(SCALE_SCENES) --out $(OUT)/scale --jsonl docs/results/scale.jsonl --plot docs/results/scale.png
+
+# One device check (riskworld gpu-check): the paper-size model on a GPU, the tiny one on a CPU
+# (GPU_DEVICE: auto, the default, takes a GPU where torch sees one; or cuda, cpu); JSON lines into
+# $(OUT)/gpu-check/gpu.jsonl (commit a GPU run as docs/results/gpu.jsonl)
+.PHONY: gpu-check
+gpu-check: GPU_DEVICE ?= auto
+gpu-check: $(STAMP)
+	$(VENV)/bin/riskworld gpu-check --out $(OUT)/gpu-check --device $(GPU_DEVICE)
 
 # The PDM-score tables of the README: every reference planner and RiskWorld of the `make repro` run
 # in $(OUT)/repro-$(PROFILE), on its synthetic town and on the real reference mini dataroot

@@ -1,6 +1,6 @@
 """What the benchmark scripts share: the data sources (the synthetic town, the real nuScenes
-fixture) and their canonical logs, JSON-line output, and the ``machine`` line that `make bench`
-writes first.
+fixture, Argoverse 2 logs) and their canonical logs, JSON-line output, and the ``machine`` line
+that `make bench` writes first.
 
 Data sources: every benchmark with a figure on data runs it on each source that ``--source``
 chooses (`add_source_options`; default ``both``):
@@ -13,12 +13,17 @@ chooses (`add_source_options`; default ``both``):
   locations, metadata and vector maps only, no camera images or lidar files; its README says what
   is exact). None ships in this repository: without one, ``--source both`` writes one
   ``"skipped"`` line for the real source and ``--source real`` is a usage error. Its canonical logs
-  are extracted into the work folder (`real_data`, `extract_logs`).
+  are extracted into the work folder (`real_data`, `extract_logs`);
+- ``av2``: an Argoverse 2 sensor root, ``--av2-root`` (default: the one `reference_data.AV2`
+  finds, ``RISKWORLD_AV2_ROOT`` or ``../shared/data/av2``: one val log), for the scripts that
+  measure it (``add_source_options(parser, av2=True)``: `bench_build.py`); ``--source both`` then
+  runs it too, and without a root it is skipped the same way (`chosen_sources`).
 
-`data_sources` yields ``(name, data)`` for the chosen ones, ``data`` a `Town` or a `RealData`
-(both have ``dataroot`` / ``version`` / ``logs``), and every JSON line names its source with
-``**data.fields``: ``"source": "synthetic"``, or ``"source": "real"`` with the dataroot's folder
-name and version (``"dataroot": "nuscenes_mini_real", "version": "v1.0-mini"``).
+`data_sources` yields ``(name, data)`` for the chosen ones, ``data`` a `Town`, a `RealData` or an
+`AV2Data` (all have ``dataroot`` / ``version`` / ``logs``), and every JSON line names its source
+with ``**data.fields``: ``"source": "synthetic"``, or ``"source": "real"`` / ``"av2"`` with the
+dataroot's folder name and version (``"dataroot": "nuscenes_mini_real", "version": "v1.0-mini"``,
+``"dataroot": "av2", "version": "av2-sensor"``).
 
 Importing: ``pipelines/`` is not a package. Python puts the folder of the script it runs first on
 ``sys.path``, so ``python pipelines/bench_x.py`` finds this module with a plain
@@ -51,7 +56,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import ClassVar
 
-from reference_data import NUSCENES_MINI
+from reference_data import AV2, NUSCENES_MINI
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SPEC = ROOT / "cache_specs" / "nuscenes_drf.toml"
@@ -69,6 +74,11 @@ REAL_VERSION = "v1.0-mini"
 """Default version folder of the ``real`` source."""
 REAL_LOGS = "real_logs"
 """Folder of the work folder holding the real source's canonical logs, one per dataroot."""
+AV2_ROOT = AV2.find()
+"""Default root of the ``av2`` source: ``RISKWORLD_AV2_ROOT``, else the reference root beside the
+checkout, else None (`reference_data`)."""
+AV2_LOGS = "av2_logs"
+"""Folder of the work folder holding the av2 source's canonical logs, one per root."""
 
 
 def emit(record: dict) -> None:
@@ -113,6 +123,8 @@ class Town:
     summary: dict | None
 
     source: ClassVar[str] = "synthetic"
+    adapter: ClassVar[str] = "nuscenes"
+    """The `riskprep.sources.ADAPTERS` entry that extracts it (a nuScenes-format dataroot)."""
 
     @property
     def reused(self) -> bool:
@@ -126,11 +138,12 @@ class Town:
 
 @dataclass(frozen=True)
 class RealData:
-    """A real nuScenes dataroot and the folder of its canonical logs in the work folder.
+    """A real dataroot and the folder of its canonical logs in the work folder: nuScenes
+    (`AV2Data`: Argoverse 2).
 
     Attributes:
         dataroot: the dataroot (resolved).
-        version: its version folder.
+        version: its version folder (nuScenes) or version string (AV2).
         logs: the canonical logs folder (``WORK/real_logs/<dataroot name>-<version>``; absent
             until `extract_logs`).
     """
@@ -140,6 +153,8 @@ class RealData:
     logs: Path
 
     source: ClassVar[str] = "real"
+    adapter: ClassVar[str] = "nuscenes"
+    """The `riskprep.sources.ADAPTERS` entry that extracts it."""
 
     @property
     def fields(self) -> dict:
@@ -147,16 +162,40 @@ class RealData:
         return {"source": self.source, "dataroot": self.dataroot.name, "version": self.version}
 
 
-def add_source_options(parser: argparse.ArgumentParser) -> None:
+@dataclass(frozen=True)
+class AV2Data(RealData):
+    """An Argoverse 2 sensor root (every split folder) and its canonical logs folder
+    (``WORK/av2_logs/<root name>``)."""
+
+    source: ClassVar[str] = "av2"
+    adapter: ClassVar[str] = "av2"
+
+
+def add_source_options(parser: argparse.ArgumentParser, av2: bool = False) -> None:
     """``--source {synthetic,real,both}`` (default both), ``--dataroot`` and ``--version`` (the
-    real source; default `REAL_DATAROOT`). Check them with `chosen_sources`."""
+    real source; default `REAL_DATAROOT`); with ``av2`` also the choice ``av2`` and ``--av2-root``
+    (default `AV2_ROOT`), which ``both`` then includes. Check them with `chosen_sources`."""
     g = parser.add_argument_group("data sources")
     g.add_argument(
         "--source",
-        choices=(*SOURCES, "both"),
+        choices=(*SOURCES, *(("av2",) if av2 else ()), "both"),
         default="both",
-        help="the synthetic town, the real nuScenes dataroot, or both (default: both)",
+        help=(
+            "the synthetic town, the real nuScenes dataroot, the Argoverse 2 root, or all three "
+            "with both (default: both)"
+            if av2
+            else "the synthetic town, the real nuScenes dataroot, or both (default: both)"
+        ),
     )
+    if av2:
+        g.add_argument(
+            "--av2-root",
+            type=Path,
+            default=AV2_ROOT,
+            help="the av2 source: an Argoverse 2 sensor root holding sensor/<split>/<log_id>/ "
+            f"(default: ${AV2.env}, else the reference root {AV2.folder} in ../shared/data "
+            f"beside the checkout; now: {AV2_ROOT})",
+        )
     g.add_argument(
         "--dataroot",
         type=Path,
@@ -177,8 +216,12 @@ def chosen_sources(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
     naming what is missing when the real source is chosen and ``--dataroot`` / ``--version`` is
     not a nuScenes dataroot with vector maps. Without a real dataroot (none given, none found),
     ``--source both`` leaves the real source out after one ``"skipped"`` line saying how to
-    provide one; ``--source real`` is a usage error."""
-    names = SOURCES if args.source == "both" else (args.source,)
+    provide one; ``--source real`` is a usage error. The av2 source (``add_source_options(p,
+    av2=True)``, after the two) is handled alike by `_check_av2`."""
+    every = (*SOURCES, *(("av2",) if "av2_root" in vars(args) else ()))
+    names = every if args.source == "both" else (args.source,)
+    if "av2" in names:
+        names = _check_av2(parser, args, names)
     if "real" in names and args.dataroot is None:
         if args.source == "real":
             parser.error(NUSCENES_MINI.missing)
@@ -199,6 +242,34 @@ def chosen_sources(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
     return names
 
 
+def _check_av2(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, names: tuple[str, ...]
+) -> tuple[str, ...]:
+    """``names`` without av2 (after a ``"skipped"`` line) when there is no AV2 root and ``both``
+    chose it; a usage error when ``--source av2`` has none, or the root holds no split folder."""
+    if args.av2_root is None:
+        if args.source == "av2":
+            parser.error(AV2.missing)
+        emit({"bench": Path(parser.prog).stem, "source": "av2", "skipped": AV2.missing})
+        return tuple(n for n in names if n != "av2")
+    from riskprep.errors import RiskprepError
+    from riskprep.sources.av2 import log_folders
+
+    try:
+        log_folders(args.av2_root, None)
+    except RiskprepError as exc:
+        parser.error(f"--av2-root {args.av2_root}: not an Argoverse 2 sensor root: {exc}")
+    return names
+
+
+def av2_data(work: Path, root: Path) -> AV2Data:
+    """The av2 source ``root`` (every split folder) with its logs folder in ``work``."""
+    from riskprep.sources.av2 import VERSION as AV2_VERSION
+
+    root = Path(root).resolve()
+    return AV2Data(root, AV2_VERSION, work / AV2_LOGS / root.name)
+
+
 def real_data(work: Path, dataroot: Path, version: str) -> RealData:
     """The real source ``dataroot`` / ``version`` with its logs folder in ``work``."""
     dataroot = Path(dataroot).resolve()
@@ -209,13 +280,16 @@ def data_sources(
     args: argparse.Namespace, names: tuple[str, ...], work: Path, logs: bool = True
 ) -> Iterator[tuple[str, Town | RealData]]:
     """``(name, data)`` for each source of ``names`` (`chosen_sources`), in order: the synthetic
-    town of the `add_town_options` and the real dataroot of ``args.dataroot`` / ``args.version``.
+    town of the `add_town_options`, the real dataroot of ``args.dataroot`` / ``args.version`` and
+    the AV2 root of ``args.av2_root``.
     With ``logs`` (setup the script does not time) both come with their canonical logs, reused
     when ``work`` holds them already (e.g. with ``--workdir``); without, the town is written afresh
     and the logs are left to the script (which times them)."""
     for name in names:
         if name == "synthetic":
             data = write_town(work, args.scenes, args.density, args.blocks, reuse=logs)
+        elif name == "av2":
+            data = av2_data(work, args.av2_root)
         else:
             data = real_data(work, args.dataroot, args.version)
         if logs:
@@ -308,13 +382,13 @@ def write_town(
 
 
 def extract_logs(data: Town | RealData, reuse: bool = False):
-    """Canonical logs of ``data`` (the town or the real dataroot) into ``data.logs``
+    """Canonical logs of ``data`` (the town, the real dataroot or the AV2 root) into ``data.logs``
     (``riskprep extract``, in this process).
 
     Returns ``(ExtractSummary, seconds)``, or ``(None, 0.0)`` when ``reuse`` and the logs of this
     very town or dataroot are there already and open (current extractor version)."""
     from riskprep.errors import RiskprepError
-    from riskprep.sources import open_logs
+    from riskprep.sources import ADAPTERS, open_logs
     from riskprep.sources.nuscenes import NuScenesSource
 
     if isinstance(data, RealData):
@@ -329,7 +403,8 @@ def extract_logs(data: Town | RealData, reuse: bool = False):
                 pass
         shutil.rmtree(data.logs, ignore_errors=True)  # no map tables of another extraction
         t0 = time.perf_counter()
-        summary = NuScenesSource(data.dataroot, data.version).extract(data.logs, progress=False)
+        source = ADAPTERS[data.adapter].make(data.dataroot, data.version)
+        summary = source.extract(data.logs, progress=False)
         return summary, time.perf_counter() - t0
     work = data.dataroot.parent
     stamp = _read_stamp(work)

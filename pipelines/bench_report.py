@@ -8,14 +8,17 @@ figure is the range over the runs (min-max). The paragraph above the table names
 machine and the CPU where the lines carry them, and the figures a run has no line for.
 
 Data sources: each line of a data figure names its source (`bench_common.py`): ``"source":
-"synthetic"`` (the synthetic town) or ``"real"`` with its ``dataroot`` folder name and
+"synthetic"`` (the synthetic town), ``"real"`` or ``"av2"`` with its ``dataroot`` folder name and
 ``version``. Every data figure has a row per source the runs hold, synthetic first; the network
 benchmark has no data source and one row. When a real source is among them, each data row starts
-with its source (``synthetic town:``, ``real `nuscenes_mini_real` v1.0-mini:``). Lines without a
-``source`` key (written before the lines named it) are synthetic lines, and a run none of whose
-lines names a source is expected to have synthetic figures only; any other run is expected to
-have every figure on both sources. Lines with ``"skipped"`` (a benchmark that cannot run on a
-source, e.g. the cameras of a dataroot without images) fill no row.
+with its source (``synthetic town:``, ``real `nuscenes_mini_real` v1.0-mini:``, ``AV2 `av2`
+av2-sensor:``). Lines without a ``source`` key (written before the lines named it) are synthetic
+lines, and a run none of whose lines names a source is expected to have synthetic figures only;
+any other run is expected to have every figure on the synthetic and the real source, and, where
+it has AV2 lines (runs before them have none), the AV2 source's `PARTIAL` figures, whose rows
+follow the table's (`partial_rows`: the AV2 logs are no full data source). Lines with
+``"skipped"`` (a benchmark that cannot run on a source, e.g. the cameras of a dataroot without
+images) fill no row.
 
     python pipelines/bench_report.py out/bench.jsonl                    # print the block
     python pipelines/bench_report.py docs/results/bench.jsonl --write docs/benchmarks.md
@@ -57,12 +60,18 @@ class Source(NamedTuple):
 
     @property
     def label(self) -> str:
-        """How the table names the source (``synthetic town``, ``real `X` v1.0-mini``)."""
+        """How the table names the source (``synthetic town``, ``real `X` v1.0-mini``, ``AV2 `X`
+        av2-sensor``)."""
         if self.kind == "synthetic":
             return "synthetic town"
+        kind = KIND_NAMES.get(self.kind, self.kind)
         return " ".join(
-            s for s in (self.kind, f"`{self.dataroot}`" if self.dataroot else "", self.version) if s
+            s for s in (kind, f"`{self.dataroot}`" if self.dataroot else "", self.version) if s
         )
+
+
+KIND_NAMES = {"av2": "AV2"}
+"""How a label names a source kind other than its own name."""
 
 
 SYNTHETIC = Source("synthetic")
@@ -81,8 +90,13 @@ def source_of(line: dict) -> Source | None:
     return Source(str(kind), line.get("dataroot"), line.get("version"))
 
 
+KIND_ORDER = ("synthetic", "real", "av2")
+"""The order of the source kinds in the table (another kind after them, by name)."""
+
+
 def _source_order(source: Source) -> tuple:
-    return (source.kind != "synthetic", source.kind, source.dataroot or "", source.version or "")
+    rank = KIND_ORDER.index(source.kind) if source.kind in KIND_ORDER else len(KIND_ORDER)
+    return (rank, source.kind, source.dataroot or "", source.version or "")
 
 
 @dataclass
@@ -211,6 +225,21 @@ def _devkit_render(v: dict[str, str]) -> tuple[str, str, str]:
     )
 
 
+def _build(f: dict[str, dict]) -> dict[str, Value]:
+    """The build figures; ``ms_per_sample`` is optional (older runs have none)."""
+    line = f["build"]
+    out = {
+        "workers": (line["workers"], "d"),
+        "samples": (line["samples"], ",d"),
+        "end_to_end": (line["samples_per_s"], ".0f"),
+        "units": (line["work_units_samples_per_s"], ".0f"),
+        "target": (line["target_samples_per_s"], "g"),
+    }
+    if "ms_per_sample" in line:
+        out["ms"] = (line["ms_per_sample"], ".0f")
+    return out
+
+
 def _loader(f: dict[str, dict]) -> dict[str, Value]:
     """The loader figures; ``defaults`` lines are optional (runs before the datasets' default
     read set have none)."""
@@ -310,16 +339,11 @@ ROWS: tuple[Row, ...] = (
         ),
     ),
     Row(
-        lambda f: {
-            "workers": (f["build"]["workers"], "d"),
-            "samples": (f["build"]["samples"], ",d"),
-            "end_to_end": (f["build"]["samples_per_s"], ".0f"),
-            "units": (f["build"]["work_units_samples_per_s"], ".0f"),
-            "target": (f["build"]["target_samples_per_s"], "g"),
-        },
+        _build,
         lambda v: (
             f"cache build, {v['workers']} workers, logs -> zarr, {v['samples']} samples",
-            f"{v['end_to_end']} samples/s end to end ({v['units']} in the work units)",
+            f"{v['end_to_end']} samples/s end to end ({v['units']} in the work units"
+            + (f"; {v['ms']} ms per sample on one worker)" if "ms" in v else ")"),
             f">= {v['target']}",
         ),
     ),
@@ -373,8 +397,35 @@ ROWS: tuple[Row, ...] = (
 
 
 def table_sources(runs: list[Run]) -> list[Source]:
-    """The data sources of ``runs``, synthetic first."""
-    return sorted({s for r in runs for s in r.sources()}, key=_source_order)
+    """The data sources of ``runs`` that have every data row, synthetic first (`partial_sources`:
+    the others)."""
+    found = {s for r in runs for s in r.sources() if s.kind not in PARTIAL}
+    return sorted(found, key=_source_order)
+
+
+def partial_sources(runs: list[Run]) -> list[Source]:
+    """The sources of ``runs`` of a `PARTIAL` kind, in table order."""
+    found = {s for r in runs for s in r.sources() if s.kind in PARTIAL}
+    return sorted(found, key=_source_order)
+
+
+def _row(runs: list[Run], row: Row, source: Source | None, labelled: bool) -> tuple | None:
+    """(figure, measured, target) of ``row`` on ``source`` over the runs that have it, or None."""
+    per_run = []
+    for r in runs:
+        try:
+            per_run.append(row.values(r.figures(source)))
+        except KeyError:
+            continue
+    if not per_run:
+        return None
+    names = dict.fromkeys(k for values in per_run for k in values)
+    combined = {k: _combine([v[k] for v in per_run if k in v]) for k in names}
+    combined["kind"] = source.kind if source else ""
+    figure, measured, target = row.render(combined)
+    if labelled and source is not None:
+        figure = f"{source.label}: {figure}"
+    return figure, measured, target
 
 
 def table_rows(runs: list[Run]) -> list[tuple[str, str, str]]:
@@ -383,25 +434,24 @@ def table_rows(runs: list[Run]) -> list[tuple[str, str, str]]:
     than the synthetic town is in the table."""
     sources = table_sources(runs)
     labelled = any(s != SYNTHETIC for s in sources)
-    rows = []
-    for row in ROWS:
-        for source in sources if row.data else [None]:
-            per_run = []
-            for r in runs:
-                try:
-                    per_run.append(row.values(r.figures(source)))
-                except KeyError:
-                    continue
-            if not per_run:
-                continue
-            names = dict.fromkeys(k for values in per_run for k in values)
-            combined = {k: _combine([v[k] for v in per_run if k in v]) for k in names}
-            combined["kind"] = source.kind if source else ""
-            figure, measured, target = row.render(combined)
-            if labelled and source is not None:
-                figure = f"{source.label}: {figure}"
-            rows.append((figure, measured, target))
-    return rows
+    rows = [
+        _row(runs, row, source, labelled)
+        for row in ROWS
+        for source in (sources if row.data else [None])
+    ]
+    return [r for r in rows if r is not None]
+
+
+def partial_rows(runs: list[Run]) -> list[tuple[str, str, str]]:
+    """The rows of the `PARTIAL` sources, after the table's: each data row they have a figure
+    for, source by source, labelled."""
+    rows = [
+        _row(runs, row, source, True)
+        for source in partial_sources(runs)
+        for row in ROWS
+        if row.data
+    ]
+    return [r for r in rows if r is not None]
 
 
 EXPECTED = (
@@ -420,30 +470,40 @@ EXPECTED = (
     "devkit_table_load",
 )
 """The figures of a whole `make bench` (`Run.figures` names); the paragraph names those missing.
-The ``model_*`` ones have no data source; the others are expected on each (`expected_sources`)."""
+The ``model_*`` ones have no data source; the others are expected on each (`expected_sources`),
+but for the source kinds of `PARTIAL`."""
+
+PARTIAL = {"av2": ("build", "cache_size")}
+"""Source kind -> the figures it is benchmarked on, where not all of `EXPECTED`: the AV2 logs are
+measured by `bench_build.py` alone (the raster and devkit benchmarks compare with the nuScenes
+devkit's map API, which AV2 maps do not have)."""
+
+
+def expected_figures(source: Source | None) -> tuple[str, ...]:
+    """The `EXPECTED` figures of ``source`` (None: the network benchmark's)."""
+    if source is None:
+        return tuple(n for n in EXPECTED if n.startswith("model_"))
+    return PARTIAL.get(source.kind, tuple(n for n in EXPECTED if not n.startswith("model_")))
 
 
 def expected_sources(run: Run) -> list[Source]:
-    """The data sources ``run`` should have figures of: the synthetic town alone for a run whose
-    lines name no source (written before they did), else the synthetic town and its real sources
-    (`REAL` when it has none)."""
+    """The data sources ``run`` should have every figure of: the synthetic town alone for a run
+    whose lines name no source (written before they did), else the synthetic town and its real
+    sources (`REAL` when it has none). The `PARTIAL` ones are expected where the run has lines of
+    them (runs before them have none), with their own figures (`missing`)."""
     if not run.sourced:
         return [SYNTHETIC]
-    real = [s for s in run.sources() if s != SYNTHETIC]
+    real = [s for s in run.sources() if s != SYNTHETIC and s.kind not in PARTIAL]
     return [SYNTHETIC, *(real or [REAL])]
 
 
 def missing(run: Run) -> list[tuple[Source | None, str]]:
-    """The `EXPECTED` figures ``run`` has no line for: (source, figure), source None for the
-    network benchmark's, in `expected_sources` then `EXPECTED` order."""
+    """The `expected_figures` ``run`` has no line for: (source, figure), source None for the
+    network benchmark's, in `expected_sources`, `PARTIAL` sources, then `EXPECTED` order."""
     out = []
-    for source in [*expected_sources(run), None]:
+    for source in [*expected_sources(run), *partial_sources([run]), None]:
         have = run.figures(source)
-        out += [
-            (source, name)
-            for name in EXPECTED
-            if name.startswith("model_") == (source is None) and name not in have
-        ]
+        out += [(source, name) for name in expected_figures(source) if name not in have]
     return out
 
 
@@ -461,13 +521,13 @@ def _missing_phrases(run: Run) -> str:
         names = sorted((n for _, n in gone), key=EXPECTED.index)
         return "no line for " + ", ".join(map(_figure_name, names)) if names else ""
     phrases = []
-    for source in [None, *expected_sources(run)]:
+    for source in [None, *expected_sources(run), *partial_sources([run])]:
         names = [n for s, n in gone if s == source]
         if not names:
             continue
         if source is None:
             phrases.append("no line for " + ", ".join(map(_figure_name, names)))
-        elif len(names) == sum(not n.startswith("model_") for n in EXPECTED):
+        elif len(names) == len(expected_figures(source)):
             phrases.append(f"no line of the {source.label} source")
         else:
             phrases.append(f"no {source.label} line for " + ", ".join(map(_figure_name, names)))
@@ -513,12 +573,24 @@ def _run_text(run: Run) -> str:
 REFERENCE = "nuscenes_mini_real"
 """Folder name of the reference real dataroot (``../shared/data/nuscenes_mini_real`` beside the
 checkout; not in the repository)."""
+AV2_REFERENCE = "av2"
+"""Folder name of the reference Argoverse 2 root (``../shared/data/av2``; not in the repository)."""
 
 
 def source_text(source: Source) -> str:
     """What the paragraph says of ``source``."""
     if source.kind == "synthetic":
         return "the synthetic town of `riskprep.synthetic` at nuScenes density"
+    if source.kind == "av2":
+        if source.dataroot == AV2_REFERENCE:
+            return (
+                f"the reference Argoverse 2 sensor root `{AV2_REFERENCE}` (one val log of 15.5 s, "
+                "annotations, poses and its vector map; its cache's codebook is the synthetic "
+                "town's), read from `../shared/data` beside the checkout (`RISKWORLD_AV2_ROOT` "
+                "or `--av2-root` name another; no AV2 data ships in this repository), measured "
+                "by the cache build alone"
+            )
+        return f"the Argoverse 2 sensor root `{source.dataroot}` of `--av2-root`"
     if source.dataroot == REFERENCE:
         return (
             f"the reference nuScenes v1.0-mini dataroot `{REFERENCE}` (its 8 `mini_train` scenes, "
@@ -548,7 +620,7 @@ def report(runs: list[Run], command: str) -> str:
             f"Measured by {len(runs)} `make bench` runs: {items}. "
             "Each figure is the range over the runs (min-max)."
         )
-    sources = table_sources(runs)
+    sources = table_sources(runs) + partial_sources(runs)
     if any(s != SYNTHETIC for s in sources):
         head += (
             " Data rows name their source: "
@@ -564,7 +636,7 @@ def report(runs: list[Run], command: str) -> str:
         "| figure | measured | target |",
         "|---|---|---|",
     ]
-    lines += [f"| {a} | {b} | {c} |" for a, b, c in table_rows(runs)]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in table_rows(runs) + partial_rows(runs)]
     return "\n".join(lines)
 
 

@@ -1,10 +1,10 @@
 """Where third-party reference data is found: beside the repository, never in it.
 
-The real-data tests and the benchmarks read data of other parties (nuScenes, CC BY-NC-SA 4.0) that
-this repository does not ship. A `ReferenceData` is found, in this order:
+The real-data tests and the benchmarks read data of other parties (nuScenes and Argoverse 2, both
+CC BY-NC-SA 4.0) that this repository does not ship. A `ReferenceData` is found, in this order:
 
-1. at the path of its environment variable (``RISKWORLD_REAL_MINI`` for nuScenes v1.0-mini): a
-   user's own download;
+1. at the path of its environment variable (``RISKWORLD_REAL_MINI`` for nuScenes v1.0-mini,
+   ``RISKWORLD_AV2_ROOT`` for Argoverse 2): a user's own download;
 2. at ``../shared/data/<folder>`` beside the checkout (developer machines and CI have it there);
 3. nowhere: the tests that need it are skipped with `ReferenceData.missing` as their one reason,
    and the benchmarks write a ``"skipped"`` line with it.
@@ -61,3 +61,9 @@ NUSCENES_MINI = ReferenceData(
 )
 """nuScenes v1.0-mini metadata and vector maps: the reference dataroot (8 ``mini_train`` scenes)
 or any download of v1.0-mini."""
+
+AV2 = ReferenceData(
+    "RISKWORLD_AV2_ROOT", "av2", "an Argoverse 2 sensor root (sensor/<split>/<log_id>/)"
+)
+"""Argoverse 2 sensor-dataset logs (annotations, ego poses, vector maps; no sweeps or images): the
+reference root holds one val log, ``sensor/val/adcf7d18-0510-35b0-a2fa-b4cea13a6d76/``."""

@@ -43,10 +43,10 @@ import riskprep
 from riskprep.cameras import CAMERAS, camera_table, stored_images
 from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
-from riskprep.errors import CacheError
+from riskprep.errors import CacheError, CodebookError
 from riskprep.sample import SamplePipeline
 from riskprep.schema import PRIVILEGED_INPUTS, sample_arrays
-from riskprep.sources import open_logs
+from riskprep.sources import ADAPTERS, SourceName, open_logs
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store.layout import (
     ARRAYS,
@@ -87,16 +87,19 @@ class BuildRequest:
 
     Attributes:
         spec_path: cache spec TOML.
-        dataroot, version: the nuScenes dataroot and version (extracted if ``logs`` is missing;
-            ``dataroot`` may be None when ``logs`` holds finished canonical logs).
+        dataroot, version: the dataroot and version of ``source`` (extracted if ``logs`` is
+            missing; ``dataroot`` may be None when ``logs`` holds finished canonical logs): a
+            nuScenes version, or for AV2 ``av2-sensor`` / ``av2-sensor-<split>``.
         out: output root (local path or fsspec URL); the cache goes to ``out/<name>-<hash12>``.
         logs: canonical logs folder (local); default ``out/logs/<dataroot name>-<version>``.
         workers: parallel work units.
         backend: ``loky`` or ``dask``.
         scheduler: Dask scheduler address (``backend="dask"``); default a LocalCluster.
         splits: splits to include, in row order.
-        codebook: an existing codebook JSON to use instead of fitting one on the logs' train split.
+        codebook: an existing codebook JSON to use instead of fitting one on the logs' train split
+            (required when the logs hold no train split).
         progress: show progress bars.
+        source: the adapter that extracts ``dataroot`` (`riskprep.sources.ADAPTERS`).
     """
 
     spec_path: Path
@@ -110,6 +113,7 @@ class BuildRequest:
     splits: tuple[str, ...] = ("train", "val")
     codebook: Path | None = None
     progress: bool = True
+    source: SourceName = "nuscenes"
 
     def __post_init__(self) -> None:
         check_choices(self)
@@ -326,9 +330,8 @@ def _ensure_logs(req: BuildRequest) -> Path:
     if not (logs_dir / "logs.json").exists():
         if req.dataroot is None:
             raise CacheError(f"{logs_dir}: no canonical logs, and no dataroot to extract them from")
-        from riskprep.sources.nuscenes import NuScenesSource
-
-        summary = NuScenesSource(req.dataroot, req.version).extract(logs_dir, progress=req.progress)
+        source = ADAPTERS[req.source].make(Path(req.dataroot), req.version)
+        summary = source.extract(logs_dir, progress=req.progress)
         print(f"extracted canonical logs into {logs_dir}\n{summary.format()}")
     elif req.dataroot is not None:
         meta = json.loads((logs_dir / "logs.json").read_text())
@@ -344,7 +347,8 @@ def _ensure_logs(req: BuildRequest) -> Path:
                 f"({meta.get('extractor_sources')}, now {sources_digest('sources')}); "
                 "if the edit changes what the extractor writes, "
                 "bump EXTRACTOR_VERSION in riskprep/versions.py, or extract again: riskprep "
-                f"extract --dataroot {req.dataroot} --version {req.version} --out {logs_dir}",
+                f"extract --dataroot {req.dataroot} {ADAPTERS[req.source].options(req.version)} "
+                f"--out {logs_dir}",
                 file=sys.stderr,
             )
     return logs_dir
@@ -352,7 +356,7 @@ def _ensure_logs(req: BuildRequest) -> Path:
 
 def _codebook(req: BuildRequest, fs, root: str, logs, spec: CacheSpec) -> Codebook:
     """The cache's codebook: the one it was started with, else ``req.codebook``, else fitted on
-    train."""
+    train (a `CodebookError` saying what to pass when the logs hold no train split)."""
     path = join(root, CODEBOOK)
     given = load_codebook(req.codebook) if req.codebook else None
     if fs.exists(path):
@@ -363,6 +367,14 @@ def _codebook(req: BuildRequest, fs, root: str, logs, spec: CacheSpec) -> Codebo
                 f"not {given.hash[:12]}"
             )
         return existing
+    splits = set(logs.samples.column("split").to_pylist())
+    if given is None and "train" not in splits:
+        raise CodebookError(
+            f"{logs.root}: no train split to fit the codebook on (its splits: "
+            f"{', '.join(sorted(splits))}); a codebook is fitted on train data only: pass "
+            "--codebook FILE, one of the same spec fitted on another source's train split "
+            "(riskprep codebook --logs LOGS --spec SPEC --out FILE, or a cache's codebook.json)"
+        )
     codebook = given or fit_codebook(logs, spec)
     write_text_atomic(fs, path, dumps_codebook(codebook))  # a killed build leaves no torn codebook
     return codebook

@@ -91,19 +91,65 @@ def _run_spec(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_source(p: argparse.ArgumentParser) -> None:
+    from riskprep.sources import SOURCE_NAMES
+
+    p.add_argument(
+        "--source",
+        choices=SOURCE_NAMES,
+        default="nuscenes",
+        help="dataset adapter: nuscenes (a nuScenes dataroot, read by nuscenes-devkit) or av2 "
+        "(Argoverse 2 sensor logs, read with pyarrow; docs/sources.md) (default nuscenes)",
+    )
+
+
 def _add_extract(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataroot", required=True, type=Path, help="nuScenes dataroot")
-    p.add_argument("--version", required=True, help="e.g. v1.0-mini, v1.0-trainval")
+    from riskprep.sources.av2 import SPLITS
+
+    _add_source(p)
+    p.add_argument(
+        "--dataroot",
+        required=True,
+        type=Path,
+        help="nuScenes dataroot; with --source av2 an Argoverse 2 sensor root holding "
+        "sensor/<split>/<log_id>/",
+    )
+    p.add_argument(
+        "--version",
+        help="nuScenes version, e.g. v1.0-mini, v1.0-trainval (required with --source nuscenes)",
+    )
+    p.add_argument(
+        "--split",
+        choices=SPLITS,
+        help="--source av2 only: extract this split folder alone (default: every split folder "
+        "present)",
+    )
     p.add_argument("--out", required=True, type=Path, help="canonical logs folder to write")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
-def _run_extract(args: argparse.Namespace) -> int:
-    from riskprep.sources.nuscenes import NuScenesSource
+def _extract_version(args: argparse.Namespace) -> str:
+    """The version string of the extract options: ``--version`` (nuScenes), ``--split`` (AV2)."""
+    if args.source == "nuscenes":
+        if args.version is None:
+            raise InputError("--version is required with --source nuscenes (e.g. v1.0-mini)")
+        if args.split is not None:
+            raise InputError("--split is for --source av2 (a nuScenes version names its splits)")
+        return args.version
+    if args.version is not None:
+        raise InputError(
+            f"--version is for --source nuscenes; with --source {args.source} use --split"
+        )
+    from riskprep.sources.av2 import av2_version
 
-    summary = NuScenesSource(args.dataroot, args.version).extract(
-        args.out, progress=not args.no_progress
-    )
+    return av2_version(args.split)
+
+
+def _run_extract(args: argparse.Namespace) -> int:
+    from riskprep.sources import ADAPTERS
+
+    source = ADAPTERS[args.source].make(args.dataroot, _extract_version(args))
+    summary = source.extract(args.out, progress=not args.no_progress)
     print(summary.format())
     print(f"logs: {args.out}")
     return 0
@@ -169,11 +215,17 @@ def _add_build(p: argparse.ArgumentParser) -> None:
     from riskprep.build import BACKENDS
 
     p.add_argument("--spec", required=True, type=Path, help="cache spec TOML")
+    _add_source(p)
     p.add_argument(
-        "--dataroot", type=Path, help="nuScenes dataroot (optional when --logs holds finished logs)"
+        "--dataroot",
+        type=Path,
+        help="dataroot of --source: a nuScenes dataroot, or an Argoverse 2 sensor root "
+        "(optional when --logs holds finished logs)",
     )
     p.add_argument(
-        "--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)"
+        "--version",
+        help="the version of --source to extract: a nuScenes version (default v1.0-trainval); "
+        "for av2 av2-sensor (every split folder, the default) or av2-sensor-<split>",
     )
     p.add_argument("--out", required=True, help="output root: local path or fsspec URL")
     p.add_argument(
@@ -195,19 +247,24 @@ def _add_build(p: argparse.ArgumentParser) -> None:
         help="comma-separated splits, in row order (default train,val)",
     )
     p.add_argument(
-        "--codebook", type=Path, help="use this codebook JSON instead of fitting one on train"
+        "--codebook",
+        type=Path,
+        help="use this codebook JSON instead of fitting one on the logs' train split (needed "
+        "when they hold no train split, e.g. the AV2 val logs alone: one of the same spec fitted "
+        "on another source's train split)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
 def _run_build(args: argparse.Namespace) -> int:
     from riskprep.build import BuildRequest, build_cache
+    from riskprep.sources import ADAPTERS
 
     summary = build_cache(
         BuildRequest(
             spec_path=args.spec,
             dataroot=args.dataroot,
-            version=args.version,
+            version=args.version or ADAPTERS[args.source].default_version,
             out=args.out,
             logs=args.logs,
             workers=args.workers,
@@ -216,6 +273,7 @@ def _run_build(args: argparse.Namespace) -> int:
             splits=tuple(s for s in args.splits.split(",") if s),
             codebook=args.codebook,
             progress=not args.no_progress,
+            source=args.source,
         )
     )
     print(summary.format())
@@ -415,7 +473,8 @@ COMMANDS: dict[str, Command] = {
         _run_spec,
     ),
     "extract": (
-        "nuScenes dataroot -> canonical logs (loads nuscenes-devkit once)",
+        "nuScenes dataroot (loads nuscenes-devkit once) or Argoverse 2 sensor logs -> "
+        "canonical logs",
         _add_extract,
         _run_extract,
     ),
@@ -454,7 +513,9 @@ COMMANDS: dict[str, Command] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run("riskprep", "RiskWorld preprocessing: nuScenes -> risk caches.", COMMANDS, argv)
+    return run(
+        "riskprep", "RiskWorld preprocessing: nuScenes / AV2 -> risk caches.", COMMANDS, argv
+    )
 
 
 if __name__ == "__main__":

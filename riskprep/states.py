@@ -4,6 +4,12 @@ Velocities used as *inputs* (risk fields, actor and ego histories) come from bac
 of past keyframes only: the devkit's centred ``box_velocity`` looks one keyframe into the future,
 which would leak the answer into the current risk field. An actor without an annotation at the
 previous keyframe, or with a gap longer than `MAX_TIME_DIFF`, has velocity NaN ("unknown").
+
+The planning frame (`planning_frame`) is a sample's LIDAR_TOP frame (x right, y forward), built
+from the sample's ego pose and its ``lidar_translation`` / ``lidar_rotation`` (sensor -> ego). A
+source without a LIDAR_TOP record writes a nominal planning sensor there instead: Argoverse 2's
+`riskprep.sources.av2.PLANNING_TRANSLATION` / `PLANNING_ROTATION` (nuScenes' LIDAR_TOP position
+on a rear-axle ego frame with x forward, turned by -90 deg yaw to x right, y forward).
 """
 
 from __future__ import annotations

@@ -8,8 +8,10 @@ Four integers, each bumped by hand in the change that needs it:
   (`riskprep.fields`, `riskprep.raster`), the labels and targets, the codebook fit, the
   quantization. Bump it in any change that alters one stored byte of a cache.
 * `LOGS_SCHEMA_VERSION`: the canonical logs layout (`riskprep.sources.base`).
-* `EXTRACTOR_VERSION`: the rows the nuScenes extractor writes for a given dataroot
-  (`riskprep.sources.nuscenes`). Bump it in any change that alters the logs' content.
+* `EXTRACTOR_VERSION`: the rows the extractors write for a given dataroot
+  (`riskprep.sources.nuscenes`, `riskprep.sources.av2`). Bump it in any change that alters the
+  logs' content (the golden digests cover the nuScenes logs; ``tests/test_av2.py`` checks the
+  AV2 logs against their files).
 
 Why explicit versions and not a digest of the source files: a digest changes with every comment,
 rename or refactor and would force hour-long rebuilds of unchanged caches, and it cannot tell a
@@ -48,7 +50,7 @@ LOGS_SCHEMA_VERSION = 2
 """Canonical logs layout; 2: the cameras table."""
 
 EXTRACTOR_VERSION = 2
-"""Rows the nuScenes extractor writes for a given dataroot; 2: camera records."""
+"""Rows the extractors write for a given dataroot; 2: camera records."""
 
 
 def cache_key(

@@ -29,6 +29,25 @@ def _seed_list(text: str) -> tuple[int, ...]:
     return _int_list(text, minimum=0)
 
 
+def _add_gpu_check(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--out", type=Path, default=Path("out/gpu-check"), help="work folder and gpu.jsonl"
+    )
+    p.add_argument(
+        "--device",
+        default="auto",
+        help="cuda, cpu or auto (default: cuda where torch sees a GPU, else cpu)",
+    )
+
+
+def _run_gpu_check(args: argparse.Namespace) -> int:
+    from riskworld_model.gpu_check import gpu_check
+
+    for line in gpu_check(args.out, args.device):
+        print_json_line(line)
+    return 0
+
+
 def _add_bench(p: argparse.ArgumentParser) -> None:
     from riskworld_model.config import SIZES
 
@@ -124,6 +143,7 @@ def _add_visual(p: argparse.ArgumentParser) -> None:
 def _add_train(p: argparse.ArgumentParser) -> None:
     from riskworld_model.config import EVIDENCE_MODES, SIZES
     from riskworld_model.stages import STAGES
+    from riskworld_model.train import PRECISIONS
 
     p.add_argument("--cache", required=True, help="risk cache to train on (its train split)")
     p.add_argument(
@@ -207,6 +227,18 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         help="with --visual camera: a local torchvision ResNet state dict for the camera "
         "backbone of a new model (nothing downloads; default random weights)",
     )
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="fp32",
+        help="fp32 (default) or bf16: the forward pass under bf16 autocast, losses, weights and "
+        "optimizer in fp32 (CPU too)",
+    )
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the network for the training steps (default off)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
@@ -238,6 +270,8 @@ def _run_train(args: argparse.Namespace) -> int:
             camera_size=args.camera_size,
             backbone_weights=args.backbone_weights,
             holdout_every=args.holdout_every,
+            precision=args.precision,
+            compile=args.compile,
         )
     )
     print_json_line(summary)
@@ -460,6 +494,12 @@ def _run_compare(args: argparse.Namespace) -> int:
 
 
 COMMANDS: dict[str, Command] = {
+    "gpu-check": (
+        "one device check: latency and FPS, training throughput and memory per stage, the "
+        "loader beside it, DDP initialization (paper size on a GPU, tiny on a CPU)",
+        _add_gpu_check,
+        _run_gpu_check,
+    ),
     "bench": (
         "network parameter counts and forward latency vs candidate count (JSON lines)",
         _add_bench,

@@ -91,6 +91,13 @@ class TrainConfig:
             a resumed run keeps its checkpoint's). Default ``shared``.
         csr_state_gradient: a new run lets CSR's losses reach the current state
             (`riskworld_model.config.RiskWorldConfig.csr_state_gradient`). Default False.
+        precision: ``fp32`` (the default) or ``bf16``: the forward pass under bf16 autocast
+            (matrix products and convolutions in bfloat16, reductions and the network's own
+            ``.float()`` outputs in float32), the outputs cast to float32 before the losses, the
+            weights, gradients and AdamW state in float32 (no loss scaling: bf16 has float32's
+            exponent range). Runs on CPU too. `PRECISION_TOLERANCE` is what it may change.
+        compile: ``torch.compile`` the network for the training steps (default off; the saved
+            weights are the plain module's).
         holdout_every: hold every k-th scene of the train split out of the stages that fit the
             network; the stages marked ``heldout`` (calibration) train on those scenes only, so
             the bridge learns from the scorer's errors on scenes it has not fitted
@@ -122,10 +129,30 @@ class TrainConfig:
     holdout_every: int = 0
     evidence: str = "shared"
     csr_state_gradient: bool = False
+    precision: str = "fp32"
+    compile: bool = False
 
     @property
     def visual_source(self) -> VisualSource:
         return VisualSource.parse(self.visual, self.camera_root, self.stored_images)
+
+
+PRECISIONS = ("fp32", "bf16")
+"""`TrainConfig.precision` choices."""
+PRECISION_TOLERANCE = 0.01
+"""Largest relative difference of a stage's bf16 loss from fp32's at the same weights and batch
+(`tests/test_train.py`; measured on the toy cache: 0.006 % expert, 0.06 % scorer, 0.25 %
+evolution and calibration; bf16 keeps 8 bits of mantissa)."""
+
+
+def autocast(device: torch.device, precision: str):
+    """The autocast context of ``precision`` on ``device`` (a no-op for fp32)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def as_float32(outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The network's outputs with every floating tensor in float32 (the losses' precision)."""
+    return {k: v.float() if v.is_floating_point() else v for k, v in outputs.items()}
 
 
 class StepBatches(Sampler[list[int]]):
@@ -243,6 +270,10 @@ def _check(cfg: TrainConfig) -> None:
             raise InputError(
                 f"--{name.replace('_', '-')} must be a finite number > 0, got {getattr(cfg, name)}"
             )
+    if cfg.precision not in PRECISIONS:
+        raise InputError(
+            f"--precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}"
+        )
     if not (math.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0):
         raise InputError(f"weight decay must be a finite number >= 0, got {cfg.weight_decay}")
 
@@ -309,6 +340,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if world > 1
             else model
         )
+        net = torch.compile(net) if cfg.compile else net
         # RiskExpert's pretraining reads no visual input
         visual = {} if stage.until == "reconstruction" else source.dataset_kwargs(model.config)
         dataset = RiskCacheDataset(cfg.cache, fields=INPUTS + stage.reads, split="train", **visual)
@@ -333,7 +365,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             weights,
         )
         loader = DataLoader(
-            dataset, batch_sampler=sampler, num_workers=cfg.workers, collate_fn=collate
+            dataset,
+            batch_sampler=sampler,
+            num_workers=cfg.workers,
+            collate_fn=collate,
+            pin_memory=device.type == "cuda",  # Batch.to copies with non_blocking=True
         )
         losses = _run_stage(
             stage, net, model, optimizer, loader, start, cfg, rank, device, done, out, identity
@@ -369,8 +405,9 @@ def _run_stage(
         for step, batch in enumerate(loader, start=start):
             t0 = time.perf_counter()
             inputs = batch.to(device).data
-            result = net(inputs, until=stage.until)
-            loss, parts = stage.loss(result, inputs, model.config)
+            with autocast(device, cfg.precision):
+                result = net(inputs, until=stage.until)
+            loss, parts = stage.loss(as_float32(result), inputs, model.config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -1,4 +1,5 @@
-"""Shared fixtures: the real nuScenes mini dataroot and its canonical logs, the synthetic town."""
+"""Shared fixtures: the real nuScenes mini dataroot and its canonical logs, the Argoverse 2 root
+and its logs and cache, the synthetic town."""
 
 from __future__ import annotations
 
@@ -21,12 +22,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "pipelines"))  # reference_data: one rule for tests and benchmarks
-from reference_data import NUSCENES_MINI  # noqa: E402
+from reference_data import AV2, NUSCENES_MINI  # noqa: E402
 
 REAL_MINI = NUSCENES_MINI.find()
 """A real nuScenes v1.0-mini dataroot: ``RISKWORLD_REAL_MINI``, else the reference dataroot in
 ``../shared/data`` beside the checkout, else None (the real-data tests are skipped). Third-party
 data is read from where it lives, never copied into the repository."""
+AV2_ROOT = AV2.find()
+"""An Argoverse 2 sensor root: ``RISKWORLD_AV2_ROOT``, else ``../shared/data/av2`` beside the
+checkout (one val log), else None (the AV2 tests are skipped)."""
+REAL_DATA_FIXTURES = ("real_mini", "av2_root")
+"""The fixtures of third-party data: a test that requests one is marked real_data."""
 SPECS = ROOT / "cache_specs"
 
 
@@ -62,10 +68,11 @@ def once_per_run(
 
 @pytest.hookimpl(tryfirst=True)  # before `-m` deselects
 def pytest_collection_modifyitems(items) -> None:
-    """Every test that requests the real mini dataroot, directly or through another fixture, is
-    marked real_data (tests that choose it by parameter mark that parameter themselves)."""
+    """Every test that requests the real mini dataroot or the AV2 root (`REAL_DATA_FIXTURES`),
+    directly or through another fixture, is marked real_data (tests that choose it by parameter
+    mark that parameter themselves)."""
     for item in items:
-        if "real_mini" in getattr(item, "fixturenames", ()):
+        if set(REAL_DATA_FIXTURES) & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.real_data)
 
 
@@ -199,6 +206,58 @@ def real_cache(real_logs_dir, tmp_path_factory) -> str:
     """The mini cache of the real reference dataroot's logs (its 8 mini_train scenes), built
     once."""
     return _logs_cache(tmp_path_factory, "real_cache", real_logs_dir)
+
+
+@pytest.fixture(scope="session")
+def av2_root() -> Path:
+    """The Argoverse 2 sensor root (`AV2_ROOT`); the test is skipped when there is none, and fails
+    when ``RISKWORLD_AV2_ROOT`` names a folder without ``sensor/``."""
+    if AV2_ROOT is None:
+        pytest.skip(AV2.missing)
+    assert (AV2_ROOT / "sensor").is_dir(), (
+        f"{AV2_ROOT} is not an Argoverse 2 sensor root: no sensor/ folder "
+        f"({AV2.env}={os.environ.get(AV2.env, '')!r})"
+    )
+    return AV2_ROOT
+
+
+@pytest.fixture(scope="session")
+def av2_logs(av2_logs_dir):
+    from riskprep.sources import open_logs
+
+    return open_logs(av2_logs_dir)
+
+
+@pytest.fixture(scope="session")
+def av2_logs_dir(av2_root, tmp_path_factory) -> Path:
+    """The canonical logs of every split folder of the AV2 root, extracted once per run."""
+    from riskprep.sources.av2 import AV2Source
+
+    def extract(out: Path) -> Path:
+        AV2Source(av2_root).extract(out, progress=False)
+        return out
+
+    return once_per_run(tmp_path_factory, "av2_logs", extract)
+
+
+@pytest.fixture(scope="session")
+def av2_cache(av2_logs_dir, toy_logs_dir, tmp_path_factory) -> str:
+    """The mini cache of the AV2 logs' val split, built once. The logs hold no train split, so its
+    codebook is fitted on the toy logs' train split (another source's train data, as a user of
+    the AV2 val logs passes with ``--codebook``)."""
+    from riskprep.build import build_cache
+    from riskprep.codebook import fit_codebook, save_codebook
+    from riskprep.sources import open_logs
+    from riskprep.spec import load_spec
+
+    def build(out: Path) -> str:
+        spec = SPECS / "mini.toml"
+        codebook = fit_codebook(open_logs(toy_logs_dir), load_spec(spec))
+        path = save_codebook(codebook, out / "toy_codebook.json")
+        request = build_request(spec, av2_logs_dir, out, workers=1, splits=("val",), codebook=path)
+        return build_cache(request).cache
+
+    return once_per_run(tmp_path_factory, "av2_cache", build, encode=str, decode=str)
 
 
 CAMERA_SIZE = (192, 64)

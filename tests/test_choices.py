@@ -13,7 +13,7 @@ from riskprep.build import Backend, BuildRequest
 from riskprep.cli import COMMANDS as RISKPREP
 from riskprep.commands import build_parser
 from riskprep.errors import InputError
-from riskprep.metrics import PROTOCOLS, Protocol
+from riskprep.metrics import PDMS, PROTOCOLS, Protocol
 from riskprep.spec import CacheSpec
 from riskworld_model.cli import COMMANDS as RISKWORLD
 from riskworld_model.config import VISUAL_MODES, RiskWorldConfig, Visual
@@ -59,8 +59,9 @@ def test_the_command_lines_offer_exactly_the_literal_names():
     """The CLIs take their choices from the same Literal the records check, so the two agree."""
     assert tuple(PROTOCOLS) == typing.get_args(Protocol)
     assert _choices(RISKPREP, "build", "--backend") == tuple(sorted(typing.get_args(Backend)))
+    # eval-plan also takes the PDM score, which is no L2 / CR protocol (riskworld eval does not)
     assert _choices(RISKPREP, "eval-plan", "--protocol") == tuple(
-        sorted((*typing.get_args(Protocol), "all"))
+        sorted((*typing.get_args(Protocol), PDMS, "all"))
     )
     assert _choices(RISKWORLD, "eval", "--variant") == tuple(sorted(typing.get_args(Variant)))
     assert _choices(RISKWORLD, "eval", "--risk-features") == tuple(

@@ -22,7 +22,15 @@ from riskworld_model.config import RiskWorldConfig
 from riskworld_model.data import RiskCacheDataset, collate
 from riskworld_model.model import RiskWorld
 from riskworld_model.stages import INPUTS, PRI_BCE_EVOLUTION, STAGES, stage_table
-from riskworld_model.train import StepBatches, TrainConfig, holdout_scenes, train
+from riskworld_model.train import (
+    PRECISION_TOLERANCE,
+    StepBatches,
+    TrainConfig,
+    as_float32,
+    autocast,
+    holdout_scenes,
+    train,
+)
 
 
 def _fixed_batch(cache, stage, n=8):
@@ -171,6 +179,43 @@ def test_with_a_holdout_only_calibration_sees_the_held_out_scenes(toy_cache, tmp
 
 def _state(path):
     return read_checkpoint(path)["model"]
+
+
+@pytest.mark.parametrize("stage", list(STAGES.values()), ids=list(STAGES))
+def test_bf16_autocast_changes_each_stage_loss_within_the_stated_tolerance(stage, toy_cache):
+    model = _model(toy_cache)
+    model.set_trainable(stage.prefixes(model))
+    batch = _fixed_batch(toy_cache, stage)
+    device = torch.device("cpu")
+    losses, grads = {}, {}
+    for precision in ("fp32", "bf16"):
+        model.zero_grad(set_to_none=True)
+        with autocast(device, precision):
+            out = model(batch, until=stage.until)
+        loss, _ = stage.loss(as_float32(out), batch, model.config)
+        loss.backward()
+        losses[precision] = float(loss.detach())
+        grads[precision] = torch.cat(
+            [p.grad.flatten() for p in model.parameters() if p.grad is not None]
+        )
+        assert loss.dtype == torch.float32
+    # autocast is active (bf16 rounding moves the loss) and within the tolerance
+    assert losses["bf16"] != losses["fp32"]
+    assert abs(losses["bf16"] - losses["fp32"]) <= PRECISION_TOLERANCE * abs(losses["fp32"])
+    cosine = torch.nn.functional.cosine_similarity(grads["bf16"], grads["fp32"], dim=0)
+    assert cosine > 0.95, float(cosine)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+
+
+def test_a_bf16_run_trains_every_stage_and_logs_its_precision(toy_cache, tmp_path):
+    common = dict(cache=toy_cache, batch=4, workers=0, steps=3, progress=False)
+    run = train(TrainConfig(out=str(tmp_path / "bf16"), precision="bf16", **common))
+    assert list(run["stages"]) == list(STAGES)
+    assert all(np.isfinite(r["last_loss"]) for r in run["stages"].values())
+    _, meta = load_model(tmp_path / "bf16" / "model.pt")
+    assert meta["train"]["precision"] == "bf16"
+    with pytest.raises(Exception, match="--precision must be one of fp32, bf16"):
+        train(TrainConfig(out=str(tmp_path / "x"), precision="fp16", **common))
 
 
 def test_resume_continues_the_same_run(toy_cache, tmp_path):
