@@ -18,7 +18,7 @@ tests use, so that a training epoch of 850 scenes fits in the run):
 
 One ``scale`` JSON line per town, then ``scale_growth``: for each cost the slope of log(cost) over
 log(samples) between the smallest and the largest town (1 is linear), and ``scale_dask``: the
-smallest town built again with the Dask backend (a LocalCluster of 2 worker processes) beside
+middle town built again with the Dask backend (a LocalCluster of 2 worker processes) beside
 loky, with whether both caches hold the same bytes. ``--plot`` draws cost against samples
 (log-log).
 
@@ -265,8 +265,8 @@ def main() -> None:
     if len(results) > 1:
         lines.append(growth([r[0] for r in results]))
         emit(lines[-1])
-    small, logs, cache = results[0]
-    lines.append(dask_line(logs, cache, small["build_s"], args.out / f"town-{small['scenes']}"))
+    middle, logs, cache = results[len(results) // 2]  # large enough that start-up is not all
+    lines.append(dask_line(logs, cache, middle["build_s"], args.out / f"town-{middle['scenes']}"))
     emit(lines[-1])
     if args.jsonl:
         args.jsonl.parent.mkdir(parents=True, exist_ok=True)

@@ -44,9 +44,11 @@ from riskprep.cameras import CAMERAS, camera_table, stored_images
 from riskprep.choices import check_choices
 from riskprep.codebook import Codebook, dumps_codebook, fit_codebook, load_codebook, loads_codebook
 from riskprep.errors import CacheError, CodebookError
+from riskprep.maps import MapIndex
 from riskprep.sample import SamplePipeline
 from riskprep.schema import PRIVILEGED_INPUTS, sample_arrays
 from riskprep.sources import ADAPTERS, SourceName, open_logs
+from riskprep.sources.base import LogsWindow
 from riskprep.spec import CacheSpec, load_spec, spec_from_dict, spec_hash
 from riskprep.store.layout import (
     ARRAYS,
@@ -157,28 +159,45 @@ class BuildSummary:
 
 @dataclass(frozen=True)
 class Unit:
-    """One work unit: a shard and the logs rows of its samples."""
+    """One work unit: a shard, the logs rows of its samples and the window of the logs that holds
+    their scenes (what the worker reads)."""
 
     shard: int
     start: int
     rows: tuple[int, ...]
+    window: LogsWindow | None  # None: the whole logs (`_unit_window`)
     cache_url: str
     logs_dir: str
     spec: dict[str, Any]
     codebook: str  # the codebook JSON text: workers need no shared file
 
+    def local_rows(self) -> np.ndarray:
+        """`rows` in the logs opened with `window`."""
+        rows = np.asarray(self.rows, dtype=np.int64)
+        return rows if self.window is None else self.window.local(rows)
 
-_PIPELINES: dict[tuple[str, str, str], SamplePipeline] = {}
+
+_PIPELINE: dict[tuple[Any, ...], SamplePipeline] = {}
+"""The worker's pipeline of the unit at hand (one slot: a worker holds the logs window of one unit,
+so that its memory does not grow with the logs)."""
+
+_MAP_INDICES: dict[str, dict[str, MapIndex]] = {}
+"""logs folder -> location -> `riskprep.maps.MapIndex`, kept across units (map geometry does not
+depend on the window)."""
 
 
 def _pipeline(unit: Unit) -> SamplePipeline:
-    """A per-process sample pipeline (map indices and JIT code are reused across units)."""
+    """The per-process sample pipeline of ``unit`` (map indices and JIT code are reused across
+    units)."""
     spec = spec_from_dict(unit.spec)
     codebook = loads_codebook(unit.codebook)
-    key = (unit.logs_dir, spec.hash12, codebook.hash)
-    if key not in _PIPELINES:
-        _PIPELINES[key] = SamplePipeline(open_logs(unit.logs_dir), spec, codebook)
-    return _PIPELINES[key]
+    key = (unit.logs_dir, unit.window, spec.hash12, codebook.hash)
+    if key not in _PIPELINE:
+        _PIPELINE.clear()
+        logs = open_logs(unit.logs_dir, unit.window)
+        maps = _MAP_INDICES.setdefault(unit.logs_dir, {})
+        _PIPELINE[key] = SamplePipeline(logs, spec, codebook, maps)
+    return _PIPELINE[key]
 
 
 def compute_unit(unit: Unit) -> tuple[dict[str, np.ndarray], dict[str, list[Any]]]:
@@ -189,8 +208,8 @@ def compute_unit(unit: Unit) -> tuple[dict[str, np.ndarray], dict[str, list[Any]
         name: np.zeros((len(unit.rows), *a.shape), dtype=a.dtype) for name, a in arrays.items()
     }
     meta: dict[str, list[Any]] = {}
-    for i, row in enumerate(unit.rows):
-        values, info = pipeline.stored(row)
+    for i, row in enumerate(unit.local_rows()):
+        values, info = pipeline.stored(int(row))
         for name, value in values.items():
             buffers[name][i] = value
         for k, v in info.items():
@@ -207,7 +226,7 @@ def run_unit(unit: Unit) -> dict[str, Any]:
     if spec.cameras.store_images:
         images = stored_images(
             _pipeline(unit).logs,
-            np.asarray(unit.rows),
+            unit.local_rows(),
             unit.start,
             tuple(spec.cameras.stored_size),
             spec.cameras.jpeg_quality,
@@ -461,13 +480,22 @@ def build_cache(req: BuildRequest) -> BuildSummary:
             codebook = _codebook(req, fs, root, logs, spec)
             create_arrays(cache_url, spec, len(rows))
         s = spec.store.shard_size
+        windowed = logs.windowed
+        if not windowed:
+            print(
+                f"riskprep build: note: {logs_dir} stores each table in one parquet row group "
+                "(extracted by an older riskprep), so every worker opens the whole logs and its "
+                "memory grows with them; extract again to open one window per work unit",
+                file=sys.stderr,
+            )
         units = [
             Unit(
                 k,
                 k * s,
                 tuple(int(r) for r in rows[k * s : (k + 1) * s]),
+                logs.window(rows[k * s : (k + 1) * s]) if windowed else None,
                 cache_url,
-                str(logs_dir),
+                str(logs_dir.resolve()),  # a worker on another machine opens the same path
                 spec.to_dict(),
                 dumps_codebook(codebook),
             )
@@ -555,6 +583,7 @@ def _write_manifest(
         "spec_hash": spec_hash(spec),
         "spec": spec.to_dict(),
         "source": {
+            "name": logs.meta.get("source", "nuscenes"),
             "dataroot": logs.meta.get("dataroot"),
             "version": logs.meta.get("version"),
             "devkit_version": logs.meta.get("devkit_version"),

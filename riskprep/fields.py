@@ -409,14 +409,18 @@ def normalized_static_map(maps: MapContext, nm: NormalizeSpec) -> np.ndarray:
 class FieldRasterizer:
     """Rasterizes DRF tensors and map layers of samples of one canonical-logs folder.
 
-    Map indices are built once per location and reused.
+    Map indices are built once per location and reused; ``maps`` (location -> index) shares them
+    with other rasterizers of the same logs folder (the build's workers open one window of it per
+    work unit).
     """
 
-    def __init__(self, logs: CanonicalLogs, spec: CacheSpec) -> None:
+    def __init__(
+        self, logs: CanonicalLogs, spec: CacheSpec, maps: dict[str, MapIndex] | None = None
+    ) -> None:
         self.logs = logs
         self.spec = spec
         self.grid = RasterGrid.from_spec(spec.grid)
-        self._maps: dict[str, MapIndex] = {}
+        self._maps: dict[str, MapIndex] = {} if maps is None else maps  # shared when given
 
     def map_index(self, location: str) -> MapIndex:
         if location not in self._maps:

@@ -76,6 +76,15 @@ def _cameras_line(c: dict[str, Any]) -> str:
     )
 
 
+def _source_text(source: dict[str, Any]) -> str:
+    """The logs a cache was built from: adapter (caches older than the ``name`` field are
+    nuScenes), dataroot, version and, for nuScenes, the devkit that read it."""
+    devkit = source.get("devkit_version")
+    return f"{source.get('name', 'nuscenes')} {source['dataroot']} {source['version']}" + (
+        f" (devkit {devkit})" if devkit else ""
+    )
+
+
 def format_report(r: dict[str, Any]) -> str:
     """Human-readable form of `inspect_cache`."""
     lines = [
@@ -84,8 +93,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"{'; STALE: this riskprep builds other bytes, rebuild it' if r['stale'] else ''})",
         f"samples {r['samples']} in {r['shards']} shards of {r['shard_size']}; "
         f"{r['bytes_per_sample'] / 1024:.1f} KiB per sample stored",
-        f"source {r['source']['dataroot']} {r['source']['version']} "
-        f"(devkit {r['source']['devkit_version']}); "
+        f"source {_source_text(r['source'])}; "
         f"codebook {r['codebook']['hash'][:12]} ({r['codebook']['n_train']} train futures)",
         _cameras_line(r["cameras"]),
         format_privileged(r["privileged_inputs"]),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -21,3 +22,20 @@ def read_table(source: str | Path | pa.NativeFile) -> pa.Table:
     """The parquet table in ``source`` (a path or an Arrow file), decoded in the calling thread."""
     with pq.ParquetFile(source, pre_buffer=False) as file:
         return file.read(use_threads=False)
+
+
+def read_rows(source: str | Path, start: int, stop: int) -> pa.Table:
+    """Rows ``start:stop`` of the parquet table in ``source``, decoding only the row groups that
+    hold them (so that reading a window of a large table costs memory of the window and of at most
+    two row groups, not of the table), in the calling thread as `read_table`."""
+    with pq.ParquetFile(source, pre_buffer=False) as file:
+        meta = file.metadata
+        if not 0 <= start <= stop <= meta.num_rows:
+            raise IndexError(f"{source}: rows {start}:{stop} outside 0:{meta.num_rows}")
+        if stop == start:
+            return file.schema_arrow.empty_table()
+        ends = np.cumsum([meta.row_group(g).num_rows for g in range(meta.num_row_groups)])
+        first, last = (int(np.searchsorted(ends, r, side="right")) for r in (start, stop - 1))
+        table = file.read_row_groups(list(range(first, last + 1)), use_threads=False)
+        offset = int(ends[first - 1]) if first else 0
+        return table.slice(start - offset, stop - start)

@@ -16,6 +16,7 @@ from riskprep.codebook import Codebook
 from riskprep.context import SampleContext
 from riskprep.fields import FieldRasterizer, map_context
 from riskprep.labels import Labeller
+from riskprep.maps import MapIndex
 from riskprep.raster.quantize import quantize
 from riskprep.schema import sample_arrays
 from riskprep.sources.base import CanonicalLogs
@@ -29,9 +30,15 @@ class SamplePipeline:
     Map indices and per-process JIT code are built once and reused across samples.
     """
 
-    def __init__(self, logs: CanonicalLogs, spec: CacheSpec, codebook: Codebook | None = None):
+    def __init__(
+        self,
+        logs: CanonicalLogs,
+        spec: CacheSpec,
+        codebook: Codebook | None = None,
+        maps: dict[str, MapIndex] | None = None,
+    ):
         self.logs, self.spec = logs, spec
-        self.rasterizer = FieldRasterizer(logs, spec)
+        self.rasterizer = FieldRasterizer(logs, spec, maps)
         self.labeller = None if codebook is None else Labeller(logs, spec, codebook)
 
     def context(self, row: int) -> SampleContext:

@@ -23,7 +23,7 @@ from conftest import SPECS
 
 from riskprep import cli
 from riskprep.build import BuildRequest, build_cache
-from riskprep.errors import CodebookError, DatarootError, InputError
+from riskprep.errors import CodebookError, DatarootError, InputError, LogsError
 from riskprep.maps import MapIndex, rasterize_map
 from riskprep.raster.grid import RasterGrid
 from riskprep.sources import ADAPTERS, SOURCE_NAMES, open_logs
@@ -37,6 +37,7 @@ from riskprep.sources.av2 import (
 from riskprep.sources.base import CATEGORY_GROUPS
 from riskprep.spec import LINE_LAYERS, MAP_LAYERS, POLYGON_LAYERS, load_spec
 from riskprep.states import planning_frame
+from riskprep.versions import EXTRACTOR_VERSION
 
 SPEC = load_spec(SPECS / "nuscenes_drf.toml")
 
@@ -400,14 +401,35 @@ def test_map_layers_of_every_sample_match_shapely_at_the_cell_centres(av2_logs, 
     assert set(oracle) == set(MAP_LAYERS) - {"walkway", "stop_line", "carpark_area"}
 
 
+@pytest.mark.parametrize("split", [None, "val"])
+def test_logs_of_another_extractor_version_name_the_av2_extract_command(
+    av2_logs_dir, tmp_path, split
+):
+    copy = tmp_path / "logs"
+    shutil.copytree(av2_logs_dir, copy)
+    meta = json.loads((copy / "logs.json").read_text())
+    version = "av2-sensor" + (f"-{split}" if split else "")
+    stale = {**meta, "version": version, "extractor_version": EXTRACTOR_VERSION + 1}
+    (copy / "logs.json").write_text(json.dumps(stale))
+    with pytest.raises(LogsError) as err:
+        open_logs(copy)
+    want = f"riskprep extract --source av2 --dataroot {meta['dataroot']}" + (
+        f" --split {split}" if split else ""
+    )
+    assert f"{want} --out {copy} " in str(err.value)
+
+
 @pytest.mark.slow
 def test_the_cache_reads_in_inspect_the_dataset_and_the_evaluator(av2_cache, raw, tmp_path):
-    from riskprep.inspection import inspect_cache
+    from riskprep.inspection import format_report, inspect_cache
     from riskprep.metrics import evaluate_predictions
     from riskworld_model.data import RiskCacheDataset
 
     report = inspect_cache(av2_cache)
     assert report["samples"] == 32 and report["source"]["version"] == "av2-sensor"
+    assert report["source"]["name"] == "av2" and report["source"]["devkit_version"] is None
+    source_line = format_report(report).splitlines()[2]
+    assert source_line.startswith("source av2 ") and "devkit" not in source_line
     dataset = RiskCacheDataset(av2_cache, split="val")  # what the network reads
     assert len(dataset) == 32 and dataset[31]["token"] == f"{raw.log_id}_{raw.keyframes[31]}"
     dataset = RiskCacheDataset(av2_cache, fields=("ego_fut", "ego_fut_mask"))

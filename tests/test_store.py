@@ -83,6 +83,20 @@ def test_read_rows_equals_per_sample_reads(built):
         RiskCache(built.cache, ("ego_fut",)).read_shard(0, ("flow",))
 
 
+def test_a_reader_keeps_at_most_max_open_files_open_and_reads_the_same(built, monkeypatch):
+    from riskprep.store import reader
+
+    want = RiskCache(built.cache).read_rows(np.arange(84))
+    monkeypatch.setattr(reader, "MAX_OPEN_FILES", 3)
+    cache = RiskCache(built.cache)
+    before = len(os.listdir("/proc/self/fd"))
+    for row in [*range(84), *range(83, -1, -7)]:  # every shard file, then back again
+        for name, value in cache[row].items():
+            np.testing.assert_array_equal(value, want[name][row], err_msg=name)
+        assert len(cache.reader._fds) <= 3
+        assert len(os.listdir("/proc/self/fd")) <= before + 3
+
+
 def test_zarr_reads_a_partial_last_shard(spec4, toy_logs_dir, tmp_path):
     import zarr
 

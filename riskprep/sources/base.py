@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 from riskprep.cameras import CAMERAS
 from riskprep.errors import LogsError, UnknownSampleError
 from riskprep.geometry import quat_to_matrix
-from riskprep.parquet import read_table
+from riskprep.parquet import read_rows, read_table
 from riskprep.versions import EXTRACTOR_VERSION, LOGS_SCHEMA_VERSION
 
 GROUPS = ("vehicle", "pedestrian", "cyclist", "static")
@@ -181,6 +181,11 @@ TABLES = {
     "cameras": CAMERAS_SCHEMA,
 }
 
+ROW_GROUP_ROWS = 8192
+"""Rows per parquet row group of the canonical tables, so that a `LogsWindow` decodes little more
+than its own rows (logs written before this was set hold one row group per table: a window of
+those decodes the whole table, with the same result)."""
+
 QUAT_TOL = 1e-6
 """Largest accepted ``| |q| - 1 |`` of a stored quaternion (nuScenes stores them to ~1e-16)."""
 
@@ -260,7 +265,9 @@ def write_logs(
             stale.unlink()
         for name, schema in TABLES.items():
             pq.write_table(
-                pa.Table.from_pydict(tables[name], schema=schema), out / f"{name}.parquet"
+                pa.Table.from_pydict(tables[name], schema=schema),
+                out / f"{name}.parquet",
+                row_group_size=ROW_GROUP_ROWS,
             )
         for location, columns in sorted(maps.items()):
             table = pa.Table.from_pydict(columns, schema=MAP_SCHEMA)
@@ -284,6 +291,18 @@ def write_logs(
             f"{out}: could not write the canonical logs{where}: {exc.strerror or exc}; "
             "the folder holds no finished logs"
         ) from exc
+
+
+def _extract_command(meta: dict[str, Any], root: Path) -> str:
+    """The ``riskprep extract`` command that rewrites the logs ``meta`` describes (an AV2 version
+    ``av2-sensor-<split>`` was extracted with ``--split <split>``)."""
+    dataroot, version = meta.get("dataroot", "DATAROOT"), meta.get("version", "VERSION")
+    if meta.get("source") == "av2":
+        split = version.removeprefix("av2-sensor").removeprefix("-")
+        return f"riskprep extract --source av2 --dataroot {dataroot}" + (
+            f" --split {split} --out {root}" if split else f" --out {root}"
+        )
+    return f"riskprep extract --dataroot {dataroot} --version {version} --out {root}"
 
 
 def _vec(table: pa.Table, name: str, width: int) -> np.ndarray:
@@ -354,12 +373,51 @@ def _repeated(tokens: pa.ChunkedArray) -> np.ndarray:
     return _codes(tokens, tokens) != np.arange(len(tokens))
 
 
+@dataclass(frozen=True)
+class LogsWindow:
+    """Row ranges ``(start, stop)`` of the canonical tables that hold whole scenes: for each run
+    of consecutive scenes, its scene rows, samples, boxes and camera images
+    (`CanonicalLogs.window`).
+
+    A build worker opens only the window of its work unit (``open_logs(path, window)``), so that
+    its memory does not grow with the size of the logs. Opened so, the logs hold exactly those
+    scenes, their runs one after the other, with rows counted from the window's first sample
+    (`local`). A unit's samples may lie in scenes far apart (a unit that holds the last train
+    samples and the first val ones), hence runs, not one range. Every link of a sample (its history
+    and future) stays inside its scene, so a sample's arrays are the same as from the whole logs
+    given that an instance token belongs to one scene (nuScenes instances, the tracks of one AV2
+    log, the synthetic town's actors): integer instance ids are then numbered in the same order.
+    """
+
+    scenes: tuple[tuple[int, int], ...]
+    samples: tuple[tuple[int, int], ...]
+    boxes: tuple[tuple[int, int], ...]
+    cameras: tuple[tuple[int, int], ...]
+
+    def local(self, rows: np.ndarray) -> np.ndarray:
+        """Table rows ``rows`` of the whole logs (inside the window) as rows of the logs opened
+        with it."""
+        rows = np.asarray(rows, dtype=np.int64)
+        starts = np.array([a for a, _ in self.samples], dtype=np.int64)
+        offsets = np.cumsum([0] + [b - a for a, b in self.samples])[:-1]
+        run = np.searchsorted(starts, rows, side="right") - 1
+        return rows - starts[run] + offsets[run]
+
+
+def _read_runs(path: Path, runs: tuple[tuple[int, int], ...]) -> pa.Table:
+    """The rows of ``runs`` of the parquet table at ``path``, one run after the other."""
+    return pa.concat_tables([read_rows(path, a, b) for a, b in runs])
+
+
 class CanonicalLogs:
     """Canonical logs opened for reading, with numpy views.
 
     Opening checks the tables (`_check_schema`, `_validate`): a missing or mistyped column, a
     duplicated token, a dangling reference, a non-finite or non-unit pose, unordered keyframes or
     broken links raise `LogsError` naming the file and the first offending tokens.
+
+    Opened with a `LogsWindow`, the tables hold the window's scenes only and rows count from its
+    first sample.
 
     Attributes:
         root: the logs folder.
@@ -383,7 +441,7 @@ class CanonicalLogs:
             i are its rows cam_start[i]:cam_end[i].
     """
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, window: LogsWindow | None = None) -> None:
         self.root = root
         meta_path = root / "logs.json"
         if not meta_path.exists():
@@ -398,8 +456,7 @@ class CanonicalLogs:
             raise LogsError(
                 f"{meta_path}: written by extractor version {self.meta.get('extractor_version')}, "
                 f"this riskprep writes version {EXTRACTOR_VERSION}; extract again: "
-                f"riskprep extract --dataroot {self.meta.get('dataroot', 'DATAROOT')} "
-                f"--version {self.meta.get('version', 'VERSION')} --out {root} "
+                f"{_extract_command(self.meta, root)} "
                 f"(or remove {root} and rerun the build)"
             )
         tables = {}
@@ -408,7 +465,9 @@ class CanonicalLogs:
             if not path.exists():
                 raise LogsError(f"{path}: missing canonical table")
             try:
-                table = read_table(path)
+                table = (
+                    read_table(path) if window is None else _read_runs(path, getattr(window, name))
+                )
             except pa.ArrowException as exc:
                 # truncated, not parquet, or unreadable (a null fixed-size list)
                 raise LogsError(
@@ -597,7 +656,33 @@ class CanonicalLogs:
         """Location of the sample at table row ``row``."""
         return self.samples.column("location")[row].as_py()
 
+    @property
+    def windowed(self) -> bool:
+        """Whether a `LogsWindow` of these logs decodes little more than its rows: every table
+        stored in row groups of at most `ROW_GROUP_ROWS` (logs extracted before that setting hold
+        one row group per table)."""
+        for name in TABLES:
+            meta = pq.ParquetFile(self.root / f"{name}.parquet").metadata
+            if any(meta.row_group(g).num_rows > ROW_GROUP_ROWS for g in range(meta.num_row_groups)):
+                return False
+        return True
 
-def open_logs(path: str | Path) -> CanonicalLogs:
-    """Open a canonical logs folder written by a `Source` (e.g. ``riskprep extract``)."""
-    return CanonicalLogs(Path(path))
+    def window(self, rows: np.ndarray) -> LogsWindow:
+        """The `LogsWindow` of the whole scenes that hold the samples at table rows ``rows``, as
+        runs of consecutive scenes."""
+        scenes = np.unique(self.sample_scene[np.asarray(rows)])
+        breaks = np.flatnonzero(np.diff(scenes) > 1) + 1
+        runs = [(int(r[0]), int(r[-1]) + 1) for r in np.split(scenes, breaks)]
+        samples = [tuple(int(x) for x in np.searchsorted(self.sample_scene, run)) for run in runs]
+        return LogsWindow(
+            scenes=tuple(runs),
+            samples=tuple(samples),
+            boxes=tuple((int(self.box_start[a]), int(self.box_end[b - 1])) for a, b in samples),
+            cameras=tuple((int(self.cam_start[a]), int(self.cam_end[b - 1])) for a, b in samples),
+        )
+
+
+def open_logs(path: str | Path, window: LogsWindow | None = None) -> CanonicalLogs:
+    """Open a canonical logs folder written by a `Source` (e.g. ``riskprep extract``), whole or
+    only the scenes of ``window``."""
+    return CanonicalLogs(Path(path), window)

@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import threading
+from collections import OrderedDict
 from functools import cached_property
 from typing import Any
 
@@ -157,8 +158,14 @@ ZSTD = ZstdDecoder()
 _EMPTY = int(EMPTY)
 
 
+MAX_OPEN_FILES = 256
+"""Shard files a `ShardReader` keeps open at most (each array of each shard is one file)."""
+
+
 class ShardReader:
-    """Direct chunk reads from zarr v3 shard files, with each shard's index read once.
+    """Direct chunk reads from zarr v3 shard files, with each shard's index read once and at most
+    `MAX_OPEN_FILES` files open; for one thread at a time (DataLoader workers each unpickle their
+    own).
 
     Args:
         cache_url: the cache folder.
@@ -173,7 +180,7 @@ class ShardReader:
         self._fs_path: tuple[fsspec.AbstractFileSystem, str] | None = None
         self._index: dict[tuple[str, int], np.ndarray] = {}
         self._paths: dict[tuple[str, int], str] = {}
-        self._fds: dict[str, int] = {}
+        self._fds: OrderedDict[str, int] = OrderedDict()  # least recently used first
 
     def __del__(self) -> None:
         for fd in getattr(self, "_fds", {}).values():
@@ -206,9 +213,16 @@ class ShardReader:
         return path
 
     def _fd(self, path: str) -> int:
+        """An open descriptor of a shard file; at most `MAX_OPEN_FILES` stay open (the least
+        recently used is closed), since a cache of trainval's size has tens of thousands of shard
+        files and a process may hold only so many descriptors."""
         fd = self._fds.get(path)
         if fd is None:
+            if len(self._fds) >= MAX_OPEN_FILES:
+                os.close(self._fds.popitem(last=False)[1])
             fd = self._fds[path] = os.open(path, os.O_RDONLY)
+        else:
+            self._fds.move_to_end(path)
         return fd
 
     def shard_index(self, name: str, shard: int) -> np.ndarray:
