@@ -179,7 +179,7 @@ def test_map_geometry_matches_devkit_records(real_logs, real_mini):
     import shapely
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    for location in ["boston-seaport", "singapore-onenorth"]:
+    for location in real_logs.locations[:2]:  # the maps of the dataroot under test
         nmap = NuScenesMap(dataroot=str(real_mini), map_name=location)
         table = real_logs.map_table(location)
         layers = table.column("layer").to_pylist()
@@ -250,10 +250,17 @@ def test_missing_version_folder(real_mini, tmp_path):
         NuScenesSource(real_mini, "v1.0-trainval").extract(tmp_path / "logs", progress=False)
 
 
+def _table(root, name: str) -> list[dict]:
+    return json.loads((root / "v1.0-mini" / f"{name}.json").read_text())
+
+
 def test_missing_map_file_names_file_and_scenes(broken_root, tmp_path):
-    (broken_root / "maps" / "expansion" / "singapore-queenstown.json").unlink()
+    logs = {r["token"]: r["location"] for r in _table(broken_root, "log")}
+    scene = _table(broken_root, "scene")[-1]  # its location's map goes missing
+    location = logs[scene["log_token"]]
+    (broken_root / "maps" / "expansion" / f"{location}.json").unlink()
     with pytest.raises(
-        DatarootError, match=r"singapore-queenstown\.json: map expansion file missing .*scene-0796"
+        DatarootError, match=rf"{location}\.json: map expansion file missing .*{scene['name']}"
     ):
         NuScenesSource(broken_root, "v1.0-mini").extract(tmp_path / "logs", progress=False)
     assert not (tmp_path / "logs" / "logs.json").exists()
