@@ -341,24 +341,17 @@ def test_the_reading_side_imports_nothing_of_the_writing_side():
         assert not imported & {"riskprep.store.writer", "riskprep.build"}, path
         # the array contract knows nothing of the writer's kernels
         assert not [m for m in imported if m and m.startswith("riskprep.raster")], path
-    # and a fresh process that opens caches loads neither the writer nor the builder
-    out = subprocess.run(
-        [sys.executable, "-c", READER_ONLY],
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    assert out.strip() == "[]", out
-    # nor does the dataset library other projects import (torch, but no numba, no writer)
-    out = subprocess.run(
-        [sys.executable, "-c", DATASETS_ONLY],
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    assert out.strip() == "[]", out
+    # and a fresh process that opens caches loads neither the writer nor the builder, nor does
+    # the dataset library other projects import (torch, but no numba, no writer)
+    for script in (READER_ONLY, DATASETS_ONLY):
+        out = subprocess.run(
+            [sys.executable, "-c", script],
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        assert out.strip() == "[]", (script, out)
 
 
 DATASETS_ONLY = """
